@@ -1,0 +1,313 @@
+"""iSAM2 back end on synthetic circle-of-cameras scenes with exact ground truth."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import X
+
+from vslam.backend import BackendConfig, Isam2Backend, batch_optimize
+from vslam.eval import ate
+from vslam.geometry import pose_error
+from vslam.geometry.gtsam_adapter import matrix_from_pose3
+from vslam.synthetic import Scene, circle_scene, load_kitti_poses, perturb_poses, trajectory_scene
+
+NUM_CAMERAS = 40
+NUM_LANDMARKS = 1200
+
+
+def run(
+    scene: Scene,
+    config: BackendConfig,
+    guess: np.ndarray,
+    landmark_guess: np.ndarray | None = None,
+    extra: int = 0,
+) -> Isam2Backend:
+    """Feed every camera of `scene` as a keyframe, updating after each."""
+    backend = Isam2Backend(scene.camera, config)
+    for k, obs in enumerate(scene.frames):
+        if config.mode == "stereo":
+            backend.add_keyframe(k, guess[k], obs.landmark_ids, obs.stereo)
+        else:
+            guesses = (
+                {int(i): landmark_guess[i] for i in obs.landmark_ids}
+                if landmark_guess is not None
+                else None
+            )
+            backend.add_keyframe(k, guess[k], obs.landmark_ids, obs.mono, landmark_guesses=guesses)
+        backend.update()
+    if extra:
+        backend.optimize_more(extra)
+    return backend
+
+
+def pose_errors(backend: Isam2Backend, scene: Scene) -> np.ndarray:
+    """(N, 2) translation (m) and rotation (rad) error of every keyframe."""
+    est = backend.poses()
+    return np.array([pose_error(est[k], scene.world_from_cam[k]) for k in sorted(est)])
+
+
+@pytest.fixture(scope="module")
+def clean_scene() -> Scene:
+    return circle_scene(NUM_CAMERAS, NUM_LANDMARKS, seed=3)
+
+
+@pytest.fixture(scope="module")
+def noisy_scene() -> Scene:
+    return circle_scene(NUM_CAMERAS, NUM_LANDMARKS, pixel_noise=1.0, seed=4)
+
+
+@pytest.fixture(scope="module")
+def outlier_scene() -> Scene:
+    return circle_scene(NUM_CAMERAS, NUM_LANDMARKS, pixel_noise=1.0, outlier_fraction=0.05, seed=4)
+
+
+def test_noise_free_stereo_recovers_poses(clean_scene: Scene) -> None:
+    guess = perturb_poses(clean_scene.world_from_cam, 0.02, 0.2, seed=1)
+    backend = run(clean_scene, BackendConfig(relinearize_threshold=1e-5), guess, extra=5)
+    errors = pose_errors(backend, clean_scene)
+    assert len(errors) == NUM_CAMERAS
+    assert errors[:, 0].max() < 1e-6
+    assert errors[:, 1].max() < 1e-6
+    ids, points = backend.landmarks()
+    np.testing.assert_allclose(points, clean_scene.landmarks[ids], atol=1e-6)
+
+
+def test_noise_free_monocular_recovers_poses(clean_scene: Scene) -> None:
+    # The first two poses are exact: the first fixes the gauge, their distance the scale.
+    guess = perturb_poses(clean_scene.world_from_cam, 0.01, 0.05, seed=2, keep_first=2)
+    rng = np.random.default_rng(5)
+    landmark_guess = clean_scene.landmarks + rng.normal(0, 0.05, clean_scene.landmarks.shape)
+    config = BackendConfig(mode="mono", relinearize_threshold=1e-5)
+    backend = run(clean_scene, config, guess, landmark_guess, extra=8)
+    errors = pose_errors(backend, clean_scene)
+    assert len(errors) == NUM_CAMERAS
+    assert errors[:, 0].max() < 1e-6
+    assert errors[:, 1].max() < 1e-6
+
+
+def test_monocular_triangulates_without_landmark_guesses(clean_scene: Scene) -> None:
+    guess = perturb_poses(clean_scene.world_from_cam, 0.002, 0.01, seed=2, keep_first=2)
+    backend = run(
+        clean_scene, BackendConfig(mode="mono", relinearize_threshold=1e-5), guess, extra=8
+    )
+    errors = pose_errors(backend, clean_scene)
+    assert errors[:, 0].max() < 1e-5
+    assert backend.num_landmarks > 0.8 * NUM_LANDMARKS * 0.6
+
+
+def test_noisy_stereo_accuracy(noisy_scene: Scene) -> None:
+    guess = perturb_poses(noisy_scene.world_from_cam, 0.02, 0.2, seed=1)
+    backend = run(noisy_scene, BackendConfig(), guess, extra=3)
+    errors = pose_errors(backend, noisy_scene)
+    # 1 px noise, 0.5 m baseline, points 7-13 m away, ~400 per view: a few centimetres.
+    assert errors[:, 0].mean() < 0.05
+    assert np.degrees(errors[:, 1]).mean() < 0.2
+
+
+def test_outliers_do_not_pull_the_solution(noisy_scene: Scene, outlier_scene: Scene) -> None:
+    guess = perturb_poses(noisy_scene.world_from_cam, 0.02, 0.2, seed=1)
+    clean = run(noisy_scene, BackendConfig(), guess, extra=3).poses()
+    robust = run(outlier_scene, BackendConfig(), guess, extra=3).poses()
+    no_defence = BackendConfig(
+        robust="none", outlier_chi2_stereo=None, outlier_chi2_mono=None, max_init_reprojection=1e9
+    )
+    plain = run(outlier_scene, no_defence, guess, extra=3).poses()
+
+    def mean_diff(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> float:
+        return float(np.mean([pose_error(a[k], b[k])[0] for k in a]))
+
+    truth = {k: p for k, p in enumerate(noisy_scene.world_from_cam)}
+    robust_shift = mean_diff(robust, clean)
+    plain_shift = mean_diff(plain, clean)
+    clean_error = mean_diff(clean, truth)
+    # 5 % gross outliers cost at most 25 % of accuracy and move the solution by less than its own
+    # noise-induced error (measured: shift 0.95 cm, error 1.85 cm clean, 2.17 cm with outliers)...
+    assert robust_shift < 0.6 * clean_error
+    assert mean_diff(robust, truth) < 1.25 * clean_error
+    # ...while without the kernel and the chi-square culling they pull it far away.
+    assert plain_shift > 5 * robust_shift
+
+
+def test_isam2_equals_batch_levenberg_marquardt(noisy_scene: Scene) -> None:
+    # iSAM2 is exact up to its relinearisation threshold; with a small one it matches batch LM.
+    guess = perturb_poses(noisy_scene.world_from_cam, 0.02, 0.2, seed=1)
+    backend = run(noisy_scene, BackendConfig(relinearize_threshold=1e-5), guess, extra=10)
+    solution = batch_optimize(backend.factor_graph(), backend.linearization_point())
+    est = backend.estimate()
+    worst = 0.0
+    for key in solution.keys():
+        sym = gtsam.Symbol(key)
+        if sym.chr() == ord("x"):
+            a = matrix_from_pose3(solution.atPose3(key))
+            b = matrix_from_pose3(est.atPose3(key))
+            worst = max(worst, np.abs(a - b).max())
+        else:
+            worst = max(worst, np.abs(solution.atPoint3(key) - est.atPoint3(key)).max())
+    assert worst < 1e-4
+
+
+def test_update_reports_what_isam2_did(noisy_scene: Scene) -> None:
+    backend = Isam2Backend(noisy_scene.camera, BackendConfig(evaluate_error=True))
+    guess = perturb_poses(noisy_scene.world_from_cam, 0.02, 0.2, seed=1)
+    for k in range(5):
+        obs = noisy_scene.frames[k]
+        backend.add_keyframe(k, guess[k], obs.landmark_ids, obs.stereo)
+        report = backend.update()
+        assert report.keyframe_ids == (k,)
+        assert report.new_factors >= len(obs.landmark_ids) * 0.9
+        assert report.variables_reeliminated > 0
+        assert report.cliques > 0
+        assert report.error_after is not None and report.error_before is not None
+        assert report.error_after <= report.error_before + 1e-9
+        assert not report.recovered
+    assert len(backend.reports) == 5
+
+
+def test_marginal_covariance(noisy_scene: Scene) -> None:
+    guess = perturb_poses(noisy_scene.world_from_cam, 0.02, 0.2, seed=1)
+    backend = run(noisy_scene, BackendConfig(), guess)
+    first = backend.marginal_covariance(0)
+    later = backend.marginal_covariance(NUM_CAMERAS // 2)
+    for cov in (first, later):
+        assert cov.shape == (6, 6)
+        np.testing.assert_allclose(cov, cov.T, atol=1e-12)
+        assert np.linalg.eigvalsh(cov).min() > 0
+    # The gauge prior pins the first pose; the farthest pose is the least certain.
+    assert np.trace(first) < 1e-9
+    assert np.trace(later) > 100 * np.trace(first)
+    with pytest.raises(KeyError):
+        backend.marginal_covariance(10_000)
+
+
+def test_degenerate_stereo_input_does_not_raise(clean_scene: Scene) -> None:
+    backend = Isam2Backend(clean_scene.camera, BackendConfig())
+    obs0 = clean_scene.frames[0]
+    backend.add_keyframe(0, clean_scene.world_from_cam[0], obs0.landmark_ids, obs0.stereo)
+    backend.update()
+    bad = np.array(
+        [
+            [300.0, 300.0, 200.0],  # zero disparity
+            [300.0, 310.0, 200.0],  # negative disparity
+            [300.0, 299.9, 200.0],  # tiny disparity
+            [np.nan, 290.0, 200.0],  # NaN
+            [np.inf, 290.0, 200.0],  # inf
+        ]
+    )
+    ids = np.array([90_001, 90_002, 90_003, 90_004, 90_005])
+    obs1 = clean_scene.frames[1]
+    # Existing landmarks seen from a camera turned around: they are behind it.
+    turned = clean_scene.world_from_cam[1].copy()
+    turned[:3, :3] = turned[:3, :3] @ np.diag([-1.0, 1.0, -1.0])
+    backend.add_keyframe(
+        1,
+        turned,
+        np.concatenate([ids, obs1.landmark_ids]),
+        np.concatenate([bad, obs1.stereo]),
+    )
+    report = backend.update()
+    assert report.gated >= len(ids) + 0.9 * len(obs1.landmark_ids)
+    # A keyframe with no measurements at all, a duplicate id and a NaN pose guess.
+    backend.add_keyframe(2, np.full((4, 4), np.nan), np.array([5, 5]), np.zeros((2, 3)))
+    backend.update()
+    backend.add_keyframe(3, clean_scene.world_from_cam[3])
+    backend.update()
+    assert backend.keyframe_ids == [0, 1, 2, 3]
+    assert all(np.isfinite(p).all() for p in backend.poses().values())
+
+
+def test_degenerate_monocular_input_does_not_raise(clean_scene: Scene) -> None:
+    backend = Isam2Backend(clean_scene.camera.left, BackendConfig(mode="mono"))
+    for k in range(4):
+        obs = clean_scene.frames[k]
+        uv = obs.mono.copy()
+        uv[:5] = np.nan
+        if k == 2:
+            uv[5:] = uv[5:] + 400.0  # garbage far from any prediction
+        # Landmarks seen once only (k-specific ids) must stay out of the graph.
+        once = np.array([100_000 + k])
+        backend.add_keyframe(
+            k,
+            clean_scene.world_from_cam[k],
+            np.concatenate([obs.landmark_ids, once]),
+            np.concatenate([uv, [[320.0, 240.0]]]),
+        )
+        backend.update()
+    ids, _ = backend.landmarks()
+    assert not set(ids.tolist()) & {100_000, 100_001, 100_002, 100_003}
+    assert backend.num_keyframes == 4
+
+
+def test_indeterminate_system_is_recovered_without_losing_the_map(clean_scene: Scene) -> None:
+    # mono_min_views=1 lets single-view landmarks in: GTSAM throws IndeterminantLinearSystem.
+    config = BackendConfig(mode="mono", mono_min_views=1, mono_min_parallax_deg=0.0)
+    backend = Isam2Backend(clean_scene.camera.left, config)
+    landmark_guess = {i: clean_scene.landmarks[i] for i in range(len(clean_scene.landmarks))}
+    obs0 = clean_scene.frames[0]
+    backend.add_keyframe(
+        0,
+        clean_scene.world_from_cam[0],
+        obs0.landmark_ids,
+        obs0.mono,
+        landmark_guesses=landmark_guess,
+    )
+    report = backend.update()
+    assert report.recovered
+    obs1 = clean_scene.frames[1]
+    backend.add_keyframe(
+        1,
+        clean_scene.world_from_cam[1],
+        obs1.landmark_ids,
+        obs1.mono,
+        landmark_guesses=landmark_guess,
+    )
+    backend.update()
+    assert backend.keyframe_ids == [0, 1]
+    assert all(np.isfinite(p).all() for p in backend.poses().values())
+
+
+def test_fixed_lag_window_bounds_the_problem(kitti00_gt) -> None:
+    poses = load_kitti_poses(str(kitti00_gt / "KITTI_00_gt.txt"))[:600:3]
+    scene = trajectory_scene(poses, pixel_noise=0.5, seed=7)
+    guess = perturb_poses(scene.world_from_cam, 0.002, 0.02, seed=1)
+    lag = 10
+    backend = Isam2Backend(scene.camera, BackendConfig(fixed_lag=lag))
+    sizes = []
+    for k, obs in enumerate(scene.frames):
+        # The front end would give a guess chained from the previous estimate.
+        if k > 0:
+            prev_true = scene.world_from_cam[k - 1]
+            rel = np.linalg.inv(prev_true) @ guess[k]
+            g = backend.pose(k - 1) @ rel
+        else:
+            g = guess[0]
+        backend.add_keyframe(k, g, obs.landmark_ids, obs.stereo)
+        report = backend.update()
+        sizes.append(backend.estimate().size())
+        assert not report.recovered
+    assert backend.num_keyframes == len(scene.frames)
+    # The number of variables in the solver stops growing once the window is full.
+    assert max(sizes[-50:]) < 1.5 * np.mean(sizes[lag + 5 : lag + 25])
+    est = backend.poses()
+    traj = np.array([est[k] for k in range(len(scene.frames))])
+    result = ate(traj, scene.world_from_cam)
+    assert result.rmse < 1.0  # ~400 m of path with 0.5 px noise, no loop closure
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="mode"):
+        BackendConfig(mode="lidar")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="fixed_lag"):
+        BackendConfig(fixed_lag=1)
+    with pytest.raises(ValueError, match="preset"):
+        BackendConfig.preset("nope")
+    assert BackendConfig.preset("kitti").mode == "stereo"
+    with pytest.raises(ValueError, match="StereoCamera"):
+        Isam2Backend(circle_scene(3, 20).camera.left, BackendConfig())
+
+
+def test_pose_graph_keys_are_world_from_cam(clean_scene: Scene) -> None:
+    backend = run(clean_scene, BackendConfig(), clean_scene.world_from_cam)
+    pose = matrix_from_pose3(backend.estimate().atPose3(X(5)))
+    np.testing.assert_allclose(pose, clean_scene.world_from_cam[5], atol=1e-6)

@@ -1,0 +1,113 @@
+"""Back-end configuration: a frozen dataclass with named presets."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal
+
+RobustKernel = Literal["huber", "cauchy", "tukey", "none"]
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Parameters of the iSAM2 bundle-adjustment back end.
+
+    Attributes:
+        mode: "stereo" (GenericStereoFactor3D) or "mono" (GenericProjectionFactorCal3_S2).
+        pixel_sigma: measurement standard deviation, pixels (each of uL, uR, v or u, v).
+        robust: robust kernel applied to every projection factor.
+        robust_k: kernel threshold in whitened units (multiples of pixel_sigma).
+        relinearize_threshold: iSAM2 relinearisation threshold on the delta norm.
+        relinearize_skip: relinearise every this many updates.
+        factorization: "cholesky" or "qr".
+        optimizer: "gauss_newton" or "dogleg".
+        fixed_lag: number of keyframes kept in a sliding window (None = full smoothing).
+        min_disparity: stereo observations with a smaller disparity (px) are gated out.
+        max_depth: observations triangulating beyond this depth (m) are gated out.
+        far_as_mono: stereo observations failing the disparity gate become monocular factors
+            when the landmark already exists.
+        max_init_reprojection: a new observation of an existing landmark whose reprojection error
+            at the current estimate exceeds this (px) is dropped before it reaches the graph.
+        mono_min_views: a monocular landmark enters the graph once seen by this many keyframes.
+        mono_min_parallax_deg: and its rays span at least this angle.
+        prior_rot_sigma, prior_trans_sigma: gauge prior on the first pose (rad, m).
+        scale_prior_sigma: monocular scale prior on the first landmark's position (m).
+        min_pose_observations: a keyframe with fewer valid observations is tied to the previous
+            keyframe by a weak odometry factor so the system stays well determined.
+        odometry_rot_sigma, odometry_trans_sigma: sigmas of that factor (rad, m).
+        outlier_chi2_stereo, outlier_chi2_mono: after the update that adds a measurement, it is
+            removed from the graph (in the next update) when its squared whitened residual exceeds
+            this (95 % chi-square quantiles for 3 and 2 dof); None keeps every measurement. A
+            landmark always keeps enough measurements to stay determined.
+        extra_iterations: extra iSAM2 update() calls after each keyframe (0 = one update).
+        evaluate_error: ask iSAM2 for the error before and after each update (costs time).
+    """
+
+    mode: Literal["stereo", "mono"] = "stereo"
+    pixel_sigma: float = 1.0
+    robust: RobustKernel = "huber"
+    robust_k: float = 2.0
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    factorization: Literal["cholesky", "qr"] = "cholesky"
+    optimizer: Literal["gauss_newton", "dogleg"] = "gauss_newton"
+    fixed_lag: int | None = None
+    min_disparity: float = 0.5
+    max_depth: float = 200.0
+    far_as_mono: bool = True
+    max_init_reprojection: float = 50.0
+    mono_min_views: int = 2
+    mono_min_parallax_deg: float = 1.0
+    prior_rot_sigma: float = 1e-6
+    prior_trans_sigma: float = 1e-6
+    scale_prior_sigma: float = 1e-3
+    min_pose_observations: int = 6
+    odometry_rot_sigma: float = 0.05
+    odometry_trans_sigma: float = 0.5
+    outlier_chi2_stereo: float | None = 7.815
+    outlier_chi2_mono: float | None = 5.991
+    extra_iterations: int = 0
+    evaluate_error: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("stereo", "mono"):
+            raise ValueError(f"mode must be 'stereo' or 'mono', got {self.mode!r}")
+        if self.robust not in ("huber", "cauchy", "tukey", "none"):
+            raise ValueError(f"unknown robust kernel {self.robust!r}")
+        if self.factorization not in ("cholesky", "qr"):
+            raise ValueError(
+                f"factorization must be 'cholesky' or 'qr', got {self.factorization!r}"
+            )
+        if self.optimizer not in ("gauss_newton", "dogleg"):
+            raise ValueError(
+                f"optimizer must be 'gauss_newton' or 'dogleg', got {self.optimizer!r}"
+            )
+        if self.pixel_sigma <= 0 or self.robust_k <= 0:
+            raise ValueError("pixel_sigma and robust_k must be positive")
+        if self.fixed_lag is not None and self.fixed_lag < 2:
+            raise ValueError(f"fixed_lag must be >= 2 keyframes or None, got {self.fixed_lag}")
+        if self.mono_min_views < 1:
+            raise ValueError("mono_min_views must be >= 1")
+        if self.relinearize_skip < 1:
+            raise ValueError("relinearize_skip must be >= 1")
+
+    def with_(self, **changes: object) -> BackendConfig:
+        """A copy with some fields changed."""
+        return replace(self, **changes)  # type: ignore[arg-type]
+
+    @classmethod
+    def preset(cls, name: str) -> BackendConfig:
+        """Named presets: 'default', 'kitti', 'euroc', 'mono', 'fixed_lag'."""
+        presets = {
+            "default": cls(),
+            "kitti": cls(fixed_lag=None, min_disparity=1.0, max_depth=120.0, pixel_sigma=1.0),
+            "euroc": cls(min_disparity=1.0, max_depth=40.0, pixel_sigma=1.0),
+            "mono": cls(mode="mono"),
+            "fixed_lag": cls(fixed_lag=20),
+        }
+        try:
+            return presets[name]
+        except KeyError:
+            raise ValueError(
+                f"unknown back-end preset {name!r}; choose one of {sorted(presets)}"
+            ) from None

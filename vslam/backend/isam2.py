@@ -1,0 +1,886 @@
+"""Incremental bundle adjustment with GTSAM's iSAM2.
+
+Keyframe poses are `world_from_cam` variables X(k); landmarks are Point3 variables L(j) in the
+world frame. Stereo keyframes give `GenericStereoFactor3D`s, monocular ones
+`GenericProjectionFactorCal3_S2`s, all with a robust kernel. Everything that could make the linear
+system indeterminate is gated before it reaches the graph; if GTSAM still throws, the graph is
+rebuilt without the offending variable and the map is kept.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+from numpy.typing import NDArray
+
+from vslam.backend.config import BackendConfig
+from vslam.geometry.camera import PinholeCamera, StereoCamera
+from vslam.geometry.gtsam_adapter import (
+    cal3_s2,
+    cal3_s2_stereo,
+    matrix_from_pose3,
+    pose3_from_matrix,
+)
+from vslam.geometry.se3 import FloatArray, check_se3, invert_se3
+
+log = logging.getLogger(__name__)
+
+_INDETERMINATE_RE = re.compile(r"Symbol: ([a-zA-Z])(\d+)")
+
+
+@dataclass(frozen=True)
+class UpdateReport:
+    """What one `update()` did.
+
+    Attributes:
+        keyframe_ids: keyframes added in this update.
+        new_factors: factors added.
+        new_landmarks: landmark variables created.
+        gated: observations rejected before reaching the graph (bad disparity, behind the camera,
+            non-finite, too far from the current estimate).
+        variables_reeliminated: iSAM2 variables re-eliminated (the part of the Bayes tree redone).
+        variables_relinearized: iSAM2 variables relinearised.
+        cliques: cliques in the Bayes tree after the update.
+        error_before, error_after: nonlinear error of the affected part (None unless
+            `config.evaluate_error`).
+        marginalized: variables marginalised out by the fixed-lag window.
+        recovered: an exception from GTSAM was caught and the graph rebuilt.
+        duration_ms: wall time of the update, milliseconds.
+    """
+
+    keyframe_ids: tuple[int, ...]
+    new_factors: int
+    new_landmarks: int
+    gated: int
+    variables_reeliminated: int
+    variables_relinearized: int
+    cliques: int
+    error_before: float | None
+    error_after: float | None
+    marginalized: int
+    recovered: bool
+    duration_ms: float
+
+
+@dataclass
+class _MonoTrack:
+    """Monocular observations of a landmark not yet in the graph."""
+
+    views: list[tuple[int, FloatArray]] = field(default_factory=list)
+    guess: FloatArray | None = None
+
+
+class Isam2Backend:
+    """iSAM2 smoother over keyframe poses and landmarks.
+
+    Usage::
+
+        backend = Isam2Backend(stereo_camera, BackendConfig())
+        backend.add_keyframe(0, world_from_cam0, landmark_ids, stereo_measurements)
+        report = backend.update()
+        world_from_cam = backend.pose(0)
+    """
+
+    def __init__(self, camera: StereoCamera | PinholeCamera, config: BackendConfig | None = None):
+        self.config = config or BackendConfig()
+        cfg = self.config
+        if isinstance(camera, StereoCamera):
+            self.stereo: StereoCamera | None = camera
+            self.pinhole = camera.left
+        else:
+            if cfg.mode == "stereo":
+                raise ValueError("stereo mode needs a StereoCamera; pass mode='mono' for a pinhole")
+            self.stereo = None
+            self.pinhole = camera
+        self._K_stereo = cal3_s2_stereo(self.stereo) if self.stereo is not None else None
+        self._K_mono = cal3_s2(self.pinhole)
+        sigma = cfg.pixel_sigma
+        self._stereo_noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+        self._mono_noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma))
+        self._isam = self._make_solver()
+        self._pending_graph = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        self._pending_kfs: list[int] = []
+        self._pending_landmarks: dict[int, FloatArray] = {}
+        self._pending_gated = 0
+        self._pending_new_landmarks = 0
+        self._kf_order: list[int] = []
+        self._kf_stamp: dict[int, float] = {}
+        self._kf_in_graph: set[int] = set()
+        self._lm_in_graph: set[int] = set()
+        self._landmark_stamp: dict[int, float] = {}
+        self._frozen_poses: dict[int, FloatArray] = {}
+        self._frozen_landmarks: dict[int, FloatArray] = {}
+        self._lm_generation: dict[int, int] = {}
+        self._mono_tracks: dict[int, _MonoTrack] = {}
+        self._scale_fixed = cfg.mode == "stereo"
+        self._num_updates = 0
+        self._constraining = 0
+        self._pending_removals: list[int] = []
+        self._lm_stereo_count: dict[int, int] = {}
+        self._lm_mono_count: dict[int, int] = {}
+        self._last_estimate: gtsam.Values | None = None
+        self.reports: list[UpdateReport] = []
+
+    # ----------------------------------------------------------------- construction helpers
+    def _robust(self, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        cfg = self.config
+        k = cfg.robust_k
+        kernels = {
+            "huber": gtsam.noiseModel.mEstimator.Huber,
+            "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
+            "tukey": gtsam.noiseModel.mEstimator.Tukey,
+        }
+        if cfg.robust == "none":
+            return base
+        return gtsam.noiseModel.Robust.Create(kernels[cfg.robust].Create(k), base)
+
+    def isam2_params(self) -> gtsam.ISAM2Params:
+        """ISAM2Params built from the config."""
+        cfg = self.config
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(cfg.relinearize_threshold)
+        params.relinearizeSkip = cfg.relinearize_skip
+        params.setFactorization("CHOLESKY" if cfg.factorization == "cholesky" else "QR")
+        if cfg.optimizer == "dogleg":
+            params.setOptimizationParams(gtsam.ISAM2DoglegParams())
+        else:
+            params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams())
+        params.evaluateNonlinearError = cfg.evaluate_error
+        return params
+
+    def _make_solver(self) -> gtsam.ISAM2 | gtsam.IncrementalFixedLagSmoother:
+        if self.config.fixed_lag is None:
+            return gtsam.ISAM2(self.isam2_params())
+        return gtsam.IncrementalFixedLagSmoother(float(self.config.fixed_lag), self.isam2_params())
+
+    @property
+    def fixed_lag(self) -> bool:
+        return self.config.fixed_lag is not None
+
+    def _isam2(self) -> gtsam.ISAM2:
+        return self._isam.getISAM2() if self.fixed_lag else self._isam
+
+    # ----------------------------------------------------------------- keys and lookups
+    def _lkey(self, landmark_id: int) -> int:
+        return L(landmark_id * 64 + self._lm_generation.get(landmark_id, 0))
+
+    def _in_solver(self, key: int) -> bool:
+        return bool(self._isam2().valueExists(key))
+
+    def _pose_guess(self, kf_id: int) -> FloatArray | None:
+        key = X(kf_id)
+        if self._pending_values.exists(key):
+            return matrix_from_pose3(self._pending_values.atPose3(key))
+        if kf_id in self._kf_in_graph and self._in_solver(key):
+            return matrix_from_pose3(self._isam.calculateEstimatePose3(key))
+        return self._frozen_poses.get(kf_id)
+
+    def _landmark_guess(self, landmark_id: int) -> FloatArray | None:
+        if landmark_id in self._pending_landmarks:
+            return self._pending_landmarks[landmark_id]
+        if landmark_id in self._lm_in_graph:
+            return np.asarray(self._isam.calculateEstimatePoint3(self._lkey(landmark_id)))
+        return None
+
+    # ----------------------------------------------------------------- adding keyframes
+    def add_keyframe(
+        self,
+        kf_id: int,
+        world_from_cam_guess: np.ndarray,
+        landmark_ids: np.ndarray | None = None,
+        measurements: np.ndarray | None = None,
+        *,
+        mono_ids: np.ndarray | None = None,
+        mono_uv: np.ndarray | None = None,
+        landmark_guesses: dict[int, np.ndarray] | None = None,
+        timestamp: float | None = None,
+        odometry: np.ndarray | None = None,
+    ) -> int:
+        """Stage a keyframe and its observations; `update()` adds them to iSAM2.
+
+        Args:
+            kf_id: unique keyframe id (ints, increasing).
+            world_from_cam_guess: (4, 4) initial pose guess.
+            landmark_ids: (K,) int landmark ids of the stereo (or, in mono mode, monocular)
+                measurements.
+            measurements: (K, 3) (uL, uR, v) pixels in stereo mode, or (K, 2) (u, v) in mono mode.
+            mono_ids, mono_uv: (J,) ids and (J, 2) left-image pixels of monocular observations of
+                existing landmarks (stereo mode; e.g. points without a right-image match).
+            landmark_guesses: optional world positions (3,) for landmarks new to the graph; stereo
+                mode triangulates when absent.
+            timestamp: seconds (only orders the fixed-lag window; defaults to the keyframe count).
+            odometry: optional (4, 4) prev_kf_from_cam: ties this keyframe to the previous one,
+                e.g. across a tracking loss.
+        Returns:
+            The number of observations accepted.
+        """
+        if kf_id in self._kf_stamp:
+            raise ValueError(f"keyframe {kf_id} was already added")
+        if self._kf_order and kf_id <= self._kf_order[-1]:
+            raise ValueError(f"keyframe ids must increase: {kf_id} after {self._kf_order[-1]}")
+        try:
+            world_from_cam = check_se3(world_from_cam_guess, f"keyframe {kf_id} pose guess", 1e-4)
+        except ValueError:
+            prev = self._pose_guess(self._kf_order[-1]) if self._kf_order else None
+            if prev is None:
+                raise
+            log.warning("keyframe %d: invalid pose guess, using the previous pose", kf_id)
+            world_from_cam = prev
+        cfg = self.config
+        stamp = float(timestamp) if timestamp is not None else float(len(self._kf_order))
+        first = not self._kf_order
+        prev_id = self._kf_order[-1] if self._kf_order else None
+        self._kf_order.append(kf_id)
+        self._kf_stamp[kf_id] = stamp
+        self._pending_kfs.append(kf_id)
+        self._pending_values.insert(X(kf_id), pose3_from_matrix(world_from_cam))
+        if first:
+            sigmas = np.array([cfg.prior_rot_sigma] * 3 + [cfg.prior_trans_sigma] * 3)
+            self._pending_graph.add(
+                gtsam.PriorFactorPose3(
+                    X(kf_id),
+                    pose3_from_matrix(world_from_cam),
+                    gtsam.noiseModel.Diagonal.Sigmas(sigmas),
+                )
+            )
+        guesses = landmark_guesses or {}
+        cam_from_world = invert_se3(world_from_cam)
+        accepted = 0
+        self._constraining = 0
+        if landmark_ids is not None and measurements is not None:
+            ids = np.asarray(landmark_ids, dtype=np.int64).reshape(-1)
+            meas = np.asarray(measurements, dtype=np.float64)
+            if cfg.mode == "stereo":
+                if meas.shape != (len(ids), 3):
+                    raise ValueError(f"stereo measurements must be (K, 3), got {meas.shape}")
+                accepted += self._add_stereo(kf_id, cam_from_world, ids, meas, guesses)
+            else:
+                if meas.shape != (len(ids), 2):
+                    raise ValueError(f"mono measurements must be (K, 2), got {meas.shape}")
+                accepted += self._add_mono(kf_id, cam_from_world, ids, meas, guesses)
+        if mono_ids is not None and mono_uv is not None:
+            ids = np.asarray(mono_ids, dtype=np.int64).reshape(-1)
+            uv = np.asarray(mono_uv, dtype=np.float64)
+            if uv.shape != (len(ids), 2):
+                raise ValueError(f"mono_uv must be (J, 2), got {uv.shape}")
+            accepted += self._add_mono(kf_id, cam_from_world, ids, uv, guesses)
+        if prev_id is not None:
+            rel = None
+            if odometry is not None:
+                rel = np.asarray(odometry, dtype=np.float64)
+            elif self._constraining < cfg.min_pose_observations:
+                prev_pose = self._pose_guess(prev_id)
+                if prev_pose is not None:
+                    rel = invert_se3(prev_pose) @ world_from_cam
+                    log.info(
+                        "keyframe %d: %d observations of known landmarks, adding an odometry "
+                        "factor",
+                        kf_id,
+                        self._constraining,
+                    )
+            if rel is not None and (prev_id in self._kf_in_graph or prev_id in self._pending_kfs):
+                if self._in_window(prev_id):
+                    sig = np.array([cfg.odometry_rot_sigma] * 3 + [cfg.odometry_trans_sigma] * 3)
+                    self._pending_graph.add(
+                        gtsam.BetweenFactorPose3(
+                            X(prev_id),
+                            X(kf_id),
+                            pose3_from_matrix(rel),
+                            gtsam.noiseModel.Diagonal.Sigmas(sig),
+                        )
+                    )
+        if not self._scale_fixed and prev_id is not None:
+            p0 = self._pose_guess(self._kf_order[0])
+            dist = float(np.linalg.norm(world_from_cam[:3, 3] - p0[:3, 3])) if p0 is not None else 0
+            if dist > 1e-6 and self._in_window(self._kf_order[0]):
+                self._pending_graph.add(
+                    gtsam.RangeFactorPose3(
+                        X(self._kf_order[0]),
+                        X(kf_id),
+                        dist,
+                        gtsam.noiseModel.Isotropic.Sigma(1, cfg.scale_prior_sigma),
+                    )
+                )
+                self._scale_fixed = True
+        return accepted
+
+    def _in_window(self, kf_id: int) -> bool:
+        if kf_id in self._pending_kfs:
+            return True
+        return kf_id in self._kf_in_graph and self._in_solver(X(kf_id))
+
+    def _touch_landmark(self, landmark_id: int, kf_id: int) -> None:
+        self._landmark_stamp[landmark_id] = self._kf_stamp[kf_id]
+
+    def _add_stereo(
+        self,
+        kf_id: int,
+        cam_from_world: FloatArray,
+        ids: NDArray[np.int64],
+        meas: FloatArray,
+        guesses: dict[int, np.ndarray],
+    ) -> int:
+        cfg = self.config
+        assert self.stereo is not None and self._K_stereo is not None
+        finite = np.isfinite(meas).all(axis=1)
+        disparity = meas[:, 0] - meas[:, 1]
+        with np.errstate(invalid="ignore"):
+            depth = self.stereo.disparity_to_depth(disparity)
+            good = finite & (disparity >= cfg.min_disparity) & (depth <= cfg.max_depth)
+        points_cam = self.stereo.triangulate(np.where(finite[:, None], meas, 0.0))
+        world_from_cam = invert_se3(cam_from_world)
+        accepted = 0
+        seen: set[int] = set()
+        for i, lid in enumerate(ids.tolist()):
+            if lid in seen:
+                self._pending_gated += 1
+                continue
+            seen.add(lid)
+            existing = self._landmark_guess(lid)
+            if existing is None and lid in self._frozen_landmarks:
+                # Marginalised out of the fixed-lag window: start a new variable for it.
+                self._lm_generation[lid] = self._lm_generation.get(lid, 0) + 1
+                self._frozen_landmarks.pop(lid)
+            if existing is None:
+                if not good[i]:
+                    self._pending_gated += 1
+                    continue
+                guess = guesses.get(lid)
+                p_world = (
+                    np.asarray(guess, dtype=np.float64).reshape(3)
+                    if guess is not None and np.isfinite(guess).all()
+                    else world_from_cam[:3, :3] @ points_cam[i] + world_from_cam[:3, 3]
+                )
+                p_cam = cam_from_world[:3, :3] @ p_world + cam_from_world[:3, 3]
+                if p_cam[2] <= 0.05:
+                    self._pending_gated += 1
+                    continue
+                self._pending_values.insert(self._lkey(lid), gtsam.Point3(*p_world))
+                self._pending_landmarks[lid] = p_world
+                self._pending_new_landmarks += 1
+            else:
+                p_cam = cam_from_world[:3, :3] @ existing + cam_from_world[:3, 3]
+                if not finite[i] or p_cam[2] <= 0.05:
+                    self._pending_gated += 1
+                    continue
+                predicted = self.stereo.project(p_cam)[0]
+                if not good[i]:
+                    if (
+                        cfg.far_as_mono
+                        and np.linalg.norm(predicted[[0, 2]] - meas[i, [0, 2]])
+                        <= cfg.max_init_reprojection
+                    ):
+                        self._pending_graph.add(
+                            gtsam.GenericProjectionFactorCal3_S2(
+                                meas[i, [0, 2]].copy(),
+                                self._mono_noise,
+                                X(kf_id),
+                                self._lkey(lid),
+                                self._K_mono,
+                            )
+                        )
+                        self._touch_landmark(lid, kf_id)
+                        self._lm_mono_count[lid] = self._lm_mono_count.get(lid, 0) + 1
+                        accepted += 1
+                        self._constraining += 1
+                    else:
+                        self._pending_gated += 1
+                    continue
+                if np.abs(predicted - meas[i]).max() > cfg.max_init_reprojection:
+                    self._pending_gated += 1
+                    continue
+                self._constraining += 1
+            self._lm_stereo_count[lid] = self._lm_stereo_count.get(lid, 0) + 1
+            self._pending_graph.add(
+                gtsam.GenericStereoFactor3D(
+                    gtsam.StereoPoint2(*meas[i]),
+                    self._stereo_noise,
+                    X(kf_id),
+                    self._lkey(lid),
+                    self._K_stereo,
+                )
+            )
+            self._touch_landmark(lid, kf_id)
+            accepted += 1
+        return accepted
+
+    def _add_mono(
+        self,
+        kf_id: int,
+        cam_from_world: FloatArray,
+        ids: NDArray[np.int64],
+        uv: FloatArray,
+        guesses: dict[int, np.ndarray],
+    ) -> int:
+        cfg = self.config
+        finite = np.isfinite(uv).all(axis=1)
+        accepted = 0
+        for i, lid in enumerate(ids.tolist()):
+            if not finite[i]:
+                self._pending_gated += 1
+                continue
+            existing = self._landmark_guess(lid)
+            if existing is not None:
+                p_cam = cam_from_world[:3, :3] @ existing + cam_from_world[:3, 3]
+                if p_cam[2] <= 0.05:
+                    self._pending_gated += 1
+                    continue
+                pred = self.pinhole.project(p_cam)[0]
+                if np.linalg.norm(pred - uv[i]) > cfg.max_init_reprojection:
+                    self._pending_gated += 1
+                    continue
+                self._pending_graph.add(
+                    gtsam.GenericProjectionFactorCal3_S2(
+                        uv[i].copy(), self._mono_noise, X(kf_id), self._lkey(lid), self._K_mono
+                    )
+                )
+                self._touch_landmark(lid, kf_id)
+                self._lm_mono_count[lid] = self._lm_mono_count.get(lid, 0) + 1
+                accepted += 1
+                self._constraining += 1
+                continue
+            if cfg.mode == "stereo":
+                # A monocular sighting of a landmark unknown to the graph cannot place it.
+                self._pending_gated += 1
+                continue
+            track = self._mono_tracks.setdefault(lid, _MonoTrack())
+            track.views.append((kf_id, uv[i].copy()))
+            if lid in guesses and guesses[lid] is not None:
+                track.guess = np.asarray(guesses[lid], dtype=np.float64).reshape(3)
+            if len(track.views) >= cfg.mono_min_views:
+                accepted += self._try_init_mono_landmark(lid, track, kf_id)
+        return accepted
+
+    def _try_init_mono_landmark(self, lid: int, track: _MonoTrack, kf_id: int) -> int:
+        cfg = self.config
+        views = [(k, uv) for k, uv in track.views if self._in_window(k)]
+        if len(views) < cfg.mono_min_views:
+            return 0
+        poses = [self._pose_guess(k) for k, _ in views]
+        if any(p is None for p in poses):
+            return 0
+        rays = []
+        for pose, (_, uv) in zip(poses, views, strict=True):
+            ray = pose[:3, :3] @ self.pinhole.unproject(uv)[0]
+            rays.append(ray / np.linalg.norm(ray))
+        cosines = [float(np.dot(a, b)) for a in rays for b in rays]
+        parallax = math.degrees(math.acos(min(1.0, max(-1.0, min(cosines)))))
+        if parallax < cfg.mono_min_parallax_deg:
+            return 0
+        point = track.guess
+        if point is None:
+            point = self._triangulate_dlt(poses, [uv for _, uv in views])
+        if point is None or not np.isfinite(point).all():
+            return 0
+        for pose, (_, uv) in zip(poses, views, strict=True):
+            p_cam = invert_se3(pose)
+            p_cam = p_cam[:3, :3] @ point + p_cam[:3, 3]
+            if p_cam[2] <= 0.05:
+                return 0
+            if np.linalg.norm(self.pinhole.project(p_cam)[0] - uv) > cfg.max_init_reprojection:
+                return 0
+        self._pending_values.insert(self._lkey(lid), gtsam.Point3(*point))
+        self._pending_landmarks[lid] = point
+        self._pending_new_landmarks += 1
+        for k, uv in views:
+            self._pending_graph.add(
+                gtsam.GenericProjectionFactorCal3_S2(
+                    uv.copy(), self._mono_noise, X(k), self._lkey(lid), self._K_mono
+                )
+            )
+        self._touch_landmark(lid, kf_id)
+        self._lm_mono_count[lid] = len(views)
+        del self._mono_tracks[lid]
+        return 1
+
+    def _triangulate_dlt(self, poses: list[FloatArray], uvs: list[FloatArray]) -> FloatArray | None:
+        rows = []
+        K = self.pinhole.K
+        for pose, uv in zip(poses, uvs, strict=True):
+            P = K @ invert_se3(pose)[:3, :]
+            rows.append(uv[0] * P[2] - P[0])
+            rows.append(uv[1] * P[2] - P[1])
+        _, _, Vt = np.linalg.svd(np.asarray(rows))
+        h = Vt[-1]
+        if abs(h[3]) < 1e-12:
+            return None
+        return h[:3] / h[3]
+
+    # ----------------------------------------------------------------- solving
+    def update(self) -> UpdateReport:
+        """Add everything staged since the last update to iSAM2 and solve incrementally."""
+        t0 = time.perf_counter()
+        graph, values = self._pending_graph, self._pending_values
+        kfs = tuple(self._pending_kfs)
+        new_landmarks = dict(self._pending_landmarks)
+        gated, n_new = self._pending_gated, self._pending_new_landmarks
+        self._pending_graph = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        self._pending_kfs = []
+        self._pending_landmarks = {}
+        self._pending_gated = 0
+        self._pending_new_landmarks = 0
+        recovered = False
+        marginalized = 0
+        if self.fixed_lag:
+            marginalized = self._freeze_leaving_window(kfs)
+        try:
+            result = self._solve(graph, values, kfs, new_landmarks)
+            for _ in range(self.config.extra_iterations):
+                result = self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), (), {})
+        except RuntimeError as exc:
+            match = _INDETERMINATE_RE.search(str(exc))
+            log.warning(
+                "iSAM2 update failed near %s; rebuilding without the culprit",
+                match.group(0) if match else str(exc).strip().splitlines()[0],
+            )
+            result = self._recover(graph, values, kfs, new_landmarks, exc)
+            recovered = True
+        self._kf_in_graph.update(kfs)
+        self._lm_in_graph.update(k for k in new_landmarks if self._in_solver(self._lkey(k)))
+        self._num_updates += 1
+        isam_result = result
+        err_before = err_after = None
+        if self.config.evaluate_error and isam_result is not None:
+            try:
+                err_before = float(isam_result.getErrorBefore())
+                err_after = float(isam_result.getErrorAfter())
+            except (RuntimeError, TypeError):
+                pass
+        report = UpdateReport(
+            keyframe_ids=kfs,
+            new_factors=graph.size(),
+            new_landmarks=n_new,
+            gated=gated,
+            variables_reeliminated=isam_result.getVariablesReeliminated() if isam_result else 0,
+            variables_relinearized=isam_result.getVariablesRelinearized() if isam_result else 0,
+            cliques=isam_result.getCliques() if isam_result else 0,
+            error_before=err_before,
+            error_after=err_after,
+            marginalized=marginalized,
+            recovered=recovered,
+            duration_ms=(time.perf_counter() - t0) * 1e3,
+        )
+        self.reports.append(report)
+        return report
+
+    def _solve(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        kfs: tuple[int, ...],
+        new_landmarks: dict[int, FloatArray],
+    ) -> gtsam.ISAM2Result | None:
+        removals, self._pending_removals = self._pending_removals, []
+        if not self.fixed_lag:
+            result = self._isam.update(graph, values, removals, self._pose_groups(kfs))
+        else:
+            stamps: dict[int, float] = {X(k): self._kf_stamp[k] for k in kfs}
+            for lid, stamp in self._landmark_stamp.items():
+                stamps[self._lkey(lid)] = stamp
+            self._landmark_stamp.clear()
+            self._isam.update(graph, values, stamps, removals)
+            result = self._isam.getISAM2Result()
+        if graph.size():
+            self._schedule_outlier_removal(graph, result)
+        return result
+
+    def _schedule_outlier_removal(
+        self, graph: gtsam.NonlinearFactorGraph, result: gtsam.ISAM2Result
+    ) -> None:
+        """Mark the just-added measurements whose residual fails the chi-square test.
+
+        They are removed at the next update (ORB-SLAM-style culling after a robust solve), as long
+        as their landmark keeps a stereo measurement (stereo) or two views (mono).
+        """
+        cfg = self.config
+        if cfg.outlier_chi2_stereo is None and cfg.outlier_chi2_mono is None:
+            return
+        indices = list(result.getNewFactorsIndices())
+        if len(indices) != graph.size():
+            return
+        estimates = gtsam.Values()
+        inv_var = 1.0 / cfg.pixel_sigma**2
+        for slot, i in zip(indices, range(graph.size()), strict=True):
+            factor = graph.at(i)
+            if isinstance(factor, gtsam.GenericStereoFactor3D):
+                limit = cfg.outlier_chi2_stereo
+                stereo = True
+            elif isinstance(factor, gtsam.GenericProjectionFactorCal3_S2):
+                limit = cfg.outlier_chi2_mono
+                stereo = False
+            else:
+                continue
+            if limit is None:
+                continue
+            pose_key, point_key = factor.keys()
+            for key in (pose_key, point_key):
+                if not estimates.exists(key):
+                    if key == pose_key:
+                        estimates.insert(key, self._isam.calculateEstimatePose3(key))
+                    else:
+                        estimates.insert(key, self._isam.calculateEstimatePoint3(key))
+            residual = factor.unwhitenedError(estimates)
+            if float(residual @ residual) * inv_var <= limit:
+                continue
+            lid = int(gtsam.Symbol(point_key).index()) // 64
+            n_stereo = self._lm_stereo_count.get(lid, 0)
+            n_mono = self._lm_mono_count.get(lid, 0)
+            if stereo and n_stereo >= 2:
+                self._lm_stereo_count[lid] = n_stereo - 1
+            elif not stereo and (n_stereo >= 1 or n_mono >= 3):
+                self._lm_mono_count[lid] = n_mono - 1
+            else:
+                continue
+            self._pending_removals.append(int(slot))
+
+    def _pose_groups(self, kfs: tuple[int, ...]) -> gtsam.KeyGroupMap:
+        """Constrain poses after landmarks in iSAM2's ordering.
+
+        iSAM2's default ordering puts every key touched by the new factors last; with a thousand
+        landmarks observed per keyframe that makes one dense root clique of all of them and each
+        update costs seconds. Eliminating landmarks first (group 0) and poses last (group 1) is the
+        Schur-complement order bundle adjustment wants and keeps updates in the milliseconds.
+        """
+        groups = gtsam.KeyGroupMap()
+        for k in self._kf_in_graph:
+            groups.insert2(X(k), 1)
+        for k in kfs:
+            groups.insert2(X(k), 1)
+        return groups
+
+    def _freeze_leaving_window(self, kfs: tuple[int, ...]) -> int:
+        """Record the estimates of variables the fixed-lag smoother is about to marginalise."""
+        if not kfs:
+            return 0
+        newest = max(self._kf_stamp[k] for k in kfs)
+        cutoff = newest - float(self.config.fixed_lag or 0)
+        timestamps = self._isam.timestamps()
+        leaving = [int(k) for k, stamp in timestamps.items() if stamp < cutoff]
+        if not leaving:
+            return 0
+        leaving_set = set(leaving)
+        for kf in list(self._kf_in_graph):
+            if X(kf) in leaving_set:
+                self._frozen_poses[kf] = matrix_from_pose3(self._isam.calculateEstimatePose3(X(kf)))
+                self._kf_in_graph.discard(kf)
+        for lid in list(self._lm_in_graph):
+            key = self._lkey(lid)
+            if key in leaving_set and lid not in self._landmark_stamp:
+                self._frozen_landmarks[lid] = np.asarray(self._isam.calculateEstimatePoint3(key))
+                self._lm_in_graph.discard(lid)
+        return len(leaving)
+
+    def _recover(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        kfs: tuple[int, ...],
+        new_landmarks: dict[int, FloatArray],
+        exc: RuntimeError,
+    ) -> gtsam.ISAM2Result | None:
+        """Rebuild the solver from its factors, dropping progressively more until it solves.
+
+        Level 0 drops the new factors on the variable GTSAM named; level 1 every new landmark;
+        from level 2 on, old factors on every landmark GTSAM names go too (that landmark is lost,
+        the rest of the map is kept); from level 20 on every new measurement is dropped (new
+        keyframes keep an odometry tie).
+        """
+        old = self._isam.getFactors() if self.fixed_lag else self._isam.getFactorsUnsafe()
+        theta = self._isam2().getLinearizationPoint()
+        culprits: set[int] = set()
+        match = _INDETERMINATE_RE.search(str(exc))
+        if match:
+            culprits.add(gtsam.symbol(match.group(1), int(match.group(2))))
+        n_old = max(old.size() - graph.size(), 0)
+        new_lm_keys = {self._lkey(lid) for lid in new_landmarks}
+        new_pose_keys = {X(k) for k in kfs}
+        last_exc: RuntimeError = exc
+        for level in range(40):
+            culprit_landmarks = {c for c in culprits if gtsam.Symbol(c).chr() == ord("l")}
+            keep = gtsam.NonlinearFactorGraph()
+            for i in range(n_old):
+                if not old.exists(i):
+                    continue
+                f = old.at(i)
+                if level >= 2 and culprit_landmarks.intersection(f.keys()):
+                    continue
+                keep.push_back(f)
+            dropped = 0
+            for i in range(graph.size()):
+                f = graph.at(i)
+                keys = set(f.keys())
+                drop = (
+                    bool(culprits & keys)
+                    or (level >= 1 and bool(new_lm_keys & keys))
+                    or (level >= 20 and len(keys) > 1 and not keys <= new_pose_keys)
+                )
+                if drop:
+                    dropped += 1
+                else:
+                    keep.push_back(f)
+            used = set(keep.keyVector())
+            init = gtsam.Values()
+            for key in used:
+                src = theta if theta.exists(key) else values
+                if gtsam.Symbol(key).chr() == ord("x"):
+                    init.insert(key, src.atPose3(key))
+                else:
+                    init.insert(key, src.atPoint3(key))
+            sig = gtsam.noiseModel.Diagonal.Sigmas(
+                np.array(
+                    [self.config.odometry_rot_sigma] * 3 + [self.config.odometry_trans_sigma] * 3
+                )
+            )
+            for k in kfs:
+                pose = values.atPose3(X(k))
+                prev = self._previous_in_graph(k, used)
+                if prev is not None:
+                    rel = init.atPose3(X(prev)).between(pose)
+                    keep.add(gtsam.BetweenFactorPose3(X(prev), X(k), rel, sig))
+                else:
+                    keep.add(gtsam.PriorFactorPose3(X(k), pose, sig))
+                if not init.exists(X(k)):
+                    init.insert(X(k), pose)
+                used.add(X(k))
+            for c in culprits - culprit_landmarks:
+                if init.exists(c):
+                    keep.add(gtsam.PriorFactorPose3(c, init.atPose3(c), sig))
+            self._isam = self._make_solver()
+            try:
+                if self.fixed_lag:
+                    stamps = {key: self._stamp_of_key(key) for key in init.keys()}
+                    self._isam.update(keep, init, stamps)
+                    result = self._isam.getISAM2Result()
+                else:
+                    result = self._isam.update(keep, init, [], self._pose_groups(kfs))
+            except RuntimeError as again:
+                last_exc = again
+                match = _INDETERMINATE_RE.search(str(again))
+                if match:
+                    culprits.add(gtsam.symbol(match.group(1), int(match.group(2))))
+                continue
+            for lid in list(new_landmarks):
+                if self._lkey(lid) not in used:
+                    new_landmarks.pop(lid)
+            for lid in list(self._lm_in_graph):
+                if self._lkey(lid) not in used:
+                    self._lm_in_graph.discard(lid)
+            log.info(
+                "recovered at level %d after dropping %d new factors (culprits %s)",
+                level,
+                dropped,
+                [gtsam.DefaultKeyFormatter(c) for c in culprits],
+            )
+            return result
+        raise RuntimeError(
+            "iSAM2 could not be recovered after dropping the new factors"
+        ) from last_exc
+
+    def _previous_in_graph(self, kf_id: int, used: set[int]) -> int | None:
+        earlier = [k for k in self._kf_order if k < kf_id and X(k) in used]
+        return earlier[-1] if earlier else None
+
+    def _stamp_of_key(self, key: int) -> float:
+        sym = gtsam.Symbol(key)
+        if sym.chr() == ord("x"):
+            return self._kf_stamp.get(int(sym.index()), 0.0)
+        return max(self._kf_stamp.values()) if self._kf_stamp else 0.0
+
+    def optimize_more(self, iterations: int = 3) -> None:
+        """Run extra iSAM2 iterations with no new factors (converges relinearisation)."""
+        for _ in range(iterations):
+            self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), (), {})
+
+    # ----------------------------------------------------------------- results
+    @property
+    def keyframe_ids(self) -> list[int]:
+        """Ids of every keyframe that reached the graph, in order."""
+        return [k for k in self._kf_order if k in self._kf_in_graph or k in self._frozen_poses]
+
+    def pose(self, kf_id: int) -> FloatArray:
+        """(4, 4) current world_from_cam estimate of a keyframe."""
+        if kf_id in self._kf_in_graph and self._in_solver(X(kf_id)):
+            return matrix_from_pose3(self._isam.calculateEstimatePose3(X(kf_id)))
+        if kf_id in self._frozen_poses:
+            return self._frozen_poses[kf_id]
+        raise KeyError(f"keyframe {kf_id} is not in the back end")
+
+    def poses(self) -> dict[int, FloatArray]:
+        """Every keyframe's world_from_cam (4, 4) estimate (marginalised: last value)."""
+        out = dict(self._frozen_poses)
+        if self._kf_in_graph:
+            est = self._isam.calculateEstimate()
+            for k in self._kf_in_graph:
+                if est.exists(X(k)):
+                    out[k] = matrix_from_pose3(est.atPose3(X(k)))
+        return dict(sorted(out.items()))
+
+    def recent_poses(self, count: int) -> dict[int, FloatArray]:
+        """world_from_cam of the last `count` keyframes still in the solver."""
+        recent = [k for k in self._kf_order if k in self._kf_in_graph][-count:]
+        return {k: matrix_from_pose3(self._isam.calculateEstimatePose3(X(k))) for k in recent}
+
+    def landmarks(self) -> tuple[NDArray[np.int64], FloatArray]:
+        """(L,) landmark ids and (L, 3) world positions, metres."""
+        out = dict(self._frozen_landmarks)
+        if self._lm_in_graph:
+            est = self._isam.calculateEstimate()
+            for lid in self._lm_in_graph:
+                key = self._lkey(lid)
+                if est.exists(key):
+                    out[lid] = np.asarray(est.atPoint3(key))
+        ids = np.array(sorted(out), dtype=np.int64)
+        pts = np.array([out[i] for i in ids.tolist()], dtype=np.float64).reshape(-1, 3)
+        return ids, pts
+
+    def landmark_positions(self, ids: np.ndarray) -> dict[int, FloatArray]:
+        """World positions (3,) of the requested landmarks that exist."""
+        out: dict[int, FloatArray] = {}
+        for lid in np.asarray(ids, dtype=np.int64).tolist():
+            if lid in self._lm_in_graph:
+                out[lid] = np.asarray(self._isam.calculateEstimatePoint3(self._lkey(lid)))
+            elif lid in self._frozen_landmarks:
+                out[lid] = self._frozen_landmarks[lid]
+        return out
+
+    def marginal_covariance(self, kf_id: int) -> FloatArray:
+        """(6, 6) marginal covariance of a keyframe pose in GTSAM's Pose3 tangent space.
+
+        Order (rx, ry, rz, tx, ty, tz): rad and metres, expressed in the camera (body) frame.
+        """
+        if kf_id not in self._kf_in_graph or not self._in_solver(X(kf_id)):
+            raise KeyError(f"keyframe {kf_id} is not (or no longer) in the solver")
+        return np.asarray(self._isam.marginalCovariance(X(kf_id)), dtype=np.float64)
+
+    def factor_graph(self) -> gtsam.NonlinearFactorGraph:
+        """A copy of the factor graph held by the solver (null slots dropped)."""
+        src = self._isam.getFactors() if self.fixed_lag else self._isam.getFactorsUnsafe()
+        out = gtsam.NonlinearFactorGraph()
+        for i in range(src.size()):
+            if src.exists(i):
+                out.push_back(src.at(i))
+        return out
+
+    def estimate(self) -> gtsam.Values:
+        """The full current iSAM2 estimate as gtsam.Values."""
+        return self._isam.calculateEstimate()
+
+    def linearization_point(self) -> gtsam.Values:
+        return self._isam2().getLinearizationPoint()
+
+    @property
+    def num_landmarks(self) -> int:
+        return len(self._lm_in_graph) + len(self._frozen_landmarks)
+
+    @property
+    def num_keyframes(self) -> int:
+        return len(self._kf_in_graph) + len(self._frozen_poses)
