@@ -56,8 +56,8 @@ class BackendConfig:
     max_depth: float = 200.0
     far_as_mono: bool = True
     max_init_reprojection: float = 50.0
-    mono_min_views: int = 2
-    mono_min_parallax_deg: float = 1.0
+    mono_min_views: int = 3
+    mono_min_parallax_deg: float = 1.5
     prior_rot_sigma: float = 1e-6
     prior_trans_sigma: float = 1e-6
     scale_prior_sigma: float = 1e-3
@@ -100,7 +100,7 @@ class BackendConfig:
         """Named presets: 'default', 'kitti', 'euroc', 'mono', 'fixed_lag'."""
         presets = {
             "default": cls(),
-            "kitti": cls(fixed_lag=None, min_disparity=1.0, max_depth=120.0, pixel_sigma=1.0),
+            "kitti": cls(min_disparity=1.0, max_depth=120.0, pixel_sigma=1.0, relinearize_skip=5),
             "euroc": cls(min_disparity=1.0, max_depth=40.0, pixel_sigma=1.0),
             "mono": cls(mode="mono"),
             "fixed_lag": cls(fixed_lag=20),

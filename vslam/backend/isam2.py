@@ -328,88 +328,89 @@ class Isam2Backend:
         meas: FloatArray,
         guesses: dict[int, np.ndarray],
     ) -> int:
+        """Gate stereo measurements (vectorised), then stage their factors."""
         cfg = self.config
-        assert self.stereo is not None and self._K_stereo is not None
-        finite = np.isfinite(meas).all(axis=1)
-        disparity = meas[:, 0] - meas[:, 1]
-        with np.errstate(invalid="ignore"):
-            depth = self.stereo.disparity_to_depth(disparity)
-            good = finite & (disparity >= cfg.min_disparity) & (depth <= cfg.max_depth)
-        points_cam = self.stereo.triangulate(np.where(finite[:, None], meas, 0.0))
+        stereo = self.stereo
+        assert stereo is not None and self._K_stereo is not None
+        n = len(ids)
+        if n == 0:
+            return 0
+        R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
         world_from_cam = invert_se3(cam_from_world)
-        accepted = 0
-        seen: set[int] = set()
-        for i, lid in enumerate(ids.tolist()):
-            if lid in seen:
-                self._pending_gated += 1
+        finite = np.isfinite(meas).all(axis=1)
+        safe = np.where(finite[:, None], meas, 0.0)
+        disparity = safe[:, 0] - safe[:, 1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            depth = stereo.disparity_to_depth(disparity)
+            good = finite & (disparity >= cfg.min_disparity) & (depth <= cfg.max_depth)
+        _, first = np.unique(ids, return_index=True)
+        unique = np.zeros(n, dtype=bool)
+        unique[first] = True
+        # Current position of every landmark: pending, in the solver, or none (new).
+        positions = np.full((n, 3), np.nan)
+        existing = np.zeros(n, dtype=bool)
+        id_list = ids.tolist()
+        for i, lid in enumerate(id_list):
+            if not unique[i]:
                 continue
-            seen.add(lid)
-            existing = self._landmark_guess(lid)
-            if existing is None and lid in self._frozen_landmarks:
+            pos = self._landmark_guess(lid)
+            if pos is not None:
+                positions[i] = pos
+                existing[i] = True
+            elif lid in self._frozen_landmarks:
                 # Marginalised out of the fixed-lag window: start a new variable for it.
                 self._lm_generation[lid] = self._lm_generation.get(lid, 0) + 1
                 self._frozen_landmarks.pop(lid)
-            if existing is None:
-                if not good[i]:
-                    self._pending_gated += 1
-                    continue
-                guess = guesses.get(lid)
-                p_world = (
-                    np.asarray(guess, dtype=np.float64).reshape(3)
-                    if guess is not None and np.isfinite(guess).all()
-                    else world_from_cam[:3, :3] @ points_cam[i] + world_from_cam[:3, 3]
-                )
-                p_cam = cam_from_world[:3, :3] @ p_world + cam_from_world[:3, 3]
-                if p_cam[2] <= 0.05:
-                    self._pending_gated += 1
-                    continue
-                self._pending_values.insert(self._lkey(lid), gtsam.Point3(*p_world))
-                self._pending_landmarks[lid] = p_world
-                self._pending_new_landmarks += 1
-            else:
-                p_cam = cam_from_world[:3, :3] @ existing + cam_from_world[:3, 3]
-                if not finite[i] or p_cam[2] <= 0.05:
-                    self._pending_gated += 1
-                    continue
-                predicted = self.stereo.project(p_cam)[0]
-                if not good[i]:
-                    if (
-                        cfg.far_as_mono
-                        and np.linalg.norm(predicted[[0, 2]] - meas[i, [0, 2]])
-                        <= cfg.max_init_reprojection
-                    ):
-                        self._pending_graph.add(
-                            gtsam.GenericProjectionFactorCal3_S2(
-                                meas[i, [0, 2]].copy(),
-                                self._mono_noise,
-                                X(kf_id),
-                                self._lkey(lid),
-                                self._K_mono,
-                            )
-                        )
-                        self._touch_landmark(lid, kf_id)
-                        self._lm_mono_count[lid] = self._lm_mono_count.get(lid, 0) + 1
-                        accepted += 1
-                        self._constraining += 1
-                    else:
-                        self._pending_gated += 1
-                    continue
-                if np.abs(predicted - meas[i]).max() > cfg.max_init_reprojection:
-                    self._pending_gated += 1
-                    continue
-                self._constraining += 1
+        new = unique & ~existing & good
+        if new.any():
+            tri = stereo.triangulate(safe[new]) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+            for j, i in enumerate(np.flatnonzero(new).tolist()):
+                guess = guesses.get(id_list[i])
+                if guess is not None and np.isfinite(guess).all():
+                    tri[j] = np.asarray(guess, dtype=np.float64).reshape(3)
+            positions[new] = tri
+        with np.errstate(invalid="ignore"):
+            p_cam = positions @ R.T + t
+            in_front = p_cam[:, 2] > 0.05
+            predicted = stereo.project(np.where(in_front[:, None], p_cam, 1.0))
+            err_stereo = np.abs(predicted - safe).max(axis=1)
+            err_mono = np.linalg.norm(predicted[:, [0, 2]] - safe[:, [0, 2]], axis=1)
+        ok_new = new & in_front
+        ok_stereo = unique & existing & finite & in_front & good
+        ok_stereo &= err_stereo <= cfg.max_init_reprojection
+        ok_mono = unique & existing & finite & in_front & ~good & cfg.far_as_mono
+        ok_mono &= err_mono <= cfg.max_init_reprojection
+        x_key = X(kf_id)
+        for i in np.flatnonzero(ok_new).tolist():
+            lid = id_list[i]
+            self._pending_values.insert(self._lkey(lid), gtsam.Point3(*positions[i]))
+            self._pending_landmarks[lid] = positions[i]
+            self._pending_new_landmarks += 1
+        for i in np.flatnonzero(ok_new | ok_stereo).tolist():
+            lid = id_list[i]
             self._lm_stereo_count[lid] = self._lm_stereo_count.get(lid, 0) + 1
             self._pending_graph.add(
                 gtsam.GenericStereoFactor3D(
                     gtsam.StereoPoint2(*meas[i]),
                     self._stereo_noise,
-                    X(kf_id),
+                    x_key,
                     self._lkey(lid),
                     self._K_stereo,
                 )
             )
             self._touch_landmark(lid, kf_id)
-            accepted += 1
+        for i in np.flatnonzero(ok_mono).tolist():
+            lid = id_list[i]
+            self._lm_mono_count[lid] = self._lm_mono_count.get(lid, 0) + 1
+            self._pending_graph.add(
+                gtsam.GenericProjectionFactorCal3_S2(
+                    meas[i, [0, 2]].copy(), self._mono_noise, x_key, self._lkey(lid), self._K_mono
+                )
+            )
+            self._touch_landmark(lid, kf_id)
+        accepted = int(ok_new.sum() + ok_stereo.sum() + ok_mono.sum())
+        self._constraining += int(ok_stereo.sum() + ok_mono.sum())
+        self._pending_gated += n - accepted
         return accepted
 
     def _add_mono(
@@ -536,7 +537,8 @@ class Isam2Backend:
             result = self._solve(graph, values, kfs, new_landmarks)
             for _ in range(self.config.extra_iterations):
                 result = self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), (), {})
-        except RuntimeError as exc:
+        except (RuntimeError, IndexError, ValueError) as exc:
+            self._pending_removals = []
             match = _INDETERMINATE_RE.search(str(exc))
             log.warning(
                 "iSAM2 update failed near %s; rebuilding without the culprit",
@@ -685,7 +687,7 @@ class Isam2Backend:
         values: gtsam.Values,
         kfs: tuple[int, ...],
         new_landmarks: dict[int, FloatArray],
-        exc: RuntimeError,
+        exc: Exception,
     ) -> gtsam.ISAM2Result | None:
         """Rebuild the solver from its factors, dropping progressively more until it solves.
 
@@ -703,8 +705,11 @@ class Isam2Backend:
         n_old = max(old.size() - graph.size(), 0)
         new_lm_keys = {self._lkey(lid) for lid in new_landmarks}
         new_pose_keys = {X(k) for k in kfs}
-        last_exc: RuntimeError = exc
+        last_exc: Exception = exc
         for level in range(40):
+            if level == 2:
+                # Many marginal landmarks at once: find them all rather than one per rebuild.
+                culprits |= self._degenerate_landmarks(old, n_old, graph, theta, values)
             culprit_landmarks = {c for c in culprits if gtsam.Symbol(c).chr() == ord("l")}
             keep = gtsam.NonlinearFactorGraph()
             for i in range(n_old):
@@ -755,6 +760,7 @@ class Isam2Backend:
                 if init.exists(c):
                     keep.add(gtsam.PriorFactorPose3(c, init.atPose3(c), sig))
             self._isam = self._make_solver()
+            self._pending_removals = []
             try:
                 if self.fixed_lag:
                     stamps = {key: self._stamp_of_key(key) for key in init.keys()}
@@ -762,7 +768,7 @@ class Isam2Backend:
                     result = self._isam.getISAM2Result()
                 else:
                     result = self._isam.update(keep, init, [], self._pose_groups(kfs))
-            except RuntimeError as again:
+            except (RuntimeError, IndexError, ValueError) as again:
                 last_exc = again
                 match = _INDETERMINATE_RE.search(str(again))
                 if match:
@@ -784,6 +790,53 @@ class Isam2Backend:
         raise RuntimeError(
             "iSAM2 could not be recovered after dropping the new factors"
         ) from last_exc
+
+    def _degenerate_landmarks(
+        self,
+        old: gtsam.NonlinearFactorGraph,
+        n_old: int,
+        new: gtsam.NonlinearFactorGraph,
+        theta: gtsam.Values,
+        values: gtsam.Values,
+    ) -> set[int]:
+        """Landmark keys that only monocular factors constrain and that lack parallax or lie
+        behind one of their cameras at the current linearisation point."""
+        centres: dict[int, list[FloatArray]] = {}
+        has_stereo: set[int] = set()
+        behind: set[int] = set()
+        points: dict[int, FloatArray] = {}
+        factors = [old.at(i) for i in range(n_old) if old.exists(i)]
+        factors += [new.at(i) for i in range(new.size())]
+        for f in factors:
+            stereo = isinstance(f, gtsam.GenericStereoFactor3D)
+            if not stereo and not isinstance(f, gtsam.GenericProjectionFactorCal3_S2):
+                continue
+            pose_key, point_key = f.keys()
+            if stereo:
+                has_stereo.add(point_key)
+                continue
+            src_p = theta if theta.exists(pose_key) else values
+            src_l = theta if theta.exists(point_key) else values
+            if not (src_p.exists(pose_key) and src_l.exists(point_key)):
+                continue
+            pose = src_p.atPose3(pose_key)
+            if point_key not in points:
+                points[point_key] = np.asarray(src_l.atPoint3(point_key))
+            if pose.transformTo(points[point_key])[2] <= 0.05:
+                behind.add(point_key)
+            centres.setdefault(point_key, []).append(np.asarray(pose.translation()))
+        limit = math.radians(self.config.mono_min_parallax_deg) / 2
+        flagged = set(behind - has_stereo)
+        for key, cs in centres.items():
+            if key in has_stereo or key in flagged:
+                continue
+            rays = np.asarray(cs) - points[key]
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True) + 1e-12
+            spread = math.acos(float(np.clip((rays @ rays.T).min(), -1.0, 1.0)))
+            if spread < limit:
+                flagged.add(key)
+        log.info("recovery: %d degenerate monocular landmarks", len(flagged))
+        return flagged
 
     def _previous_in_graph(self, kf_id: int, used: set[int]) -> int | None:
         earlier = [k for k in self._kf_order if k < kf_id and X(k) in used]

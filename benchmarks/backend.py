@@ -1,0 +1,280 @@
+"""Back-end benchmark: incremental iSAM2 vs batch re-solves, fixed-lag scaling, a real BA problem.
+
+Prints one `name = value` summary line per figure. Not a test: nothing here asserts timings.
+
+    python benchmarks/backend.py [--sizes 50 100 200 400] [--skip-batch-above 400] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import resource
+import sys
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+from scipy.linalg import expm
+
+from vslam.backend import BackendConfig, Isam2Backend
+from vslam.geometry import PinholeCamera, pose_error
+from vslam.geometry.gtsam_adapter import cal3_s2, matrix_from_pose3, pose3_from_matrix
+from vslam.synthetic import circle_scene, load_kitti_poses, perturb_poses, trajectory_scene
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+log = logging.getLogger("bench.backend")
+
+
+def summary(name: str, value: float, unit: str = "") -> None:
+    print(f"{name} = {value:.4g}{(' ' + unit) if unit else ''}", flush=True)
+
+
+def mean_pose_error(est: dict[int, np.ndarray], truth: np.ndarray) -> float:
+    return float(np.mean([pose_error(est[k], truth[k])[0] for k in est]))
+
+
+def isam2_vs_batch(n: int, run_batch: bool) -> None:
+    """Circle scene with n keyframes: iSAM2 per keyframe vs batch LM re-solve per keyframe."""
+    scene = circle_scene(num_cameras=n, num_landmarks=2000, pixel_noise=1.0, seed=0)
+    guess = perturb_poses(scene.world_from_cam, 0.01, 0.1, seed=1)
+    backend = Isam2Backend(scene.camera, BackendConfig())
+    per_update = []
+    t0 = time.perf_counter()
+    for k, obs in enumerate(scene.frames):
+        t = time.perf_counter()
+        backend.add_keyframe(k, guess[k], obs.landmark_ids, obs.stereo)
+        backend.update()
+        per_update.append(time.perf_counter() - t)
+    isam_total = time.perf_counter() - t0
+    isam_err = mean_pose_error(backend.poses(), scene.world_from_cam)
+    summary(f"isam2_total_s@{n}", isam_total, "s")
+    summary(f"isam2_ms_per_update@{n}", 1e3 * isam_total / n, "ms")
+    summary(f"isam2_ms_last_update@{n}", 1e3 * per_update[-1], "ms")
+    summary(f"isam2_mean_pose_error@{n}", isam_err, "m")
+    if not run_batch:
+        return
+    # Batch: the same factors, re-solved from scratch (warm-started) after every keyframe.
+    graph_all = backend.factor_graph()
+    by_pose: dict[int, list[gtsam.NonlinearFactor]] = {}
+    for i in range(graph_all.size()):
+        f = graph_all.at(i)
+        keys = f.keys()
+        pose_keys = [gtsam.Symbol(k).index() for k in keys if gtsam.Symbol(k).chr() == ord("x")]
+        by_pose.setdefault(max(pose_keys) if pose_keys else 0, []).append(f)
+    lin = backend.linearization_point()
+    landmark_first_seen: dict[int, int] = {}
+    for k, obs in enumerate(scene.frames):
+        for lid in obs.landmark_ids.tolist():
+            landmark_first_seen.setdefault(lid, k)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(20)
+    params.setRelativeErrorTol(1e-5)
+    t0 = time.perf_counter()
+    batch_est = gtsam.Values()
+    for k in range(n):
+        for f in by_pose.get(k, []):
+            graph.push_back(f)
+        for key in {key for f in by_pose.get(k, []) for key in f.keys()}:
+            if values.exists(key):
+                continue
+            sym = gtsam.Symbol(key)
+            if sym.chr() == ord("x"):
+                values.insert(key, pose3_from_matrix(guess[sym.index()]))
+            else:
+                values.insert(key, lin.atPoint3(key))
+        batch_est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        values = batch_est
+    batch_total = time.perf_counter() - t0
+    batch_poses = {k: matrix_from_pose3(batch_est.atPose3(X(k))) for k in range(n)}
+    summary(f"batch_total_s@{n}", batch_total, "s")
+    summary(f"batch_ms_per_update@{n}", 1e3 * batch_total / n, "ms")
+    summary(f"batch_mean_pose_error@{n}", mean_pose_error(batch_poses, scene.world_from_cam), "m")
+    summary(f"isam2_vs_batch_ratio@{n}", batch_total / isam_total)
+
+
+def fixed_lag_scaling(num_keyframes: int, lag: int) -> None:
+    """Fixed-lag smoothing along KITTI 00's real path: per-update cost at keyframe 100 vs 1000."""
+    gt_path = DATA / "kitti00_gt" / "KITTI_00_gt.txt"
+    if not gt_path.exists():
+        print(f"fixed_lag: skipped ({gt_path} not present)")
+        return
+    poses = load_kitti_poses(str(gt_path))[::3][:num_keyframes]
+    scene = trajectory_scene(poses, pixel_noise=1.0, seed=0)
+    guess_rel = perturb_poses(scene.world_from_cam, 0.001, 0.02, seed=1)
+    backend = Isam2Backend(scene.camera, BackendConfig(fixed_lag=lag))
+    times = []
+    for k, obs in enumerate(scene.frames):
+        if k == 0:
+            g = scene.world_from_cam[0]
+        else:
+            rel = np.linalg.inv(scene.world_from_cam[k - 1]) @ guess_rel[k]
+            g = backend.pose(k - 1) @ rel
+        t = time.perf_counter()
+        backend.add_keyframe(k, g, obs.landmark_ids, obs.stereo)
+        backend.update()
+        times.append(time.perf_counter() - t)
+    ms = 1e3 * np.asarray(times)
+    at100 = float(np.median(ms[90:110]))
+    at1000 = float(np.median(ms[min(990, len(ms) - 20) : min(1010, len(ms))]))
+    est = backend.poses()
+    traj = np.array([est[k] for k in range(len(scene.frames))])
+    from vslam.eval import ate
+
+    summary("fixed_lag_keyframes", len(ms))
+    summary("fixed_lag_observations", scene.num_observations)
+    summary("fixed_lag_ms_per_update@100", at100, "ms")
+    summary("fixed_lag_ms_per_update@1000", at1000, "ms")
+    summary("fixed_lag_ratio_1000_vs_100", at1000 / at100)
+    summary("fixed_lag_ate_rmse", ate(traj, scene.world_from_cam).rmse, "m")
+    summary(
+        "fixed_lag_path_length",
+        float(np.sum(np.linalg.norm(np.diff(scene.world_from_cam[:, :3, 3], axis=0), axis=1))),
+        "m",
+    )
+    summary("peak_rss_mb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "MB")
+
+
+def load_kitti00_ba(folder: Path) -> tuple[PinholeCamera, np.ndarray, np.ndarray, list]:
+    """The kitti00_ba problem: camera, (N,4,4) initial world_from_cam, (M,3) landmarks, obs."""
+    K = np.loadtxt(folder / "K.txt")
+    camera = PinholeCamera(K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    hidden = np.loadtxt(folder / "hidden_state.txt")
+    obs_raw = np.loadtxt(folder / "observations.txt")
+    n, m = int(obs_raw[0]), int(obs_raw[1])
+    twists = hidden[: 6 * n].reshape(n, 6)
+    landmarks = hidden[6 * n :].reshape(m, 3)
+    poses = np.empty((n, 4, 4))
+    for i, tw in enumerate(twists):
+        v, w = tw[:3], tw[3:]
+        xi = np.zeros((4, 4))
+        xi[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+        xi[:3, 3] = v
+        poses[i] = expm(xi)
+    frames = []
+    i = 2
+    for _ in range(n):
+        k = int(obs_raw[i])
+        i += 1
+        rowcol = obs_raw[i : i + 2 * k].reshape(k, 2)
+        i += 2 * k
+        ids = obs_raw[i : i + k].astype(np.int64) - 1
+        i += k
+        frames.append((ids, rowcol[:, ::-1].copy()))  # (row, col) -> (u, v)
+    return camera, poses, landmarks, frames
+
+
+def reprojection_rmse(camera: PinholeCamera, poses: dict, points: dict, frames: list) -> float:
+    errs = []
+    for k, (ids, uv) in enumerate(frames):
+        if k not in poses:
+            continue
+        T = np.linalg.inv(poses[k])
+        for lid, z in zip(ids.tolist(), uv, strict=True):
+            if lid not in points:
+                continue
+            p = T[:3, :3] @ points[lid] + T[:3, 3]
+            if p[2] <= 0:
+                continue
+            errs.append(np.sum((camera.project(p)[0] - z) ** 2))
+    return float(np.sqrt(np.mean(errs)))
+
+
+def real_ba(folder: Path) -> None:
+    """KITTI 00 monocular BA: incremental iSAM2 over frames vs one batch LM."""
+    if not folder.exists():
+        print(f"real_ba: skipped ({folder} not present)")
+        return
+    camera, poses, landmarks, frames = load_kitti00_ba(folder)
+    init_points = {i: landmarks[i] for i in range(len(landmarks))}
+    init_poses = dict(enumerate(poses))
+    summary("real_ba_frames", len(frames))
+    summary("real_ba_observations", sum(len(ids) for ids, _ in frames))
+    summary(
+        "real_ba_initial_rmse_px", reprojection_rmse(camera, init_poses, init_points, frames), "px"
+    )
+    # Incremental: every frame a keyframe, mono factors, landmark guesses from the VO state.
+    config = BackendConfig(
+        mode="mono", mono_min_views=2, mono_min_parallax_deg=0.5, max_init_reprojection=10.0
+    )
+    backend = Isam2Backend(camera, config)
+    t0 = time.perf_counter()
+    for k, (ids, uv) in enumerate(frames):
+        backend.add_keyframe(k, poses[k], ids, uv, landmark_guesses=init_points)
+        backend.update()
+    backend.optimize_more(3)
+    isam_time = time.perf_counter() - t0
+    lids, pts = backend.landmarks()
+    isam_rmse = reprojection_rmse(
+        camera, backend.poses(), dict(zip(lids.tolist(), pts, strict=True)), frames
+    )
+    summary("real_ba_isam2_time_s", isam_time, "s")
+    summary("real_ba_isam2_rmse_px", isam_rmse, "px")
+    summary("real_ba_isam2_landmarks", len(lids))
+    # Batch: all factors at once, one LM (same robust noise, gauge prior and scale prior).
+    K = cal3_s2(camera)
+    noise = gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Huber.Create(2.0), gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    )
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    graph.add(
+        gtsam.PriorFactorPose3(
+            X(0), pose3_from_matrix(poses[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+        )
+    )
+    dist = float(np.linalg.norm(poses[-1][:3, 3] - poses[0][:3, 3]))
+    graph.add(
+        gtsam.RangeFactorPose3(
+            X(0), X(len(frames) - 1), dist, gtsam.noiseModel.Isotropic.Sigma(1, 1e-3)
+        )
+    )
+    seen: dict[int, int] = {}
+    for ids, _ in frames:
+        for lid in ids.tolist():
+            seen[lid] = seen.get(lid, 0) + 1
+    for k, (ids, uv) in enumerate(frames):
+        values.insert(X(k), pose3_from_matrix(poses[k]))
+        for lid, z in zip(ids.tolist(), uv, strict=True):
+            if seen[lid] < 2:
+                continue
+            graph.add(gtsam.GenericProjectionFactorCal3_S2(z.copy(), noise, X(k), L(lid), K))
+    for lid, count in seen.items():
+        if count >= 2:
+            values.insert(L(lid), gtsam.Point3(*landmarks[lid]))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(50)
+    t0 = time.perf_counter()
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    batch_time = time.perf_counter() - t0
+    b_poses = {k: matrix_from_pose3(result.atPose3(X(k))) for k in range(len(frames))}
+    b_points = {lid: np.asarray(result.atPoint3(L(lid))) for lid, c in seen.items() if c >= 2}
+    summary("real_ba_batch_time_s", batch_time, "s")
+    summary("real_ba_batch_rmse_px", reprojection_rmse(camera, b_poses, b_points, frames), "px")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[50, 100, 200, 400])
+    parser.add_argument("--skip-batch-above", type=int, default=400)
+    parser.add_argument("--fixed-lag-keyframes", type=int, default=1100)
+    parser.add_argument("--lag", type=int, default=10)
+    parser.add_argument("--only", choices=["circle", "fixed_lag", "real"], default=None)
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    if args.only in (None, "circle"):
+        for n in args.sizes:
+            isam2_vs_batch(n, run_batch=n <= args.skip_batch_above)
+    if args.only in (None, "fixed_lag"):
+        fixed_lag_scaling(args.fixed_lag_keyframes, args.lag)
+    if args.only in (None, "real"):
+        real_ba(DATA / "kitti00_ba")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

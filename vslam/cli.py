@@ -1,0 +1,257 @@
+"""The `vslam` command line: run, eval, synth, demo."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(
+    name="vslam",
+    help="Stereo visual SLAM: run sequences, evaluate trajectories, render synthetic data.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+log = logging.getLogger("vslam")
+
+LAYOUT_PRESETS = {"kitti": "kitti", "euroc": "euroc", "folder": "synthetic"}
+DEFAULT_SAMPLE = Path(__file__).resolve().parents[1] / "sample_sequences" / "synthetic_circle"
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+
+
+def _fail(message: str, code: int = 2) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code)
+
+
+def _format_metrics(summary: dict) -> str:
+    ev = summary.get("evaluation")
+    lines = [
+        f"frames {summary['frames']}  keyframes {summary['keyframes']}  "
+        f"landmarks {summary['landmarks']}  lost {len(summary['lost_frames'])}  "
+        f"fps {summary['fps']:.1f}"
+    ]
+    if ev:
+        lines.append(
+            f"ATE RMSE {ev['ate']['rmse_m']:.4f} m (SE(3) aligned) over "
+            f"{ev['path_length_m']:.2f} m;  RPE {ev['rpe_frames']['trans_rmse_m']:.4f} m/frame, "
+            f"{ev['rpe_frames']['rot_rmse_deg']:.4f} deg/frame;  end-point drift "
+            f"{ev['endpoint']['error_m']:.3f} m ({ev['endpoint']['error_pct']:.2f} %)"
+        )
+        k = ev.get("kitti") or {}
+        if k.get("num_segments"):
+            lines.append(
+                f"KITTI drift {k['trans_pct']:.2f} % , {k['rot_deg_per_m']:.4f} deg/m "
+                f"({k['num_segments']} segments)"
+            )
+    return "\n".join(lines)
+
+
+@app.command()
+def run(
+    sequence: Annotated[
+        Path, typer.Argument(help="Sequence folder (KITTI, EuRoC or vslam folder format).")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            help="kitti | kitti_accurate | euroc | synthetic | default (default: by layout)."
+        ),
+    ] = None,
+    max_frames: Annotated[
+        int | None, typer.Option(min=1, help="Process at most this many frames.")
+    ] = None,
+    no_backend: Annotated[
+        bool, typer.Option("--no-backend", help="Visual odometry only (no iSAM2).")
+    ] = False,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """Run stereo SLAM on SEQUENCE and write trajectories, map.ply and summary.json to OUT."""
+    _setup_logging(verbose)
+    from vslam.io import SequenceError, detect_layout, open_sequence
+    from vslam.outputs import write_outputs
+    from vslam.pipeline import PipelineConfig, run_sequence
+
+    try:
+        layout = detect_layout(sequence)
+        seq = open_sequence(sequence, max_frames=max_frames)
+    except (SequenceError, FileNotFoundError, NotADirectoryError) as exc:
+        raise _fail(str(exc)) from None
+    name = preset or LAYOUT_PRESETS.get(layout, "default")
+    try:
+        config = PipelineConfig.preset(name)
+    except (ValueError, KeyError) as exc:
+        raise _fail(str(exc)) from None
+    if no_backend:
+        config = config.with_(use_backend=False)
+    typer.echo(f"{sequence}: {layout} layout, {len(seq)} frames, preset {name}", err=True)
+    try:
+        result = run_sequence(seq, config, progress=progress)
+    except SequenceError as exc:
+        raise _fail(f"{exc} (no results written)") from None
+    summary = write_outputs(
+        result,
+        out,
+        groundtruth=seq.groundtruth,
+        extra={
+            "sequence": str(sequence),
+            "layout": layout,
+            "preset": name,
+            "backend": not no_backend,
+        },
+    )
+    typer.echo(_format_metrics(summary))
+    typer.echo(f"wrote {out}/")
+
+
+@app.command("eval")
+def eval_(
+    estimate: Annotated[
+        Path, typer.Argument(help="Estimated trajectory (TUM, KITTI or EuRoC CSV).")
+    ],
+    ground_truth: Annotated[Path, typer.Argument(help="Ground truth trajectory, same formats.")],
+    align: Annotated[str, typer.Option(help="se3 | sim3 | none")] = "se3",
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print the full metrics as JSON.")
+    ] = False,
+) -> None:
+    """Print ATE, RPE and drift of ESTIMATE against GROUND_TRUTH."""
+    from vslam.eval import evaluate
+    from vslam.io import SequenceError
+
+    if align not in ("se3", "sim3", "none"):
+        raise _fail(f"--align must be se3, sim3 or none, got {align!r}")
+    try:
+        est, est_t = _read_trajectory(estimate)
+        gt, gt_t = _read_trajectory(ground_truth)
+    except (SequenceError, OSError, ValueError) as exc:
+        raise _fail(str(exc)) from None
+    est, gt = _associate(est, est_t, gt, gt_t)
+    try:
+        metrics = evaluate(est, gt, mode=align)  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
+    if json_out:
+        typer.echo(json.dumps(metrics, indent=2))
+        return
+    typer.echo(
+        f"poses {metrics['num_poses']}  path {metrics['path_length_m']:.2f} m\n"
+        f"ATE RMSE {metrics['ate']['rmse_m']:.4f} m  (mean {metrics['ate']['mean_m']:.4f}, "
+        f"max {metrics['ate']['max_m']:.4f}, align {align}, scale {metrics['ate']['scale']:.4f})\n"
+        f"RPE {metrics['rpe_frames']['trans_rmse_m']:.4f} m/frame  "
+        f"{metrics['rpe_frames']['rot_rmse_deg']:.4f} deg/frame\n"
+        f"end-point drift {metrics['endpoint']['error_m']:.4f} m "
+        f"({metrics['endpoint']['error_pct']:.3f} %)"
+    )
+    k = metrics.get("kitti") or {}
+    if k.get("num_segments"):
+        typer.echo(f"KITTI drift {k['trans_pct']:.3f} %  {k['rot_deg_per_m']:.5f} deg/m")
+
+
+def _read_trajectory(path: Path):  # noqa: ANN202
+    """(poses (N,4,4), timestamps (N,) or None) from a TUM, KITTI or EuRoC CSV file."""
+    from vslam.io import read_euroc, read_kitti, read_tum
+
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    with path.open() as f:
+        first = next((ln for ln in f if ln.strip() and not ln.startswith("#")), "")
+    if "," in first:
+        traj = read_euroc(path)
+        return traj.poses, traj.timestamps
+    n = len(first.split())
+    if n == 12:
+        return read_kitti(path), None
+    if n == 8:
+        traj = read_tum(path)
+        return traj.poses, traj.timestamps
+    raise ValueError(f"{path}: not a TUM (8 columns), KITTI (12) or EuRoC CSV trajectory")
+
+
+def _associate(est, est_t, gt, gt_t):  # noqa: ANN001, ANN202
+    """Match poses by timestamp (nearest within 10 ms) when both have them, else by order."""
+    import numpy as np
+
+    if est_t is None or gt_t is None:
+        n = min(len(est), len(gt))
+        return est[:n], gt[:n]
+    idx = np.clip(np.searchsorted(gt_t, est_t), 1, len(gt_t) - 1)
+    left, right = gt_t[idx - 1], gt_t[idx]
+    idx = np.where(np.abs(est_t - left) <= np.abs(est_t - right), idx - 1, idx)
+    ok = np.abs(gt_t[idx] - est_t) <= 0.01
+    return est[ok], gt[idx[ok]]
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Argument(help="Output folder (vslam folder format).")],
+    frames: Annotated[int, typer.Option(min=2, help="Number of stereo frames.")] = 40,
+    width: Annotated[int, typer.Option(min=32)] = 320,
+    height: Annotated[int, typer.Option(min=32)] = 240,
+    turns: Annotated[float, typer.Option(help="Fraction of the circle travelled.")] = 0.25,
+    trajectory: Annotated[str, typer.Option(help="circle | line")] = "circle",
+    noise: Annotated[float, typer.Option(help="Image noise sigma, grey levels.")] = 1.0,
+    seed: Annotated[int, typer.Option()] = 0,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing sequence.")] = False,
+) -> None:
+    """Render a synthetic stereo sequence (textured room, exact ground truth)."""
+    _setup_logging(False)
+    import shutil
+
+    from vslam.synthetic.render import RenderConfig, write_sequence
+
+    if trajectory not in ("circle", "line"):
+        raise _fail(f"--trajectory must be circle or line, got {trajectory!r}")
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise _fail(f"{out} exists and is not empty; pass --overwrite to replace it")
+        shutil.rmtree(out)
+    config = RenderConfig(
+        num_frames=frames, turns=turns, trajectory=trajectory, noise_sigma=noise, seed=seed
+    ).resized(width, height)
+    write_sequence(config, out, progress=True)
+    typer.echo(f"wrote {frames} stereo frames ({width}x{height}) to {out}/")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("out/demo"),
+    sequence: Annotated[Path, typer.Option(help="Sequence to run.")] = DEFAULT_SAMPLE,
+) -> None:
+    """Run the full pipeline on the bundled synthetic sample and print its accuracy."""
+    run(
+        sequence=sequence,
+        out=out,
+        preset=None,
+        max_frames=None,
+        no_backend=False,
+        progress=True,
+        verbose=False,
+    )
+
+
+def main() -> None:
+    """Console-script entry point."""
+    try:
+        app()
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,37 @@
+"""Stereo visual-odometry front end: grid-binned FAST, KLT stereo/temporal tracking, P3P RANSAC.
+
+Public API::
+
+    tracker = StereoTracker(camera, FrontendConfig.kitti())
+    result = tracker.process(frame)          # FrameResult
+    tracker.update_map(poses, landmarks)     # back-end corrections
+"""
+
+from vslam.frontend.config import PRESETS, FrontendConfig, preset
+from vslam.frontend.features import Features, detect_features
+from vslam.frontend.keyframes import KeyframeDecision, KeyframePolicy
+from vslam.frontend.pose import PoseEstimate, estimate_pose, pnp_ransac, refine_pose
+from vslam.frontend.stereo import StereoMatches, match_stereo
+from vslam.frontend.tracker import FrameResult, Status, StereoTracker
+from vslam.frontend.tracking import predict_pixels, track_features
+
+__all__ = [
+    "PRESETS",
+    "Features",
+    "FrameResult",
+    "FrontendConfig",
+    "KeyframeDecision",
+    "KeyframePolicy",
+    "PoseEstimate",
+    "Status",
+    "StereoMatches",
+    "StereoTracker",
+    "detect_features",
+    "estimate_pose",
+    "match_stereo",
+    "pnp_ransac",
+    "predict_pixels",
+    "preset",
+    "refine_pose",
+    "track_features",
+]

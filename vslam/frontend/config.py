@@ -1,0 +1,238 @@
+"""Front-end parameters: one frozen dataclass with named presets per dataset family."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    """All parameters of the stereo visual-odometry front end.
+
+    Pixels are in the (rectified) image; metres and degrees where stated.
+
+    Feature detection (``features.py``):
+        grid_rows, grid_cols: bucketing grid; ``None`` sizes it to the image with cells of about
+            ``cell_size`` px.
+        cell_size: target cell edge for the automatic grid, px.
+        per_cell: k strongest corners kept per grid cell.
+        fast_threshold: FAST intensity threshold (0-255).
+        min_fast_threshold: a retry threshold for low-contrast images (0 disables the retry).
+        max_features: cap on the corners detected in one call.
+        min_distance: radius non-maximum suppression between corners and around existing
+            (tracked) features, px.
+        border: corners closer than this to the image border are dropped, px.
+
+    Stereo matching (``stereo.py``):
+        min_disparity, max_disparity: accepted disparity range (min_disparity, max_disparity], px.
+        max_row_diff: accepted |v_right - v_left|, px.
+        stereo_win, stereo_levels: KLT window (odd, px) and pyramid levels for left -> right.
+        stereo_lr_threshold: left-right consistency: the right match tracked back must land within
+            this distance of the left corner, px.
+        stereo_levels_tracked: pyramid levels when matching tracked landmarks, whose disparity is
+            predicted from their depth (so a shallow pyramid suffices).
+        stereo_lr_check_tracked: run the left-right check for tracked landmarks too (their uR is
+            also gated by the pose refinement's reprojection test).
+
+    Temporal tracking (``tracking.py``):
+        klt_win, klt_levels: KLT window and pyramid levels (levels are used with the pose-predicted
+            initial flow, so few are needed).
+        klt_levels_wide: pyramid levels of the fallback search (zero initial flow) tried once when
+            tracking with the motion prior fails (start-up, sudden motion changes).
+        wide_retry: enable that fallback.
+        klt_iterations, klt_epsilon: KLT termination criteria.
+        fb_threshold: forward-backward check distance, px (``<= 0`` disables the backward pass).
+        klt_min_eig: KLT minimum eigenvalue threshold (textureless patches are dropped).
+
+    Pose (``pose.py``):
+        ransac_reproj_threshold: RANSAC inlier threshold on the left image, px.
+        ransac_confidence, ransac_iterations: RANSAC confidence and iteration cap.
+        min_inliers: fewer inliers than this means tracking is lost.
+        refine_iterations: Gauss-Newton iterations of the final (stereo) reprojection refinement.
+        refine_threshold: inlier threshold after refinement (per measurement row), px.
+        huber_delta: Huber kernel width for the refinement, px.
+        ransac_seed: seed for ``cv2.setRNGSeed`` before every RANSAC (repeatable runs).
+        stereo_every_frame: also stereo-match tracked landmarks in non-keyframes and use (uL, uR, v)
+            in their refinement (costs ~1.5 ms/frame; no accuracy gain measured on KITTI). Keyframes
+            are always refined on (uL, uR, v).
+
+    Map / landmarks:
+        min_landmark_depth, max_landmark_depth: accepted triangulated depth, m (``max`` of ``None``
+            means ``max_depth_baselines * baseline``).
+        max_depth_baselines: default maximum depth in baselines.
+        min_init_landmarks: a (re)initialisation needs at least this many triangulated points.
+        landmark_fusion: refine a landmark's world position by averaging its stereo triangulations
+            from later keyframes (information-weighted in inverse depth).
+
+    Keyframes (``keyframes.py``):
+        kf_min_tracked_ratio: new keyframe when tracked / landmarks-at-last-keyframe drops below.
+        kf_min_tracked: new keyframe when fewer landmarks than this are tracked.
+        kf_max_translation: metres since the last keyframe.
+        kf_max_rotation_deg: degrees since the last keyframe.
+        kf_max_gap: frames since the last keyframe.
+
+    Misc:
+        num_threads: ``cv2.setNumThreads`` value applied by the tracker (``None`` leaves it).
+        max_lost_retrack: after a lost frame, try re-tracking the last good frame's landmarks for
+            this many frames before starting a new map segment.
+    """
+
+    # features
+    grid_rows: int | None = None
+    grid_cols: int | None = None
+    cell_size: int = 40
+    per_cell: int = 10
+    fast_threshold: int = 12
+    min_fast_threshold: int = 7
+    max_features: int = 2000
+    min_distance: float = 6.0
+    border: int = 8
+    # stereo
+    min_disparity: float = 1.0
+    max_disparity: float = 200.0
+    max_row_diff: float = 1.0
+    stereo_win: int = 9
+    stereo_levels: int = 4
+    stereo_lr_threshold: float = 0.5
+    stereo_levels_tracked: int = 1
+    stereo_lr_check_tracked: bool = True
+    # tracking
+    klt_win: int = 9
+    klt_levels: int = 2
+    klt_levels_wide: int = 4
+    wide_retry: bool = True
+    klt_iterations: int = 20
+    klt_epsilon: float = 0.03
+    fb_threshold: float = 1.0
+    klt_min_eig: float = 1e-3
+    # pose
+    ransac_reproj_threshold: float = 2.0
+    ransac_confidence: float = 0.999
+    ransac_iterations: int = 200
+    min_inliers: int = 15
+    refine_iterations: int = 6
+    refine_threshold: float = 2.0
+    huber_delta: float = 1.0
+    ransac_seed: int = 0
+    stereo_every_frame: bool = False
+    # map
+    min_landmark_depth: float = 0.1
+    max_landmark_depth: float | None = None
+    max_depth_baselines: float = 150.0
+    min_init_landmarks: int = 30
+    landmark_fusion: bool = True
+    # keyframes
+    kf_min_tracked_ratio: float = 0.6
+    kf_min_tracked: int = 150
+    kf_max_translation: float = 3.0
+    kf_max_rotation_deg: float = 10.0
+    kf_max_gap: int = 10
+    # misc
+    num_threads: int | None = None
+    max_lost_retrack: int = 3
+
+    def __post_init__(self) -> None:
+        for name in ("stereo_win", "klt_win"):
+            w = getattr(self, name)
+            if w < 3 or w % 2 == 0:
+                raise ValueError(f"{name} must be an odd window size >= 3, got {w}")
+        if self.per_cell < 1:
+            raise ValueError(f"per_cell must be >= 1, got {self.per_cell}")
+        if self.cell_size < 8:
+            raise ValueError(f"cell_size must be >= 8 px, got {self.cell_size}")
+        for name in ("grid_rows", "grid_cols"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise ValueError(f"{name} must be >= 1 or None, got {v}")
+        if not 0 <= self.min_disparity < self.max_disparity:
+            raise ValueError(
+                f"need 0 <= min_disparity < max_disparity, got {self.min_disparity}, "
+                f"{self.max_disparity}"
+            )
+        if not 0 < self.ransac_confidence < 1:
+            raise ValueError(f"ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
+        if self.min_inliers < 4:
+            raise ValueError(f"min_inliers must be >= 4 (P3P + check), got {self.min_inliers}")
+        if not 0 <= self.kf_min_tracked_ratio <= 1:
+            raise ValueError(
+                f"kf_min_tracked_ratio must be in [0, 1], got {self.kf_min_tracked_ratio}"
+            )
+        if self.kf_max_gap < 1:
+            raise ValueError(f"kf_max_gap must be >= 1, got {self.kf_max_gap}")
+
+    def grid_shape(self, width: int, height: int) -> tuple[int, int]:
+        """(rows, cols) of the bucketing grid for an image of ``width`` x ``height`` px."""
+        rows = self.grid_rows or max(1, int(round(height / self.cell_size)))
+        cols = self.grid_cols or max(1, int(round(width / self.cell_size)))
+        return rows, cols
+
+    def max_depth(self, baseline: float) -> float:
+        """Largest accepted landmark depth, m, for a stereo rig with ``baseline`` m."""
+        if self.max_landmark_depth is not None:
+            return float(self.max_landmark_depth)
+        return float(self.max_depth_baselines * baseline)
+
+    def replace(self, **changes: Any) -> FrontendConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def kitti(cls) -> FrontendConfig:
+        """KITTI odometry: 1241x376-ish, fast forward motion (~1 m/frame), 0.54 m baseline."""
+        return cls()
+
+    @classmethod
+    def kitti_fast(cls) -> FrontendConfig:
+        """KITTI with fewer features and keyframes (cheaper front end and back end)."""
+        return cls(per_cell=6, kf_min_tracked_ratio=0.45, kf_max_translation=5.0)
+
+    @classmethod
+    def euroc(cls) -> FrontendConfig:
+        """EuRoC MAV: 752x480, 0.11 m baseline, indoor, fast rotations, motion blur."""
+        return cls(
+            cell_size=48,
+            per_cell=8,
+            fast_threshold=15,
+            max_disparity=120.0,
+            klt_win=15,
+            klt_levels=3,
+            stereo_win=15,
+            stereo_levels=3,
+            kf_min_tracked=100,
+            kf_max_translation=0.5,
+            kf_max_rotation_deg=15.0,
+            kf_max_gap=15,
+            max_depth_baselines=300.0,
+        )
+
+    @classmethod
+    def synthetic(cls) -> FrontendConfig:
+        """Rendered synthetic scenes: clean images, exact rectification."""
+        return cls(
+            fast_threshold=15,
+            stereo_lr_threshold=0.3,
+            max_row_diff=0.5,
+            kf_min_tracked=60,
+            min_init_landmarks=20,
+        )
+
+
+PRESETS: dict[str, Callable[[], FrontendConfig]] = {
+    "default": FrontendConfig,
+    "kitti": FrontendConfig.kitti,
+    "kitti_fast": FrontendConfig.kitti_fast,
+    "euroc": FrontendConfig.euroc,
+    "synthetic": FrontendConfig.synthetic,
+}
+"""Preset name -> factory returning the :class:`FrontendConfig`."""
+
+
+def preset(name: str) -> FrontendConfig:
+    """The named preset: a key of :data:`PRESETS` (``"kitti"``, ``"kitti_fast"``, ...)."""
+    key = name.lower()
+    if key not in PRESETS:
+        raise KeyError(f"unknown front-end preset {name!r}; choose from {sorted(PRESETS)}")
+    return PRESETS[key]()

@@ -1,0 +1,99 @@
+"""Writes what `vslam run` produces: trajectories, keyframes, point cloud and summary.json.
+
+Every file is written to a temporary name in the same folder and renamed into place, so a reader
+never sees a half-written file.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vslam.eval import evaluate
+from vslam.io import write_kitti, write_ply, write_tum
+from vslam.pipeline import PipelineResult
+
+log = logging.getLogger(__name__)
+
+OUTPUT_FILES = (
+    "trajectory_tum.txt",
+    "trajectory_kitti.txt",
+    "keyframes_tum.txt",
+    "map.ply",
+    "summary.json",
+)
+
+
+def atomic_write(path: Path, writer: Callable[[Path], None]) -> None:
+    """Call `writer(tmp_path)` then rename tmp_path to `path` (same folder, atomic on POSIX)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        writer(tmp_path)
+        os.replace(tmp_path, path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+def build_summary(
+    result: PipelineResult,
+    groundtruth: np.ndarray | None = None,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """JSON-ready run summary; ATE/RPE/drift when ground truth (N, 4, 4) is given."""
+    summary: dict[str, Any] = {
+        "complete": result.complete,
+        "frames": len(result.timestamps),
+        "keyframes": len(result.keyframe_indices),
+        "landmarks": len(result.landmark_ids),
+        "lost_frames": [int(i) for i in result.lost_frames],
+        "fps": round(float(result.fps), 3),
+        "timings_ms_per_frame": {k: round(float(v), 3) for k, v in result.timings_ms.items()},
+    }
+    if groundtruth is not None:
+        gt = np.asarray(groundtruth)
+        n = len(result.world_from_cam)
+        if len(gt) >= n and n >= 3:
+            summary["evaluation"] = evaluate(result.world_from_cam, gt[:n], mode="se3")
+        else:
+            summary["evaluation"] = None
+            log.warning("ground truth has %d poses for %d frames; not evaluated", len(gt), n)
+    if extra:
+        summary.update(extra)
+    return summary
+
+
+def write_outputs(
+    result: PipelineResult,
+    out_dir: str | Path,
+    groundtruth: np.ndarray | None = None,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Write every output file of a run into `out_dir`; returns the summary dict."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    poses, stamps = result.world_from_cam, result.timestamps
+    atomic_write(out / "trajectory_tum.txt", lambda p: write_tum(p, poses, stamps))
+    atomic_write(out / "trajectory_kitti.txt", lambda p: write_kitti(p, poses))
+    kf = result.keyframe_indices
+    atomic_write(out / "keyframes_tum.txt", lambda p: write_tum(p, poses[kf], stamps[kf]))
+    finite = np.isfinite(result.landmarks).all(axis=1)
+    grey = result.landmark_colors[finite]
+    colors = np.repeat(grey[:, None], 3, axis=1).astype(np.uint8)
+    atomic_write(out / "map.ply", lambda p: write_ply(p, result.landmarks[finite], colors))
+    summary = build_summary(result, groundtruth, extra)
+    atomic_write(
+        out / "summary.json",
+        lambda p: p.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n"),
+    )
+    return summary

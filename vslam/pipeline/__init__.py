@@ -1,0 +1,24 @@
+"""The online pipeline: front end, keyframes, iSAM2 back end, map, events."""
+
+from vslam.pipeline.events import (
+    Event,
+    EventBus,
+    FrameTracked,
+    KeyframeAdded,
+    MapUpdated,
+    TrackingLost,
+)
+from vslam.pipeline.pipeline import Pipeline, PipelineConfig, PipelineResult, run_sequence
+
+__all__ = [
+    "Event",
+    "EventBus",
+    "FrameTracked",
+    "KeyframeAdded",
+    "MapUpdated",
+    "Pipeline",
+    "PipelineConfig",
+    "PipelineResult",
+    "TrackingLost",
+    "run_sequence",
+]

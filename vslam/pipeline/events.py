@@ -1,0 +1,105 @@
+"""Typed pipeline events and a small synchronous event bus (one per pipeline, no globals)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FrameTracked:
+    """A frame went through the front end.
+
+    Attributes:
+        index: frame index. timestamp: seconds.
+        world_from_cam: (4, 4) float64 pose of the left camera (best current estimate).
+        status: "initialized" | "tracking" | "lost" | "reinitialized".
+        is_keyframe: the frame became a keyframe.
+        num_inliers: pose inliers.
+        fps: frames per second over the run so far.
+    """
+
+    index: int
+    timestamp: float
+    world_from_cam: NDArray[np.float64]
+    status: str
+    is_keyframe: bool
+    num_inliers: int
+    fps: float
+
+
+@dataclass(frozen=True)
+class KeyframeAdded:
+    """A keyframe entered the back end.
+
+    Attributes:
+        index: frame index of the keyframe.
+        world_from_cam: (4, 4) float64 optimised pose.
+        num_observations: measurements added for it.
+        new_landmark_ids: (M,) int64. new_landmark_positions: (M, 3) float64, metres, world.
+    """
+
+    index: int
+    world_from_cam: NDArray[np.float64]
+    num_observations: int
+    new_landmark_ids: NDArray[np.int64]
+    new_landmark_positions: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MapUpdated:
+    """The back end revised the map.
+
+    Attributes:
+        keyframe_poses: {frame index: (4, 4) world_from_cam} of the revised keyframes.
+        landmark_ids: (L,) int64 revised landmarks; landmark_positions: (L, 3) metres, world.
+        update_ms: back-end update time, milliseconds.
+    """
+
+    keyframe_poses: dict[int, NDArray[np.float64]]
+    landmark_ids: NDArray[np.int64]
+    landmark_positions: NDArray[np.float64]
+    update_ms: float
+
+
+@dataclass(frozen=True)
+class TrackingLost:
+    """Tracking failed on a frame; the pose is the motion prior until re-initialisation."""
+
+    index: int
+    timestamp: float
+    reason: str = ""
+
+
+Event = FrameTracked | KeyframeAdded | MapUpdated | TrackingLost
+Subscriber = Callable[[Event], None]
+
+
+@dataclass
+class EventBus:
+    """Delivers events to subscribers synchronously; a failing subscriber is logged, not fatal."""
+
+    subscribers: list[Subscriber] = field(default_factory=list)
+
+    def subscribe(self, callback: Subscriber) -> Callable[[], None]:
+        """Register `callback`; returns a function that unsubscribes it."""
+        self.subscribers.append(callback)
+
+        def unsubscribe() -> None:
+            if callback in self.subscribers:
+                self.subscribers.remove(callback)
+
+        return unsubscribe
+
+    def emit(self, event: Event) -> None:
+        for callback in list(self.subscribers):
+            try:
+                callback(event)
+            except Exception:  # a viewer or client bug must not stop tracking
+                log.exception("event subscriber %r failed on %s", callback, type(event).__name__)

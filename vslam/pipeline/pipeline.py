@@ -1,0 +1,377 @@
+"""Frames -> front end -> keyframe policy -> iSAM2 back end -> map, online, frame by frame."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vslam.backend import BackendConfig, Isam2Backend
+from vslam.frames import StereoFrame, StereoSequence
+from vslam.frontend import FrameResult, FrontendConfig, StereoTracker
+from vslam.frontend import preset as frontend_preset
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import invert_se3
+from vslam.pipeline.events import (
+    EventBus,
+    FrameTracked,
+    KeyframeAdded,
+    MapUpdated,
+    Subscriber,
+    TrackingLost,
+)
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Front end, back end and how they are glued.
+
+    Attributes:
+        frontend: front-end parameters.
+        backend: iSAM2 parameters.
+        use_backend: run iSAM2 on keyframes (False = visual odometry only).
+        revise_window: after each back-end update, this many most recent keyframes are read back
+            and pushed to the front end and the event subscribers (bounded cost per update).
+        final_iterations: extra iSAM2 iterations when the run finishes.
+    """
+
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    use_backend: bool = True
+    revise_window: int = 10
+    final_iterations: int = 3
+
+    def with_(self, **changes: object) -> PipelineConfig:
+        return replace(self, **changes)  # type: ignore[arg-type]
+
+    @classmethod
+    def preset(cls, name: str) -> PipelineConfig:
+        """Named presets: 'kitti', 'kitti_accurate', 'euroc', 'synthetic', 'default'.
+
+        'kitti' is tuned for real time on KITTI (>= 20 fps on 2 cores); 'kitti_accurate' detects
+        more features and keyframes (same accuracy on kitti_seqA, half the speed).
+        """
+        name = name.lower()
+        frontends = {"kitti": "kitti_fast", "kitti_accurate": "kitti"}
+        backends = {
+            "kitti": BackendConfig.preset("kitti"),
+            "kitti_accurate": BackendConfig.preset("default"),
+            "euroc": BackendConfig.preset("euroc"),
+            "synthetic": BackendConfig.preset("default"),
+            "default": BackendConfig.preset("default"),
+        }
+        if name not in backends:
+            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(backends)}")
+        return cls(frontend=frontend_preset(frontends.get(name, name)), backend=backends[name])
+
+
+@dataclass
+class _FrameRecord:
+    index: int
+    timestamp: float
+    status: str
+    keyframe: int  # frame index of the reference keyframe
+    kf_from_cam: FloatArray  # (4, 4) pose relative to that keyframe
+
+
+@dataclass
+class PipelineResult:
+    """Everything a run produced.
+
+    Attributes:
+        camera: the stereo calibration used.
+        timestamps: (N,) seconds of every processed frame.
+        world_from_cam: (N, 4, 4) final pose of every frame (keyframes optimised, the others
+            attached to their keyframe).
+        keyframe_indices: (K,) frame indices of the keyframes.
+        landmark_ids: (L,) int64; landmarks: (L, 3) float64 metres, world frame.
+        landmark_colors: (L,) uint8 grey level of each landmark in the image it was created in.
+        statuses: per-frame tracking status.
+        lost_frames: indices of frames where tracking was lost.
+        timings_ms: mean per-stage milliseconds per frame.
+        fps: frames per second over the whole run (decoding included when run() read the images).
+        complete: False if the run was stopped before the end of the sequence.
+    """
+
+    camera: StereoCamera
+    timestamps: FloatArray
+    world_from_cam: FloatArray
+    keyframe_indices: NDArray[np.int64]
+    landmark_ids: NDArray[np.int64]
+    landmarks: FloatArray
+    landmark_colors: NDArray[np.uint8]
+    statuses: list[str]
+    lost_frames: list[int]
+    timings_ms: dict[str, float]
+    fps: float
+    complete: bool = True
+    keyframe_observations: dict[int, tuple[NDArray[np.int64], FloatArray]] = field(
+        default_factory=dict, repr=False
+    )
+
+    @property
+    def keyframe_poses(self) -> FloatArray:
+        """(K, 4, 4) world_from_cam of the keyframes."""
+        return self.world_from_cam[self.keyframe_indices]
+
+
+class Pipeline:
+    """Online stereo SLAM: feed frames one at a time with `process`, or a sequence with `run`."""
+
+    def __init__(self, camera: StereoCamera, config: PipelineConfig | None = None) -> None:
+        self.camera = camera
+        self.config = config or PipelineConfig()
+        self.events = EventBus()
+        self.tracker = StereoTracker(camera, self.config.frontend)
+        self.backend = (
+            Isam2Backend(camera, self.config.backend) if self.config.use_backend else None
+        )
+        self._frames: list[_FrameRecord] = []
+        self._kf_poses: dict[int, FloatArray] = {}  # latest pose of each keyframe
+        self._kf_obs: dict[int, tuple[NDArray[np.int64], FloatArray]] = {}
+        self._landmark_color: dict[int, int] = {}
+        self._vo_landmarks: dict[int, FloatArray] = {}
+        self._timings: dict[str, float] = {}
+        self._t_start: float | None = None
+        self._processing_s = 0.0
+        self._last_index = -1
+
+    def subscribe(self, callback: Subscriber) -> Callable[[], None]:
+        """Receive FrameTracked / KeyframeAdded / MapUpdated / TrackingLost events."""
+        return self.events.subscribe(callback)
+
+    # ------------------------------------------------------------------ per frame
+    def process(self, frame: StereoFrame) -> FrameResult:
+        """Track one stereo frame; keyframes go to the back end. Returns the front-end result.
+
+        Raises:
+            ValueError: when the frame does not match the calibration (size) or goes back in time.
+        """
+        if frame.left.shape != (self.camera.height, self.camera.width):
+            raise ValueError(
+                f"frame {frame.index}: image size {frame.left.shape[1]}x{frame.left.shape[0]} "
+                f"differs from the calibration's {self.camera.width}x{self.camera.height}"
+            )
+        if self._frames and frame.timestamp < self._frames[-1].timestamp:
+            raise ValueError(
+                f"frame {frame.index}: timestamp {frame.timestamp} is before the previous frame's"
+            )
+        if self._t_start is None:
+            self._t_start = time.perf_counter()
+        t0 = time.perf_counter()
+        result = self.tracker.process(frame)
+        for stage, ms in result.timings_ms.items():
+            self._timings[stage] = self._timings.get(stage, 0.0) + ms
+        if result.is_keyframe:
+            self._kf_poses[result.index] = result.world_from_cam.copy()
+            self._kf_obs[result.index] = (result.observation_ids, result.observations)
+            self._remember_colors(frame, result)
+            for lid, pos in zip(
+                result.new_landmark_ids.tolist(), result.new_landmark_positions, strict=True
+            ):
+                self._vo_landmarks[lid] = pos
+            t_be = time.perf_counter()
+            if self.backend is not None:
+                self._backend_step(result)
+            self._timings["backend"] = self._timings.get("backend", 0.0) + 1e3 * (
+                time.perf_counter() - t_be
+            )
+        kf = result.index if result.is_keyframe else self.tracker.last_keyframe_index
+        kf_pose = self._kf_poses.get(kf, result.world_from_cam)
+        self._frames.append(
+            _FrameRecord(
+                result.index,
+                result.timestamp,
+                result.status,
+                kf,
+                invert_se3(kf_pose) @ result.world_from_cam,
+            )
+        )
+        self._last_index = result.index
+        self._processing_s += time.perf_counter() - t0
+        n = len(self._frames)
+        fps = n / self._processing_s if self._processing_s > 0 else 0.0
+        pose = self._kf_poses[kf] @ self._frames[-1].kf_from_cam
+        self.events.emit(
+            FrameTracked(
+                result.index,
+                result.timestamp,
+                pose,
+                result.status,
+                result.is_keyframe,
+                result.num_inliers,
+                fps,
+            )
+        )
+        if result.status == "lost":
+            self.events.emit(TrackingLost(result.index, result.timestamp, "too few inliers"))
+        return result
+
+    def _remember_colors(self, frame: StereoFrame, result: FrameResult) -> None:
+        ids = result.observation_ids
+        if not len(ids):
+            return
+        uv = np.round(result.observations[:, [0, 2]]).astype(np.int64)
+        h, w = frame.left.shape
+        uv[:, 0] = np.clip(uv[:, 0], 0, w - 1)
+        uv[:, 1] = np.clip(uv[:, 1], 0, h - 1)
+        grey = frame.left[uv[:, 1], uv[:, 0]]
+        for lid, g in zip(ids.tolist(), grey.tolist(), strict=True):
+            self._landmark_color.setdefault(lid, g)
+
+    def _backend_step(self, result: FrameResult) -> None:
+        assert self.backend is not None
+        backend = self.backend
+        guesses = dict(
+            zip(result.new_landmark_ids.tolist(), result.new_landmark_positions, strict=True)
+        )
+        odometry = None
+        if (
+            result.status in ("reinitialized", "lost")
+            and result.previous_keyframe_from_cam is not None
+        ):
+            odometry = result.previous_keyframe_from_cam
+        accepted = backend.add_keyframe(
+            result.index,
+            result.world_from_cam,
+            result.observation_ids,
+            result.observations,
+            mono_ids=result.mono_ids,
+            mono_uv=result.mono_uv,
+            landmark_guesses=guesses,
+            timestamp=result.timestamp,
+            odometry=odometry,
+        )
+        report = backend.update()
+        revised = backend.recent_poses(self.config.revise_window)
+        self._kf_poses.update(revised)
+        active = self.tracker.landmark_ids
+        positions = backend.landmark_positions(active)
+        rejected = [lid for lid in result.new_landmark_ids.tolist() if lid not in positions]
+        if rejected:
+            self.tracker.remove_landmarks(np.asarray(rejected, dtype=np.int64))
+        self.tracker.update_map(revised, positions)
+        ids = np.fromiter(positions.keys(), dtype=np.int64, count=len(positions))
+        pts = np.array(list(positions.values()), dtype=np.float64).reshape(-1, 3)
+        self.events.emit(
+            KeyframeAdded(
+                result.index,
+                revised.get(result.index, result.world_from_cam),
+                accepted,
+                result.new_landmark_ids,
+                result.new_landmark_positions,
+            )
+        )
+        self.events.emit(MapUpdated(revised, ids, pts, report.duration_ms))
+
+    # ------------------------------------------------------------------ whole runs
+    def run(
+        self,
+        frames: StereoSequence | Iterable[StereoFrame],
+        progress: bool = False,
+        should_stop: Callable[[], bool] | None = None,
+        on_frame: Callable[[int, int], None] | None = None,
+    ) -> PipelineResult:
+        """Process every frame, then finish the map.
+
+        Args:
+            frames: a StereoSequence or any iterable of StereoFrame.
+            progress: show a tqdm progress bar.
+            should_stop: polled between frames; True stops the run (result.complete = False).
+            on_frame: called with (frames done, total or -1) after every frame.
+        """
+        total = len(frames) if hasattr(frames, "__len__") else -1  # type: ignore[arg-type]
+        iterator: Iterable[StereoFrame] = frames
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total if total >= 0 else None, unit="frame", desc="vslam")
+        t0 = time.perf_counter()
+        complete = True
+        decode_s = 0.0
+        it = iter(iterator)
+        done = 0
+        while True:
+            if should_stop is not None and should_stop():
+                complete = False
+                break
+            td = time.perf_counter()
+            try:
+                frame = next(it)
+            except StopIteration:
+                break
+            decode_s += time.perf_counter() - td
+            self.process(frame)
+            done += 1
+            if bar is not None:
+                bar.update(1)
+            if on_frame is not None:
+                on_frame(done, total)
+        if bar is not None:
+            bar.close()
+        self._timings["decode"] = 1e3 * decode_s
+        wall = time.perf_counter() - t0
+        return self.finish(wall_s=wall, complete=complete)
+
+    def finish(self, wall_s: float | None = None, complete: bool = True) -> PipelineResult:
+        """Final back-end iterations and the result (callable any time, e.g. for live sessions)."""
+        if self.backend is not None and self.config.final_iterations and complete:
+            self.backend.optimize_more(self.config.final_iterations)
+        kf_poses = dict(self._kf_poses)
+        if self.backend is not None:
+            kf_poses.update(self.backend.poses())
+            ids, pts = self.backend.landmarks()
+        else:
+            ids = np.array(sorted(self._vo_landmarks), dtype=np.int64)
+            pts = np.array([self._vo_landmarks[i] for i in ids.tolist()]).reshape(-1, 3)
+        n = len(self._frames)
+        poses = np.empty((n, 4, 4))
+        for i, rec in enumerate(self._frames):
+            poses[i] = (
+                kf_poses.get(rec.keyframe, self._kf_poses.get(rec.keyframe)) @ rec.kf_from_cam
+            )
+        kf_idx = np.array(sorted(k for k in kf_poses), dtype=np.int64)
+        pos_of_index = {rec.index: i for i, rec in enumerate(self._frames)}
+        kf_rows = np.array([pos_of_index[k] for k in kf_idx.tolist()], dtype=np.int64)
+        colors = np.array([self._landmark_color.get(i, 128) for i in ids.tolist()], dtype=np.uint8)
+        wall = wall_s if wall_s is not None else self._processing_s
+        timings = {k: v / max(n, 1) for k, v in self._timings.items()}
+        return PipelineResult(
+            camera=self.camera,
+            timestamps=np.array([r.timestamp for r in self._frames]),
+            world_from_cam=poses,
+            keyframe_indices=kf_rows,
+            landmark_ids=ids,
+            landmarks=pts,
+            landmark_colors=colors,
+            statuses=[r.status for r in self._frames],
+            lost_frames=[r.index for r in self._frames if r.status == "lost"],
+            timings_ms=timings,
+            fps=n / wall if wall > 0 else 0.0,
+            complete=complete,
+            keyframe_observations={
+                int(k): self._kf_obs[k] for k in kf_idx.tolist() if k in self._kf_obs
+            },
+        )
+
+
+def run_sequence(
+    sequence: StereoSequence,
+    config: PipelineConfig | None = None,
+    progress: bool = False,
+    subscribers: Iterable[Subscriber] = (),
+) -> PipelineResult:
+    """Convenience: build a Pipeline for `sequence.camera`, subscribe, run it to the end."""
+    pipeline = Pipeline(sequence.camera, config)
+    for callback in subscribers:
+        pipeline.subscribe(callback)
+    return pipeline.run(sequence, progress=progress)
