@@ -204,7 +204,10 @@ def real_ba(folder: Path) -> None:
     backend = Isam2Backend(camera, config)
     t0 = time.perf_counter()
     for k, (ids, uv) in enumerate(frames):
-        backend.add_keyframe(k, poses[k], ids, uv, landmark_guesses=init_points)
+        # Like a front end would: express the VO state relative to the current estimate.
+        delta = np.eye(4) if k == 0 else backend.pose(k - 1) @ np.linalg.inv(poses[k - 1])
+        guesses = {int(i): delta[:3, :3] @ landmarks[i] + delta[:3, 3] for i in ids.tolist()}
+        backend.add_keyframe(k, delta @ poses[k], ids, uv, landmark_guesses=guesses)
         backend.update()
     backend.optimize_more(3)
     isam_time = time.perf_counter() - t0

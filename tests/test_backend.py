@@ -79,7 +79,9 @@ def test_noise_free_monocular_recovers_poses(clean_scene: Scene) -> None:
     guess = perturb_poses(clean_scene.world_from_cam, 0.01, 0.05, seed=2, keep_first=2)
     rng = np.random.default_rng(5)
     landmark_guess = clean_scene.landmarks + rng.normal(0, 0.05, clean_scene.landmarks.shape)
-    config = BackendConfig(mode="mono", relinearize_threshold=1e-5)
+    config = BackendConfig(
+        mode="mono", relinearize_threshold=1e-5, mono_min_views=2, mono_min_parallax_deg=1.0
+    )
     backend = run(clean_scene, config, guess, landmark_guess, extra=8)
     errors = pose_errors(backend, clean_scene)
     assert len(errors) == NUM_CAMERAS
@@ -89,9 +91,10 @@ def test_noise_free_monocular_recovers_poses(clean_scene: Scene) -> None:
 
 def test_monocular_triangulates_without_landmark_guesses(clean_scene: Scene) -> None:
     guess = perturb_poses(clean_scene.world_from_cam, 0.002, 0.01, seed=2, keep_first=2)
-    backend = run(
-        clean_scene, BackendConfig(mode="mono", relinearize_threshold=1e-5), guess, extra=8
+    config = BackendConfig(
+        mode="mono", relinearize_threshold=1e-5, mono_min_views=2, mono_min_parallax_deg=1.0
     )
+    backend = run(clean_scene, config, guess, extra=8)
     errors = pose_errors(backend, clean_scene)
     assert errors[:, 0].max() < 1e-5
     assert backend.num_landmarks > 0.8 * NUM_LANDMARKS * 0.6

@@ -98,22 +98,24 @@ def run(
         raise _fail(str(exc)) from None
     if no_backend:
         config = config.with_(use_backend=False)
+    if out.exists() and not out.is_dir():
+        raise _fail(f"--out {out} exists and is not a folder")
+    # Results of an earlier run in OUT are removed first, so a failed run never leaves an old
+    # summary.json claiming to be complete.
+    from vslam.outputs import OUTPUT_FILES
+
+    for stale in OUTPUT_FILES:
+        (out / stale).unlink(missing_ok=True)
     typer.echo(f"{sequence}: {layout} layout, {len(seq)} frames, preset {name}", err=True)
     try:
         result = run_sequence(seq, config, progress=progress)
     except SequenceError as exc:
         raise _fail(f"{exc} (no results written)") from None
-    summary = write_outputs(
-        result,
-        out,
-        groundtruth=seq.groundtruth,
-        extra={
-            "sequence": str(sequence),
-            "layout": layout,
-            "preset": name,
-            "backend": not no_backend,
-        },
-    )
+    extra = {"sequence": str(sequence), "layout": layout, "preset": name, "backend": not no_backend}
+    try:
+        summary = write_outputs(result, out, groundtruth=seq.groundtruth, extra=extra)
+    except OSError as exc:
+        raise _fail(f"cannot write results to {out}: {exc}") from None
     typer.echo(_format_metrics(summary))
     typer.echo(f"wrote {out}/")
 
@@ -168,8 +170,11 @@ def _read_trajectory(path: Path):  # noqa: ANN202
 
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
-    with path.open() as f:
-        first = next((ln for ln in f if ln.strip() and not ln.startswith("#")), "")
+    try:
+        with path.open() as f:
+            first = next((ln for ln in f if ln.strip() and not ln.startswith("#")), "")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text trajectory file") from None
     if "," in first:
         traj = read_euroc(path)
         return traj.poses, traj.timestamps
@@ -216,6 +221,8 @@ def synth(
 
     if trajectory not in ("circle", "line"):
         raise _fail(f"--trajectory must be circle or line, got {trajectory!r}")
+    if out.exists() and not out.is_dir():
+        raise _fail(f"{out} exists and is not a folder")
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise _fail(f"{out} exists and is not empty; pass --overwrite to replace it")

@@ -57,7 +57,7 @@ class PipelineConfig:
         """Named presets: 'kitti', 'kitti_accurate', 'euroc', 'synthetic', 'default'.
 
         'kitti' is tuned for real time on KITTI (>= 20 fps on 2 cores); 'kitti_accurate' detects
-        more features and keyframes (same accuracy on kitti_seqA, half the speed).
+        more features and keyframes (same accuracy on kitti_seqA, about a third of the speed).
         """
         name = name.lower()
         frontends = {"kitti": "kitti_fast", "kitti_accurate": "kitti"}
@@ -178,12 +178,12 @@ class Pipeline:
                 result.new_landmark_ids.tolist(), result.new_landmark_positions, strict=True
             ):
                 self._vo_landmarks[lid] = pos
-            t_be = time.perf_counter()
             if self.backend is not None:
+                t_be = time.perf_counter()
                 self._backend_step(result)
-            self._timings["backend"] = self._timings.get("backend", 0.0) + 1e3 * (
-                time.perf_counter() - t_be
-            )
+                self._timings["backend"] = self._timings.get("backend", 0.0) + 1e3 * (
+                    time.perf_counter() - t_be
+                )
         kf = result.index if result.is_keyframe else self.tracker.last_keyframe_index
         kf_pose = self._kf_poses.get(kf, result.world_from_cam)
         self._frames.append(
@@ -319,11 +319,16 @@ class Pipeline:
         if bar is not None:
             bar.close()
         self._timings["decode"] = 1e3 * decode_s
-        wall = time.perf_counter() - t0
-        return self.finish(wall_s=wall, complete=complete)
+        return self.finish(complete=complete, started=t0)
 
-    def finish(self, wall_s: float | None = None, complete: bool = True) -> PipelineResult:
-        """Final back-end iterations and the result (callable any time, e.g. for live sessions)."""
+    def finish(self, complete: bool = True, started: float | None = None) -> PipelineResult:
+        """Final back-end iterations and the result (callable any time, e.g. for live sessions).
+
+        Args:
+            complete: the whole input was processed.
+            started: perf_counter() time the run started (fps then covers decoding and these
+                final iterations); by default fps covers frame processing only.
+        """
         if self.backend is not None and self.config.final_iterations and complete:
             self.backend.optimize_more(self.config.final_iterations)
         kf_poses = dict(self._kf_poses)
@@ -343,7 +348,7 @@ class Pipeline:
         pos_of_index = {rec.index: i for i, rec in enumerate(self._frames)}
         kf_rows = np.array([pos_of_index[k] for k in kf_idx.tolist()], dtype=np.int64)
         colors = np.array([self._landmark_color.get(i, 128) for i in ids.tolist()], dtype=np.uint8)
-        wall = wall_s if wall_s is not None else self._processing_s
+        wall = time.perf_counter() - started if started is not None else self._processing_s
         timings = {k: v / max(n, 1) for k, v in self._timings.items()}
         return PipelineResult(
             camera=self.camera,
