@@ -251,6 +251,32 @@ def demo(
     )
 
 
+# Commands that live in their own modules (service, viewer, exports, SfM): each module defines
+# `register(app: typer.Typer) -> None`. A module that is not installed is skipped.
+COMMAND_MODULES = (
+    "vslam.commands.serve",
+    "vslam.commands.view",
+    "vslam.commands.export",
+    "vslam.commands.sfm",
+)
+
+
+def _register_commands() -> None:
+    import importlib
+
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        module.register(app)
+
+
+_register_commands()
+
+
 def main() -> None:
     """Console-script entry point."""
     try:

@@ -1,0 +1,1 @@
+"""CLI commands kept in their own modules; `vslam.cli` registers every one that is present."""
