@@ -108,28 +108,41 @@ def fixed_lag_scaling(num_keyframes: int, lag: int) -> None:
     guess_rel = perturb_poses(scene.world_from_cam, 0.001, 0.02, seed=1)
     backend = Isam2Backend(scene.camera, BackendConfig(fixed_lag=lag))
     times = []
+    cpu_times = []
     for k, obs in enumerate(scene.frames):
         if k == 0:
             g = scene.world_from_cam[0]
         else:
             rel = np.linalg.inv(scene.world_from_cam[k - 1]) @ guess_rel[k]
             g = backend.pose(k - 1) @ rel
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         backend.add_keyframe(k, g, obs.landmark_ids, obs.stereo)
         backend.update()
         times.append(time.perf_counter() - t)
+        cpu_times.append(time.process_time() - c)
     ms = 1e3 * np.asarray(times)
-    at100 = float(np.median(ms[90:110]))
-    at1000 = float(np.median(ms[min(990, len(ms) - 20) : min(1010, len(ms))]))
+    cpu_ms = 1e3 * np.asarray(cpu_times)
+
+    def around(values: np.ndarray, k: int) -> float:
+        lo, hi = max(0, k - 25), min(len(values), k + 25)
+        return float(np.median(values[lo:hi]))
+
+    for k in (100, 250, 500, 750, 1000):
+        if k < len(ms):
+            summary(f"fixed_lag_ms_per_update@{k}", around(ms, k), "ms")
+            summary(f"fixed_lag_cpu_ms_per_update@{k}", around(cpu_ms, k), "ms")
+    at100, at1000 = around(ms, 100), around(ms, min(1000, len(ms) - 1))
+    summary("fixed_lag_keyframes", len(ms))
+    summary("fixed_lag_observations", scene.num_observations)
+    summary("fixed_lag_ratio_1000_vs_100", at1000 / at100)
+    summary(
+        "fixed_lag_cpu_ratio_1000_vs_100",
+        around(cpu_ms, min(1000, len(ms) - 1)) / around(cpu_ms, 100),
+    )
     est = backend.poses()
     traj = np.array([est[k] for k in range(len(scene.frames))])
     from vslam.eval import ate
 
-    summary("fixed_lag_keyframes", len(ms))
-    summary("fixed_lag_observations", scene.num_observations)
-    summary("fixed_lag_ms_per_update@100", at100, "ms")
-    summary("fixed_lag_ms_per_update@1000", at1000, "ms")
-    summary("fixed_lag_ratio_1000_vs_100", at1000 / at100)
     summary("fixed_lag_ate_rmse", ate(traj, scene.world_from_cam).rmse, "m")
     summary(
         "fixed_lag_path_length",

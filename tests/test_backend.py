@@ -314,3 +314,20 @@ def test_pose_graph_keys_are_world_from_cam(clean_scene: Scene) -> None:
     backend = run(clean_scene, BackendConfig(), clean_scene.world_from_cam)
     pose = matrix_from_pose3(backend.estimate().atPose3(X(5)))
     np.testing.assert_allclose(pose, clean_scene.world_from_cam[5], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "changes", [{"factorization": "qr"}, {"optimizer": "dogleg"}, {"relinearize_skip": 5}]
+)
+def test_solver_variants_agree(changes: dict) -> None:
+    scene = circle_scene(12, 400, pixel_noise=1.0, seed=4)
+    guess = perturb_poses(scene.world_from_cam, 0.02, 0.2, seed=1)
+    # Culling off and a tight relinearisation threshold: every variant solves the same graph to
+    # convergence (with the default 0.01 threshold iSAM2 stops millimetres from the optimum).
+    base = BackendConfig(
+        outlier_chi2_stereo=None, outlier_chi2_mono=None, relinearize_threshold=1e-5
+    )
+    reference = run(scene, base, guess, extra=5).poses()
+    variant = run(scene, base.with_(**changes), guess, extra=5).poses()
+    worst = max(pose_error(variant[k], reference[k])[0] for k in reference)
+    assert worst < 1e-4

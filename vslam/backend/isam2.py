@@ -154,6 +154,10 @@ class Isam2Backend:
         else:
             params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams())
         params.evaluateNonlinearError = cfg.evaluate_error
+        # Reuse the slots of removed factors (fixed-lag marginalisation and outlier culling remove
+        # factors); otherwise the factor array, and the work that scans it, grows without bound.
+        params.findUnusedFactorSlots = True
+        params.enablePartialRelinearizationCheck = cfg.partial_relinearization_check
         return params
 
     def _make_solver(self) -> gtsam.ISAM2 | gtsam.IncrementalFixedLagSmoother:
@@ -580,10 +584,19 @@ class Isam2Backend:
         values: gtsam.Values,
         kfs: tuple[int, ...],
         new_landmarks: dict[int, FloatArray],
+        force_relinearize: bool = False,
     ) -> gtsam.ISAM2Result | None:
         removals, self._pending_removals = self._pending_removals, []
         if not self.fixed_lag:
-            result = self._isam.update(graph, values, removals, self._pose_groups(kfs))
+            result = self._isam.update(
+                graph,
+                values,
+                removals,
+                self._pose_groups(kfs),
+                None,
+                None,
+                force_relinearize,
+            )
         else:
             stamps: dict[int, float] = {X(k): self._kf_stamp[k] for k in kfs}
             for lid, stamp in self._landmark_stamp.items():
@@ -702,20 +715,17 @@ class Isam2Backend:
         match = _INDETERMINATE_RE.search(str(exc))
         if match:
             culprits.add(gtsam.symbol(match.group(1), int(match.group(2))))
-        n_old = max(old.size() - graph.size(), 0)
+        old_factors = self._old_factors(old, graph)
         new_lm_keys = {self._lkey(lid) for lid in new_landmarks}
         new_pose_keys = {X(k) for k in kfs}
         last_exc: Exception = exc
         for level in range(40):
             if level == 2:
                 # Many marginal landmarks at once: find them all rather than one per rebuild.
-                culprits |= self._degenerate_landmarks(old, n_old, graph, theta, values)
+                culprits |= self._degenerate_landmarks(old_factors, graph, theta, values)
             culprit_landmarks = {c for c in culprits if gtsam.Symbol(c).chr() == ord("l")}
             keep = gtsam.NonlinearFactorGraph()
-            for i in range(n_old):
-                if not old.exists(i):
-                    continue
-                f = old.at(i)
+            for f in old_factors:
                 if level >= 2 and culprit_landmarks.intersection(f.keys()):
                     continue
                 keep.push_back(f)
@@ -791,10 +801,36 @@ class Isam2Backend:
             "iSAM2 could not be recovered after dropping the new factors"
         ) from last_exc
 
+    @staticmethod
+    def _old_factors(
+        solver_graph: gtsam.NonlinearFactorGraph, new: gtsam.NonlinearFactorGraph
+    ) -> list[gtsam.NonlinearFactor]:
+        """The solver's factors minus the ones the failed update added.
+
+        With `findUnusedFactorSlots` new factors may sit in reused slots anywhere, so they are
+        recognised by their keys and `equals`, not by position.
+        """
+        by_keys: dict[tuple[int, ...], list[gtsam.NonlinearFactor]] = {}
+        for i in range(new.size()):
+            f = new.at(i)
+            by_keys.setdefault(tuple(f.keys()), []).append(f)
+        out = []
+        for i in range(solver_graph.size()):
+            if not solver_graph.exists(i):
+                continue
+            f = solver_graph.at(i)
+            candidates = by_keys.get(tuple(f.keys()))
+            if candidates:
+                match = next((c for c in candidates if f.equals(c, 1e-12)), None)
+                if match is not None:
+                    candidates.remove(match)
+                    continue
+            out.append(f)
+        return out
+
     def _degenerate_landmarks(
         self,
-        old: gtsam.NonlinearFactorGraph,
-        n_old: int,
+        old_factors: list[gtsam.NonlinearFactor],
         new: gtsam.NonlinearFactorGraph,
         theta: gtsam.Values,
         values: gtsam.Values,
@@ -805,8 +841,7 @@ class Isam2Backend:
         has_stereo: set[int] = set()
         behind: set[int] = set()
         points: dict[int, FloatArray] = {}
-        factors = [old.at(i) for i in range(n_old) if old.exists(i)]
-        factors += [new.at(i) for i in range(new.size())]
+        factors = list(old_factors) + [new.at(i) for i in range(new.size())]
         for f in factors:
             stereo = isinstance(f, gtsam.GenericStereoFactor3D)
             if not stereo and not isinstance(f, gtsam.GenericProjectionFactorCal3_S2):
@@ -849,9 +884,12 @@ class Isam2Backend:
         return max(self._kf_stamp.values()) if self._kf_stamp else 0.0
 
     def optimize_more(self, iterations: int = 3) -> None:
-        """Run extra iSAM2 iterations with no new factors (converges relinearisation)."""
+        """Run extra iSAM2 iterations with no new factors, relinearising whatever moved more than
+        the threshold regardless of `relinearize_skip` (converges the estimate)."""
         for _ in range(iterations):
-            self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), (), {})
+            self._solve(
+                gtsam.NonlinearFactorGraph(), gtsam.Values(), (), {}, force_relinearize=True
+            )
 
     # ----------------------------------------------------------------- results
     @property
