@@ -42,13 +42,14 @@ def isam2_vs_batch(n: int, run_batch: bool) -> None:
     guess = perturb_poses(scene.world_from_cam, 0.01, 0.1, seed=1)
     backend = Isam2Backend(scene.camera, BackendConfig())
     per_update = []
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k, obs in enumerate(scene.frames):
         t = time.perf_counter()
         backend.add_keyframe(k, guess[k], obs.landmark_ids, obs.stereo)
         backend.update()
         per_update.append(time.perf_counter() - t)
     isam_total = time.perf_counter() - t0
+    isam_cpu = time.process_time() - c0
     isam_err = mean_pose_error(backend.poses(), scene.world_from_cam)
     summary(f"isam2_total_s@{n}", isam_total, "s")
     summary(f"isam2_ms_per_update@{n}", 1e3 * isam_total / n, "ms")
@@ -74,7 +75,7 @@ def isam2_vs_batch(n: int, run_batch: bool) -> None:
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(20)
     params.setRelativeErrorTol(1e-5)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     batch_est = gtsam.Values()
     for k in range(n):
         for f in by_pose.get(k, []):
@@ -90,11 +91,13 @@ def isam2_vs_batch(n: int, run_batch: bool) -> None:
         batch_est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
         values = batch_est
     batch_total = time.perf_counter() - t0
+    batch_cpu = time.process_time() - c0
     batch_poses = {k: matrix_from_pose3(batch_est.atPose3(X(k))) for k in range(n)}
     summary(f"batch_total_s@{n}", batch_total, "s")
     summary(f"batch_ms_per_update@{n}", 1e3 * batch_total / n, "ms")
     summary(f"batch_mean_pose_error@{n}", mean_pose_error(batch_poses, scene.world_from_cam), "m")
     summary(f"isam2_vs_batch_ratio@{n}", batch_total / isam_total)
+    summary(f"isam2_vs_batch_cpu_ratio@{n}", batch_cpu / isam_cpu)
 
 
 def fixed_lag_scaling(num_keyframes: int, lag: int) -> None:

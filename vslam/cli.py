@@ -79,6 +79,20 @@ def run(
     ] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    view: Annotated[
+        bool,
+        typer.Option(
+            "--view",
+            help="Watch the run live in a browser viewer on 127.0.0.1 (prints the URL; "
+            "after the run it stays up until Ctrl+C).",
+        ),
+    ] = False,
+    view_port: Annotated[
+        int,
+        typer.Option(
+            "--view-port", min=0, max=65535, help="Viewer port (0: any free; busy: the next free)."
+        ),
+    ] = 8080,
 ) -> None:
     """Run stereo SLAM on SEQUENCE and write trajectories, map.ply and summary.json to OUT."""
     _setup_logging(verbose)
@@ -107,17 +121,42 @@ def run(
     for stale in OUTPUT_FILES:
         (out / stale).unlink(missing_ok=True)
     typer.echo(f"{sequence}: {layout} layout, {len(seq)} frames, preset {name}", err=True)
+    viewer = None
+    frames, subscribers = seq, ()
+    if view:
+        from vslam.viewer import SlamViewer, ViewerConfig, tap_images
+
+        viewer = SlamViewer(ViewerConfig(port=view_port), camera=seq.camera)
+        viewer.set_ground_truth(seq.groundtruth)
+        frames, subscribers = tap_images(seq, viewer), (viewer.on_event,)
+        typer.echo(f"viewer: {viewer.url}", err=True)
     try:
-        result = run_sequence(seq, config, progress=progress)
-    except SequenceError as exc:
-        raise _fail(f"{exc} (no results written)") from None
-    extra = {"sequence": str(sequence), "layout": layout, "preset": name, "backend": not no_backend}
-    try:
-        summary = write_outputs(result, out, groundtruth=seq.groundtruth, extra=extra)
-    except OSError as exc:
-        raise _fail(f"cannot write results to {out}: {exc}") from None
-    typer.echo(_format_metrics(summary))
-    typer.echo(f"wrote {out}/")
+        try:
+            result = run_sequence(frames, config, progress=progress, subscribers=subscribers)
+        except SequenceError as exc:
+            raise _fail(f"{exc} (no results written)") from None
+        extra = {
+            "sequence": str(sequence.resolve()),
+            "layout": layout,
+            "preset": name,
+            "backend": not no_backend,
+        }
+        try:
+            summary = write_outputs(result, out, groundtruth=seq.groundtruth, extra=extra)
+        except OSError as exc:
+            raise _fail(f"cannot write results to {out}: {exc}") from None
+        typer.echo(_format_metrics(summary))
+        typer.echo(f"wrote {out}/")
+        if viewer is not None:
+            viewer.show_result(result)  # the final optimised poses move the existing nodes
+            try:
+                typer.echo(f"viewer: {viewer.url}  (run finished; Ctrl+C to stop)", err=True)
+                viewer.wait()
+            except KeyboardInterrupt:  # the results are written: Ctrl+C just ends the viewer
+                pass
+    finally:
+        if viewer is not None:
+            viewer.close()
 
 
 @app.command("eval")

@@ -184,16 +184,15 @@ class Pipeline:
                 self._timings["backend"] = self._timings.get("backend", 0.0) + 1e3 * (
                     time.perf_counter() - t_be
                 )
-        kf = result.index if result.is_keyframe else self.tracker.last_keyframe_index
-        kf_pose = self._kf_poses.get(kf, result.world_from_cam)
+        if result.is_keyframe:
+            # A keyframe is its own reference: it follows every revision of its back-end pose.
+            kf, kf_from_cam = result.index, np.eye(4)
+        else:
+            kf = self.tracker.last_keyframe_index
+            kf_pose = self._kf_poses.get(kf, result.world_from_cam)
+            kf_from_cam = invert_se3(kf_pose) @ result.world_from_cam
         self._frames.append(
-            _FrameRecord(
-                result.index,
-                result.timestamp,
-                result.status,
-                kf,
-                invert_se3(kf_pose) @ result.world_from_cam,
-            )
+            _FrameRecord(result.index, result.timestamp, result.status, kf, kf_from_cam)
         )
         self._last_index = result.index
         self._processing_s += time.perf_counter() - t0

@@ -1,0 +1,194 @@
+"""Replaying a finished run folder (what `vslam run` / `write_outputs` wrote) in the viewer."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vslam.geometry.camera import StereoCamera
+from vslam.io import SequenceError, open_sequence, read_ply, read_tum
+from vslam.viewer.config import ViewerConfig
+from vslam.viewer.viewer import SlamViewer
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+TIMESTAMP_TOL_S = 1e-4
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """A finished run read back from its output folder.
+
+    Attributes:
+        frame_indices: (N,) frame index of each trajectory row (0..N-1).
+        timestamps: (N,) seconds. world_from_cam: (N, 4, 4) poses.
+        keyframe_indices: (K,) frame indices of the keyframes.
+        landmarks: (L, 3) metres. landmark_grey: (L,) uint8 grey levels, or None.
+        summary: summary.json contents ({} when absent).
+        groundtruth: (M, 4, 4) per frame index from the run's sequence, or None.
+        camera: the sequence's calibration, or None.
+        last_image: (frame index, (H, W) uint8 left image) of the last frame, or None.
+    """
+
+    frame_indices: NDArray[np.int64]
+    timestamps: FloatArray
+    world_from_cam: FloatArray
+    keyframe_indices: NDArray[np.int64]
+    landmarks: FloatArray
+    landmark_grey: NDArray[np.uint8] | None
+    summary: dict[str, Any]
+    groundtruth: FloatArray | None
+    camera: StereoCamera | None
+    last_image: tuple[int, NDArray[np.uint8]] | None
+
+
+def _match_keyframes(timestamps: FloatArray, kf_timestamps: FloatArray, path: Path) -> np.ndarray:
+    """Rows of `timestamps` nearest to each keyframe timestamp (ValueError if none is close)."""
+    if not len(kf_timestamps):
+        return np.zeros(0, np.int64)
+    order = np.argsort(timestamps)
+    ts = timestamps[order]
+    pos = np.clip(np.searchsorted(ts, kf_timestamps), 1, max(len(ts) - 1, 1))
+    left = np.clip(pos - 1, 0, len(ts) - 1)
+    right = np.clip(pos, 0, len(ts) - 1)
+    best = np.where(
+        np.abs(ts[left] - kf_timestamps) <= np.abs(ts[right] - kf_timestamps), left, right
+    )
+    far = np.abs(ts[best] - kf_timestamps) > TIMESTAMP_TOL_S
+    if far.any():
+        raise ValueError(
+            f"{path}: {int(far.sum())} keyframe timestamps match no trajectory_tum.txt row"
+        )
+    return order[best].astype(np.int64)
+
+
+def _open_run_sequence(summary: dict[str, Any], sequence: str | Path | None) -> Any:
+    source = sequence if sequence is not None else summary.get("sequence")
+    if not source:
+        return None
+    try:
+        return open_sequence(Path(source))
+    except (SequenceError, OSError, ValueError) as exc:
+        log.warning("sequence %s not available for ground truth / images: %s", source, exc)
+        return None
+
+
+def read_run(output_dir: str | Path, sequence: str | Path | None = None) -> RunRecord:
+    """Read a run folder: trajectory_tum.txt (required), keyframes_tum.txt, map.ply, summary.json.
+
+    Ground truth, calibration and the last left image come from the run's sequence (the
+    `sequence` argument, else summary.json's "sequence" entry) when it can still be opened.
+
+    Raises:
+        FileNotFoundError: the folder or trajectory_tum.txt is missing.
+        ValueError: a file is malformed (the message names it).
+    """
+    out = Path(output_dir)
+    if not out.is_dir():
+        raise FileNotFoundError(f"{out}: run folder does not exist")
+    traj_path = out / "trajectory_tum.txt"
+    if not traj_path.is_file():
+        raise FileNotFoundError(f"{traj_path}: missing (is {out} the output folder of a run?)")
+    traj = read_tum(traj_path)
+    n = len(traj.poses)
+    kf_path = out / "keyframes_tum.txt"
+    if kf_path.is_file():
+        kf_rows = _match_keyframes(traj.timestamps, read_tum(kf_path).timestamps, kf_path)
+    else:
+        log.warning("%s: missing; no keyframes shown", kf_path)
+        kf_rows = np.zeros(0, np.int64)
+    ply_path = out / "map.ply"
+    landmarks, grey = np.zeros((0, 3)), None
+    if ply_path.is_file():
+        landmarks, colors = read_ply(ply_path)
+        if colors is not None:
+            grey = colors.astype(np.float64).mean(axis=1).round().astype(np.uint8)
+    else:
+        log.warning("%s: missing; no points shown", ply_path)
+    summary: dict[str, Any] = {}
+    summary_path = out / "summary.json"
+    if summary_path.is_file():
+        try:
+            summary = json.loads(summary_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{summary_path}: not valid JSON ({exc})") from None
+    seq = _open_run_sequence(summary, sequence)
+    groundtruth = camera = last_image = None
+    if seq is not None:
+        groundtruth = seq.groundtruth
+        camera = seq.camera
+        if 0 < n <= len(seq):
+            try:
+                last_image = (n - 1, seq.frame(n - 1).left)
+            except (SequenceError, OSError, ValueError) as exc:
+                log.warning("cannot read the last left image: %s", exc)
+    return RunRecord(
+        frame_indices=np.arange(n, dtype=np.int64),
+        timestamps=traj.timestamps,
+        world_from_cam=traj.poses,
+        keyframe_indices=kf_rows,
+        landmarks=landmarks,
+        landmark_grey=grey,
+        summary=summary,
+        groundtruth=groundtruth,
+        camera=camera,
+        last_image=last_image,
+    )
+
+
+def replay_viewer(
+    output_dir: str | Path,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    config: ViewerConfig | None = None,
+    sequence: str | Path | None = None,
+) -> SlamViewer:
+    """Serve a finished run folder in a browser viewer; returns it already populated.
+
+    Args:
+        output_dir: folder written by `vslam run` / `write_outputs`.
+        host, port: where to bind (override `config.host` / `config.port`); port 0 = any free.
+        config: other viewer settings.
+        sequence: the run's sequence folder, for ground truth and images (default: the one
+            named in summary.json, when it still exists).
+    Returns:
+        A running SlamViewer (`.url`, `.close()`); the scene is complete when it returns.
+    Raises:
+        FileNotFoundError, ValueError: see `read_run`.
+    """
+    record = read_run(output_dir, sequence)
+    cfg = (config or ViewerConfig()).with_(host=host, port=port)
+    viewer = SlamViewer(cfg, camera=record.camera)
+    try:
+        lost = record.summary.get("lost_frames")
+        viewer.load_run(
+            record.frame_indices,
+            record.world_from_cam,
+            record.keyframe_indices,
+            record.landmarks,
+            record.landmark_grey,
+            groundtruth=record.groundtruth,
+            image=record.last_image,
+            fps=record.summary.get("fps"),
+            lost=len(lost) if isinstance(lost, list) else None,
+        )
+        viewer.sync()
+    except BaseException:
+        viewer.close()
+        raise
+    log.info(
+        "replaying %s: %d frames, %d keyframes, %d points at %s",
+        output_dir,
+        len(record.frame_indices),
+        len(record.keyframe_indices),
+        len(record.landmarks),
+        viewer.url,
+    )
+    return viewer
