@@ -142,7 +142,23 @@ def run(
             "backend": not no_backend,
         }
         try:
-            summary = write_outputs(result, out, groundtruth=seq.groundtruth, extra=extra)
+            left_paths = getattr(seq, "left_paths", None)
+            image_names = (
+                [
+                    str(Path(left_paths[row]).resolve().relative_to(sequence.resolve()))
+                    for row in result.keyframe_indices.tolist()
+                ]
+                if left_paths is not None
+                else None
+            )
+            summary = write_outputs(
+                result,
+                out,
+                groundtruth=seq.groundtruth,
+                extra=extra,
+                config=config,
+                image_names=image_names,
+            )
         except OSError as exc:
             raise _fail(f"cannot write results to {out}: {exc}") from None
         typer.echo(_format_metrics(summary))

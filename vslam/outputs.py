@@ -1,4 +1,4 @@
-"""Writes what `vslam run` produces: trajectories, keyframes, point cloud and summary.json.
+"""Writes what `vslam run` produces: trajectories, keyframes, point cloud, map file, summary.json.
 
 Every file is written to a temporary name in the same folder and renamed into place, so a reader
 never sees a half-written file.
@@ -10,7 +10,7 @@ import json
 import logging
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +18,7 @@ import numpy as np
 
 from vslam.eval import evaluate
 from vslam.io import write_kitti, write_ply, write_tum
-from vslam.pipeline import PipelineResult
+from vslam.pipeline import PipelineConfig, PipelineResult
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +27,7 @@ OUTPUT_FILES = (
     "trajectory_kitti.txt",
     "keyframes_tum.txt",
     "map.ply",
+    "map.npz",
     "summary.json",
 )
 
@@ -78,8 +79,22 @@ def write_outputs(
     out_dir: str | Path,
     groundtruth: np.ndarray | None = None,
     extra: dict[str, Any] | None = None,
+    *,
+    config: PipelineConfig | None = None,
+    image_names: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Write every output file of a run into `out_dir`; returns the summary dict."""
+    """Write every output file of a run into `out_dir`; returns the summary dict.
+
+    Besides the trajectories, map.ply and summary.json this writes `map.npz` (`vslam.mapio`:
+    keyframes, poses, landmarks, observations, camera and config), which `vslam export` reads.
+
+    Args:
+        config: the PipelineConfig of the run, stored in map.npz; when None and `extra` names a
+            `preset` (as `vslam run` passes), the preset's config is stored (with
+            `use_backend=extra["backend"]`), marked `config_source="preset"`.
+        image_names: (K,) left image file of each keyframe relative to the sequence folder,
+            stored in map.npz (used to name the images of a COLMAP export).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     poses, stamps = result.world_from_cam, result.timestamps
@@ -91,9 +106,39 @@ def write_outputs(
     grey = result.landmark_colors[finite]
     colors = np.repeat(grey[:, None], 3, axis=1).astype(np.uint8)
     atomic_write(out / "map.ply", lambda p: write_ply(p, result.landmarks[finite], colors))
+    _save_map(result, out, extra, config, image_names)
     summary = build_summary(result, groundtruth, extra)
     atomic_write(
         out / "summary.json",
         lambda p: p.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n"),
     )
     return summary
+
+
+def _save_map(
+    result: PipelineResult,
+    out: Path,
+    extra: dict[str, Any] | None,
+    config: PipelineConfig | None,
+    image_names: Sequence[str] | None,
+) -> None:
+    from vslam.mapio import MAP_FILENAME, save_map
+
+    source = "explicit" if config is not None else None
+    if config is None and extra and isinstance(extra.get("preset"), str):
+        try:
+            config = PipelineConfig.preset(extra["preset"])
+        except ValueError:
+            config = None
+        else:
+            if extra.get("backend") is False:
+                config = config.with_(use_backend=False)
+            source = "preset"
+    save_map(
+        out / MAP_FILENAME,
+        result,
+        config=config,
+        image_names=image_names,
+        extra=extra,
+        config_source=source,
+    )

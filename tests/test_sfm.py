@@ -1,0 +1,281 @@
+"""Structure from motion (`vslam sfm`, `vslam.sfm.run_sfm`) on real photos and failing sets.
+
+lund_door (12 photos with a COLMAP reference model) must register completely and match the
+reference after a Sim(3) alignment; sets pycolmap cannot reconstruct (identical views, pure
+forward motion, an unrelated image) must be reported as incomplete, never as complete.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+from conftest import require_data
+from typer.testing import CliRunner
+
+from vslam.cli import app
+from vslam.export.colmap_adapter import estimate_sim3, read_model
+from vslam.io import read_ply, read_tum
+from vslam.sfm import STAGES, SfmError, list_images, run_sfm
+from vslam.synthetic.render import RenderConfig, write_sequence
+
+log = logging.getLogger(__name__)
+
+MAX_CENTRE_ERROR_FRACTION = 0.02  # of the scene extent
+MAX_MEAN_REPROJECTION_PX = 1.0
+
+runner = CliRunner()
+
+
+def invoke(*args: str | Path):
+    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def load_summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def model_files(out: Path) -> list[Path]:
+    return sorted((out / "sparse" / "0").glob("*")) if (out / "sparse" / "0").is_dir() else []
+
+
+# ----------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def lund_door() -> Path:
+    return require_data("lund_door")
+
+
+@pytest.fixture(scope="module")
+def lund_run(lund_door: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """`vslam sfm lund_door/images --out DIR` through the CLI, timed, with progress recorded."""
+    out = tmp_path_factory.mktemp("sfm") / "lund"
+    t0 = time.perf_counter()
+    res = invoke("sfm", lund_door / "images", "--out", out, "--no-progress")
+    seconds = time.perf_counter() - t0
+    assert res.exit_code == 0, res.output
+    return {"out": out, "seconds": seconds, "stdout": res.stdout}
+
+
+@pytest.fixture(scope="module")
+def synthetic_frame(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One rendered 320x240 image (a textured room), unrelated to lund_door."""
+    seq = write_sequence(
+        RenderConfig(num_frames=1).resized(320, 240), tmp_path_factory.mktemp("sfm") / "one"
+    )
+    return seq / "left" / "000000.png"
+
+
+# ----------------------------------------------------------------------------- lund_door
+@pytest.mark.data
+@pytest.mark.slow
+def test_lund_door_registers_every_image(lund_run: dict) -> None:
+    summary = load_summary(lund_run["out"])
+    assert summary["status"] == "complete" and summary["complete"] is True
+    assert summary["registered_images"] == summary["total_images"] == 12
+    assert summary["unregistered_images"] == []
+    assert summary["mean_reprojection_error_px"] < MAX_MEAN_REPROJECTION_PX
+    assert "12/12 images registered" in lund_run["stdout"]
+    log.info(
+        "lund_door SfM: %.1f s wall, stages %s, %d points, mean reprojection %.3f px",
+        lund_run["seconds"],
+        summary["timings_s"],
+        summary["points3D"],
+        summary["mean_reprojection_error_px"],
+    )
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_lund_door_matches_the_reference(lund_run: dict, lund_door: Path) -> None:
+    ref = read_model(lund_door / "colmap_ground_truth")
+    est = read_model(lund_run["out"] / "sparse" / "0")
+    assert sorted(est.image_names) == sorted(ref.image_names)
+    ref_c = np.array([ref.camera_centers[ref.image_names.index(n)] for n in est.image_names])
+    tgt_from_src = estimate_sim3(est.camera_centers, ref_c)
+    aligned = est.camera_centers @ tgt_from_src[:3, :3].T + tgt_from_src[:3, 3]
+    errors = np.linalg.norm(aligned - ref_c, axis=1)
+    lo, hi = np.percentile(ref.points, [1, 99], axis=0)
+    extent = float(np.linalg.norm(hi - lo))  # the scene: robust bounding-box diagonal of points
+    camera_extent = float(np.linalg.norm(ref_c.max(axis=0) - ref_c.min(axis=0)))
+    assert errors.max() < MAX_CENTRE_ERROR_FRACTION * extent
+    assert errors.max() < MAX_CENTRE_ERROR_FRACTION * camera_extent  # stricter, also holds
+    log.info(
+        "lund_door camera centres after Sim(3): max %.4f, mean %.4f (%.4f %% of the scene "
+        "extent %.2f, %.4f %% of the camera extent)",
+        errors.max(),
+        errors.mean(),
+        100 * errors.max() / extent,
+        extent,
+        100 * errors.max() / camera_extent,
+    )
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_lund_door_outputs_agree(lund_run: dict) -> None:
+    """Trajectory, PLY and COLMAP model describe the same reconstruction."""
+    out = lund_run["out"]
+    summary = load_summary(out)
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.num_reg_images() == 12
+    assert rec.num_points3D() == summary["points3D"]
+    assert abs(rec.compute_mean_reprojection_error() - summary["mean_reprojection_error_px"]) < 1e-9
+    traj = read_tum(out / "trajectory_tum.txt")
+    np.testing.assert_array_equal(traj.timestamps, np.arange(12.0))  # image index, name order
+    model = read_model(out / "sparse" / "0")
+    names = list_images(Path(summary["images_dir"]))
+    for row, name in enumerate(names):
+        centre = model.camera_centers[model.image_names.index(name)]
+        np.testing.assert_allclose(traj.poses[row, :3, 3], centre, atol=1e-6)
+    points, colors = read_ply(out / "map.ply")
+    assert len(points) == summary["points3D"] and colors is not None
+    assert colors.std() > 5  # real colours from the photos
+    for f in summary["files"]:
+        assert Path(f).is_file(), f
+    assert not list(out.glob(".sfm-work-*"))  # the work folder is removed
+
+
+@pytest.mark.data
+def test_partial_registration_is_reported_incomplete(
+    lund_door: Path, synthetic_frame: Path, tmp_path: Path
+) -> None:
+    """4 door photos and one unrelated image: a 4-image model, flagged incomplete."""
+    images = tmp_path / "images"
+    images.mkdir()
+    for name in ("DSC_0001.JPG", "DSC_0002.JPG", "DSC_0003.JPG", "DSC_0004.JPG"):
+        shutil.copy(lund_door / "images" / name, images / name)
+    shutil.copy(synthetic_frame, images / "unrelated.png")
+    events: list[tuple[str, float]] = []
+    summary = run_sfm(
+        images,
+        tmp_path / "out",
+        max_image_size=800,
+        progress=lambda stage, f: events.append((stage, f)),
+    )
+    assert summary["status"] == "incomplete"
+    assert summary["complete"] is False
+    assert summary["registered_images"] == 4 and summary["total_images"] == 5
+    assert summary["unregistered_images"] == ["unrelated.png"]
+    assert "unrelated.png" in summary["unregistered_reasons"]
+    assert "INCOMPLETE" in summary["message"] and "4 of 5" in summary["message"]
+    assert load_summary(tmp_path / "out") == summary
+    assert pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0")).num_reg_images() == 4
+    # progress: every stage, monotonic, ends at 1.0, mapping driven by pycolmap's callbacks
+    fractions = [f for _, f in events]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    stages = [s for s, _ in events]
+    assert set(STAGES) <= set(stages) and stages[-1] == "done"
+    assert stages.count("map") >= 1 + 3  # start, initial pair, two more registrations
+
+
+# ----------------------------------------------------------------------------- failing sets
+def test_identical_images_fail_clearly(synthetic_frame: Path, tmp_path: Path) -> None:
+    """Three copies of one image have no parallax: nothing registers, no model, no trajectory.
+
+    Stale results of an earlier complete run in the same folder are removed first.
+    """
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(3):
+        shutil.copy(synthetic_frame, images / f"copy_{i}.png")
+    out = tmp_path / "out"
+    (out / "sparse" / "0").mkdir(parents=True)
+    (out / "summary.json").write_text(json.dumps({"complete": True}))
+    (out / "sparse" / "0" / "images.bin").write_bytes(b"old")
+    (out / "trajectory_tum.txt").write_text("0 0 0 0 0 0 0 1\n")
+    res = invoke("sfm", images, "--out", out, "--no-progress")
+    assert res.exit_code == 3, res.output  # finished, but incomplete
+    assert "warning:" in res.stderr
+    summary = load_summary(out)
+    assert summary["status"] == "failed" and summary["complete"] is False
+    assert summary["registered_images"] == 0 and summary["total_images"] == 3
+    assert summary["unregistered_images"] == ["copy_0.png", "copy_1.png", "copy_2.png"]
+    assert summary["mean_reprojection_error_px"] is None
+    assert model_files(out) == []
+    assert not (out / "trajectory_tum.txt").exists() and not (out / "map.ply").exists()
+
+
+def test_single_camera_mode_skips_other_sizes(synthetic_frame: Path, tmp_path: Path) -> None:
+    """camera_mode "single": an image of another size is not used, and the summary says why."""
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(2):
+        shutil.copy(synthetic_frame, images / f"copy_{i}.png")
+    small = cv2.resize(cv2.imread(str(synthetic_frame)), (160, 120))
+    cv2.imwrite(str(images / "small.png"), small)
+    summary = run_sfm(images, tmp_path / "out", camera_mode="single")
+    assert summary["complete"] is False
+    assert "160x120 differs" in summary["unregistered_reasons"]["small.png"]
+    with pytest.raises(SfmError, match="camera_mode"):
+        run_sfm(images, tmp_path / "out", camera_mode="two")  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_pure_forward_motion_fails_clearly(tmp_path: Path) -> None:
+    """A rendered camera driving straight ahead (no rotation, 1.5 m over 8 frames)."""
+    cfg = RenderConfig(
+        num_frames=8,
+        trajectory="line",
+        line_length=1.5,
+        heading_offset_deg=0.0,
+        pitch_amplitude_deg=0.0,
+        roll_amplitude_deg=0.0,
+        height_amplitude=0.0,
+    )
+    seq = write_sequence(cfg, tmp_path / "seq")
+    summary = run_sfm(seq / "left", tmp_path / "out")
+    assert summary["complete"] is False
+    assert summary["registered_images"] < summary["total_images"] == 8
+    assert summary["status"] in ("failed", "incomplete")
+    assert summary["unregistered_images"]
+
+
+def test_stop_request_cancels(synthetic_frame: Path, tmp_path: Path) -> None:
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(4):
+        shutil.copy(synthetic_frame, images / f"{i}.png")
+    summary = run_sfm(images, tmp_path / "out", should_stop=lambda: True)
+    assert summary["status"] == "cancelled" and summary["cancelled"] is True
+    assert summary["complete"] is False
+    assert model_files(tmp_path / "out") == []
+    assert load_summary(tmp_path / "out")["status"] == "cancelled"
+
+
+def test_bad_input(synthetic_frame: Path, tmp_path: Path) -> None:
+    with pytest.raises(SfmError, match="missing"):
+        run_sfm(tmp_path / "nope", tmp_path / "out")
+    one = tmp_path / "one"
+    one.mkdir()
+    shutil.copy(synthetic_frame, one / "a.png")
+    with pytest.raises(SfmError, match="at least 2 images"):
+        run_sfm(one, tmp_path / "out")
+    with pytest.raises(SfmError, match="matching"):
+        run_sfm(one, tmp_path / "out", matching="random")  # type: ignore[arg-type]
+    with pytest.raises(SfmError, match="camera model"):
+        run_sfm(one, tmp_path / "out", camera_model="FISHEYE_9000")
+    res = invoke("sfm", one, "--out", tmp_path / "o", "--matching", "random")
+    assert res.exit_code == 2 and "error:" in res.stderr
+    res = invoke("sfm", one, "--out", tmp_path / "o", "--no-progress")
+    assert res.exit_code == 2 and "at least 2 images" in res.stderr
+
+
+def test_list_images_recurses_in_natural_order(tmp_path: Path) -> None:
+    for rel in (
+        "b/img10.jpg",
+        "b/img2.jpg",
+        "a.PNG",
+        ".hidden/x.jpg",
+        "notes.txt",
+        "__MACOSX/y.png",
+    ):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(b"")
+    assert list_images(tmp_path) == ["a.PNG", "b/img2.jpg", "b/img10.jpg"]

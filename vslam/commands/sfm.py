@@ -1,0 +1,99 @@
+"""`vslam sfm IMAGES_DIR --out DIR [--camera-model ...] [--matching sequential|exhaustive]`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def sfm(
+    images_dir: Annotated[Path, typer.Argument(help="Folder of images (searched recursively).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    camera_model: Annotated[
+        str, typer.Option(help="COLMAP camera model: SIMPLE_RADIAL, PINHOLE, OPENCV, ...")
+    ] = "SIMPLE_RADIAL",
+    matching: Annotated[
+        str, typer.Option(help="sequential (ordered captures) | exhaustive (every pair)")
+    ] = "sequential",
+    max_image_size: Annotated[
+        int, typer.Option(min=100, help="Longer image side for feature extraction, px.")
+    ] = 1600,
+    max_features: Annotated[int, typer.Option(min=100, help="SIFT features per image.")] = 8192,
+    camera_mode: Annotated[
+        str,
+        typer.Option(
+            help="auto (share a camera between images of equal size and EXIF focal length) | "
+            "single | per_image"
+        ),
+    ] = "auto",
+    model_format: Annotated[
+        str, typer.Option(help="COLMAP model files: binary | text | both.")
+    ] = "binary",
+    seed: Annotated[int, typer.Option(help="Random seed (repeatable runs).")] = 0,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """Reconstruct cameras and points from the photos in IMAGES_DIR (pycolmap SfM).
+
+    Writes trajectory_tum.txt, trajectory_kitti.txt, map.ply, the COLMAP model (OUT/sparse/0)
+    and summary.json to OUT. Exits with status 3 when not every image registered.
+    """
+    from vslam.cli import _fail, _setup_logging
+    from vslam.sfm import CAMERA_MODELS, CAMERA_MODES, MATCHING_MODES, SfmError, run_sfm
+
+    _setup_logging(verbose)
+    if matching not in MATCHING_MODES:
+        raise _fail(f"--matching must be sequential or exhaustive, got {matching!r}")
+    if camera_model not in CAMERA_MODELS:
+        raise _fail(f"--camera-model must be one of {', '.join(CAMERA_MODELS)}")
+    if camera_mode not in CAMERA_MODES:
+        raise _fail(f"--camera-mode must be one of {', '.join(CAMERA_MODES)}")
+    bar = None
+    callback = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=100, unit="%", desc="sfm", bar_format="{desc}: {percentage:3.0f}%|{bar}|")
+
+        def callback(stage: str, fraction: float) -> None:
+            bar.set_description(f"sfm {stage}")
+            bar.update(round(100 * fraction) - bar.n)
+
+    try:
+        summary = run_sfm(
+            images_dir,
+            out,
+            matching=matching,  # type: ignore[arg-type]
+            camera_model=camera_model,
+            progress=callback,
+            camera_mode=camera_mode,  # type: ignore[arg-type]
+            max_image_size=max_image_size,
+            max_num_features=max_features,
+            model_format=model_format,  # type: ignore[arg-type]
+            seed=seed,
+        )
+    except SfmError as exc:
+        raise _fail(str(exc)) from None
+    except OSError as exc:
+        raise _fail(f"cannot write results to {out}: {exc}") from None
+    finally:
+        if bar is not None:
+            bar.close()
+    err = summary.get("mean_reprojection_error_px")
+    typer.echo(
+        f"{summary['status']}: {summary['registered_images']}/{summary['total_images']} images "
+        f"registered, {summary.get('points3D', 0)} points, mean reprojection error "
+        f"{'n/a' if err is None else f'{err:.3f} px'}, {summary['timings_s']['total']:.1f} s"
+    )
+    if not summary["complete"]:
+        typer.echo(f"warning: {summary['message']}", err=True)
+    typer.echo(f"wrote {out}/")
+    if not summary["complete"]:
+        raise typer.Exit(3)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the `sfm` command to the `vslam` CLI."""
+    app.command("sfm")(sfm)
