@@ -16,12 +16,12 @@ demo: $(VENV)/.installed
 	$(BIN)/vslam demo
 
 test: $(VENV)/.installed
-	$(BIN)/ruff check vslam tests benchmarks
+	$(BIN)/ruff check vslam server tests benchmarks
 	$(BIN)/pytest -q
 
 lint: $(VENV)/.installed
-	$(BIN)/ruff check vslam tests benchmarks
-	$(BIN)/ruff format --check vslam tests benchmarks
+	$(BIN)/ruff check vslam server tests benchmarks
+	$(BIN)/ruff format --check vslam server tests benchmarks
 
 bench: $(VENV)/.installed
 	$(BIN)/python benchmarks/backend.py

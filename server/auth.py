@@ -1,0 +1,71 @@
+"""Bearer-token authentication (on when `VSLAM_API_TOKEN` is set).
+
+HTTP routes and WebSockets accept the token as `Authorization: Bearer <token>` or as a
+`?token=<token>` query parameter (browsers cannot set headers on a WebSocket or a download
+link). Tokens are compared in constant time. `/healthz` is always open.
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import re
+
+from fastapi import HTTPException, Request
+from fastapi.responses import JSONResponse
+from starlette.websockets import WebSocket
+
+log = logging.getLogger(__name__)
+
+_REDACT = re.compile(r"(?i)([?&]token=)[^&\s\"]*")
+
+
+def redact(text: str) -> str:
+    """`text` with every `token=` query value replaced by `***` (for access logs)."""
+    return _REDACT.sub(r"\1***", text)
+
+
+def _presented(headers: dict | object, query_token: str | None) -> str | None:
+    auth = headers.get("authorization")  # type: ignore[attr-defined]
+    if auth:
+        scheme, _, value = auth.partition(" ")
+        if scheme.lower() == "bearer" and value.strip():
+            return value.strip()
+    return query_token or None
+
+
+def token_ok(expected: str | None, headers: dict | object, query_token: str | None) -> bool:
+    if expected is None:
+        return True
+    given = _presented(headers, query_token)
+    return given is not None and hmac.compare_digest(given.encode(), expected.encode())
+
+
+def require_token(request: Request) -> None:
+    """FastAPI dependency: 401 unless the request carries the API token (when one is set)."""
+    expected = request.app.state.ctx.settings.token
+    if not token_ok(expected, request.headers, request.query_params.get("token")):
+        raise HTTPException(
+            status_code=401,
+            detail="missing or invalid API token (Authorization: Bearer <token>)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+
+
+async def deny(websocket: WebSocket, status: int, detail: str, code: str) -> None:
+    """Refuse a WebSocket handshake with an HTTP status (falls back to close code 1008)."""
+    try:
+        await websocket.send_denial_response(
+            JSONResponse({"detail": detail, "code": code}, status_code=status)
+        )
+    except RuntimeError:  # server without the denial-response extension
+        await websocket.close(code=1008, reason=detail[:120])
+
+
+async def authorize_websocket(websocket: WebSocket) -> bool:
+    """True if the handshake carries the token; otherwise refuses it with 401 and returns False."""
+    expected = websocket.app.state.ctx.settings.token
+    if token_ok(expected, websocket.headers, websocket.query_params.get("token")):
+        return True
+    await deny(websocket, 401, "missing or invalid API token", "unauthorized")
+    return False

@@ -1,0 +1,348 @@
+"""SQLite job store (stdlib sqlite3, WAL): the durable record of every job.
+
+One connection per thread (API handlers run in a thread pool, the job dispatcher in its own
+thread); writes are single statements or short `BEGIN IMMEDIATE` transactions, so WAL readers
+never wait. Every state change a worker reports is conditional on the job still being in the
+state and attempt the worker was given, so a late message from a worker that was written off
+(server restart, cancel timeout) can never overwrite the record.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+
+QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = (
+    "queued",
+    "running",
+    "succeeded",
+    "failed",
+    "canceled",
+)
+STATES = (QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED)
+TERMINAL = frozenset({SUCCEEDED, FAILED, CANCELED})
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    id               TEXT PRIMARY KEY,
+    state            TEXT NOT NULL,
+    created_at       REAL NOT NULL,
+    updated_at       REAL NOT NULL,
+    started_at       REAL,
+    finished_at      REAL,
+    name             TEXT,
+    layout           TEXT,
+    preset           TEXT,
+    options          TEXT NOT NULL DEFAULT '{}',
+    sequence_path    TEXT,
+    input_bytes      INTEGER,
+    input_files      INTEGER,
+    ignored_files    INTEGER,
+    frames_total     INTEGER NOT NULL DEFAULT 0,
+    frames_done      INTEGER NOT NULL DEFAULT 0,
+    fps              REAL,
+    keyframes        INTEGER,
+    landmarks        INTEGER,
+    lost_frames      INTEGER,
+    error            TEXT,
+    cancel_requested INTEGER NOT NULL DEFAULT 0,
+    attempt          INTEGER NOT NULL DEFAULT 0,
+    summary          TEXT
+);
+CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (state, created_at);
+CREATE INDEX IF NOT EXISTS jobs_by_created ON jobs (created_at);
+"""
+
+#: Columns a worker's progress / result report may set.
+_PROGRESS_FIELDS = frozenset(
+    {"frames_total", "frames_done", "fps", "keyframes", "landmarks", "lost_frames"}
+)
+
+
+def _row(row: sqlite3.Row | None) -> dict[str, Any] | None:
+    if row is None:
+        return None
+    job = dict(row)
+    job["options"] = json.loads(job["options"] or "{}")
+    job["summary"] = json.loads(job["summary"]) if job["summary"] else None
+    job["cancel_requested"] = bool(job["cancel_requested"])
+    return job
+
+
+class JobStore:
+    """The `jobs` table. Methods are thread-safe; every dict returned is a plain copy."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._local = threading.local()
+        self._all: list[sqlite3.Connection] = []
+        self._all_lock = threading.Lock()
+        conn = self._conn()
+        conn.executescript(_SCHEMA)  # idempotent; executescript commits by itself
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+        if version == 0:
+            conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        elif version > SCHEMA_VERSION:
+            raise RuntimeError(
+                f"{self.path}: job store schema {version} is newer than this server's "
+                f"({SCHEMA_VERSION}); upgrade vslam"
+            )
+
+    # ------------------------------------------------------------------ connections
+    def _conn(self) -> sqlite3.Connection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = sqlite3.connect(
+                self.path, timeout=30.0, isolation_level=None, check_same_thread=False
+            )
+            conn.row_factory = sqlite3.Row
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=NORMAL")
+            conn.execute("PRAGMA busy_timeout=30000")
+            self._local.conn = conn
+            with self._all_lock:
+                self._all.append(conn)
+        return conn
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        conn = self._conn()
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield conn
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        conn.execute("COMMIT")
+
+    def close(self) -> None:
+        """Close every connection opened by any thread (call once, at shutdown)."""
+        with self._all_lock:
+            conns, self._all = self._all, []
+        for conn in conns:
+            conn.close()
+        self._local = threading.local()
+
+    # ------------------------------------------------------------------ reads
+    def get(self, job_id: str) -> dict[str, Any] | None:
+        row = self._conn().execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return _row(row)
+
+    def list_jobs(
+        self, limit: int = 50, offset: int = 0, state: str | None = None
+    ) -> tuple[list[dict[str, Any]], int]:
+        """(jobs newest first, total count), optionally only those in `state`."""
+        where, args = ("WHERE state = ?", [state]) if state else ("", [])
+        conn = self._conn()
+        total = conn.execute(f"SELECT COUNT(*) FROM jobs {where}", args).fetchone()[0]
+        rows = conn.execute(
+            f"SELECT * FROM jobs {where} ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+            [*args, limit, offset],
+        ).fetchall()
+        return [_row(r) for r in rows], int(total)  # type: ignore[misc]
+
+    def count(self, *states: str) -> int:
+        marks = ",".join("?" * len(states))
+        sql = f"SELECT COUNT(*) FROM jobs WHERE state IN ({marks})"
+        return int(self._conn().execute(sql, states).fetchone()[0])
+
+    # ------------------------------------------------------------------ writes
+    def create(
+        self,
+        job_id: str,
+        *,
+        name: str,
+        layout: str,
+        preset: str,
+        options: dict[str, Any],
+        sequence_path: str,
+        frames_total: int,
+        input_bytes: int,
+        input_files: int,
+        ignored_files: int,
+    ) -> dict[str, Any]:
+        now = time.time()
+        with self._tx() as conn:
+            conn.execute(
+                "INSERT INTO jobs (id, state, created_at, updated_at, name, layout, preset, "
+                "options, sequence_path, frames_total, input_bytes, input_files, ignored_files) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    job_id,
+                    QUEUED,
+                    now,
+                    now,
+                    name,
+                    layout,
+                    preset,
+                    json.dumps(options),
+                    sequence_path,
+                    frames_total,
+                    input_bytes,
+                    input_files,
+                    ignored_files,
+                ),
+            )
+        job = self.get(job_id)
+        assert job is not None
+        return job
+
+    def claim_next(self) -> dict[str, Any] | None:
+        """Atomically move the oldest queued job to running (attempt + 1) and return it."""
+        now = time.time()
+        with self._tx() as conn:
+            row = conn.execute(
+                "SELECT id FROM jobs WHERE state = ? ORDER BY created_at, id LIMIT 1", (QUEUED,)
+            ).fetchone()
+            if row is None:
+                return None
+            conn.execute(
+                "UPDATE jobs SET state = ?, started_at = ?, updated_at = ?, attempt = attempt + 1, "
+                "frames_done = 0, error = NULL WHERE id = ?",
+                (RUNNING, now, now, row["id"]),
+            )
+        return self.get(row["id"])
+
+    def requeue(self, job_id: str, attempt: int) -> bool:
+        """Give a claimed job back (its worker could not take it)."""
+        with self._tx() as conn:
+            cur = conn.execute(
+                "UPDATE jobs SET state = ?, started_at = NULL, updated_at = ?, "
+                "attempt = attempt - 1 WHERE id = ? AND state = ? AND attempt = ?",
+                (QUEUED, time.time(), job_id, RUNNING, attempt),
+            )
+        return cur.rowcount == 1
+
+    def update_progress(self, job_id: str, attempt: int, **fields: Any) -> bool:
+        cols = {k: v for k, v in fields.items() if k in _PROGRESS_FIELDS}
+        if not cols:
+            return False
+        sets = ", ".join(f"{k} = ?" for k in cols)
+        with self._tx() as conn:
+            cur = conn.execute(
+                f"UPDATE jobs SET {sets}, updated_at = ? "
+                "WHERE id = ? AND state = ? AND attempt = ?",
+                [*cols.values(), time.time(), job_id, RUNNING, attempt],
+            )
+        return cur.rowcount == 1
+
+    def finish(
+        self,
+        job_id: str,
+        attempt: int,
+        state: str,
+        *,
+        error: str | None = None,
+        summary: dict[str, Any] | None = None,
+        **fields: Any,
+    ) -> bool:
+        """running -> `state` (a terminal state) if the job is still at `attempt`."""
+        assert state in TERMINAL, state
+        cols = {k: v for k, v in fields.items() if k in _PROGRESS_FIELDS}
+        cols["error"] = error
+        cols["summary"] = json.dumps(summary) if summary is not None else None
+        now = time.time()
+        sets = ", ".join(f"{k} = ?" for k in cols)
+        with self._tx() as conn:
+            cur = conn.execute(
+                f"UPDATE jobs SET {sets}, state = ?, finished_at = ?, updated_at = ? "
+                "WHERE id = ? AND state = ? AND attempt = ?",
+                [*cols.values(), state, now, now, job_id, RUNNING, attempt],
+            )
+        return cur.rowcount == 1
+
+    def interrupt(self, job_id: str, attempt: int, reason: str, requeue: bool, max_attempts: int):
+        """A running job lost its worker to a server stop: re-queue it or fail it with `reason`.
+
+        Returns the new state, or None when the job was no longer running at `attempt`.
+        """
+        now = time.time()
+        with self._tx() as conn:
+            row = conn.execute(
+                "SELECT attempt FROM jobs WHERE id = ? AND state = ? AND attempt = ?",
+                (job_id, RUNNING, attempt),
+            ).fetchone()
+            if row is None:
+                return None
+            if requeue and row["attempt"] < max_attempts:
+                conn.execute(
+                    "UPDATE jobs SET state = ?, started_at = NULL, frames_done = 0, "
+                    "updated_at = ?, error = ? WHERE id = ?",
+                    (QUEUED, now, f"re-queued: {reason}", job_id),
+                )
+                return QUEUED
+            conn.execute(
+                "UPDATE jobs SET state = ?, finished_at = ?, updated_at = ?, error = ? "
+                "WHERE id = ?",
+                (FAILED, now, now, reason, job_id),
+            )
+            return FAILED
+
+    def recover(self, reason: str, requeue: bool, max_attempts: int) -> dict[str, str]:
+        """At start-up: every job left `running` is re-queued or failed. Returns {id: new state}."""
+        rows = (
+            self._conn()
+            .execute("SELECT id, attempt FROM jobs WHERE state = ?", (RUNNING,))
+            .fetchall()
+        )
+        out: dict[str, str] = {}
+        for row in rows:
+            new = self.interrupt(row["id"], row["attempt"], reason, requeue, max_attempts)
+            if new:
+                out[row["id"]] = new
+        return out
+
+    def fail_queued(self, job_id: str, reason: str) -> bool:
+        now = time.time()
+        with self._tx() as conn:
+            cur = conn.execute(
+                "UPDATE jobs SET state = ?, error = ?, finished_at = ?, updated_at = ? "
+                "WHERE id = ? AND state = ?",
+                (FAILED, reason, now, now, job_id, QUEUED),
+            )
+        return cur.rowcount == 1
+
+    def cancel_queued(self, job_id: str) -> bool:
+        """queued -> canceled; False when the job is not queued (any more)."""
+        now = time.time()
+        with self._tx() as conn:
+            cur = conn.execute(
+                "UPDATE jobs SET state = ?, cancel_requested = 1, finished_at = ?, updated_at = ? "
+                "WHERE id = ? AND state = ?",
+                (CANCELED, now, now, job_id, QUEUED),
+            )
+        return cur.rowcount == 1
+
+    def request_cancel(self, job_id: str) -> bool:
+        with self._tx() as conn:
+            cur = conn.execute(
+                "UPDATE jobs SET cancel_requested = 1, updated_at = ? WHERE id = ? AND state = ?",
+                (time.time(), job_id, RUNNING),
+            )
+        return cur.rowcount == 1
+
+    def delete(self, job_id: str) -> bool:
+        with self._tx() as conn:
+            cur = conn.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
+        return cur.rowcount == 1
+
+    def ids(self, *states: str) -> list[str]:
+        marks = ",".join("?" * len(states))
+        rows = (
+            self._conn()
+            .execute(f"SELECT id FROM jobs WHERE state IN ({marks}) ORDER BY created_at", states)
+            .fetchall()
+        )
+        return [r["id"] for r in rows]

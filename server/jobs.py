@@ -1,0 +1,401 @@
+"""The job scheduler: N long-lived worker processes and the dispatcher thread that feeds them.
+
+Each worker slot owns one spawn-context process and a duplex pipe (tasks and cancel requests
+one way, events and results the other; no shared semaphores, so no resource tracker). The
+dispatcher thread waits on every pipe and process sentinel at once
+(`multiprocessing.connection.wait`), so it notices a message, a finished job or a dead worker
+immediately. It is the only writer of running-job state: it claims queued jobs (FIFO) for idle
+slots, records progress (throttled) and results, publishes every event to the `EventHub`, kills
+a worker whose canceled job does not stop within `cancel_grace_s`, and respawns dead or
+recycled workers.
+
+Restart policy (documented in the README): a job that was running when the server stopped --
+cleanly or not -- is marked failed with the reason "server stopped while the job was running"
+(clean stop) or "server restarted while the job was running" (found at start-up), or re-queued
+when `requeue_interrupted` is set. Queued jobs stay queued and run after the restart.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
+from typing import Any
+
+from server import db
+from server.db import JobStore
+from server.events import EventHub
+from server.models import job_out
+from server.settings import Settings
+from server.uploads import remove_tree
+
+log = logging.getLogger(__name__)
+
+RESTARTED = "server restarted while the job was running"
+STOPPED = "server stopped while the job was running"
+PROGRESS_WRITE_INTERVAL_S = 0.25
+
+
+@dataclass(eq=False)
+class _Slot:
+    index: int
+    process: Any = None  # SpawnProcess
+    conn: Connection | None = None
+    ready: bool = False
+    job_id: str | None = None
+    attempt: int = 0
+    cancel_deadline: float | None = None
+    aborting: bool = False
+    last_write: float = 0.0
+    pending: dict[str, Any] = field(default_factory=dict)
+    failures: int = 0
+    respawn_at: float = 0.0
+    pid: int | None = None
+
+
+class JobManager:
+    """Owns the worker processes; thread-safe `wake`, `cancel`, `abort` for the API."""
+
+    def __init__(self, settings: Settings, store: JobStore, hub: EventHub) -> None:
+        self.settings = settings
+        self.store = store
+        self.hub = hub
+        self._ctx = mp.get_context("spawn")
+        self._slots = [_Slot(i) for i in range(settings.workers)]
+        self._lock = threading.RLock()
+        self._stopping = threading.Event()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._thread: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ paths
+    def job_dir(self, job_id: str) -> Path:
+        return self.settings.jobs_dir / job_id
+
+    def results_dir(self, job_id: str) -> Path:
+        return self.job_dir(job_id) / "results"
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        recovered = self.store.recover(
+            RESTARTED, self.settings.requeue_interrupted, self.settings.max_attempts
+        )
+        for job_id, state in recovered.items():
+            log.warning("job %s was running when the server stopped: now %s", job_id, state)
+        self._cleanup_stale()
+        for slot in self._slots:
+            self._spawn(slot)
+        self._thread = threading.Thread(target=self._run, name="vslam-dispatcher", daemon=True)
+        self._thread.start()
+        log.info("job manager started with %d worker process(es)", len(self._slots))
+
+    def _cleanup_stale(self) -> None:
+        """Remove what a crash can leave: partial work folders, folders without a job record,
+        inputs of finished jobs, results of jobs that did not succeed."""
+        jobs_dir = self.settings.jobs_dir
+        if not jobs_dir.is_dir():
+            return
+        for folder in jobs_dir.iterdir():
+            for work in folder.glob(".work-*"):
+                remove_tree(work)
+            job = self.store.get(folder.name)
+            if job is None:
+                remove_tree(folder)
+            elif job["state"] in db.TERMINAL:
+                if not self.settings.keep_inputs:
+                    remove_tree(folder / "sequence")
+                if job["state"] != db.SUCCEEDED:  # results of a run that was written off
+                    remove_tree(folder / "results")
+        for job_id in self.store.ids(db.QUEUED):
+            job = self.store.get(job_id)
+            if job and not (self.job_dir(job_id) / (job["sequence_path"] or "-")).is_dir():
+                self.store.fail_queued(job_id, "the job's input files are missing")
+
+    def stop(self) -> None:
+        """Stop dispatching, write off running jobs, stop every worker (idempotent)."""
+        if self._stopping.is_set():
+            return
+        self._stopping.set()
+        self.wake()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+        with self._lock:
+            busy = [s.process for s in self._slots if s.job_id is not None and s.process]
+            for slot in self._slots:
+                if slot.job_id is not None:
+                    state = self.store.interrupt(
+                        slot.job_id,
+                        slot.attempt,
+                        STOPPED,
+                        self.settings.requeue_interrupted,
+                        self.settings.max_attempts,
+                    )
+                    log.warning("job %s interrupted by shutdown: now %s", slot.job_id, state)
+                    slot.job_id = None
+                if slot.conn is not None:
+                    try:
+                        slot.conn.send(("stop",))
+                    except OSError:
+                        pass
+            procs = [s.process for s in self._slots if s.process is not None]
+        for proc in busy:
+            if proc.is_alive():
+                proc.terminate()
+        deadline = time.monotonic() + 5
+        for proc in procs:
+            proc.join(timeout=max(0.1, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(timeout=2)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout=2)
+        for slot in self._slots:
+            if slot.conn is not None:
+                slot.conn.close()
+                slot.conn = None
+        self._wake_r.close()
+        self._wake_w.close()
+        log.info("job manager stopped")
+
+    def wake(self) -> None:
+        """Make the dispatcher look at the queue now (after a submission)."""
+        try:
+            self._wake_w.send(b"x")
+        except (BlockingIOError, OSError):
+            pass
+
+    # ------------------------------------------------------------------ API commands
+    def workers_alive(self) -> int:
+        with self._lock:
+            return sum(1 for s in self._slots if s.process is not None and s.process.is_alive())
+
+    def cancel(self, job_id: str) -> str:
+        """Cancel a job: 'canceled' (it was queued), 'requested' (running), or 'not_active'."""
+        with self._lock:
+            if self.store.cancel_queued(job_id):
+                self._publish_state(job_id)
+                return "canceled"
+            slot = self._slot_of(job_id)
+            if slot is None:
+                return "not_active"
+            if slot.cancel_deadline is None and slot.conn is not None:
+                try:
+                    slot.conn.send(("cancel", job_id, slot.attempt))
+                except OSError:
+                    pass  # the worker is dying; _on_death settles the job
+                slot.cancel_deadline = time.monotonic() + self.settings.cancel_grace_s
+            self.store.request_cancel(job_id)
+        self._publish_state(job_id)
+        self.wake()
+        return "requested"
+
+    def abort(self, job_id: str) -> None:
+        """Stop a job at once, whatever its state (before deleting it): kill its worker."""
+        with self._lock:
+            self.store.cancel_queued(job_id)
+            slot = self._slot_of(job_id)
+            if slot is None:
+                return
+            slot.aborting = True
+            proc = slot.process
+            proc.terminate()
+        proc.join(timeout=5)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=5)
+        self.wake()
+
+    def _slot_of(self, job_id: str) -> _Slot | None:
+        return next((s for s in self._slots if s.job_id == job_id), None)
+
+    # ------------------------------------------------------------------ workers
+    def _spawn(self, slot: _Slot) -> None:
+        from server.worker import job_worker_main
+
+        parent_end, child_end = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(
+            target=job_worker_main,
+            args=(
+                slot.index,
+                child_end,
+                self.settings.log_level,
+                self.settings.max_jobs_per_worker,
+            ),
+            name=f"vslam-job-worker-{slot.index}",
+            daemon=True,
+        )
+        proc.start()
+        child_end.close()
+        slot.process, slot.conn, slot.ready, slot.pid = proc, parent_end, False, proc.pid
+        slot.job_id, slot.cancel_deadline, slot.aborting = None, None, False
+        log.debug("spawned job worker %d (pid %d)", slot.index, proc.pid)
+
+    def _on_death(self, slot: _Slot) -> None:
+        proc = slot.process
+        proc.join(timeout=1)
+        code = proc.exitcode
+        if slot.job_id is not None and not slot.aborting:
+            if slot.cancel_deadline is not None:
+                state, error = db.CANCELED, None
+            else:
+                state, error = db.FAILED, f"the worker process died (exit code {code})"
+            if self.store.finish(slot.job_id, slot.attempt, state, error=error):
+                self._after_finish(slot.job_id)
+            log.error(
+                "job worker %d (pid %s) exited with %s during job %s",
+                slot.index,
+                slot.pid,
+                code,
+                slot.job_id,
+            )
+        elif not slot.ready and not slot.aborting:
+            slot.failures += 1
+            log.error("job worker %d exited with %s before it was ready", slot.index, code)
+        if slot.conn is not None:
+            slot.conn.close()
+        slot.process, slot.conn, slot.job_id, slot.ready = None, None, None, False
+        if slot.failures >= 3:
+            slot.respawn_at = time.monotonic() + min(60.0, 2.0**slot.failures)
+        else:
+            slot.respawn_at = 0.0
+
+    # ------------------------------------------------------------------ dispatcher
+    def _run(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                self._step()
+            except Exception:
+                log.exception("dispatcher step failed")
+                time.sleep(0.5)
+
+    def _step(self) -> None:
+        with self._lock:
+            waitables: list[Any] = [self._wake_r]
+            for slot in self._slots:
+                if slot.conn is not None:
+                    waitables.append(slot.conn)
+                if slot.process is not None:
+                    waitables.append(slot.process.sentinel)
+        ready = wait(waitables, timeout=0.5)
+        if self._wake_r in ready:
+            try:
+                while self._wake_r.recv(4096):
+                    pass
+            except (BlockingIOError, OSError):
+                pass
+        if self._stopping.is_set():
+            return
+        with self._lock:
+            now = time.monotonic()
+            for slot in self._slots:
+                if slot.conn is not None:
+                    self._drain(slot)
+                if slot.process is not None and not slot.process.is_alive():
+                    self._on_death(slot)
+                if slot.process is None and now >= slot.respawn_at:
+                    self._spawn(slot)
+                if (
+                    slot.job_id is not None
+                    and slot.cancel_deadline is not None
+                    and now > slot.cancel_deadline
+                    and slot.process is not None
+                ):
+                    log.warning(
+                        "job %s did not stop within %.0f s: killing worker %d",
+                        slot.job_id,
+                        self.settings.cancel_grace_s,
+                        slot.index,
+                    )
+                    slot.process.kill()
+                self._flush_progress(slot)
+            self._dispatch()
+
+    def _drain(self, slot: _Slot) -> None:
+        assert slot.conn is not None
+        try:
+            while slot.conn.poll():
+                self._handle(slot, slot.conn.recv())
+        except (EOFError, OSError):
+            # The worker is gone; its sentinel fires and _on_death cleans up.
+            pass
+
+    def _handle(self, slot: _Slot, message: tuple) -> None:
+        kind = message[0]
+        if kind == "ready":
+            slot.ready, slot.failures = True, 0
+            log.debug("job worker %d ready (pid %d)", slot.index, message[1])
+            return
+        job_id, attempt = message[1], message[2]
+        if job_id != slot.job_id or attempt != slot.attempt:
+            return  # stale (the job was written off)
+        if kind == "event":
+            event = message[3]
+            if event.get("type") == "progress":
+                slot.pending = event
+                self._flush_progress(slot)
+            self.hub.publish(job_id, event)
+        elif kind == "finished":
+            _, _, _, state, error, fields = message
+            summary = fields.pop("summary", None)
+            if self.store.finish(job_id, attempt, state, error=error, summary=summary, **fields):
+                self._after_finish(job_id)
+            slot.job_id, slot.cancel_deadline, slot.pending = None, None, {}
+
+    def _flush_progress(self, slot: _Slot, force: bool = False) -> None:
+        if not slot.pending or slot.job_id is None:
+            return
+        now = time.monotonic()
+        if not force and now - slot.last_write < PROGRESS_WRITE_INTERVAL_S:
+            return
+        fields = {k: v for k, v in slot.pending.items() if k != "type"}
+        self.store.update_progress(slot.job_id, slot.attempt, **fields)
+        slot.last_write, slot.pending = now, {}
+
+    def _after_finish(self, job_id: str) -> None:
+        if not self.settings.keep_inputs:
+            remove_tree(self.job_dir(job_id) / "sequence")
+        self._publish_state(job_id)
+
+    def _publish_state(self, job_id: str) -> None:
+        job = self.store.get(job_id)
+        if job is not None:
+            self.hub.publish(job_id, {"type": "state", "job": job_out(job)})
+
+    def _dispatch(self) -> None:
+        for slot in self._slots:
+            if not (slot.ready and slot.job_id is None and slot.conn is not None):
+                continue
+            if self._stopping.is_set():
+                return
+            job = self.store.claim_next()
+            if job is None:
+                return
+            job_dir = self.job_dir(job["id"])
+            task = {
+                "job_id": job["id"],
+                "attempt": job["attempt"],
+                "sequence": str(job_dir / job["sequence_path"]),
+                "extract_root": str(job_dir / "sequence"),
+                "work_dir": str(job_dir / f".work-{job['attempt']}"),
+                "results_dir": str(self.results_dir(job["id"])),
+                "options": job["options"],
+                "preset": job["preset"],
+                "layout": job["layout"],
+                "name": job["name"],
+            }
+            try:
+                slot.conn.send(("run", task))
+            except OSError:
+                self.store.requeue(job["id"], job["attempt"])
+                continue
+            slot.job_id, slot.attempt, slot.cancel_deadline = job["id"], job["attempt"], None
+            slot.last_write, slot.pending = 0.0, {}
+            log.info("job %s -> worker %d (attempt %d)", job["id"], slot.index, job["attempt"])
+            self._publish_state(job["id"])

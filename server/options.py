@@ -1,0 +1,120 @@
+"""Run options of jobs and sessions, and how they become a `PipelineConfig`.
+
+Shared by the API (validated when a job is submitted, so a bad value is a 422 and not a failed
+job) and by the worker processes (which build the same config from the same dict).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+if TYPE_CHECKING:
+    from vslam.geometry import StereoCamera
+    from vslam.pipeline import PipelineConfig
+
+Preset = Literal["kitti", "kitti_accurate", "euroc", "synthetic", "default"]
+
+#: Preset used for a layout when the job does not name one (same choice as `vslam run`).
+LAYOUT_PRESETS: dict[str, str] = {"kitti": "kitti", "euroc": "euroc", "folder": "synthetic"}
+
+
+class KeyframeOptions(BaseModel):
+    """Keyframe policy overrides (unset = the preset's value)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_tracked_ratio: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="New keyframe when tracked / landmarks-at-last-kf drops below.",
+    )
+    min_tracked: int | None = Field(None, ge=0, description="New keyframe below this many tracks.")
+    max_translation_m: float | None = Field(None, gt=0, description="Metres since last keyframe.")
+    max_rotation_deg: float | None = Field(None, gt=0, description="Degrees since last keyframe.")
+    max_gap: int | None = Field(None, ge=1, description="Frames since the last keyframe.")
+
+
+class RunOptions(BaseModel):
+    """What both jobs and sessions can tune."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    preset: Preset | None = Field(
+        None, description="Pipeline preset; default: chosen from the layout like `vslam run`."
+    )
+    backend: bool = Field(True, description="Run the iSAM2 back end (False: visual odometry).")
+    keyframes: KeyframeOptions = Field(default_factory=KeyframeOptions)
+
+
+class JobOptions(RunOptions):
+    """The optional `options` JSON form field of `POST /v1/jobs`."""
+
+    max_frames: int | None = Field(None, ge=1, description="Process at most this many frames.")
+
+
+class Calibration(BaseModel):
+    """A rectified stereo rig: left-camera intrinsics (pixels), baseline (metres), image size."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+    baseline: float = Field(gt=0, description="Right camera to the right of the left one, m.")
+    width: int = Field(gt=0, le=16384)
+    height: int = Field(gt=0, le=16384)
+
+    def camera(self) -> StereoCamera:
+        from vslam.io.base import make_stereo_camera
+
+        return make_stereo_camera(
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            self.baseline,
+            self.width,
+            self.height,
+            "calibration",
+        )
+
+
+class SessionCreate(RunOptions):
+    """Body of `POST /v1/sessions`."""
+
+    calibration: Calibration
+    preset: Preset | None = Field(None, description="Pipeline preset (default: 'default').")
+
+
+_KEYFRAME_FIELDS = {
+    "min_tracked_ratio": "kf_min_tracked_ratio",
+    "min_tracked": "kf_min_tracked",
+    "max_translation_m": "kf_max_translation",
+    "max_rotation_deg": "kf_max_rotation_deg",
+    "max_gap": "kf_max_gap",
+}
+
+
+def pipeline_config(options: dict[str, Any], preset: str) -> PipelineConfig:
+    """The PipelineConfig for validated options (a RunOptions dict) and the preset name.
+
+    Raises:
+        ValueError: an override the front end rejects (e.g. inconsistent keyframe values).
+    """
+    from vslam.pipeline import PipelineConfig
+
+    config = PipelineConfig.preset(preset)
+    if not options.get("backend", True):
+        config = config.with_(use_backend=False)
+    overrides = {
+        _KEYFRAME_FIELDS[k]: v
+        for k, v in (options.get("keyframes") or {}).items()
+        if v is not None and k in _KEYFRAME_FIELDS
+    }
+    if overrides:
+        config = config.with_(frontend=config.frontend.replace(**overrides))
+    return config

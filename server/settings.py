@@ -1,0 +1,127 @@
+"""Service settings: pydantic-settings, every field overridable by an environment variable
+`VSLAM_<FIELD>` (e.g. `VSLAM_API_TOKEN`, `VSLAM_DATA_DIR`, `VSLAM_WORKERS`)."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from pathlib import Path
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MB = 1024 * 1024
+
+
+def default_data_dir() -> Path:
+    """`$XDG_DATA_HOME/vslam` (default `~/.local/share/vslam`)."""
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "vslam"
+
+
+def is_loopback(host: str) -> bool:
+    """True for `localhost` and loopback addresses (127.0.0.0/8, ::1); names are not resolved."""
+    if host.strip().lower() in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class Settings(BaseSettings):
+    """Everything the service can be told. Sizes are in MiB, durations in seconds."""
+
+    model_config = SettingsConfigDict(env_prefix="VSLAM_", extra="ignore", validate_default=True)
+
+    host: str = Field("127.0.0.1", description="Interface to listen on (loopback by default).")
+    port: int = Field(8000, ge=0, le=65535)
+    data_dir: Path = Field(
+        default_factory=default_data_dir, description="SQLite job store, uploads and results."
+    )
+    workers: int = Field(2, ge=1, le=64, description="Job worker processes (jobs run at once).")
+    api_token: SecretStr | None = Field(
+        None, description="Bearer token required on every route but /healthz when set."
+    )
+    viewer_host: str = Field(
+        "127.0.0.1",
+        description="Interface the per-job browser viewers bind to (they have no authentication).",
+    )
+    max_viewers: int = Field(4, ge=1, le=64, description="Job viewers kept open at once (LRU).")
+    # Hostile-input limits.
+    max_upload_mb: float = Field(1024.0, gt=0, description="Largest accepted upload (the zip).")
+    max_uncompressed_mb: float = Field(
+        4096.0, gt=0, description="Largest total uncompressed size of a zip's members."
+    )
+    max_files: int = Field(100_000, ge=1, description="Most members a zip may hold.")
+    max_queued_jobs: int = Field(1000, ge=1, description="Uploads refused (429) beyond this.")
+    max_options_bytes: int = Field(64 * 1024, ge=1024)
+    # Jobs.
+    cancel_grace_s: float = Field(
+        10.0, gt=0, description="A canceled job's worker is killed if it has not stopped by then."
+    )
+    keep_inputs: bool = Field(False, description="Keep a job's extracted images after it ends.")
+    requeue_interrupted: bool = Field(
+        False,
+        description="Re-queue (instead of failing) jobs that were running when the server stopped.",
+    )
+    max_attempts: int = Field(3, ge=1, description="Attempts of a job when re-queueing.")
+    max_jobs_per_worker: int = Field(
+        50, ge=1, description="A worker process is recycled after this many jobs."
+    )
+    # Live sessions.
+    max_sessions: int = Field(4, ge=0, description="Live sessions open at once (429 beyond).")
+    session_queue_size: int = Field(
+        1, ge=1, le=16, description="Frames waiting in front of a session's pipeline."
+    )
+    session_idle_timeout_s: float = Field(
+        900.0, gt=0, description="A session with no stream and no request for this long is closed."
+    )
+    session_start_timeout_s: float = Field(120.0, gt=0)
+    session_frame_timeout_s: float = Field(
+        60.0, gt=0, description="A session whose pipeline takes longer on one frame is failed."
+    )
+    max_frame_mb: float = Field(32.0, gt=0, description="Largest WebSocket message (one pair).")
+    log_level: str = Field("info")
+
+    @field_validator("api_token", mode="before")
+    @classmethod
+    def _empty_token_is_none(cls, value: object) -> object:
+        if value is None:
+            return None
+        text = value.get_secret_value() if isinstance(value, SecretStr) else str(value)
+        return text.strip() or None
+
+    @field_validator("data_dir", mode="after")
+    @classmethod
+    def _expand(cls, value: Path) -> Path:
+        return value.expanduser()
+
+    @property
+    def token(self) -> str | None:
+        """The API token in clear, or None when authentication is off."""
+        return self.api_token.get_secret_value() if self.api_token else None
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return int(self.max_upload_mb * MB)
+
+    @property
+    def max_uncompressed_bytes(self) -> int:
+        return int(self.max_uncompressed_mb * MB)
+
+    @property
+    def max_frame_bytes(self) -> int:
+        return int(self.max_frame_mb * MB)
+
+    @property
+    def db_path(self) -> Path:
+        return self.data_dir / "vslam.db"
+
+    @property
+    def jobs_dir(self) -> Path:
+        return self.data_dir / "jobs"
+
+    @property
+    def uploads_dir(self) -> Path:
+        return self.data_dir / "uploads"

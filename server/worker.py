@@ -1,0 +1,447 @@
+"""Code that runs inside the worker processes (never in the API process).
+
+Two entry points, both started with the multiprocessing *spawn* context and talking to the
+server over a `multiprocessing.Pipe`:
+
+`job_worker_main`
+    A long-lived job worker. Messages from the server: `("run", task)`,
+    `("cancel", job_id, attempt)` and `("stop",)`.
+    Messages to the server: `("ready", pid)`, `("event", job_id, attempt, event)` (progress,
+    pose, keyframe and map events) and `("finished", job_id, attempt, state, error, fields)`.
+    The whole job (reading, pipeline with its GTSAM objects, writing results) happens here.
+    Results are written into a private folder, zipped, and the folder renamed into place, so
+    the server never serves a partial file. Between frames the worker polls its pipe for a
+    cancel (or stop) request; it stops everything when its parent process disappears (a
+    killed server must not leave orphans finishing jobs that were already written off).
+
+`session_worker_main`
+    One live session: a `Pipeline` fed frame by frame. Request/reply: `("frame", seq, t,
+    left_bytes, right_bytes)` -> `("frame", reply)`, `("snapshot", what)` -> `("snapshot",
+    payload)`, `("stop",)`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import tempfile
+import time
+import traceback
+import zipfile
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("server.worker")
+
+#: Written next to what `vslam.outputs.write_outputs` writes (`OUTPUT_FILES`).
+EUROC_FILE = "trajectory_euroc.csv"
+RESULTS_ZIP = "results.zip"
+
+
+class _ParentGone(Exception):
+    """The server process is gone (pipe broken or re-parented)."""
+
+
+def _init_process(log_level: str) -> None:
+    # Ctrl-C in a terminal goes to the whole process group: the server handles it and stops us.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.basicConfig(
+        level=getattr(logging, log_level.upper(), logging.INFO),
+        format="%(levelname)s %(name)s[%(process)d]: %(message)s",
+    )
+
+
+def pose_payload(world_from_cam: np.ndarray, timestamp: float) -> dict[str, Any]:
+    """A pose as a 4x4 nested list (world_from_cam) and as a TUM row."""
+    from vslam.geometry import quat_xyzw_from_matrix
+
+    T = np.asarray(world_from_cam, dtype=np.float64)
+    q = quat_xyzw_from_matrix(T[:3, :3])
+    t = T[:3, 3]
+    return {
+        "world_from_cam": T.tolist(),
+        "tum": [float(timestamp), *map(float, t), *map(float, q)],
+    }
+
+
+def event_payload(event: object) -> dict[str, Any] | None:
+    """JSON-ready dict of a pipeline event (None for events not forwarded)."""
+    from vslam.pipeline import FrameTracked, KeyframeAdded, MapUpdated, TrackingLost
+
+    if isinstance(event, FrameTracked):
+        return {
+            "type": "pose",
+            "index": int(event.index),
+            "timestamp": float(event.timestamp),
+            "status": event.status,
+            "keyframe": bool(event.is_keyframe),
+            "inliers": int(event.num_inliers),
+            "fps": float(event.fps),
+            **pose_payload(event.world_from_cam, event.timestamp),
+        }
+    if isinstance(event, KeyframeAdded):
+        return {
+            "type": "keyframe",
+            "index": int(event.index),
+            "observations": int(event.num_observations),
+            "new_landmarks": len(event.new_landmark_ids),
+            "world_from_cam": np.asarray(event.world_from_cam).tolist(),
+        }
+    if isinstance(event, MapUpdated):
+        return {
+            "type": "map",
+            "keyframes": {
+                str(k): np.asarray(v).tolist() for k, v in sorted(event.keyframe_poses.items())
+            },
+            "active_landmarks": len(event.landmark_ids),
+            "update_ms": float(event.update_ms),
+        }
+    if isinstance(event, TrackingLost):
+        return {
+            "type": "lost",
+            "index": int(event.index),
+            "timestamp": float(event.timestamp),
+            "reason": event.reason,
+        }
+    return None
+
+
+# ---------------------------------------------------------------------------- jobs
+def _zip_results(folder: Path) -> None:
+    """results.zip of every result file, written under a temporary name then renamed."""
+    files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    fd, tmp = tempfile.mkstemp(prefix=".results.", suffix=".zip", dir=folder)
+    os.close(fd)
+    try:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for path in files:
+                zf.write(path, arcname=path.name)
+        os.replace(tmp, folder / RESULTS_ZIP)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def run_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str, str | None, dict]:
+    """Run one job; returns (state, error, fields). `send(event_dict)` forwards events.
+
+    task keys: job_id, attempt, sequence (folder), extract_root (where the zip was extracted),
+    work_dir, results_dir, options (JobOptions dict), preset, layout, name.
+    """
+    from server.options import pipeline_config
+    from server.uploads import relative_message
+    from vslam.io import SequenceError, open_sequence, write_euroc
+    from vslam.outputs import write_outputs
+    from vslam.pipeline import Pipeline
+
+    seq_dir = Path(task["sequence"])
+    extract_root = Path(task["extract_root"])
+    job_root = Path(task["results_dir"]).parent
+    work = Path(task["work_dir"])
+    results = Path(task["results_dir"])
+    options = task["options"]
+    counts = {"keyframes": 0, "landmarks": 0, "lost": 0}
+    try:
+        seq = open_sequence(seq_dir, max_frames=options.get("max_frames"))
+        config = pipeline_config(options, task["preset"])
+        pipeline = Pipeline(seq.camera, config)
+        total = len(seq)
+        last = {"fps": 0.0}
+        gone: list[bool] = []
+
+        def on_event(event: object) -> None:
+            if gone:
+                return
+            payload = event_payload(event)
+            if payload is None:
+                return
+            kind = payload["type"]
+            if kind == "pose":
+                last["fps"] = payload["fps"]
+            elif kind == "keyframe":
+                counts["keyframes"] += 1
+                counts["landmarks"] += payload["new_landmarks"]
+            elif kind == "lost":
+                counts["lost"] += 1
+            try:
+                send(payload)
+            except _ParentGone:  # the event bus would swallow it; should_stop ends the run
+                gone.append(True)
+
+        def on_frame(done: int, _total: int) -> None:
+            send(
+                {
+                    "type": "progress",
+                    "frames_done": done,
+                    "frames_total": total,
+                    "fps": round(last["fps"], 3),
+                    "keyframes": counts["keyframes"],
+                    "landmarks": counts["landmarks"],
+                    "lost_frames": counts["lost"],
+                }
+            )
+
+        pipeline.subscribe(on_event)
+        result = pipeline.run(
+            seq, should_stop=lambda: bool(gone) or should_stop(), on_frame=on_frame
+        )
+        if gone:
+            raise _ParentGone
+        fields = {
+            "frames_done": len(result.timestamps),
+            "frames_total": total,
+            "fps": round(float(result.fps), 3),
+            "keyframes": len(result.keyframe_indices),
+            "landmarks": len(result.landmark_ids),
+            "lost_frames": len(result.lost_frames),
+        }
+        if not result.complete:
+            return "canceled", None, fields
+        work.mkdir(parents=True, exist_ok=True)
+        extra = {
+            "job_id": task["job_id"],
+            "sequence": task["name"],
+            "layout": task["layout"],
+            "preset": task["preset"],
+            "backend": bool(options.get("backend", True)),
+        }
+        summary = write_outputs(result, work, groundtruth=seq.groundtruth, extra=extra)
+        write_euroc(work / EUROC_FILE, result.world_from_cam, result.timestamps)
+        _zip_results(work)
+        if results.exists():
+            import shutil
+
+            shutil.rmtree(results)
+        os.replace(work, results)  # the results folder appears complete, in one step
+        fields["summary"] = summary
+        return "succeeded", None, fields
+    except SequenceError as exc:
+        return "failed", relative_message(str(exc), extract_root), {}
+    except _ParentGone:
+        raise
+    except Exception as exc:
+        log.error("job %s failed:\n%s", task["job_id"], traceback.format_exc())
+        message = relative_message(f"{type(exc).__name__}: {exc}", job_root)
+        return "failed", f"internal error: {message}", {}
+    finally:
+        if work.exists():
+            import shutil
+
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def job_worker_main(
+    slot: int, conn: Connection, log_level: str = "info", max_jobs: int = 50
+) -> None:
+    """Entry point of a job worker process (see the module docstring).
+
+    The worker exits (and the server spawns a fresh one) after `max_jobs` jobs, which bounds
+    any memory a long series of jobs could accumulate.
+    """
+    _init_process(log_level)
+    parent = os.getppid()
+    # Warm up: import everything a job needs before saying we are ready.
+    import server.options  # noqa: F401
+    import vslam.outputs  # noqa: F401
+    import vslam.pipeline  # noqa: F401
+
+    def send(message: tuple) -> None:
+        if os.getppid() != parent:
+            raise _ParentGone
+        try:
+            conn.send(message)
+        except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
+            raise _ParentGone from None
+
+    done = 0
+    try:
+        send(("ready", os.getpid()))
+        while done < max_jobs:
+            try:
+                if not conn.poll(1.0):
+                    if os.getppid() != parent:
+                        return
+                    continue
+                message = conn.recv()
+            except (EOFError, OSError):
+                return
+            if message[0] == "stop":
+                return
+            if message[0] != "run":
+                continue
+            task = message[1]
+            job_id, attempt = task["job_id"], task["attempt"]
+            log.info("worker %d: job %s (attempt %d) starts", slot, job_id, attempt)
+            t0 = time.perf_counter()
+
+            flags = {"cancel": False, "stop": False}
+
+            def should_stop(job_id: str = job_id, flags: dict = flags) -> bool:
+                try:
+                    while conn.poll():
+                        request = conn.recv()
+                        if request[0] == "cancel" and request[1] == job_id:
+                            flags["cancel"] = True
+                        elif request[0] == "stop":
+                            flags["cancel"] = flags["stop"] = True
+                except (EOFError, OSError):
+                    raise _ParentGone from None
+                return flags["cancel"] or os.getppid() != parent
+
+            state, error, fields = run_job(
+                task,
+                lambda ev, j=job_id, a=attempt: send(("event", j, a, ev)),
+                should_stop,
+            )
+            if os.getppid() != parent:
+                return
+            log.info(
+                "worker %d: job %s %s in %.2f s", slot, job_id, state, time.perf_counter() - t0
+            )
+            send(("finished", job_id, attempt, state, error, fields))
+            done += 1
+            if flags["stop"]:
+                return
+    except _ParentGone:
+        log.warning("worker %d: the server is gone; exiting", slot)
+    finally:
+        try:
+            conn.close()
+        except OSError:
+            pass
+
+
+# ---------------------------------------------------------------------------- sessions
+def _decode(data: bytes, what: str) -> np.ndarray:
+    import cv2
+
+    buf = np.frombuffer(data, dtype=np.uint8)
+    try:
+        img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if buf.size else None
+    except cv2.error as exc:  # e.g. over OPENCV_IO_MAX_IMAGE_PIXELS
+        raise ValueError(f"{what} image cannot be decoded ({str(exc).strip()[-120:]})") from None
+    if img is None or img.size == 0:
+        raise ValueError(f"{what} image is not a decodable PNG or JPEG")
+    return img
+
+
+def _snapshot(pipeline: Any, what: str, processed: int) -> bytes:
+    from vslam.io import write_euroc, write_kitti, write_ply, write_tum
+
+    with tempfile.TemporaryDirectory(prefix="vslam-session-") as tmp:
+        path = Path(tmp) / "out"
+        if processed == 0:
+            poses = np.zeros((0, 4, 4))
+            stamps = np.zeros(0)
+            points = np.zeros((0, 3))
+            grey = np.zeros(0, dtype=np.uint8)
+        else:
+            result = pipeline.finish(complete=False)
+            poses, stamps = result.world_from_cam, result.timestamps
+            finite = np.isfinite(result.landmarks).all(axis=1)
+            points, grey = result.landmarks[finite], result.landmark_colors[finite]
+        if what == "tum":
+            write_tum(path, poses, stamps)
+        elif what == "kitti":
+            write_kitti(path, poses)
+        elif what == "euroc":
+            write_euroc(path, poses, stamps)
+        elif what == "map":
+            colors = np.repeat(grey[:, None], 3, axis=1).astype(np.uint8)
+            write_ply(path, points, colors)
+        else:
+            raise ValueError(f"unknown snapshot {what!r}")
+        return path.read_bytes()
+
+
+def session_worker_main(
+    conn: Connection, calibration: dict[str, Any], options: dict[str, Any], log_level: str = "info"
+) -> None:
+    """Entry point of a live-session process (see the module docstring)."""
+    _init_process(log_level)
+    parent = os.getppid()
+    try:
+        from server.options import Calibration, pipeline_config
+        from vslam.frames import StereoFrame
+        from vslam.pipeline import Pipeline
+
+        camera = Calibration(**calibration).camera()
+        pipeline = Pipeline(camera, pipeline_config(options, options.get("preset") or "default"))
+    except Exception as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    events: list[dict[str, Any]] = []
+    pipeline.subscribe(lambda ev: events.append(event_payload(ev) or {}))
+    conn.send(("ready", os.getpid()))
+    processed = 0
+    keyframes = 0
+    landmarks = 0
+    last_t: float | None = None
+    while True:
+        try:
+            if not conn.poll(1.0):
+                if os.getppid() != parent:
+                    return
+                continue
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        kind = message[0]
+        if kind == "stop":
+            return
+        try:
+            if kind == "frame":
+                _, seq, timestamp, left_bytes, right_bytes = message
+                t0 = time.perf_counter()
+                try:
+                    left = _decode(left_bytes, "left")
+                    right = _decode(right_bytes, "right")
+                    if last_t is not None and timestamp <= last_t:
+                        raise ValueError(
+                            f"timestamp {timestamp} is not after the previous frame's {last_t}"
+                        )
+                    frame = StereoFrame(
+                        index=processed, timestamp=timestamp, left=left, right=right
+                    )
+                    t_decoded = time.perf_counter()
+                    events.clear()
+                    pipeline.process(frame)
+                except ValueError as exc:
+                    error = {"type": "error", "frame": seq, "error": str(exc)}
+                    conn.send(("frame", {"reply": error, "events": []}))
+                    continue
+                processed += 1
+                last_t = timestamp
+                t1 = time.perf_counter()
+                pose = next((e for e in events if e.get("type") == "pose"), None)
+                extra = [e for e in events if e.get("type") in ("map", "keyframe", "lost")]
+                keyframes += sum(1 for e in extra if e["type"] == "keyframe")
+                landmarks += sum(e.get("new_landmarks", 0) for e in extra)
+                reply = {
+                    "type": "pose",
+                    "frame": seq,
+                    **(pose or {}),
+                    "decode_ms": round(1e3 * (t_decoded - t0), 3),
+                    "process_ms": round(1e3 * (t1 - t_decoded), 3),
+                    "keyframes": keyframes,
+                    "landmarks": landmarks,
+                }
+                conn.send(("frame", {"reply": reply, "events": extra}))
+            elif kind == "snapshot":
+                conn.send(("snapshot", _snapshot(pipeline, message[1], processed)))
+        except (BrokenPipeError, EOFError, OSError):
+            return
+        except Exception as exc:  # a bug must not kill the session silently
+            log.error("session worker: %s", traceback.format_exc())
+            error = {"type": "error", "error": f"internal error: {type(exc).__name__}: {exc}"}
+            try:
+                if kind == "frame":
+                    error["frame"] = message[1]
+                    conn.send(("frame", {"reply": error, "events": []}))
+                else:
+                    conn.send(("error", error["error"]))
+            except OSError:
+                return

@@ -1,0 +1,223 @@
+"""Helpers for tests/test_service.py and benchmarks/service.py: a real `vslam serve` process,
+zips of sequences, polling with deadlines."""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import httpx
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.05):
+    """Poll `predicate` until it returns something truthy (returned); AssertionError on timeout."""
+    deadline = time.monotonic() + timeout
+    last: Any = None
+    while time.monotonic() < deadline:
+        last = predicate()
+        if last:
+            return last
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what} (last: {last!r})")
+
+
+def child_pids(pid: int, cmdline: str = "spawn_main") -> list[int]:
+    """PIDs whose parent is `pid` and whose command line contains `cmdline` (Linux /proc).
+
+    The default picks multiprocessing spawn children (the service's workers), not its
+    resource-tracker process.
+    """
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        # pid (comm) state ppid ... ; comm may contain spaces, so split after the last ')'.
+        fields = stat.rsplit(")", 1)[1].split()
+        if int(fields[1]) != pid:
+            continue
+        try:
+            args = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if cmdline in args:
+            out.append(int(entry.name))
+    return out
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+class ServiceProcess:
+    """`python -m vslam.cli serve` on 127.0.0.1 and a free port, logs in `log_path`."""
+
+    def __init__(
+        self,
+        data_dir: Path,
+        token: str | None = None,
+        workers: int = 2,
+        env: dict[str, str] | None = None,
+        log_path: Path | None = None,
+    ) -> None:
+        self.data_dir = Path(data_dir)
+        self.token = token
+        self.workers = workers
+        self.extra_env = dict(env or {})
+        self.log_path = log_path or self.data_dir.parent / f"{self.data_dir.name}.log"
+        self.proc: subprocess.Popen | None = None
+        self.port = 0
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://127.0.0.1:{self.port}"
+
+    @property
+    def headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.token}"} if self.token else {}
+
+    def client(self, **kwargs: Any) -> httpx.Client:
+        kwargs.setdefault("timeout", 120.0)
+        return httpx.Client(base_url=self.url, headers=self.headers, **kwargs)
+
+    def start(self, timeout: float = 90.0) -> ServiceProcess:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("VSLAM_")}
+        env.update(self.extra_env)
+        if self.token:
+            env["VSLAM_API_TOKEN"] = self.token
+        if os.environ.get("VSLAM_REQUIRE_DATA"):
+            env["VSLAM_REQUIRE_DATA"] = os.environ["VSLAM_REQUIRE_DATA"]
+        self.port = free_port()
+        cmd = [
+            sys.executable,
+            "-m",
+            "vslam.cli",
+            "serve",
+            "--port",
+            str(self.port),
+            "--data-dir",
+            str(self.data_dir),
+            "--workers",
+            str(self.workers),
+            "--log-level",
+            "warning",
+        ]
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = self.log_path.open("ab")
+        self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        log.close()
+
+        def healthy() -> bool:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"server exited with {self.proc.returncode}:\n{self.log()}")
+            try:
+                r = httpx.get(f"{self.url}/healthz", timeout=2)
+                return r.status_code == 200 and r.json()["workers_alive"] == self.workers
+            except httpx.HTTPError:
+                return False
+
+        wait_for(healthy, timeout, "the server to answer /healthz", interval=0.1)
+        return self
+
+    def log(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-6000:]
+        except OSError:
+            return ""
+
+    def stop(self, timeout: float = 30.0) -> int | None:
+        """SIGTERM (graceful shutdown), then SIGKILL if it does not exit in time."""
+        if self.proc is None or self.proc.poll() is not None:
+            return None if self.proc is None else self.proc.returncode
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait(timeout=10)
+
+    def kill(self) -> None:
+        """SIGKILL: the server dies without any chance to clean up."""
+        assert self.proc is not None
+        self.proc.kill()
+        self.proc.wait(timeout=10)
+
+
+# ---------------------------------------------------------------------------- zips
+def zip_folder(folder: Path, top: str | None = None, stored: bool = True) -> bytes:
+    """Zip `folder`'s files, at the root or inside `top/`."""
+    buf = io.BytesIO()
+    method = zipfile.ZIP_STORED if stored else zipfile.ZIP_DEFLATED
+    with zipfile.ZipFile(buf, "w", compression=method) as zf:
+        for path in sorted(folder.rglob("*")):
+            if path.is_file():
+                rel = path.relative_to(folder).as_posix()
+                zf.write(path, arcname=f"{top}/{rel}" if top else rel)
+    return buf.getvalue()
+
+
+def zip_members(members: dict[str, bytes]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+    return buf.getvalue()
+
+
+def ping_pong_sequence(src: Path, dest: Path, frames: int, quality: int = 85) -> Path:
+    """A long vslam-folder sequence: `src`'s frames forward, backward, forward... as JPEG.
+
+    Cheap to make (each distinct image is encoded once) and slow enough to run (a few seconds)
+    for tests that must catch a job while it runs.
+    """
+    if dest.exists():
+        shutil.rmtree(dest)
+    (dest / "left").mkdir(parents=True)
+    (dest / "right").mkdir()
+    shutil.copy(src / "calib.yaml", dest / "calib.yaml")
+    lefts = sorted((src / "left").iterdir())
+    rights = sorted((src / "right").iterdir())
+    n = len(lefts)
+    cache: dict[tuple[str, int], bytes] = {}
+    i, step = 0, 1
+    for k in range(frames):
+        for side, files in (("left", lefts), ("right", rights)):
+            if (side, i) not in cache:
+                img = cv2.imread(str(files[i]), cv2.IMREAD_GRAYSCALE)
+                ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+                assert ok
+                cache[(side, i)] = buf.tobytes()
+            (dest / side / f"{k:06d}.jpg").write_bytes(cache[(side, i)])
+        if not 0 <= i + step < n:
+            step = -step
+        i += step
+    (dest / "times.txt").write_text("".join(f"{0.1 * k:.6f}\n" for k in range(frames)))
+    return dest

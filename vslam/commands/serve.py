@@ -1,0 +1,103 @@
+"""`vslam serve`: run the HTTP service (FastAPI under uvicorn)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+class _RedactTokens(logging.Filter):
+    """Masks `?token=` values in uvicorn's access log lines."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        from server.auth import redact
+
+        if isinstance(record.args, tuple):
+            record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
+        return True
+
+
+def register(app: typer.Typer) -> None:
+    """Add the `serve` command to the `vslam` CLI."""
+
+    @app.command()
+    def serve(
+        host: Annotated[
+            str | None,
+            typer.Option(help="Interface to listen on (default 127.0.0.1, env VSLAM_HOST)."),
+        ] = None,
+        port: Annotated[
+            int | None, typer.Option(min=0, max=65535, help="TCP port (default 8000).")
+        ] = None,
+        data_dir: Annotated[
+            Path | None,
+            typer.Option(help="Job store, uploads, results (default ~/.local/share/vslam)."),
+        ] = None,
+        workers: Annotated[
+            int | None, typer.Option(min=1, help="Job worker processes (default 2).")
+        ] = None,
+        insecure: Annotated[
+            bool,
+            typer.Option(
+                "--insecure", help="Allow a non-loopback host without VSLAM_API_TOKEN set."
+            ),
+        ] = False,
+        log_level: Annotated[
+            str | None, typer.Option(help="debug | info | warning | error")
+        ] = None,
+    ) -> None:
+        """Serve the REST job API and live WebSocket sessions (token: env VSLAM_API_TOKEN)."""
+        from pydantic import ValidationError
+
+        from server.settings import Settings, is_loopback
+
+        overrides = {
+            k: v
+            for k, v in {
+                "host": host,
+                "port": port,
+                "data_dir": data_dir,
+                "workers": workers,
+                "log_level": log_level,
+            }.items()
+            if v is not None
+        }
+        try:
+            settings = Settings(**overrides)
+        except ValidationError as exc:
+            typer.echo(f"error: invalid settings: {exc}", err=True)
+            raise typer.Exit(2) from None
+        if not is_loopback(settings.host) and settings.token is None and not insecure:
+            typer.echo(
+                f"error: refusing to listen on {settings.host} without an API token; set "
+                "VSLAM_API_TOKEN (or pass --insecure to serve without authentication)",
+                err=True,
+            )
+            raise typer.Exit(2)
+        level = settings.log_level.lower()
+        logging.basicConfig(
+            level=getattr(logging, level.upper(), logging.INFO),
+            format="%(levelname)s %(name)s: %(message)s",
+        )
+        if not is_loopback(settings.host) and settings.token is None:
+            logging.getLogger("vslam.serve").warning(
+                "serving on %s WITHOUT authentication (--insecure)", settings.host
+            )
+        import uvicorn
+
+        from server.app import create_app
+
+        logging.getLogger("uvicorn.access").addFilter(_RedactTokens())
+        uvicorn.run(
+            create_app(settings),
+            host=settings.host,
+            port=settings.port,
+            log_level=level,
+            ws_max_size=settings.max_frame_bytes + 65536,
+            # Frames are PNG/JPEG already: deflating them again only costs CPU and latency.
+            ws_per_message_deflate=False,
+            timeout_graceful_shutdown=10,
+        )
