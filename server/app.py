@@ -6,12 +6,13 @@ Routes (all but `/healthz` need the API token when one is configured):
     GET    /healthz
     GET    /docs, /openapi.json
     POST   /v1/jobs                       multipart: file=<zip>, options=<JSON JobOptions>
-    GET    /v1/jobs?limit=&offset=&state=
+                                          (mode "slam": stereo sequence; "sfm": image set)
+    GET    /v1/jobs?limit=&offset=&state=&mode=
     GET    /v1/jobs/{id}
     POST   /v1/jobs/{id}/cancel
     DELETE /v1/jobs/{id}
     GET    /v1/jobs/{id}/trajectory?format=tum|kitti|euroc[&keyframes=true]
-    GET    /v1/jobs/{id}/map.ply | /summary | /results.zip
+    GET    /v1/jobs/{id}/map.ply | /summary | /results.zip | /viewer
     WS     /v1/jobs/{id}/events
     POST   /v1/sessions                   JSON SessionCreate
     GET    /v1/sessions, /v1/sessions/{id}
@@ -49,7 +50,16 @@ from server.auth import authorize_websocket, deny, require_token
 from server.db import JobStore
 from server.events import EventHub
 from server.jobs import JobManager
-from server.models import ErrorBody, JobList, JobOut, JobState, SessionOut, job_out
+from server.models import (
+    ErrorBody,
+    JobList,
+    JobMode,
+    JobOut,
+    JobState,
+    SessionOut,
+    job_out,
+    results_kind,
+)
 from server.options import LAYOUT_PRESETS, JobOptions, SessionCreate, pipeline_config
 from server.sessions import (
     CLOSE,
@@ -64,11 +74,13 @@ from server.uploads import (
     Limits,
     UploadError,
     extract_zip,
+    locate_images,
     locate_sequence,
     open_and_validate,
     receive_upload,
     relative_message,
     remove_tree,
+    validate_images,
 )
 from server.viewers import ViewerRegistry
 from server.worker import RESULTS_ZIP
@@ -146,6 +158,19 @@ def _prepare_upload(staging: Path, options: JobOptions, limits: Limits) -> dict[
     dest = staging / "sequence"
     extracted = extract_zip(staging / "upload.zip", dest, limits)
     (staging / "upload.zip").unlink(missing_ok=True)
+    if options.mode == "sfm":
+        root = locate_images(dest)
+        try:
+            names = validate_images(root)
+        except SequenceError as exc:
+            raise ApiError(422, "invalid_images", relative_message(str(exc), dest)) from None
+        return {
+            "layout": "images",
+            "preset": None,
+            "frames": len(names),
+            "sequence_path": str(root.relative_to(staging)),
+            "extracted": extracted,
+        }
     try:
         root, layout = locate_sequence(dest)
     except SequenceError as exc:
@@ -183,14 +208,16 @@ _UPLOAD_BODY = {
                         "file": {
                             "type": "string",
                             "format": "binary",
-                            "description": "Zip of a KITTI, EuRoC or vslam-folder sequence, at "
-                            "the root or inside one top-level folder.",
+                            "description": "Zip of a KITTI, EuRoC or vslam-folder sequence "
+                            "(mode slam) or of monocular images (mode sfm), at the root or "
+                            "inside one top-level folder.",
                         },
                         "options": {
                             "type": "string",
                             "description": "JSON JobOptions, e.g. "
                             '{"preset": "kitti", "max_frames": 100, "backend": true, '
-                            '"keyframes": {"max_gap": 8}}',
+                            '"keyframes": {"max_gap": 8}} or '
+                            '{"mode": "sfm", "matching": "exhaustive", "max_image_size": 1200}',
                         },
                     },
                 }
@@ -210,12 +237,17 @@ _UPLOAD_BODY = {
         400: {"model": ErrorBody, "description": "Not a zip, empty, unsafe member names."},
         413: {"model": ErrorBody, "description": "Upload, uncompressed size or file count limit."},
         415: {"model": ErrorBody, "description": "Not a multipart/form-data body."},
-        422: {"model": ErrorBody, "description": "Unknown layout, bad sequence or options."},
+        422: {
+            "model": ErrorBody,
+            "description": "Unknown layout, bad sequence, too few or corrupt images (sfm) or "
+            "bad options.",
+        },
         429: {"model": ErrorBody, "description": "Too many queued jobs."},
     },
 )
 async def submit_job(request: Request, ctx: Ctx) -> JSONResponse:
-    """Upload a zipped sequence; it is validated completely before it is queued."""
+    """Upload a zipped sequence (or, with `"mode": "sfm"`, a zipped set of monocular images);
+    it is validated completely (every image decoded) before it is queued."""
     settings = ctx.settings
     queued = await asyncio.to_thread(ctx.store.count, db.QUEUED)
     if queued >= settings.max_queued_jobs:
@@ -254,6 +286,7 @@ async def submit_job(request: Request, ctx: Ctx) -> JSONResponse:
                 input_bytes=upload.size,
                 input_files=extracted.files,
                 ignored_files=extracted.ignored,
+                mode=options.mode,
             )
         )
     except UploadError as exc:
@@ -262,8 +295,9 @@ async def submit_job(request: Request, ctx: Ctx) -> JSONResponse:
         remove_tree(staging)
     ctx.jobs.wake()
     log.info(
-        "job %s queued: %s, %s layout, %d frames, preset %s",
+        "job %s queued: %s job, %s, %s layout, %d frames, preset %s",
         job_id,
+        options.mode,
         upload.filename,
         prepared["layout"],
         prepared["frames"],
@@ -278,9 +312,10 @@ def list_jobs(
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0)] = 0,
     state: JobState | None = None,
+    mode: JobMode | None = None,
 ) -> dict[str, Any]:
-    """Jobs, newest first."""
-    items, total = ctx.store.list_jobs(limit=limit, offset=offset, state=state)
+    """Jobs, newest first (optionally only those in `state` / of `mode`)."""
+    items, total = ctx.store.list_jobs(limit=limit, offset=offset, state=state, mode=mode)
     next_offset = offset + len(items) if offset + len(items) < total else None
     return {
         "items": [job_out(j) for j in items],
@@ -304,7 +339,8 @@ def get_job(job_id: str, ctx: Ctx) -> dict[str, Any]:
     responses={**ERRORS, 409: {"model": ErrorBody, "description": "The job already ended."}},
 )
 def cancel_job(job_id: str, ctx: Ctx) -> JSONResponse:
-    """Cancel a queued job (at once) or a running one (it stops after the current frame).
+    """Cancel a queued job (at once) or a running one (it stops after the current frame; an SfM
+    job within about a second, or after feature matching when it is matching).
     202 while the cancellation is under way, 200 if the job is already canceled."""
     job = _job_or_404(ctx, job_id)
     if job["state"] == db.CANCELED:
@@ -331,10 +367,19 @@ def delete_job(job_id: str, ctx: Ctx) -> Response:
 
 
 def _result(ctx: ServiceContext, job_id: str, name: str) -> Path:
-    job = _job_or_404(ctx, job_id)
-    if job["state"] != db.SUCCEEDED:
+    """A result file of a succeeded job, or of a failed SfM job whose partial results are kept
+    (its `results` is "partial"; its summary says complete=false)."""
+    return _result_of(ctx, _job_or_404(ctx, job_id), name)
+
+
+def _result_of(ctx: ServiceContext, job: dict[str, Any], name: str) -> Path:
+    job_id = job["id"]
+    if results_kind(job) is None:
         raise ApiError(
-            409, "no_results", f"job {job_id} is {job['state']}; only a succeeded job has results"
+            409,
+            "no_results",
+            f"job {job_id} is {job['state']}; only a succeeded job (or a failed SfM job with "
+            "partial results) has results",
         )
     path = ctx.jobs.results_dir(job_id) / name
     if not path.is_file():
@@ -342,7 +387,10 @@ def _result(ctx: ServiceContext, job_id: str, name: str) -> Path:
     return path
 
 
-_RESULT_ERRORS = {**ERRORS, 409: {"model": ErrorBody, "description": "Job not succeeded."}}
+_RESULT_ERRORS = {
+    **ERRORS,
+    409: {"model": ErrorBody, "description": "The job has no results (not succeeded)."},
+}
 
 
 @jobs.get(
@@ -356,20 +404,26 @@ def job_trajectory(
     format: Literal["tum", "kitti", "euroc"] = "tum",  # noqa: A002
     keyframes: bool = False,
 ) -> FileResponse:
-    """The estimated trajectory (every frame, or only the keyframes in TUM format)."""
+    """The estimated trajectory (every frame, or only the keyframes in TUM format).
+
+    SfM jobs: one row per registered image, in image-name order; the TUM timestamp (and the
+    EuRoC one, in ns) is the image's index in that order, the scale arbitrary."""
+    job = _job_or_404(ctx, job_id)
     if keyframes:
         if format != "tum":
             raise ApiError(422, "invalid_request", "keyframes=true is only available as tum")
+        if job["mode"] == "sfm":
+            raise ApiError(422, "invalid_request", "keyframes=true applies to SLAM jobs only")
         name, media = "keyframes_tum.txt", "text/plain"
     else:
         name, media = _TRAJECTORY_FILES[format]
-    path = _result(ctx, job_id, name)
+    path = _result_of(ctx, job, name)
     return FileResponse(path, media_type=media, filename=f"{job_id}_{name}")
 
 
 @jobs.get("/{job_id}/map.ply", response_class=FileResponse, responses=_RESULT_ERRORS)
 def job_map(job_id: str, ctx: Ctx) -> FileResponse:
-    """The landmark map as a binary PLY point cloud."""
+    """The landmark map (SfM: the 3D points, with colours) as a binary PLY point cloud."""
     path = _result(ctx, job_id, "map.ply")
     return FileResponse(path, media_type="application/octet-stream", filename=f"{job_id}_map.ply")
 
@@ -381,21 +435,30 @@ async def job_viewer(job_id: str, ctx: Ctx) -> JSONResponse:
     One viser viewer per succeeded job, started on first request (on `VSLAM_VIEWER_HOST`,
     loopback by default, a free port) and kept until the job is deleted or more than
     `VSLAM_MAX_VIEWERS` are open. A running job's progress is followed over its events WebSocket.
+    SfM jobs show their registered cameras and points (no keyframes; arbitrary scale); a failed
+    SfM job with a partial model shows that model.
     """
-    _result(ctx, job_id, "summary.json")
-    url = await asyncio.to_thread(ctx.viewers.url_for, job_id, ctx.jobs.results_dir(job_id))
+    _result(ctx, job_id, "trajectory_tum.txt")
+    try:
+        url = await asyncio.to_thread(ctx.viewers.url_for, job_id, ctx.jobs.results_dir(job_id))
+    except (FileNotFoundError, ValueError) as exc:
+        message = relative_message(str(exc), ctx.jobs.results_dir(job_id))
+        raise ApiError(409, "no_viewer", f"cannot show job {job_id}: {message}") from None
     return JSONResponse({"job_id": job_id, "url": url})
 
 
 @jobs.get("/{job_id}/summary", responses=_RESULT_ERRORS)
 def job_summary(job_id: str, ctx: Ctx) -> FileResponse:
-    """summary.json: counts, fps, stage timings; ATE/RPE/drift when there is ground truth."""
+    """summary.json: counts, fps, stage timings; ATE/RPE/drift when there is ground truth.
+    SfM jobs: `status`, `complete`, `registered_images`, `total_images`, `unregistered_images`
+    (with reasons), `mean_reprojection_error_px`, cameras, timings."""
     return FileResponse(_result(ctx, job_id, "summary.json"), media_type="application/json")
 
 
 @jobs.get("/{job_id}/results.zip", response_class=FileResponse, responses=_RESULT_ERRORS)
 def job_results(job_id: str, ctx: Ctx) -> FileResponse:
-    """Everything `vslam run` writes (plus the EuRoC trajectory), zipped."""
+    """Everything `vslam run` writes (plus the EuRoC trajectory), zipped; for SfM jobs what
+    `vslam sfm` writes, including the COLMAP model in `sparse/0/`."""
     path = _result(ctx, job_id, RESULTS_ZIP)
     return FileResponse(path, media_type="application/zip", filename=f"{job_id}_results.zip")
 
@@ -507,7 +570,8 @@ async def _until_disconnect(websocket: WebSocket) -> None:
 @streams.websocket("/v1/jobs/{job_id}/events")
 async def job_events(websocket: WebSocket, job_id: str) -> None:
     """Job events: first `{"type": "state", "job": ...}` (the current record), then `progress`,
-    `pose`, `keyframe`, `map`, `lost` and `state` events; closed after the terminal state."""
+    `pose`, `keyframe`, `map`, `lost` and `state` events; closed after the terminal state.
+    SfM jobs send `progress` (`stage`, `fraction`, `frames_total`) and `state` events only."""
     if not await authorize_websocket(websocket):
         return
     ctx: ServiceContext = websocket.app.state.ctx

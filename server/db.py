@@ -5,6 +5,10 @@ thread); writes are single statements or short `BEGIN IMMEDIATE` transactions, s
 never wait. Every state change a worker reports is conditional on the job still being in the
 state and attempt the worker was given, so a late message from a worker that was written off
 (server restart, cancel timeout) can never overwrite the record.
+
+Schema 2 added `mode` ('slam' | 'sfm'), `fraction` and `stage` (SfM progress) and
+`partial_results`; a schema-1 store is migrated in place when it is opened (`ALTER TABLE ...
+ADD COLUMN`, existing jobs become 'slam' jobs).
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = (
     "queued",
@@ -58,16 +62,31 @@ CREATE TABLE IF NOT EXISTS jobs (
     error            TEXT,
     cancel_requested INTEGER NOT NULL DEFAULT 0,
     attempt          INTEGER NOT NULL DEFAULT 0,
-    summary          TEXT
+    summary          TEXT,
+    mode             TEXT NOT NULL DEFAULT 'slam',
+    fraction         REAL,
+    stage            TEXT,
+    partial_results  INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (state, created_at);
 CREATE INDEX IF NOT EXISTS jobs_by_created ON jobs (created_at);
 """
 
-#: Columns a worker's progress / result report may set.
+#: Columns added after schema 1, with their definitions (added to an older store on open).
+_ADDED_COLUMNS: dict[str, str] = {
+    "mode": "TEXT NOT NULL DEFAULT 'slam'",
+    "fraction": "REAL",
+    "stage": "TEXT",
+    "partial_results": "INTEGER NOT NULL DEFAULT 0",
+}
+
+#: Columns a worker's progress report may set.
 _PROGRESS_FIELDS = frozenset(
     {"frames_total", "frames_done", "fps", "keyframes", "landmarks", "lost_frames"}
+    | {"fraction", "stage"}
 )
+#: ... and its final report.
+_FINISH_FIELDS = _PROGRESS_FIELDS | {"partial_results"}
 
 
 def _row(row: sqlite3.Row | None) -> dict[str, Any] | None:
@@ -77,6 +96,7 @@ def _row(row: sqlite3.Row | None) -> dict[str, Any] | None:
     job["options"] = json.loads(job["options"] or "{}")
     job["summary"] = json.loads(job["summary"]) if job["summary"] else None
     job["cancel_requested"] = bool(job["cancel_requested"])
+    job["partial_results"] = bool(job["partial_results"])
     return job
 
 
@@ -90,15 +110,29 @@ class JobStore:
         self._all: list[sqlite3.Connection] = []
         self._all_lock = threading.Lock()
         conn = self._conn()
-        conn.executescript(_SCHEMA)  # idempotent; executescript commits by itself
         version = conn.execute("PRAGMA user_version").fetchone()[0]
-        if version == 0:
-            conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
-        elif version > SCHEMA_VERSION:
+        if version > SCHEMA_VERSION:
             raise RuntimeError(
                 f"{self.path}: job store schema {version} is newer than this server's "
                 f"({SCHEMA_VERSION}); upgrade vslam"
             )
+        conn.executescript(_SCHEMA)  # idempotent; executescript commits by itself
+        self._migrate(conn)
+        if version < SCHEMA_VERSION:
+            conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+
+    def _migrate(self, conn: sqlite3.Connection) -> None:
+        """Add the columns a store created by an older server lacks (idempotent)."""
+        have = {row["name"] for row in conn.execute("PRAGMA table_info(jobs)")}
+        for name, definition in _ADDED_COLUMNS.items():
+            if name in have:
+                continue
+            try:
+                conn.execute(f"ALTER TABLE jobs ADD COLUMN {name} {definition}")
+                log.info("%s: added the column jobs.%s", self.path, name)
+            except sqlite3.OperationalError as exc:  # another process added it first
+                if "duplicate column" not in str(exc).lower():
+                    raise
 
     # ------------------------------------------------------------------ connections
     def _conn(self) -> sqlite3.Connection:
@@ -141,10 +175,15 @@ class JobStore:
         return _row(row)
 
     def list_jobs(
-        self, limit: int = 50, offset: int = 0, state: str | None = None
+        self, limit: int = 50, offset: int = 0, state: str | None = None, mode: str | None = None
     ) -> tuple[list[dict[str, Any]], int]:
-        """(jobs newest first, total count), optionally only those in `state`."""
-        where, args = ("WHERE state = ?", [state]) if state else ("", [])
+        """(jobs newest first, total count), optionally only those in `state` / of `mode`."""
+        conds, args = [], []
+        for column, value in (("state", state), ("mode", mode)):
+            if value:
+                conds.append(f"{column} = ?")
+                args.append(value)
+        where = f"WHERE {' AND '.join(conds)}" if conds else ""
         conn = self._conn()
         total = conn.execute(f"SELECT COUNT(*) FROM jobs {where}", args).fetchone()[0]
         rows = conn.execute(
@@ -172,13 +211,14 @@ class JobStore:
         input_bytes: int,
         input_files: int,
         ignored_files: int,
+        mode: str = "slam",
     ) -> dict[str, Any]:
         now = time.time()
         with self._tx() as conn:
             conn.execute(
                 "INSERT INTO jobs (id, state, created_at, updated_at, name, layout, preset, "
-                "options, sequence_path, frames_total, input_bytes, input_files, ignored_files) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "options, sequence_path, frames_total, input_bytes, input_files, ignored_files, "
+                "mode) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     job_id,
                     QUEUED,
@@ -193,6 +233,7 @@ class JobStore:
                     input_bytes,
                     input_files,
                     ignored_files,
+                    mode,
                 ),
             )
         job = self.get(job_id)
@@ -210,7 +251,8 @@ class JobStore:
                 return None
             conn.execute(
                 "UPDATE jobs SET state = ?, started_at = ?, updated_at = ?, attempt = attempt + 1, "
-                "frames_done = 0, error = NULL WHERE id = ?",
+                "frames_done = 0, fraction = NULL, stage = NULL, partial_results = 0, "
+                "error = NULL WHERE id = ?",
                 (RUNNING, now, now, row["id"]),
             )
         return self.get(row["id"])
@@ -250,7 +292,7 @@ class JobStore:
     ) -> bool:
         """running -> `state` (a terminal state) if the job is still at `attempt`."""
         assert state in TERMINAL, state
-        cols = {k: v for k, v in fields.items() if k in _PROGRESS_FIELDS}
+        cols = {k: v for k, v in fields.items() if k in _FINISH_FIELDS}
         cols["error"] = error
         cols["summary"] = json.dumps(summary) if summary is not None else None
         now = time.time()
@@ -279,7 +321,7 @@ class JobStore:
             if requeue and row["attempt"] < max_attempts:
                 conn.execute(
                     "UPDATE jobs SET state = ?, started_at = NULL, frames_done = 0, "
-                    "updated_at = ?, error = ? WHERE id = ?",
+                    "fraction = NULL, stage = NULL, updated_at = ?, error = ? WHERE id = ?",
                     (QUEUED, now, f"re-queued: {reason}", job_id),
                 )
                 return QUEUED

@@ -97,7 +97,8 @@ class JobManager:
 
     def _cleanup_stale(self) -> None:
         """Remove what a crash can leave: partial work folders, folders without a job record,
-        inputs of finished jobs, results of jobs that did not succeed."""
+        inputs of finished jobs, results of jobs that did not succeed (except the partial
+        results a failed SfM job keeps)."""
         jobs_dir = self.settings.jobs_dir
         if not jobs_dir.is_dir():
             return
@@ -110,8 +111,8 @@ class JobManager:
             elif job["state"] in db.TERMINAL:
                 if not self.settings.keep_inputs:
                     remove_tree(folder / "sequence")
-                if job["state"] != db.SUCCEEDED:  # results of a run that was written off
-                    remove_tree(folder / "results")
+                if job["state"] != db.SUCCEEDED and not job["partial_results"]:
+                    remove_tree(folder / "results")  # results of a run that was written off
         for job_id in self.store.ids(db.QUEUED):
             job = self.store.get(job_id)
             if job and not (self.job_dir(job_id) / (job["sequence_path"] or "-")).is_dir():
@@ -381,6 +382,8 @@ class JobManager:
             task = {
                 "job_id": job["id"],
                 "attempt": job["attempt"],
+                "mode": job["mode"],
+                "frames_total": job["frames_total"],
                 "sequence": str(job_dir / job["sequence_path"]),
                 "extract_root": str(job_dir / "sequence"),
                 "work_dir": str(job_dir / f".work-{job['attempt']}"),

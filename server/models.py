@@ -11,6 +11,7 @@ from pydantic import BaseModel, Field
 from server.options import Calibration
 
 JobState = Literal["queued", "running", "succeeded", "failed", "canceled"]
+JobMode = Literal["slam", "sfm"]
 
 
 class ErrorBody(BaseModel):
@@ -19,9 +20,14 @@ class ErrorBody(BaseModel):
 
 
 class Progress(BaseModel):
-    frames_done: int
-    frames_total: int
-    fraction: float
+    frames_done: int = Field(
+        description="SLAM: frames processed. SfM: images registered (set when the job ends)."
+    )
+    frames_total: int = Field(description="SLAM: frames to process. SfM: images uploaded.")
+    fraction: float = Field(
+        description="0..1. SLAM: frames_done / frames_total. SfM: overall progress over the "
+        "stages (1.0 once the reconstruction has ended, whatever its outcome)."
+    )
 
 
 class Timing(BaseModel):
@@ -31,7 +37,13 @@ class Timing(BaseModel):
 
 class JobOut(BaseModel):
     id: str
+    mode: JobMode = Field(description="'slam' (stereo sequence) or 'sfm' (monocular image set).")
     state: JobState
+    results: Literal["complete", "partial"] | None = Field(
+        description="'complete': the job succeeded and its results are downloadable. "
+        "'partial': the job failed (an SfM job that did not register every image) but what it "
+        "produced is kept and downloadable; its summary says complete=false. null: no results."
+    )
     name: str | None = Field(description="File name of the uploaded zip.")
     layout: str | None
     preset: str | None
@@ -40,6 +52,9 @@ class JobOut(BaseModel):
     started_at: str | None
     finished_at: str | None
     progress: Progress
+    stage: str | None = Field(
+        description="SfM: the current stage, extract, match, map, write or done (null for SLAM)."
+    )
     fps: float | None
     keyframes: int | None
     landmarks: int | None
@@ -86,6 +101,15 @@ def iso(ts: float | None) -> str | None:
     return datetime.fromtimestamp(ts, tz=UTC).isoformat(timespec="milliseconds")
 
 
+def results_kind(job: dict[str, Any]) -> Literal["complete", "partial"] | None:
+    """'complete' (succeeded), 'partial' (failed, partial results kept) or None (no results)."""
+    if job["state"] == "succeeded":
+        return "complete"
+    if job["state"] == "failed" and job.get("partial_results"):
+        return "partial"
+    return None
+
+
 def job_out(job: dict[str, Any]) -> dict[str, Any]:
     """The public JSON of a job record (see JobOut)."""
     now = time.time()
@@ -96,16 +120,19 @@ def job_out(job: dict[str, Any]) -> dict[str, Any]:
     run_s = None if started is None else (finished or now) - started
     base = f"/v1/jobs/{job['id']}"
     links = {"self": base, "events": f"{base}/events", "cancel": f"{base}/cancel"}
-    if job["state"] == "succeeded":
-        links.update(
-            trajectory=f"{base}/trajectory?format=tum",
-            map=f"{base}/map.ply",
-            summary=f"{base}/summary",
-            results=f"{base}/results.zip",
-        )
+    results = results_kind(job)
+    if results is not None:
+        if results == "complete" or done > 0:  # a partial SfM model with registered images
+            links.update(trajectory=f"{base}/trajectory?format=tum", map=f"{base}/map.ply")
+        links.update(summary=f"{base}/summary", results=f"{base}/results.zip")
+    fraction = job.get("fraction")
+    if fraction is None:
+        fraction = done / total if total else 0.0
     return {
         "id": job["id"],
+        "mode": job.get("mode") or "slam",
         "state": job["state"],
+        "results": results,
         "name": job["name"],
         "layout": job["layout"],
         "preset": job["preset"],
@@ -116,8 +143,9 @@ def job_out(job: dict[str, Any]) -> dict[str, Any]:
         "progress": {
             "frames_done": done,
             "frames_total": total,
-            "fraction": round(done / total, 4) if total else 0.0,
+            "fraction": round(float(fraction), 4),
         },
+        "stage": job.get("stage"),
         "fps": job["fps"],
         "keyframes": job["keyframes"],
         "landmarks": job["landmarks"],

@@ -8,13 +8,46 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 if TYPE_CHECKING:
     from vslam.geometry import StereoCamera
     from vslam.pipeline import PipelineConfig
 
 Preset = Literal["kitti", "kitti_accurate", "euroc", "synthetic", "default"]
+JobMode = Literal["slam", "sfm"]
+#: COLMAP camera models (`vslam.sfm.CAMERA_MODELS`, spelled out so that the API process does not
+#: import pycolmap; tests/test_service.py checks that they agree).
+CameraModel = Literal[
+    "SIMPLE_PINHOLE",
+    "PINHOLE",
+    "SIMPLE_RADIAL",
+    "SIMPLE_RADIAL_FISHEYE",
+    "RADIAL",
+    "RADIAL_FISHEYE",
+    "OPENCV",
+    "OPENCV_FISHEYE",
+    "FULL_OPENCV",
+    "FOV",
+    "THIN_PRISM_FISHEYE",
+    "RAD_TAN_THIN_PRISM_FISHEYE",
+    "SIMPLE_DIVISION",
+    "DIVISION",
+    "SIMPLE_FISHEYE",
+    "FISHEYE",
+    "EUCM",
+    "EQUIRECTANGULAR",
+]
+
+#: Options that only apply to one job mode (giving one in the other mode is a 422).
+SLAM_ONLY_OPTIONS: tuple[str, ...] = ("preset", "backend", "keyframes", "max_frames")
+SFM_ONLY_OPTIONS: tuple[str, ...] = ("matching", "camera_model", "max_image_size")
+#: run_sfm's defaults for the SfM options a job leaves unset.
+SFM_DEFAULTS: dict[str, Any] = {
+    "matching": "sequential",
+    "camera_model": "SIMPLE_RADIAL",
+    "max_image_size": 1600,
+}
 
 #: Preset used for a layout when the job does not name one (same choice as `vslam run`).
 LAYOUT_PRESETS: dict[str, str] = {"kitti": "kitti", "euroc": "euroc", "folder": "synthetic"}
@@ -50,9 +83,41 @@ class RunOptions(BaseModel):
 
 
 class JobOptions(RunOptions):
-    """The optional `options` JSON form field of `POST /v1/jobs`."""
+    """The optional `options` JSON form field of `POST /v1/jobs`.
 
+    `mode` "slam" (default): the zip is a stereo sequence; `preset`, `backend`, `keyframes` and
+    `max_frames` apply. `mode` "sfm": the zip is a set of monocular images reconstructed by
+    structure from motion (pycolmap); `matching`, `camera_model` and `max_image_size` apply.
+    """
+
+    mode: JobMode = Field(
+        "slam", description="'slam' (stereo sequence) or 'sfm' (monocular image set, pycolmap)."
+    )
     max_frames: int | None = Field(None, ge=1, description="Process at most this many frames.")
+    matching: Literal["sequential", "exhaustive"] | None = Field(
+        None,
+        description="SfM: 'sequential' (ordered captures, default) or 'exhaustive' (all pairs).",
+    )
+    camera_model: CameraModel | None = Field(
+        None, description="SfM: COLMAP camera model to estimate (default SIMPLE_RADIAL)."
+    )
+    max_image_size: int | None = Field(
+        None,
+        ge=64,
+        le=16384,
+        description="SfM: longer image side (px) for feature extraction (default 1600).",
+    )
+
+    @model_validator(mode="after")
+    def _options_fit_the_mode(self) -> JobOptions:
+        wrong = SLAM_ONLY_OPTIONS if self.mode == "sfm" else SFM_ONLY_OPTIONS
+        given = [name for name in wrong if name in self.model_fields_set]
+        if given:
+            other = "slam" if self.mode == "sfm" else "sfm"
+            raise ValueError(
+                f"{', '.join(given)} only apply to mode '{other}', not to mode '{self.mode}'"
+            )
+        return self
 
 
 class Calibration(BaseModel):
@@ -88,6 +153,11 @@ class SessionCreate(RunOptions):
 
     calibration: Calibration
     preset: Preset | None = Field(None, description="Pipeline preset (default: 'default').")
+
+
+def sfm_options(options: dict[str, Any]) -> dict[str, Any]:
+    """run_sfm's `matching`, `camera_model` and `max_image_size` from a JobOptions dict."""
+    return {k: options.get(k) or default for k, default in SFM_DEFAULTS.items()}
 
 
 _KEYFRAME_FIELDS = {

@@ -1,5 +1,5 @@
 """Hostile-input handling for job uploads: streaming multipart receive, safe zip extraction,
-layout detection and full validation.
+layout detection and full validation (of a stereo sequence, or of an SfM image set).
 
 Every rejection raises `UploadError(status, code, message)`; the API turns it into a 4xx JSON
 body `{"detail": message, "code": code}`. Nothing is ever written outside the job's folder:
@@ -400,6 +400,45 @@ def open_and_validate(root: Path, max_frames: int | None) -> tuple[int, bool]:
     seq = open_sequence(root, max_frames=max_frames)
     frames = validate(seq)
     return frames, seq.groundtruth is not None
+
+
+def locate_images(dest: Path) -> Path:
+    """The folder of an SfM upload's images: the zip's root, or its single top-level folder
+    (images may be nested below either)."""
+    entries = [p for p in dest.iterdir() if not p.name.startswith(".")]
+    if len(entries) == 1 and entries[0].is_dir():
+        return entries[0]
+    return dest
+
+
+def list_sfm_images(root: Path) -> list[str]:
+    """Image files under `root` in the order SfM uses (`vslam.io.base.find_images`; importing
+    `vslam.sfm` would load pycolmap into the API process)."""
+    from vslam.io.base import find_images
+
+    return find_images(root)
+
+
+def validate_images(root: Path, minimum: int = 2) -> list[str]:
+    """Decode every image under `root` (see `list_sfm_images`); returns their names.
+
+    Raises:
+        SequenceError: fewer than `minimum` images, or an image that cannot be decoded (corrupt,
+            unsupported or over the pixel limit), naming the file.
+    """
+    from vslam.io.base import read_gray
+
+    names = list_sfm_images(root)
+    if len(names) < minimum:
+        found = f" ({', '.join(names)})" if names else ""
+        raise SequenceError(
+            f"SfM needs at least {minimum} images, the zip holds {len(names)}{found} (accepted: "
+            + ", ".join(IMAGE_EXTENSIONS)
+            + ")"
+        )
+    for name in names:
+        read_gray(root / name)
+    return names
 
 
 def remove_tree(path: Path) -> None:

@@ -8,7 +8,9 @@ server over a `multiprocessing.Pipe`:
     `("cancel", job_id, attempt)` and `("stop",)`.
     Messages to the server: `("ready", pid)`, `("event", job_id, attempt, event)` (progress,
     pose, keyframe and map events) and `("finished", job_id, attempt, state, error, fields)`.
-    The whole job (reading, pipeline with its GTSAM objects, writing results) happens here.
+    The whole job (reading, pipeline with its GTSAM objects, writing results) happens here;
+    so does an SfM job (`run_sfm_job`: pycolmap holds the GIL while it matches features, which
+    must never stall the API process).
     Results are written into a private folder, zipped, and the folder renamed into place, so
     the server never serves a partial file. Between frames the worker polls its pipe for a
     cancel (or stop) request; it stops everything when its parent process disappears (a
@@ -112,14 +114,21 @@ def event_payload(event: object) -> dict[str, Any] | None:
 
 # ---------------------------------------------------------------------------- jobs
 def _zip_results(folder: Path) -> None:
-    """results.zip of every result file, written under a temporary name then renamed."""
-    files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    """results.zip of every result file (subfolders too, e.g. an SfM job's `sparse/0/`), written
+    under a temporary name then renamed. Hidden files and folders are left out."""
+    files = sorted(
+        p
+        for p in folder.rglob("*")
+        if p.is_file()
+        and not any(part.startswith(".") for part in p.relative_to(folder).parts)
+        and p.relative_to(folder).as_posix() != RESULTS_ZIP
+    )
     fd, tmp = tempfile.mkstemp(prefix=".results.", suffix=".zip", dir=folder)
     os.close(fd)
     try:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             for path in files:
-                zf.write(path, arcname=path.name)
+                zf.write(path, arcname=path.relative_to(folder).as_posix())
         os.replace(tmp, folder / RESULTS_ZIP)
     finally:
         Path(tmp).unlink(missing_ok=True)
@@ -128,9 +137,12 @@ def _zip_results(folder: Path) -> None:
 def run_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str, str | None, dict]:
     """Run one job; returns (state, error, fields). `send(event_dict)` forwards events.
 
-    task keys: job_id, attempt, sequence (folder), extract_root (where the zip was extracted),
-    work_dir, results_dir, options (JobOptions dict), preset, layout, name.
+    task keys: job_id, attempt, mode, sequence (folder), extract_root (where the zip was
+    extracted), work_dir, results_dir, options (JobOptions dict), preset, layout, name,
+    frames_total. SfM jobs (mode "sfm") go to `run_sfm_job`.
     """
+    if task.get("mode") == "sfm":
+        return run_sfm_job(task, send, should_stop)
     from server.options import pipeline_config
     from server.uploads import relative_message
     from vslam.io import SequenceError, open_sequence, write_euroc
@@ -230,6 +242,132 @@ def run_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str, str
         if work.exists():
             import shutil
 
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _publish_results(work: Path, results: Path) -> None:
+    """Zip `work` and rename it to `results` (which then appears complete, in one step)."""
+    import shutil
+
+    _zip_results(work)
+    if results.exists():
+        shutil.rmtree(results)
+    os.replace(work, results)
+
+
+def _sfm_error(summary: dict[str, Any]) -> str:
+    """The job error of an SfM run that did not register every image."""
+    registered, total = summary["registered_images"], summary["total_images"]
+    missing = list(summary.get("unregistered_images") or [])
+    listed = ", ".join(missing[:8]) + (", ..." if len(missing) > 8 else "")
+    if summary["status"] == "incomplete":
+        return (
+            f"SfM registered only {registered} of {total} images (unregistered: {listed}); "
+            "the partial model is kept for download, its summary says complete=false"
+        )
+    return f"SfM failed: {summary.get('message') or 'no model'}"
+
+
+def run_sfm_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str, str | None, dict]:
+    """Run one SfM job (`vslam.sfm.run_sfm` on the uploaded images); like `run_job`.
+
+    Outcomes: every image registered -> "succeeded". Some or none registered (run_sfm's status
+    "incomplete" / "failed") -> "failed" with a message saying how many registered, and
+    `partial_results=True`: the results folder (partial model, summary.json with
+    `complete: false`) is still published, so it can be downloaded and inspected, but the job
+    never counts as succeeded. A stop request -> "canceled" (nothing published).
+    """
+    import json
+    import shutil
+    import threading
+
+    from server.options import sfm_options
+    from server.uploads import relative_message
+    from vslam.io import read_tum, write_euroc
+    from vslam.outputs import atomic_write
+    from vslam.sfm import SfmError, run_sfm
+
+    images = Path(task["sequence"])
+    extract_root = Path(task["extract_root"])
+    job_root = Path(task["results_dir"]).parent
+    work = Path(task["work_dir"])
+    results = Path(task["results_dir"])
+    total = int(task.get("frames_total") or 0)
+    # run_sfm polls should_stop from its watcher thread and from the mapper's callbacks while
+    # progress is sent from the main thread: one lock keeps the pipe's reads and writes whole.
+    lock = threading.Lock()
+    gone: list[bool] = []
+
+    def on_progress(stage: str, fraction: float) -> None:
+        if gone:
+            return
+        event = {
+            "type": "progress",
+            "stage": stage,
+            "fraction": round(float(fraction), 4),
+            "frames_total": total,
+        }
+        with lock:
+            try:
+                send(event)
+            except _ParentGone:  # run_sfm would swallow it; stop() ends the run
+                gone.append(True)
+
+    def stop() -> bool:
+        if gone:
+            return True
+        with lock:
+            try:
+                return bool(should_stop())
+            except _ParentGone:
+                gone.append(True)
+                return True
+
+    try:
+        summary = run_sfm(
+            images, work, progress=on_progress, should_stop=stop, **sfm_options(task["options"])
+        )
+        if gone:
+            raise _ParentGone
+        status = summary["status"]
+        if status == "cancelled":
+            return "canceled", None, {"frames_total": total}
+        # No server paths in what is served: file names relative to the results folder.
+        summary["images_dir"] = images.relative_to(extract_root).as_posix()
+        summary["files"] = [
+            Path(f).relative_to(work).as_posix() if Path(f).is_relative_to(work) else Path(f).name
+            for f in summary.get("files", [])
+        ]
+        summary.update(job_id=task["job_id"], sequence=task["name"], layout=task["layout"])
+        if (work / "trajectory_tum.txt").is_file():
+            traj = read_tum(work / "trajectory_tum.txt")
+            write_euroc(work / EUROC_FILE, traj.poses, traj.timestamps)
+            summary["files"].append(EUROC_FILE)
+        text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
+        atomic_write(work / "summary.json", lambda p: p.write_text(text))
+        _publish_results(work, results)
+        fields: dict[str, Any] = {
+            "frames_done": int(summary["registered_images"]),
+            "frames_total": int(summary["total_images"]),
+            "fraction": 1.0,
+            "stage": "done",
+            "landmarks": summary.get("points3D"),
+            "summary": summary,
+        }
+        if status == "complete" and summary.get("complete") is True:
+            return "succeeded", None, fields
+        fields["partial_results"] = True
+        return "failed", _sfm_error(summary), fields
+    except SfmError as exc:
+        return "failed", relative_message(str(exc), extract_root), {}
+    except _ParentGone:
+        raise
+    except Exception as exc:
+        log.error("job %s failed:\n%s", task["job_id"], traceback.format_exc())
+        message = relative_message(f"{type(exc).__name__}: {exc}", job_root)
+        return "failed", f"internal error: {message}", {}
+    finally:
+        if work.exists():
             shutil.rmtree(work, ignore_errors=True)
 
 

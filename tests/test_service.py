@@ -903,3 +903,271 @@ def test_live_session_backpressure_drops_frames_with_a_counter(
     assert info["frames_processed"] == len(poses)
     assert client.delete(f"/v1/sessions/{sid}").status_code == 204
     assert_healthy(server)
+
+
+# ----------------------------------------------------------------------------- SfM jobs
+SFM_OPTIONS = {"mode": "sfm", "max_image_size": 800, "matching": "sequential"}
+SFM_IMAGES = 6  # lund_door's first 6 photos register completely at 800 px (~11 s on 2 cores)
+
+
+def _lund_images(count: int) -> list[Path]:
+    images = sorted((require_data("lund_door") / "images").glob("*.JPG"))
+    assert len(images) >= count
+    return images[:count]
+
+
+def _sfm_zip(files: dict[str, bytes]) -> bytes:
+    return zip_members(files)
+
+
+def _job_events(server: ServiceProcess, job_id: str, timeout: float = 120.0) -> list[dict]:
+    with ws_connect(f"{server.ws_url}/v1/jobs/{job_id}/events", token=TOKEN) as ws:
+        return list(ws_messages(ws, timeout=timeout))
+
+
+def _lines(text: str) -> list[str]:
+    return [line for line in text.splitlines() if line.strip() and not line.startswith("#")]
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_sfm_job_registers_every_image(client: httpx.Client, server, tmp_path: Path) -> None:
+    """6 door photos nested inside one top-level folder: a complete SfM job, every result."""
+    images = _lund_images(SFM_IMAGES)
+    data = _sfm_zip({f"lund_door/images/{p.name}": p.read_bytes() for p in images})
+    t0 = time.monotonic()
+    r = submit(client, data, SFM_OPTIONS, name="lund_door.zip")
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert job["mode"] == "sfm" and job["layout"] == "images" and job["preset"] is None
+    assert job["options"] == SFM_OPTIONS
+    assert job["progress"]["frames_total"] == SFM_IMAGES and job["results"] is None
+
+    events = _job_events(server, job["id"])
+    run_s = time.monotonic() - t0
+    assert events[-1]["type"] == "state" and events[-1]["job"]["state"] == "succeeded", events[-1]
+    progress = [e for e in events if e["type"] == "progress"]
+    fractions = [e["fraction"] for e in progress]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    assert {"extract", "match", "map"} <= {e["stage"] for e in progress}
+    assert all(e["frames_total"] == SFM_IMAGES for e in progress)
+    logging.getLogger(__name__).info("SfM job of %d images: %.1f s", SFM_IMAGES, run_s)
+
+    job = get_job(client, job["id"])
+    assert job["state"] == "succeeded" and job["error"] is None and job["results"] == "complete"
+    assert job["progress"] == {
+        "frames_done": SFM_IMAGES,
+        "frames_total": SFM_IMAGES,
+        "fraction": 1.0,
+    }
+    assert job["stage"] == "done" and job["landmarks"] > 100
+    base = f"/v1/jobs/{job['id']}"
+    assert {"trajectory", "map", "summary", "results"} <= set(job["links"])
+
+    summary = client.get(f"{base}/summary").json()
+    assert summary["status"] == "complete" and summary["complete"] is True
+    assert summary["registered_images"] == summary["total_images"] == SFM_IMAGES
+    assert summary["unregistered_images"] == []
+    assert summary["mean_reprojection_error_px"] < 2.0
+    assert summary["images"] == [f"images/{p.name}" for p in images]
+    assert summary["images_dir"] == "lund_door" and summary["sequence"] == "lund_door.zip"
+    assert str(server.data_dir) not in json.dumps(summary)  # no server paths
+
+    tum = client.get(f"{base}/trajectory", params={"format": "tum"})
+    assert tum.status_code == 200, tum.text
+    assert len(_lines(tum.text)) == summary["registered_images"]
+    (tmp_path / "traj.txt").write_text(tum.text)
+    assert len(read_tum(tmp_path / "traj.txt").poses) == SFM_IMAGES
+    for fmt in ("kitti", "euroc"):
+        r = client.get(f"{base}/trajectory", params={"format": fmt})
+        assert r.status_code == 200, (fmt, r.text)
+        assert len(_lines(r.text)) == SFM_IMAGES, fmt  # (EuRoC's header is a # comment)
+    r = client.get(f"{base}/trajectory", params={"keyframes": "true"})
+    assert r.status_code == 422 and "SLAM jobs only" in r.json()["detail"]
+
+    ply = client.get(f"{base}/map.ply")
+    assert ply.status_code == 200
+    (tmp_path / "map.ply").write_bytes(ply.content)
+    points, colors = read_ply(tmp_path / "map.ply")
+    assert len(points) == summary["points3D"] == job["landmarks"] and colors is not None
+
+    zipped = client.get(f"{base}/results.zip")
+    assert zipped.status_code == 200 and zipped.headers["content-type"] == "application/zip"
+    with zipfile.ZipFile(io.BytesIO(zipped.content)) as zf:
+        names = set(zf.namelist())
+        assert {"trajectory_tum.txt", "trajectory_kitti.txt", "trajectory_euroc.csv"} <= names
+        assert {"map.ply", "summary.json"} <= names
+        assert {"sparse/0/cameras.bin", "sparse/0/images.bin", "sparse/0/points3D.bin"} <= names
+        assert json.loads(zf.read("summary.json")) == summary
+        assert not [n for n in names if n.startswith(".") or "/." in n]
+
+    viewer = client.get(f"{base}/viewer")
+    assert viewer.status_code == 200, viewer.text
+    page = httpx.get(viewer.json()["url"], timeout=30, trust_env=False)
+    assert page.status_code == 200 and "<html" in page.text.lower()
+
+    sfm_ids = {j["id"] for j in client.get("/v1/jobs", params={"mode": "sfm"}).json()["items"]}
+    slam_ids = {j["id"] for j in client.get("/v1/jobs", params={"mode": "slam"}).json()["items"]}
+    assert job["id"] in sfm_ids and job["id"] not in slam_ids
+
+
+@pytest.mark.data
+def test_sfm_uploads_are_validated_before_queueing(
+    client: httpx.Client, server: ServiceProcess
+) -> None:
+    """Too few images, a corrupt image, wrong options: 422 naming the file or the option."""
+    first, second = (p.read_bytes() for p in _lund_images(2))
+    corrupt = b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"garbage" * 100
+    cases = [
+        (_sfm_zip({"only/DSC_0001.JPG": first}), SFM_OPTIONS, 422, "invalid_images",
+         ["at least 2 images", "holds 1 (DSC_0001.JPG)"]),
+        (_sfm_zip({"notes.txt": b"no images here"}), SFM_OPTIONS, 422, "invalid_images",
+         ["at least 2 images", "holds 0"]),
+        (_sfm_zip({"set/a.jpg": first, "set/b.jpg": second, "set/sub/broken.jpg": corrupt}),
+         SFM_OPTIONS, 422, "invalid_images", ["set/sub/broken.jpg: unreadable or corrupt image"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}), {"mode": "sfm", "preset": "kitti"},
+         422, "bad_options", ["preset only apply to mode 'slam'"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}), {"matching": "exhaustive"},
+         422, "bad_options", ["matching only apply to mode 'sfm'"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}), {"mode": "sfm", "camera_model": "NOPE"},
+         422, "bad_options", ["camera_model"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}), {"mode": "sfm", "max_image_size": 1},
+         422, "bad_options", ["max_image_size"]),
+        (_sfm_zip({"a.jpg": first, "../evil.txt": b"owned"}), SFM_OPTIONS, 400, "unsafe_path",
+         ["points outside the archive"]),
+    ]  # fmt: skip
+    before = {j["id"] for j in client.get("/v1/jobs", params={"limit": 500}).json()["items"]}
+    for data, options, status, code, fragments in cases:
+        r = submit(client, data, options, name="bad-sfm.zip")
+        assert r.status_code == status, (options, r.text)
+        body = r.json()
+        assert body["code"] == code, body
+        for fragment in fragments:
+            assert fragment in body["detail"], body
+        assert str(server.data_dir) not in body["detail"]
+    after = {j["id"] for j in client.get("/v1/jobs", params={"limit": 500}).json()["items"]}
+    assert after == before
+    assert list((server.data_dir / "uploads").iterdir()) == []
+    assert not (server.data_dir / "evil.txt").exists()
+    assert_healthy(server)
+
+
+def test_sfm_camera_models_match_pycolmap() -> None:
+    from typing import get_args
+
+    from server.options import CameraModel
+    from vslam.sfm import CAMERA_MODELS
+
+    assert set(get_args(CameraModel)) == set(CAMERA_MODELS)
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_sfm_job_of_identical_images_fails_with_its_summary(client: httpx.Client) -> None:
+    """3 copies of one photo cannot be reconstructed: the job fails (never succeeds), with the
+    reason; summary.json (complete=false) stays downloadable, no trajectory."""
+    photo = _lund_images(1)[0].read_bytes()
+    data = _sfm_zip({f"copy_{i}.jpg": photo for i in range(3)})
+    r = submit(client, data, SFM_OPTIONS, name="copies.zip")
+    assert r.status_code == 202, r.text
+    job = wait_state(client, r.json()["id"], TERMINAL)
+    assert job["state"] == "failed", job
+    assert job["error"].startswith("SfM failed: pycolmap could not reconstruct any of the 3")
+    assert job["results"] == "partial"
+    assert job["progress"]["frames_done"] == 0 and job["progress"]["frames_total"] == 3
+    assert "trajectory" not in job["links"] and "summary" in job["links"]
+    base = f"/v1/jobs/{job['id']}"
+    summary = client.get(f"{base}/summary").json()
+    assert summary["complete"] is False and summary["status"] == "failed"
+    assert summary["registered_images"] == 0 and summary["total_images"] == 3
+    assert summary["unregistered_images"] == ["copy_0.jpg", "copy_1.jpg", "copy_2.jpg"]
+    r = client.get(f"{base}/trajectory")
+    assert r.status_code == 404 and "trajectory_tum.txt" in r.json()["detail"]
+    assert client.get(f"{base}/viewer").status_code == 404
+    zipped = client.get(f"{base}/results.zip")
+    with zipfile.ZipFile(io.BytesIO(zipped.content)) as zf:
+        assert zf.namelist() == ["summary.json"]
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_sfm_partial_model_fails_the_job_but_is_kept(
+    client: httpx.Client, synthetic_dir: Path
+) -> None:
+    """4 door photos and one unrelated image: 4 of 5 register. The job is failed, its message
+    names the unregistered image; the partial model is downloadable and marked incomplete."""
+    members = {p.name: p.read_bytes() for p in _lund_images(4)}
+    members["unrelated.png"] = (synthetic_dir / "left" / "000000.png").read_bytes()
+    r = submit(client, _sfm_zip(members), SFM_OPTIONS, name="partial.zip")
+    assert r.status_code == 202, r.text
+    job = wait_state(client, r.json()["id"], TERMINAL)
+    assert job["state"] == "failed", job
+    assert job["error"].startswith(
+        "SfM registered only 4 of 5 images (unregistered: unrelated.png)"
+    ), job["error"]
+    assert job["results"] == "partial"
+    assert job["progress"] == {"frames_done": 4, "frames_total": 5, "fraction": 1.0}
+    base = f"/v1/jobs/{job['id']}"
+    summary = client.get(f"{base}/summary").json()
+    assert summary["complete"] is False and summary["status"] == "incomplete"
+    assert summary["registered_images"] == 4 and summary["unregistered_images"] == ["unrelated.png"]
+    tum = client.get(f"{base}/trajectory")
+    assert tum.status_code == 200 and len(_lines(tum.text)) == 4
+    with zipfile.ZipFile(io.BytesIO(client.get(f"{base}/results.zip").content)) as zf:
+        assert "sparse/0/images.bin" in zf.namelist()
+        assert json.loads(zf.read("summary.json"))["complete"] is False
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_sfm_job_can_be_canceled(client: httpx.Client) -> None:
+    images = _lund_images(SFM_IMAGES)
+    data = _sfm_zip({p.name: p.read_bytes() for p in images})
+    job_id = submit(client, data, {"mode": "sfm"}, name="cancel-sfm.zip").json()["id"]
+    wait_for(
+        lambda: (j := get_job(client, job_id))["state"] == "running" and j["stage"] and j,
+        120,
+        "the SfM job to report a stage",
+    )
+    r = client.post(f"/v1/jobs/{job_id}/cancel")
+    assert r.status_code in (200, 202), r.text
+    job = wait_state(client, job_id, TERMINAL, timeout=30)
+    assert job["state"] == "canceled" and job["results"] is None, job
+    assert client.get(f"/v1/jobs/{job_id}/summary").status_code == 409
+
+
+def test_job_store_migrates_a_schema_1_database(tmp_path: Path) -> None:
+    """A job store written before the `mode` column existed opens, and its jobs are SLAM jobs."""
+    import sqlite3
+
+    from server.db import SCHEMA_VERSION, JobStore
+
+    path = tmp_path / "vslam.db"
+    conn = sqlite3.connect(path)
+    conn.executescript(
+        """
+        CREATE TABLE jobs (
+            id TEXT PRIMARY KEY, state TEXT NOT NULL, created_at REAL NOT NULL,
+            updated_at REAL NOT NULL, started_at REAL, finished_at REAL, name TEXT, layout TEXT,
+            preset TEXT, options TEXT NOT NULL DEFAULT '{}', sequence_path TEXT,
+            input_bytes INTEGER, input_files INTEGER, ignored_files INTEGER,
+            frames_total INTEGER NOT NULL DEFAULT 0, frames_done INTEGER NOT NULL DEFAULT 0,
+            fps REAL, keyframes INTEGER, landmarks INTEGER, lost_frames INTEGER, error TEXT,
+            cancel_requested INTEGER NOT NULL DEFAULT 0, attempt INTEGER NOT NULL DEFAULT 0,
+            summary TEXT
+        );
+        INSERT INTO jobs (id, state, created_at, updated_at, frames_total, frames_done)
+            VALUES ('old', 'succeeded', 1.0, 2.0, 10, 10);
+        PRAGMA user_version = 1;
+        """
+    )
+    conn.close()
+    for _ in range(2):  # the migration is idempotent
+        store = JobStore(path)
+        job = store.get("old")
+        assert job is not None and job["mode"] == "slam" and job["partial_results"] is False
+        assert store.list_jobs(mode="slam")[1] == 1 and store.list_jobs(mode="sfm")[1] == 0
+        store.close()
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
+    conn.close()

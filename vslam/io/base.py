@@ -41,6 +41,22 @@ def natural_key(path: Path) -> list[object]:
     return [int(tok) if tok.isdigit() else tok for tok in _DIGITS.split(path.name)]
 
 
+def find_images(root: str | Path) -> list[str]:
+    """Image files under `root`, recursively (hidden entries and `__MACOSX/` skipped), as POSIX
+    paths relative to it, in natural order ("img2" before "img10"). `root` must be a folder."""
+    import os
+
+    found: list[Path] = []
+    base = Path(root)
+    for dirpath, dirnames, filenames in os.walk(base):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "__MACOSX")
+        for name in filenames:
+            if not name.startswith(".") and Path(name).suffix.lower() in IMAGE_EXTENSIONS:
+                found.append(Path(dirpath, name).relative_to(base))
+    found.sort(key=lambda p: [natural_key(Path(part)) for part in p.parts])
+    return [p.as_posix() for p in found]
+
+
 def list_images(folder: Path, what: str) -> list[Path]:
     """Image files (see IMAGE_EXTENSIONS) directly inside `folder`, sorted by name.
 

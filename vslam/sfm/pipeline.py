@@ -41,7 +41,7 @@ from vslam.export.colmap_adapter import (
     write_model,
 )
 from vslam.io import write_kitti, write_ply, write_tum
-from vslam.io.base import IMAGE_EXTENSIONS, natural_key
+from vslam.io.base import find_images
 
 log = logging.getLogger(__name__)
 
@@ -92,14 +92,7 @@ def list_images(images_dir: str | Path) -> list[str]:
     root = Path(images_dir)
     if not root.is_dir():
         raise SfmError(f"{root}: image folder is missing")
-    found = []
-    for dirpath, dirnames, filenames in os.walk(root):
-        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "__MACOSX")
-        for name in filenames:
-            if not name.startswith(".") and Path(name).suffix.lower() in IMAGE_EXTENSIONS:
-                found.append(Path(dirpath, name).relative_to(root))
-    found.sort(key=lambda p: [natural_key(Path(part)) for part in p.parts])
-    return [p.as_posix() for p in found]
+    return find_images(root)
 
 
 class _Progress:
