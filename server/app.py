@@ -49,7 +49,7 @@ from server import db
 from server.auth import authorize_websocket, deny, require_token
 from server.db import JobStore
 from server.events import EventHub
-from server.jobs import JobManager
+from server.jobs import JobManager, LiveViewer
 from server.models import (
     ErrorBody,
     JobList,
@@ -428,23 +428,79 @@ def job_map(job_id: str, ctx: Ctx) -> FileResponse:
     return FileResponse(path, media_type="application/octet-stream", filename=f"{job_id}_map.ply")
 
 
-@jobs.get("/{job_id}/viewer", responses=_RESULT_ERRORS)
-async def job_viewer(job_id: str, ctx: Ctx) -> JSONResponse:
-    """Open the job's result in the browser viewer; returns `{"url": ...}`.
+_VIEWER_ERRORS = {
+    **ERRORS,
+    409: {
+        "model": ErrorBody,
+        "description": "No viewer now: the job is queued, failed or canceled, or its live "
+        "viewer is disabled, starting, unavailable or closing.",
+    },
+}
+LIVE_VIEWER_WAIT_S = 10.0
 
-    One viser viewer per succeeded job, started on first request (on `VSLAM_VIEWER_HOST`,
-    loopback by default, a free port) and kept until the job is deleted or more than
-    `VSLAM_MAX_VIEWERS` are open. A running job's progress is followed over its events WebSocket.
-    SfM jobs show their registered cameras and points (no keyframes; arbitrary scale); a failed
-    SfM job with a partial model shows that model.
+
+async def _live_viewer(ctx: ServiceContext, job_id: str) -> LiveViewer | None:
+    """The running job's live viewer, waiting (a little) while its worker starts it; None when
+    the job is not running (any more)."""
+    deadline = asyncio.get_running_loop().time() + LIVE_VIEWER_WAIT_S
+    while True:
+        live = await asyncio.to_thread(ctx.jobs.live_viewer, job_id)  # takes the jobs' lock
+        if live is None or live.state != "starting":
+            return live
+        if asyncio.get_running_loop().time() >= deadline:
+            return live
+        await asyncio.sleep(0.05)
+
+
+@jobs.get("/{job_id}/viewer", responses=_VIEWER_ERRORS)
+async def job_viewer(job_id: str, ctx: Ctx) -> JSONResponse:
+    """A browser viewer (viser) of the job: `{"job_id", "url", "live"}`.
+
+    A running SLAM job: its live viewer (`live: true`), served by the worker running the job
+    (on `VSLAM_VIEWER_HOST`, a free port) from the moment the job starts until it ends, then
+    closed; turned off by `VSLAM_LIVE_VIEWER=false`. A succeeded job (`live: false`): one
+    viewer of its results, started on first request in the API process and kept until the job
+    is deleted or more than `VSLAM_MAX_VIEWERS` are open. SfM jobs show their registered
+    cameras and points (no keyframes; arbitrary scale) once they have results; a failed SfM
+    job with a partial model shows that model. 409 for a queued, failed or canceled job.
     """
-    _result(ctx, job_id, "trajectory_tum.txt")
+    job = _job_or_404(ctx, job_id)
+    if job["mode"] == "slam" and job["state"] == db.QUEUED:
+        raise ApiError(409, "job_queued", f"job {job_id} is queued; its viewer starts when it runs")
+    if job["mode"] == "slam" and job["state"] == db.RUNNING:
+        if not ctx.settings.live_viewer:
+            raise ApiError(
+                409,
+                "live_viewer_disabled",
+                f"job {job_id} is running and the live viewer is disabled "
+                "(VSLAM_LIVE_VIEWER=false); its viewer opens when it has succeeded",
+            )
+        live = await _live_viewer(ctx, job_id)
+        if live is not None:
+            if live.state == "live":
+                return JSONResponse({"job_id": job_id, "url": live.url, "live": True})
+            if live.state == "unavailable":
+                raise ApiError(
+                    409, "no_viewer", f"the live viewer of job {job_id} did not start: {live.note}"
+                )
+            if live.state == "closed":
+                raise ApiError(
+                    409,
+                    "viewer_closed",
+                    f"job {job_id} is finishing; its live viewer is closed (retry for the "
+                    "viewer of its results once it has succeeded)",
+                )
+            raise ApiError(
+                409, "viewer_starting", f"the live viewer of job {job_id} is starting; retry"
+            )
+        job = _job_or_404(ctx, job_id)  # it ended meanwhile
+    _result_of(ctx, job, "trajectory_tum.txt")
     try:
         url = await asyncio.to_thread(ctx.viewers.url_for, job_id, ctx.jobs.results_dir(job_id))
     except (FileNotFoundError, ValueError) as exc:
         message = relative_message(str(exc), ctx.jobs.results_dir(job_id))
         raise ApiError(409, "no_viewer", f"cannot show job {job_id}: {message}") from None
-    return JSONResponse({"job_id": job_id, "url": url})
+    return JSONResponse({"job_id": job_id, "url": url, "live": False})
 
 
 @jobs.get("/{job_id}/summary", responses=_RESULT_ERRORS)

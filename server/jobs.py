@@ -5,7 +5,8 @@ one way, events and results the other; no shared semaphores, so no resource trac
 dispatcher thread waits on every pipe and process sentinel at once
 (`multiprocessing.connection.wait`), so it notices a message, a finished job or a dead worker
 immediately. It is the only writer of running-job state: it claims queued jobs (FIFO) for idle
-slots, records progress (throttled) and results, publishes every event to the `EventHub`, kills
+slots, records progress (throttled) and results, keeps the URL of a running job's live viewer
+(in memory: it lives as long as the job runs), publishes every event to the `EventHub`, kills
 a worker whose canceled job does not stop within `cancel_grace_s`, and respawns dead or
 recycled workers.
 
@@ -41,6 +42,19 @@ STOPPED = "server stopped while the job was running"
 PROGRESS_WRITE_INTERVAL_S = 0.25
 
 
+@dataclass(frozen=True)
+class LiveViewer:
+    """The live viewer of a running job, as its worker last reported it.
+
+    state: "starting" (not reported yet), "live" (`url` serves it), "unavailable" (it could not
+    start; `note` says why) or "closed" (the job is ending).
+    """
+
+    state: str
+    url: str | None = None
+    note: str | None = None
+
+
 @dataclass(eq=False)
 class _Slot:
     index: int
@@ -56,6 +70,7 @@ class _Slot:
     failures: int = 0
     respawn_at: float = 0.0
     pid: int | None = None
+    viewer: LiveViewer | None = None
 
 
 class JobManager:
@@ -213,6 +228,12 @@ class JobManager:
             proc.join(timeout=5)
         self.wake()
 
+    def live_viewer(self, job_id: str) -> LiveViewer | None:
+        """The live viewer of a job running now (None: the job is not running on a worker)."""
+        with self._lock:
+            slot = self._slot_of(job_id)
+            return None if slot is None else slot.viewer
+
     def _slot_of(self, job_id: str) -> _Slot | None:
         return next((s for s in self._slots if s.job_id == job_id), None)
 
@@ -228,6 +249,7 @@ class JobManager:
                 child_end,
                 self.settings.log_level,
                 self.settings.max_jobs_per_worker,
+                self.settings.live_viewer,
             ),
             name=f"vslam-job-worker-{slot.index}",
             daemon=True,
@@ -236,6 +258,7 @@ class JobManager:
         child_end.close()
         slot.process, slot.conn, slot.ready, slot.pid = proc, parent_end, False, proc.pid
         slot.job_id, slot.cancel_deadline, slot.aborting = None, None, False
+        slot.viewer = None
         log.debug("spawned job worker %d (pid %d)", slot.index, proc.pid)
 
     def _on_death(self, slot: _Slot) -> None:
@@ -262,6 +285,7 @@ class JobManager:
         if slot.conn is not None:
             slot.conn.close()
         slot.process, slot.conn, slot.job_id, slot.ready = None, None, None, False
+        slot.viewer = None
         if slot.failures >= 3:
             slot.respawn_at = time.monotonic() + min(60.0, 2.0**slot.failures)
         else:
@@ -342,12 +366,23 @@ class JobManager:
                 slot.pending = event
                 self._flush_progress(slot)
             self.hub.publish(job_id, event)
+        elif kind == "viewer":
+            _, _, _, url, note = message
+            if url:
+                slot.viewer = LiveViewer("live", url=url)
+                log.info("job %s: live viewer at %s", job_id, url)
+            elif note == "closed":
+                slot.viewer = LiveViewer("closed")
+            else:
+                slot.viewer = LiveViewer("unavailable", note=note)
+                log.warning("job %s: no live viewer (%s)", job_id, note)
         elif kind == "finished":
             _, _, _, state, error, fields = message
             summary = fields.pop("summary", None)
             if self.store.finish(job_id, attempt, state, error=error, summary=summary, **fields):
                 self._after_finish(job_id)
             slot.job_id, slot.cancel_deadline, slot.pending = None, None, {}
+            slot.viewer = None
 
     def _flush_progress(self, slot: _Slot, force: bool = False) -> None:
         if not slot.pending or slot.job_id is None:
@@ -392,6 +427,11 @@ class JobManager:
                 "preset": job["preset"],
                 "layout": job["layout"],
                 "name": job["name"],
+                "live_viewer": (
+                    {"host": self.settings.viewer_host}
+                    if self.settings.live_viewer and job["mode"] == "slam"
+                    else None
+                ),
             }
             try:
                 slot.conn.send(("run", task))
@@ -400,5 +440,6 @@ class JobManager:
                 continue
             slot.job_id, slot.attempt, slot.cancel_deadline = job["id"], job["attempt"], None
             slot.last_write, slot.pending = 0.0, {}
+            slot.viewer = LiveViewer("starting") if task["live_viewer"] else None
             log.info("job %s -> worker %d (attempt %d)", job["id"], slot.index, job["attempt"])
             self._publish_state(job["id"])

@@ -48,6 +48,10 @@ class Settings(BaseSettings):
         description="Interface the per-job browser viewers bind to (they have no authentication).",
     )
     max_viewers: int = Field(4, ge=1, le=64, description="Job viewers kept open at once (LRU).")
+    live_viewer: bool = Field(
+        True,
+        description="A running SLAM job serves a live viewer from its worker (on viewer_host).",
+    )
     # Hostile-input limits.
     max_upload_mb: float = Field(1024.0, gt=0, description="Largest accepted upload (the zip).")
     max_uncompressed_mb: float = Field(

@@ -7,9 +7,14 @@ server over a `multiprocessing.Pipe`:
     A long-lived job worker. Messages from the server: `("run", task)`,
     `("cancel", job_id, attempt)` and `("stop",)`.
     Messages to the server: `("ready", pid)`, `("event", job_id, attempt, event)` (progress,
-    pose, keyframe and map events) and `("finished", job_id, attempt, state, error, fields)`.
+    pose, keyframe and map events), `("viewer", job_id, attempt, url, note)` (the URL of a
+    SLAM job's live viewer when it starts; `url` None with `note` "closed" when the viewer is
+    closed at the end of the job, or with the reason it could not start) and
+    `("finished", job_id, attempt, state, error, fields)`.
     The whole job (reading, pipeline with its GTSAM objects, writing results) happens here;
-    so does an SfM job (`run_sfm_job`: pycolmap holds the GIL while it matches features, which
+    so does a SLAM job's live browser viewer (`vslam.viewer.live_viewer`, when the task has
+    `live_viewer`; closed when the job ends, however it ends, since the worker is reused) and
+    an SfM job (`run_sfm_job`: pycolmap holds the GIL while it matches features, which
     must never stall the API process).
     Results are written into a private folder, zipped, and the folder renamed into place, so
     the server never serves a partial file. Between frames the worker polls its pipe for a
@@ -31,6 +36,7 @@ import tempfile
 import time
 import traceback
 import zipfile
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -134,12 +140,77 @@ def _zip_results(folder: Path) -> None:
         Path(tmp).unlink(missing_ok=True)
 
 
-def run_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str, str | None, dict]:
+ViewerNotice = Callable[[str | None, str | None], None]
+
+
+def _start_live_viewer(
+    pipeline: Any, seq: Any, settings: dict[str, Any], label: str, on_viewer: ViewerNotice
+) -> tuple[Any, Any]:
+    """(viewer or None, frames to run): a live viewer subscribed to `pipeline`, its URL sent
+    with `on_viewer(url, None)`. A viewer that cannot start never fails the job: it runs
+    without one and `on_viewer(None, reason)` says why."""
+    try:
+        from vslam.viewer import ViewerConfig, live_viewer
+
+        config = ViewerConfig(host=settings["host"], port=0, label=label)
+        viewer, frames = live_viewer(pipeline, seq, config)
+    except Exception as exc:
+        log.warning("live viewer did not start: %s", traceback.format_exc())
+        on_viewer(None, f"{type(exc).__name__}: {exc}")
+        return None, seq
+    try:
+        on_viewer(str(viewer.url), None)
+    except BaseException:
+        viewer.close()
+        raise
+    return viewer, frames
+
+
+def _show_result(viewer: Any, result: Any) -> bool:
+    """Queue a complete run's final result (optimised poses) in the live viewer; True if done.
+    The publisher thread draws it while the results are written."""
+    try:
+        viewer.show_result(result)
+        return True
+    except Exception:
+        log.warning("live viewer: show_result failed:\n%s", traceback.format_exc())
+        return False
+
+
+def _close_live_viewer(viewer: Any, flush: bool, on_viewer: ViewerNotice) -> None:
+    """Push the final state (`flush`), tell the server the viewer closes, close it.
+    Never raises (it runs in a `finally`)."""
+    try:
+        if flush:
+            viewer.sync()
+    except Exception:
+        log.warning("live viewer: final update failed:\n%s", traceback.format_exc())
+    try:
+        on_viewer(None, "closed")
+    except _ParentGone:
+        pass  # the job loop notices it too
+    finally:
+        try:
+            viewer.close()
+        except Exception:
+            log.warning("live viewer: close failed:\n%s", traceback.format_exc())
+
+
+def _no_viewer(url: str | None, note: str | None) -> None:
+    pass
+
+
+def run_job(
+    task: dict[str, Any], send: Any, should_stop: Any, on_viewer: ViewerNotice | None = None
+) -> tuple[str, str | None, dict]:
     """Run one job; returns (state, error, fields). `send(event_dict)` forwards events.
 
     task keys: job_id, attempt, mode, sequence (folder), extract_root (where the zip was
     extracted), work_dir, results_dir, options (JobOptions dict), preset, layout, name,
-    frames_total. SfM jobs (mode "sfm") go to `run_sfm_job`.
+    frames_total, live_viewer (None, or {"host": ...} to run a SLAM job with a live browser
+    viewer: `on_viewer(url, None)` when it starts, `on_viewer(None, "closed")` before it is
+    closed, `on_viewer(None, reason)` when it could not start). SfM jobs (mode "sfm") go to
+    `run_sfm_job`.
     """
     if task.get("mode") == "sfm":
         return run_sfm_job(task, send, should_stop)
@@ -156,11 +227,21 @@ def run_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str, str
     results = Path(task["results_dir"])
     options = task["options"]
     counts = {"keyframes": 0, "landmarks": 0, "lost": 0}
+    notify = on_viewer or _no_viewer
+    viewer = None
+    shown = False  # the live viewer was given the final result
     try:
         seq = open_sequence(seq_dir, max_frames=options.get("max_frames"))
         config = pipeline_config(options, task["preset"])
         pipeline = Pipeline(seq.camera, config)
         total = len(seq)
+        frames = seq
+        if task.get("live_viewer"):
+            # It never slows the run: its on_event only appends under a lock, and its
+            # publisher thread pushes the latest state a few times a second (drops the rest).
+            viewer, frames = _start_live_viewer(
+                pipeline, seq, task["live_viewer"], f"vslam job: {task['name']}", notify
+            )
         last = {"fps": 0.0}
         gone: list[bool] = []
 
@@ -198,10 +279,12 @@ def run_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str, str
 
         pipeline.subscribe(on_event)
         result = pipeline.run(
-            seq, should_stop=lambda: bool(gone) or should_stop(), on_frame=on_frame
+            frames, should_stop=lambda: bool(gone) or should_stop(), on_frame=on_frame
         )
         if gone:
             raise _ParentGone
+        if viewer is not None and result.complete:
+            shown = _show_result(viewer, result)
         fields = {
             "frames_done": len(result.timestamps),
             "frames_total": total,
@@ -239,6 +322,8 @@ def run_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str, str
         message = relative_message(f"{type(exc).__name__}: {exc}", job_root)
         return "failed", f"internal error: {message}", {}
     finally:
+        if viewer is not None:  # the worker runs other jobs next: never leave it open
+            _close_live_viewer(viewer, shown, notify)
         if work.exists():
             import shutil
 
@@ -372,12 +457,17 @@ def run_sfm_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str,
 
 
 def job_worker_main(
-    slot: int, conn: Connection, log_level: str = "info", max_jobs: int = 50
+    slot: int,
+    conn: Connection,
+    log_level: str = "info",
+    max_jobs: int = 50,
+    live_viewer: bool = False,
 ) -> None:
     """Entry point of a job worker process (see the module docstring).
 
     The worker exits (and the server spawns a fresh one) after `max_jobs` jobs, which bounds
-    any memory a long series of jobs could accumulate.
+    any memory a long series of jobs could accumulate. `live_viewer`: jobs may come with a live
+    viewer (its modules are imported up front).
     """
     _init_process(log_level)
     parent = os.getppid()
@@ -385,6 +475,12 @@ def job_worker_main(
     import server.options  # noqa: F401
     import vslam.outputs  # noqa: F401
     import vslam.pipeline  # noqa: F401
+
+    if live_viewer:
+        try:
+            import vslam.viewer  # noqa: F401
+        except Exception:  # reported per job (the job runs without a viewer)
+            log.warning("worker %d: the viewer cannot be imported", slot, exc_info=True)
 
     def send(message: tuple) -> None:
         if os.getppid() != parent:
@@ -433,6 +529,7 @@ def job_worker_main(
                 task,
                 lambda ev, j=job_id, a=attempt: send(("event", j, a, ev)),
                 should_stop,
+                lambda url, note, j=job_id, a=attempt: send(("viewer", j, a, url, note)),
             )
             if os.getppid() != parent:
                 return

@@ -13,6 +13,7 @@ import logging
 import math
 import os
 import signal
+import socket
 import stat
 import struct
 import time
@@ -321,7 +322,7 @@ def test_kitti_job_events_results_and_accuracy(client: httpx.Client, server, tmp
     viewer = client.get(f"{base}/viewer")
     assert viewer.status_code == 200, viewer.text
     url = viewer.json()["url"]
-    assert url.startswith("http://127.0.0.1:")
+    assert url.startswith("http://127.0.0.1:") and viewer.json()["live"] is False
     page = httpx.get(url, timeout=30)
     assert page.status_code == 200 and "<html" in page.text.lower()
     assert client.get(f"{base}/viewer").json()["url"] == url  # one viewer per job, reused
@@ -429,6 +430,79 @@ def test_a_crashed_worker_fails_its_job_and_is_replaced(
     )
     again = submit(client, synthetic_zip, name="after-crash.zip").json()["id"]
     assert wait_state(client, again, TERMINAL)["state"] == "succeeded"
+
+
+def _port_closed(url: str) -> bool:
+    """Nothing accepts connections on `url`'s port any more."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(2.0)
+        return s.connect_ex(("127.0.0.1", httpx.URL(url).port)) != 0
+
+
+@pytest.mark.slow
+def test_a_running_job_has_a_live_viewer(
+    client: httpx.Client, server: ServiceProcess, long_zip: bytes
+) -> None:
+    """A running SLAM job's viewer is served live by its worker and closed when the job ends
+    (succeeded or canceled); a succeeded job then gets the viewer of its results."""
+    a, b, c = (submit(client, long_zip, name=f"live{i}.zip").json()["id"] for i in range(3))
+    wait_running(client, a)
+    wait_running(client, b)
+    assert get_job(client, c)["state"] == "queued"  # two workers, both busy
+    r = client.get(f"/v1/jobs/{c}/viewer")
+    assert r.status_code == 409 and r.json()["code"] == "job_queued", r.text
+    assert r.json()["detail"] == f"job {c} is queued; its viewer starts when it runs"
+    assert client.post(f"/v1/jobs/{c}/cancel").status_code == 200
+
+    live = {}
+    for job_id in (a, b):
+        r = client.get(f"/v1/jobs/{job_id}/viewer")
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["job_id"] == job_id and body["live"] is True
+        assert body["url"].startswith("http://127.0.0.1:")
+        live[job_id] = body["url"]
+    assert live[a] != live[b]  # one viewer per worker
+    page = httpx.get(live[a], timeout=30, trust_env=False)
+    assert page.status_code == 200 and "<html" in page.text.lower()
+    assert client.get(f"/v1/jobs/{a}/viewer").json()["url"] == live[a]
+
+    # A canceled job's live viewer closes with it, and it gets no result viewer.
+    assert client.post(f"/v1/jobs/{b}/cancel").status_code in (200, 202)
+    assert wait_state(client, b, TERMINAL, timeout=30)["state"] == "canceled"
+    wait_for(lambda: _port_closed(live[b]), 30, "the canceled job's live viewer to close")
+    r = client.get(f"/v1/jobs/{b}/viewer")
+    assert r.status_code == 409 and r.json()["code"] == "no_results", r.text
+
+    job = wait_state(client, a, TERMINAL)
+    assert job["state"] == "succeeded", job
+    wait_for(lambda: _port_closed(live[a]), 30, "the live viewer to close after the job")
+    r = client.get(f"/v1/jobs/{a}/viewer")
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["job_id"] == a and body["live"] is False
+    assert body["url"].startswith("http://127.0.0.1:") and body["url"] != live[a]
+    page = httpx.get(body["url"], timeout=30, trust_env=False)
+    assert page.status_code == 200 and "<html" in page.text.lower()
+    assert_healthy(server)
+
+
+@pytest.mark.slow
+def test_the_live_viewer_can_be_turned_off(tmp_path: Path, long_zip: bytes) -> None:
+    env = {"VSLAM_LIVE_VIEWER": "false"}
+    svc = ServiceProcess(tmp_path / "data", token=None, workers=1, env=env).start()
+    try:
+        with svc.client(trust_env=False) as client:
+            job_id = submit(client, long_zip, name="no-live.zip").json()["id"]
+            wait_running(client, job_id)
+            r = client.get(f"/v1/jobs/{job_id}/viewer")
+            assert r.status_code == 409 and r.json()["code"] == "live_viewer_disabled", r.text
+            assert "live viewer is disabled" in r.json()["detail"]
+            assert wait_state(client, job_id, TERMINAL)["state"] == "succeeded"
+            r = client.get(f"/v1/jobs/{job_id}/viewer")
+            assert r.status_code == 200 and r.json()["live"] is False, r.text
+    finally:
+        assert svc.stop() in CLEAN_EXIT
 
 
 # ----------------------------------------------------------------------------- restart
