@@ -36,9 +36,23 @@ def mean_pose_error(est: dict[int, np.ndarray], truth: np.ndarray) -> float:
     return float(np.mean([pose_error(est[k], truth[k])[0] for k in est]))
 
 
-def isam2_vs_batch(n: int, run_batch: bool) -> None:
-    """Circle scene with n keyframes: iSAM2 per keyframe vs batch LM re-solve per keyframe."""
-    scene = circle_scene(num_cameras=n, num_landmarks=2000, pixel_noise=1.0, seed=0)
+def isam2_vs_batch(n: int, run_batch: bool, spacing_deg: float | None = None) -> None:
+    """Circle scene with n keyframes: iSAM2 per keyframe vs batch LM re-solve per keyframe.
+
+    By default the n cameras share one revolution (denser as n grows). With `spacing_deg` they
+    keep that angular spacing and go round as many times as needed (revisits, as a robot
+    circling a site would), which keeps the scene's density fixed.
+    """
+    turns = 1.0 if spacing_deg is None else n * spacing_deg / 360.0
+    scene = circle_scene(
+        num_cameras=n,
+        num_landmarks=2000,
+        pixel_noise=1.0,
+        turns=turns,
+        helix_height=0.0 if spacing_deg is None else 0.5 * turns,
+        seed=0,
+    )
+    tag = f"{n}" if spacing_deg is None else f"{n},spacing{spacing_deg:g}deg"
     guess = perturb_poses(scene.world_from_cam, 0.01, 0.1, seed=1)
     backend = Isam2Backend(scene.camera, BackendConfig())
     per_update = []
@@ -51,10 +65,10 @@ def isam2_vs_batch(n: int, run_batch: bool) -> None:
     isam_total = time.perf_counter() - t0
     isam_cpu = time.process_time() - c0
     isam_err = mean_pose_error(backend.poses(), scene.world_from_cam)
-    summary(f"isam2_total_s@{n}", isam_total, "s")
-    summary(f"isam2_ms_per_update@{n}", 1e3 * isam_total / n, "ms")
-    summary(f"isam2_ms_last_update@{n}", 1e3 * per_update[-1], "ms")
-    summary(f"isam2_mean_pose_error@{n}", isam_err, "m")
+    summary(f"isam2_total_s@{tag}", isam_total, "s")
+    summary(f"isam2_ms_per_update@{tag}", 1e3 * isam_total / n, "ms")
+    summary(f"isam2_ms_last_update@{tag}", 1e3 * per_update[-1], "ms")
+    summary(f"isam2_mean_pose_error@{tag}", isam_err, "m")
     if not run_batch:
         return
     # Batch: the same factors, re-solved from scratch (warm-started) after every keyframe.
@@ -93,11 +107,11 @@ def isam2_vs_batch(n: int, run_batch: bool) -> None:
     batch_total = time.perf_counter() - t0
     batch_cpu = time.process_time() - c0
     batch_poses = {k: matrix_from_pose3(batch_est.atPose3(X(k))) for k in range(n)}
-    summary(f"batch_total_s@{n}", batch_total, "s")
-    summary(f"batch_ms_per_update@{n}", 1e3 * batch_total / n, "ms")
-    summary(f"batch_mean_pose_error@{n}", mean_pose_error(batch_poses, scene.world_from_cam), "m")
-    summary(f"isam2_vs_batch_ratio@{n}", batch_total / isam_total)
-    summary(f"isam2_vs_batch_cpu_ratio@{n}", batch_cpu / isam_cpu)
+    summary(f"batch_total_s@{tag}", batch_total, "s")
+    summary(f"batch_ms_per_update@{tag}", 1e3 * batch_total / n, "ms")
+    summary(f"batch_mean_pose_error@{tag}", mean_pose_error(batch_poses, scene.world_from_cam), "m")
+    summary(f"isam2_vs_batch_ratio@{tag}", batch_total / isam_total)
+    summary(f"isam2_vs_batch_cpu_ratio@{tag}", batch_cpu / isam_cpu)
 
 
 def fixed_lag_scaling(num_keyframes: int, lag: int) -> None:
@@ -280,6 +294,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes", type=int, nargs="+", default=[50, 100, 200, 400])
     parser.add_argument("--skip-batch-above", type=int, default=400)
+    parser.add_argument(
+        "--spacing-deg",
+        type=float,
+        default=None,
+        help="keep this camera spacing and add turns instead of densifying one circle",
+    )
     parser.add_argument("--fixed-lag-keyframes", type=int, default=1100)
     parser.add_argument("--lag", type=int, default=10)
     parser.add_argument("--only", choices=["circle", "fixed_lag", "real"], default=None)
@@ -287,7 +307,7 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING)
     if args.only in (None, "circle"):
         for n in args.sizes:
-            isam2_vs_batch(n, run_batch=n <= args.skip_batch_above)
+            isam2_vs_batch(n, run_batch=n <= args.skip_batch_above, spacing_deg=args.spacing_deg)
     if args.only in (None, "fixed_lag"):
         fixed_lag_scaling(args.fixed_lag_keyframes, args.lag)
     if args.only in (None, "real"):

@@ -124,6 +124,7 @@ def circle_scene(
     num_landmarks: int = 2000,
     radius: float = 10.0,
     helix_height: float = 0.0,
+    turns: float = 1.0,
     pixel_noise: float = 0.0,
     outlier_fraction: float = 0.0,
     max_range: float = 40.0,
@@ -140,7 +141,8 @@ def circle_scene(
         num_cameras: N cameras evenly spaced over one revolution.
         num_landmarks: M landmarks.
         radius: camera circle radius, metres.
-        helix_height: total rise of the camera path over the revolution, metres (0 = circle).
+        helix_height: total rise of the camera path, metres (0 = circle).
+        turns: revolutions the N cameras cover (more turns = revisits at the same spacing).
         pixel_noise: Gaussian sigma of every measurement component, pixels.
         outlier_fraction: fraction of measurements replaced by uniform random pixels.
         max_range: cameras see landmarks closer than this, metres.
@@ -183,7 +185,7 @@ def circle_scene(
     landmarks = np.concatenate([cyl, box, ground])
     normals = np.concatenate([cyl_n, box_n, ground_n])
 
-    angles = np.linspace(0, 2 * np.pi, num_cameras, endpoint=False)
+    angles = np.linspace(0, 2 * np.pi * turns, num_cameras, endpoint=False)
     heights = np.linspace(0.0, helix_height, num_cameras) if helix_height else np.zeros(num_cameras)
     poses = np.stack(
         [
