@@ -110,7 +110,6 @@ class Isam2Backend:
         self._pending_kfs: list[int] = []
         self._pending_landmarks: dict[int, FloatArray] = {}
         self._pending_gated = 0
-        self._pending_new_landmarks = 0
         self._kf_order: list[int] = []
         self._kf_stamp: dict[int, float] = {}
         self._kf_in_graph: set[int] = set()
@@ -121,12 +120,10 @@ class Isam2Backend:
         self._lm_generation: dict[int, int] = {}
         self._mono_tracks: dict[int, _MonoTrack] = {}
         self._scale_fixed = cfg.mode == "stereo"
-        self._num_updates = 0
         self._constraining = 0
         self._pending_removals: list[int] = []
         self._lm_stereo_count: dict[int, int] = {}
         self._lm_mono_count: dict[int, int] = {}
-        self._last_estimate: gtsam.Values | None = None
         self.reports: list[UpdateReport] = []
 
     # ----------------------------------------------------------------- construction helpers
@@ -322,7 +319,9 @@ class Isam2Backend:
         return kf_id in self._kf_in_graph and self._in_solver(X(kf_id))
 
     def _touch_landmark(self, landmark_id: int, kf_id: int) -> None:
-        self._landmark_stamp[landmark_id] = self._kf_stamp[kf_id]
+        """Fixed-lag mode: the landmark stays in the window as long as this keyframe does."""
+        if self.fixed_lag:
+            self._landmark_stamp[landmark_id] = self._kf_stamp[kf_id]
 
     def _add_stereo(
         self,
@@ -389,7 +388,6 @@ class Isam2Backend:
             lid = id_list[i]
             self._pending_values.insert(self._lkey(lid), gtsam.Point3(*positions[i]))
             self._pending_landmarks[lid] = positions[i]
-            self._pending_new_landmarks += 1
         for i in np.flatnonzero(ok_new | ok_stereo).tolist():
             lid = id_list[i]
             self._lm_stereo_count[lid] = self._lm_stereo_count.get(lid, 0) + 1
@@ -494,7 +492,6 @@ class Isam2Backend:
                 return 0
         self._pending_values.insert(self._lkey(lid), gtsam.Point3(*point))
         self._pending_landmarks[lid] = point
-        self._pending_new_landmarks += 1
         for k, uv in views:
             self._pending_graph.add(
                 gtsam.GenericProjectionFactorCal3_S2(
@@ -526,21 +523,20 @@ class Isam2Backend:
         graph, values = self._pending_graph, self._pending_values
         kfs = tuple(self._pending_kfs)
         new_landmarks = dict(self._pending_landmarks)
-        gated, n_new = self._pending_gated, self._pending_new_landmarks
+        gated = self._pending_gated
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._pending_kfs = []
         self._pending_landmarks = {}
         self._pending_gated = 0
-        self._pending_new_landmarks = 0
         recovered = False
         marginalized = 0
         if self.fixed_lag:
             marginalized = self._freeze_leaving_window(kfs)
         try:
-            result = self._solve(graph, values, kfs, new_landmarks)
+            result = self._solve(graph, values, kfs)
             for _ in range(self.config.extra_iterations):
-                result = self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), (), {})
+                result = self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), ())
         except (RuntimeError, IndexError, ValueError) as exc:
             self._pending_removals = []
             match = _INDETERMINATE_RE.search(str(exc))
@@ -552,23 +548,21 @@ class Isam2Backend:
             recovered = True
         self._kf_in_graph.update(kfs)
         self._lm_in_graph.update(k for k in new_landmarks if self._in_solver(self._lkey(k)))
-        self._num_updates += 1
-        isam_result = result
         err_before = err_after = None
-        if self.config.evaluate_error and isam_result is not None:
+        if self.config.evaluate_error and result is not None:
             try:
-                err_before = float(isam_result.getErrorBefore())
-                err_after = float(isam_result.getErrorAfter())
+                err_before = float(result.getErrorBefore())
+                err_after = float(result.getErrorAfter())
             except (RuntimeError, TypeError):
                 pass
         report = UpdateReport(
             keyframe_ids=kfs,
             new_factors=graph.size(),
-            new_landmarks=n_new,
+            new_landmarks=len(new_landmarks),
             gated=gated,
-            variables_reeliminated=isam_result.getVariablesReeliminated() if isam_result else 0,
-            variables_relinearized=isam_result.getVariablesRelinearized() if isam_result else 0,
-            cliques=isam_result.getCliques() if isam_result else 0,
+            variables_reeliminated=result.getVariablesReeliminated() if result else 0,
+            variables_relinearized=result.getVariablesRelinearized() if result else 0,
+            cliques=result.getCliques() if result else 0,
             error_before=err_before,
             error_after=err_after,
             marginalized=marginalized,
@@ -583,7 +577,6 @@ class Isam2Backend:
         graph: gtsam.NonlinearFactorGraph,
         values: gtsam.Values,
         kfs: tuple[int, ...],
-        new_landmarks: dict[int, FloatArray],
         force_relinearize: bool = False,
     ) -> gtsam.ISAM2Result | None:
         removals, self._pending_removals = self._pending_removals, []
@@ -887,9 +880,7 @@ class Isam2Backend:
         """Run extra iSAM2 iterations with no new factors, relinearising whatever moved more than
         the threshold regardless of `relinearize_skip` (converges the estimate)."""
         for _ in range(iterations):
-            self._solve(
-                gtsam.NonlinearFactorGraph(), gtsam.Values(), (), {}, force_relinearize=True
-            )
+            self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), (), force_relinearize=True)
 
     # ----------------------------------------------------------------- results
     @property

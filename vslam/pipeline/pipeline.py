@@ -142,7 +142,6 @@ class Pipeline:
         self._timings: dict[str, float] = {}
         self._t_start: float | None = None
         self._processing_s = 0.0
-        self._last_index = -1
 
     def subscribe(self, callback: Subscriber) -> Callable[[], None]:
         """Receive FrameTracked / KeyframeAdded / MapUpdated / TrackingLost events."""
@@ -194,7 +193,6 @@ class Pipeline:
         self._frames.append(
             _FrameRecord(result.index, result.timestamp, result.status, kf, kf_from_cam)
         )
-        self._last_index = result.index
         self._processing_s += time.perf_counter() - t0
         n = len(self._frames)
         fps = n / self._processing_s if self._processing_s > 0 else 0.0
@@ -340,9 +338,7 @@ class Pipeline:
         n = len(self._frames)
         poses = np.empty((n, 4, 4))
         for i, rec in enumerate(self._frames):
-            poses[i] = (
-                kf_poses.get(rec.keyframe, self._kf_poses.get(rec.keyframe)) @ rec.kf_from_cam
-            )
+            poses[i] = kf_poses[rec.keyframe] @ rec.kf_from_cam
         kf_idx = np.array(sorted(k for k in kf_poses), dtype=np.int64)
         pos_of_index = {rec.index: i for i, rec in enumerate(self._frames)}
         kf_rows = np.array([pos_of_index[k] for k in kf_idx.tolist()], dtype=np.int64)
