@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import tempfile
 import time
@@ -305,12 +306,7 @@ def run_job(
         }
         summary = write_outputs(result, work, groundtruth=seq.groundtruth, extra=extra)
         write_euroc(work / EUROC_FILE, result.world_from_cam, result.timestamps)
-        _zip_results(work)
-        if results.exists():
-            import shutil
-
-            shutil.rmtree(results)
-        os.replace(work, results)  # the results folder appears complete, in one step
+        _publish_results(work, results)
         fields["summary"] = summary
         return "succeeded", None, fields
     except SequenceError as exc:
@@ -318,22 +314,25 @@ def run_job(
     except _ParentGone:
         raise
     except Exception as exc:
-        log.error("job %s failed:\n%s", task["job_id"], traceback.format_exc())
-        message = relative_message(f"{type(exc).__name__}: {exc}", job_root)
-        return "failed", f"internal error: {message}", {}
+        return _internal_failure(task["job_id"], exc, job_root)
     finally:
         if viewer is not None:  # the worker runs other jobs next: never leave it open
             _close_live_viewer(viewer, shown, notify)
-        if work.exists():
-            import shutil
+        shutil.rmtree(work, ignore_errors=True)
 
-            shutil.rmtree(work, ignore_errors=True)
+
+def _internal_failure(job_id: str, exc: Exception, job_root: Path) -> tuple[str, str, dict]:
+    """The (state, error, fields) of a job that hit an unexpected error (logged with its trace;
+    paths in the message are made relative to the job folder)."""
+    from server.uploads import relative_message
+
+    log.error("job %s failed:\n%s", job_id, traceback.format_exc())
+    message = relative_message(f"{type(exc).__name__}: {exc}", job_root)
+    return "failed", f"internal error: {message}", {}
 
 
 def _publish_results(work: Path, results: Path) -> None:
     """Zip `work` and rename it to `results` (which then appears complete, in one step)."""
-    import shutil
-
     _zip_results(work)
     if results.exists():
         shutil.rmtree(results)
@@ -363,7 +362,6 @@ def run_sfm_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str,
     never counts as succeeded. A stop request -> "canceled" (nothing published).
     """
     import json
-    import shutil
     import threading
 
     from server.options import sfm_options
@@ -448,12 +446,9 @@ def run_sfm_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str,
     except _ParentGone:
         raise
     except Exception as exc:
-        log.error("job %s failed:\n%s", task["job_id"], traceback.format_exc())
-        message = relative_message(f"{type(exc).__name__}: {exc}", job_root)
-        return "failed", f"internal error: {message}", {}
+        return _internal_failure(task["job_id"], exc, job_root)
     finally:
-        if work.exists():
-            shutil.rmtree(work, ignore_errors=True)
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def job_worker_main(
