@@ -304,7 +304,9 @@ def run_job(
             "preset": task["preset"],
             "backend": bool(options.get("backend", True)),
         }
-        summary = write_outputs(result, work, groundtruth=seq.groundtruth, extra=extra)
+        summary = write_outputs(
+            result, work, groundtruth=seq.groundtruth, extra=extra, config=config
+        )
         write_euroc(work / EUROC_FILE, result.world_from_cam, result.timestamps)
         _publish_results(work, results)
         fields["summary"] = summary

@@ -821,6 +821,24 @@ def test_job_options_are_applied(client: httpx.Client, synthetic_zip: bytes) -> 
     assert summary["frames"] == 12 and summary["backend"] is False
 
 
+def test_map_file_records_the_config_the_job_ran_with(
+    client: httpx.Client, synthetic_zip: bytes, tmp_path: Path
+) -> None:
+    options = {"max_frames": 12, "preset": "default", "keyframes": {"max_gap": 3}}
+    r = submit(client, synthetic_zip, options)
+    assert r.status_code == 202, r.text
+    job = wait_state(client, r.json()["id"], TERMINAL)
+    assert job["state"] == "succeeded", job
+    zipped = client.get(f"/v1/jobs/{job['id']}/results.zip")
+    with zipfile.ZipFile(io.BytesIO(zipped.content)) as zf:
+        (tmp_path / "map.npz").write_bytes(zf.read("map.npz"))
+    from vslam.mapio import load_map
+
+    saved = load_map(tmp_path / "map.npz")
+    assert saved.config is not None
+    assert saved.config.frontend.kf_max_gap == 3  # the override, not the preset's value
+
+
 # ----------------------------------------------------------------------------- live sessions
 def _open_session(client: httpx.Client, seq: Path) -> dict:
     r = client.post("/v1/sessions", json={"calibration": calibration(seq), "preset": "synthetic"})
