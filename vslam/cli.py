@@ -97,7 +97,7 @@ def run(
     """Run stereo SLAM on SEQUENCE and write trajectories, map.ply and summary.json to OUT."""
     _setup_logging(verbose)
     from vslam.io import SequenceError, detect_layout, open_sequence
-    from vslam.outputs import write_outputs
+    from vslam.outputs import OUTPUT_FILES, write_outputs
     from vslam.pipeline import PipelineConfig, run_sequence
 
     try:
@@ -116,8 +116,6 @@ def run(
         raise _fail(f"--out {out} exists and is not a folder")
     # Results of an earlier run in OUT are removed first, so a failed run never leaves an old
     # summary.json claiming to be complete.
-    from vslam.outputs import OUTPUT_FILES
-
     for stale in OUTPUT_FILES:
         (out / stale).unlink(missing_ok=True)
     typer.echo(f"{sequence}: {layout} layout, {len(seq)} frames, preset {name}", err=True)
