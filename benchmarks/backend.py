@@ -2,7 +2,8 @@
 
 Prints one `name = value` summary line per figure. Not a test: nothing here asserts timings.
 
-    python benchmarks/backend.py [--sizes 50 100 200 400] [--skip-batch-above 400] [--quick]
+    python benchmarks/backend.py [--sizes 50 100 200 400] [--spacing-deg 3.6]
+        [--open-path-sizes 200] [--skip-batch-above 400] [--only circle|open_path|fixed_lag|real]
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import logging
 import resource
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import gtsam
@@ -22,7 +24,13 @@ from scipy.linalg import expm
 from vslam.backend import BackendConfig, Isam2Backend
 from vslam.geometry import PinholeCamera, pose_error
 from vslam.geometry.gtsam_adapter import cal3_s2, matrix_from_pose3, pose3_from_matrix
-from vslam.synthetic import circle_scene, load_kitti_poses, perturb_poses, trajectory_scene
+from vslam.synthetic import (
+    Scene,
+    circle_scene,
+    load_kitti_poses,
+    perturb_poses,
+    trajectory_scene,
+)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 log = logging.getLogger("bench.backend")
@@ -54,12 +62,51 @@ def isam2_vs_batch(n: int, run_batch: bool, spacing_deg: float | None = None) ->
     )
     tag = f"{n}" if spacing_deg is None else f"{n},spacing{spacing_deg:g}deg"
     guess = perturb_poses(scene.world_from_cam, 0.01, 0.1, seed=1)
+    compare_incremental_and_batch(scene, tag, run_batch, lambda k, backend: guess[k])
+
+
+def isam2_vs_batch_open_path(n: int, run_batch: bool) -> None:
+    """The same comparison along KITTI 00's real path (full smoothing, no window): exploration
+    with no loop, where each landmark is seen over a short stretch of the path."""
+    gt_path = DATA / "kitti00_gt" / "KITTI_00_gt.txt"
+    if not gt_path.exists():
+        print(f"open_path: skipped ({gt_path} not present)")
+        return
+    poses = load_kitti_poses(str(gt_path))[::3][:n]
+    scene = trajectory_scene(poses, pixel_noise=1.0, seed=0)
+    noisy = perturb_poses(scene.world_from_cam, 0.001, 0.02, seed=1)
+
+    def odometry_guess(k: int, backend: Isam2Backend) -> np.ndarray:
+        # Like a front end: the previous estimate composed with a noisy relative motion.
+        if k == 0:
+            return scene.world_from_cam[0]
+        rel = np.linalg.inv(scene.world_from_cam[k - 1]) @ noisy[k]
+        return backend.pose(k - 1) @ rel
+
+    compare_incremental_and_batch(scene, f"{n},kitti00_path", run_batch, odometry_guess)
+
+
+def compare_incremental_and_batch(
+    scene: Scene,
+    tag: str,
+    run_batch: bool,
+    guess_of: Callable[[int, Isam2Backend], np.ndarray],
+) -> None:
+    """Feed `scene` keyframe by keyframe to iSAM2, then re-solve the same factors with batch LM
+    (warm-started) after every keyframe; print the cumulative times, their ratio and errors.
+
+    `guess_of(k, backend)` gives keyframe k's (4, 4) world_from_cam initial guess; batch LM
+    starts each new pose from the same guess iSAM2 got.
+    """
+    n = len(scene.frames)
     backend = Isam2Backend(scene.camera, BackendConfig())
     per_update = []
+    guesses = []
     t0, c0 = time.perf_counter(), time.process_time()
     for k, obs in enumerate(scene.frames):
         t = time.perf_counter()
-        backend.add_keyframe(k, guess[k], obs.landmark_ids, obs.stereo)
+        guesses.append(guess_of(k, backend))
+        backend.add_keyframe(k, guesses[-1], obs.landmark_ids, obs.stereo)
         backend.update()
         per_update.append(time.perf_counter() - t)
     isam_total = time.perf_counter() - t0
@@ -80,15 +127,12 @@ def isam2_vs_batch(n: int, run_batch: bool, spacing_deg: float | None = None) ->
         pose_keys = [gtsam.Symbol(k).index() for k in keys if gtsam.Symbol(k).chr() == ord("x")]
         by_pose.setdefault(max(pose_keys) if pose_keys else 0, []).append(f)
     lin = backend.linearization_point()
-    landmark_first_seen: dict[int, int] = {}
-    for k, obs in enumerate(scene.frames):
-        for lid in obs.landmark_ids.tolist():
-            landmark_first_seen.setdefault(lid, k)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(20)
     params.setRelativeErrorTol(1e-5)
+    iterations = 0
     t0, c0 = time.perf_counter(), time.process_time()
     batch_est = gtsam.Values()
     for k in range(n):
@@ -99,16 +143,19 @@ def isam2_vs_batch(n: int, run_batch: bool, spacing_deg: float | None = None) ->
                 continue
             sym = gtsam.Symbol(key)
             if sym.chr() == ord("x"):
-                values.insert(key, pose3_from_matrix(guess[sym.index()]))
+                values.insert(key, pose3_from_matrix(guesses[sym.index()]))
             else:
                 values.insert(key, lin.atPoint3(key))
-        batch_est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        batch_est = optimizer.optimize()
+        iterations += optimizer.iterations()
         values = batch_est
     batch_total = time.perf_counter() - t0
     batch_cpu = time.process_time() - c0
     batch_poses = {k: matrix_from_pose3(batch_est.atPose3(X(k))) for k in range(n)}
     summary(f"batch_total_s@{tag}", batch_total, "s")
     summary(f"batch_ms_per_update@{tag}", 1e3 * batch_total / n, "ms")
+    summary(f"batch_lm_iterations_per_solve@{tag}", iterations / n)
     summary(f"batch_mean_pose_error@{tag}", mean_pose_error(batch_poses, scene.world_from_cam), "m")
     summary(f"isam2_vs_batch_ratio@{tag}", batch_total / isam_total)
     summary(f"isam2_vs_batch_cpu_ratio@{tag}", batch_cpu / isam_cpu)
@@ -300,14 +347,26 @@ def main() -> int:
         default=None,
         help="keep this camera spacing and add turns instead of densifying one circle",
     )
+    parser.add_argument(
+        "--open-path-sizes",
+        type=int,
+        nargs="*",
+        default=[200],
+        help="keyframes of the KITTI 00 open-path comparison (none to skip)",
+    )
     parser.add_argument("--fixed-lag-keyframes", type=int, default=1100)
     parser.add_argument("--lag", type=int, default=10)
-    parser.add_argument("--only", choices=["circle", "fixed_lag", "real"], default=None)
+    parser.add_argument(
+        "--only", choices=["circle", "open_path", "fixed_lag", "real"], default=None
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     if args.only in (None, "circle"):
         for n in args.sizes:
             isam2_vs_batch(n, run_batch=n <= args.skip_batch_above, spacing_deg=args.spacing_deg)
+    if args.only in (None, "open_path"):
+        for n in args.open_path_sizes:
+            isam2_vs_batch_open_path(n, run_batch=n <= args.skip_batch_above)
     if args.only in (None, "fixed_lag"):
         fixed_lag_scaling(args.fixed_lag_keyframes, args.lag)
     if args.only in (None, "real"):

@@ -135,8 +135,12 @@ def test_outliers_do_not_pull_the_solution(noisy_scene: Scene, outlier_scene: Sc
 
 def test_isam2_equals_batch_levenberg_marquardt(noisy_scene: Scene) -> None:
     # iSAM2 is exact up to its relinearisation threshold; with a small one it matches batch LM.
+    # The partial relinearisation check (a default for speed) does not visit a subtree whose
+    # parent clique did not move, so a landmark with three views can lag by ~1.5e-4 m there;
+    # the exactness claim is for the full check.
     guess = perturb_poses(noisy_scene.world_from_cam, 0.02, 0.2, seed=1)
-    backend = run(noisy_scene, BackendConfig(relinearize_threshold=1e-5), guess, extra=10)
+    config = BackendConfig(relinearize_threshold=1e-5, partial_relinearization_check=False)
+    backend = run(noisy_scene, config, guess, extra=10)
     solution = batch_optimize(backend.factor_graph(), backend.linearization_point())
     est = backend.estimate()
     worst = 0.0

@@ -20,7 +20,9 @@ class BackendConfig:
         relinearize_threshold: iSAM2 relinearisation threshold on the delta norm.
         relinearize_skip: relinearise every this many updates.
         partial_relinearization_check: iSAM2 checks for relinearisation only in the cliques the
-            update touched (measured 25 % faster on the circle scene, same error).
+            update touched (measured 25 % faster on the circle scene, same error). It skips the
+            subtree under a clique that did not move, so a weakly seen landmark can stay about
+            1e-4 m from the batch optimum; turn it off when iSAM2 must match batch exactly.
         factorization: "cholesky" or "qr".
         optimizer: "gauss_newton" or "dogleg".
         fixed_lag: number of keyframes kept in a sliding window (None = full smoothing).

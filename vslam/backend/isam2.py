@@ -124,6 +124,10 @@ class Isam2Backend:
         self._pending_removals: list[int] = []
         self._lm_stereo_count: dict[int, int] = {}
         self._lm_mono_count: dict[int, int] = {}
+        # Full smoothing only: keyframes that observe each landmark, and the keyframes covisible
+        # with the ones staged for the next update (both only steer iSAM2's ordering).
+        self._lm_observers: dict[int, list[int]] = {}
+        self._pending_covisible: set[int] = set()
         self.reports: list[UpdateReport] = []
 
     # ----------------------------------------------------------------- construction helpers
@@ -319,9 +323,18 @@ class Isam2Backend:
         return kf_id in self._kf_in_graph and self._in_solver(X(kf_id))
 
     def _touch_landmark(self, landmark_id: int, kf_id: int) -> None:
-        """Fixed-lag mode: the landmark stays in the window as long as this keyframe does."""
+        """Book-keeping for a new factor between keyframe `kf_id` and a landmark.
+
+        Fixed-lag mode: the landmark stays in the window as long as this keyframe does.
+        Full smoothing: the landmark's earlier observers are covisible with `kf_id`, which
+        `_pose_groups` orders last.
+        """
         if self.fixed_lag:
             self._landmark_stamp[landmark_id] = self._kf_stamp[kf_id]
+            return
+        observers = self._lm_observers.setdefault(landmark_id, [])
+        self._pending_covisible.update(observers)
+        observers.append(kf_id)
 
     def _add_stereo(
         self,
@@ -498,7 +511,8 @@ class Isam2Backend:
                     uv.copy(), self._mono_noise, X(k), self._lkey(lid), self._K_mono
                 )
             )
-        self._touch_landmark(lid, kf_id)
+        for k, _ in views:
+            self._touch_landmark(lid, k)
         self._lm_mono_count[lid] = len(views)
         del self._mono_tracks[lid]
         return 1
@@ -524,6 +538,8 @@ class Isam2Backend:
         kfs = tuple(self._pending_kfs)
         new_landmarks = dict(self._pending_landmarks)
         gated = self._pending_gated
+        covisible = self._pending_covisible
+        self._pending_covisible = set()
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._pending_kfs = []
@@ -534,16 +550,10 @@ class Isam2Backend:
         if self.fixed_lag:
             marginalized = self._freeze_leaving_window(kfs)
         try:
-            result = self._solve(graph, values, kfs)
+            result = self._solve(graph, values, kfs, covisible)
             for _ in range(self.config.extra_iterations):
-                result = self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), ())
+                result = self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), (), set())
         except (RuntimeError, IndexError, ValueError) as exc:
-            self._pending_removals = []
-            match = _INDETERMINATE_RE.search(str(exc))
-            log.warning(
-                "iSAM2 update failed near %s; rebuilding without the culprit",
-                match.group(0) if match else str(exc).strip().splitlines()[0],
-            )
             result = self._recover(graph, values, kfs, new_landmarks, exc)
             recovered = True
         self._kf_in_graph.update(kfs)
@@ -577,6 +587,7 @@ class Isam2Backend:
         graph: gtsam.NonlinearFactorGraph,
         values: gtsam.Values,
         kfs: tuple[int, ...],
+        covisible: set[int],
         force_relinearize: bool = False,
     ) -> gtsam.ISAM2Result | None:
         removals, self._pending_removals = self._pending_removals, []
@@ -585,7 +596,7 @@ class Isam2Backend:
                 graph,
                 values,
                 removals,
-                self._pose_groups(kfs),
+                self._pose_groups(kfs, covisible),
                 None,
                 None,
                 force_relinearize,
@@ -650,19 +661,32 @@ class Isam2Backend:
                 continue
             self._pending_removals.append(int(slot))
 
-    def _pose_groups(self, kfs: tuple[int, ...]) -> gtsam.KeyGroupMap:
-        """Constrain poses after landmarks in iSAM2's ordering.
+    def _pose_groups(
+        self, kfs: tuple[int, ...], covisible: set[int], present: set[int] | None = None
+    ) -> gtsam.KeyGroupMap:
+        """Order the active poses last in iSAM2's elimination: the new keyframes and the
+        keyframes covisible with them (they share a landmark).
 
         iSAM2's default ordering puts every key touched by the new factors last; with a thousand
         landmarks observed per keyframe that makes one dense root clique of all of them and each
-        update costs seconds. Eliminating landmarks first (group 0) and poses last (group 1) is the
-        Schur-complement order bundle adjustment wants and keeps updates in the milliseconds.
+        update costs seconds. Constraining the active poses after everything else (group 1) is
+        the Schur-complement order bundle adjustment wants: the landmarks they observe are
+        eliminated first, and the poses sit at the root of the Bayes tree, where the next
+        keyframe's factors land. Older poses stay in group 0 with the landmarks, where COLAMD
+        orders them by degree. Putting every pose in group 1 instead measured 20 % slower on the
+        200-keyframe circle, same error. Only groups 0 and 1 are used: CCOLAMD needs every
+        group number below the number of variables it orders, and an update can involve just two.
+
+        Args:
+            kfs: keyframes added in this update.
+            covisible: keyframes sharing a landmark with them.
+            present: if given, only keys in this set are constrained (a rebuilt graph).
         """
         groups = gtsam.KeyGroupMap()
-        for k in self._kf_in_graph:
-            groups.insert2(X(k), 1)
-        for k in kfs:
-            groups.insert2(X(k), 1)
+        for k in covisible.union(kfs):
+            key = X(k)
+            if (k in self._kf_in_graph or k in kfs) and (present is None or key in present):
+                groups.insert2(key, 1)
         return groups
 
     def _freeze_leaving_window(self, kfs: tuple[int, ...]) -> int:
@@ -697,15 +721,20 @@ class Isam2Backend:
     ) -> gtsam.ISAM2Result | None:
         """Rebuild the solver from its factors, dropping progressively more until it solves.
 
-        Level 0 drops the new factors on the variable GTSAM named; level 1 every new landmark;
-        from level 2 on, old factors on every landmark GTSAM names go too (that landmark is lost,
-        the rest of the map is kept); from level 20 on every new measurement is dropped (new
-        keyframes keep an odometry tie).
+        Called when an iSAM2 update raised `exc`. Level 0 drops the new factors on the variable
+        GTSAM named; level 1 every new landmark; from level 2 on, old factors on every landmark
+        GTSAM names go too (that landmark is lost, the rest of the map is kept); from level 20 on
+        every new measurement is dropped (new keyframes keep an odometry tie).
         """
+        self._pending_removals = []
+        match = _INDETERMINATE_RE.search(str(exc))
+        log.warning(
+            "iSAM2 update failed near %s; rebuilding without the culprit",
+            match.group(0) if match else str(exc).strip().splitlines()[0],
+        )
         old = self._isam.getFactors() if self.fixed_lag else self._isam.getFactorsUnsafe()
         theta = self._isam2().getLinearizationPoint()
         culprits: set[int] = set()
-        match = _INDETERMINATE_RE.search(str(exc))
         if match:
             culprits.add(gtsam.symbol(match.group(1), int(match.group(2))))
         old_factors = self._old_factors(old, graph)
@@ -770,7 +799,8 @@ class Isam2Backend:
                     self._isam.update(keep, init, stamps)
                     result = self._isam.getISAM2Result()
                 else:
-                    result = self._isam.update(keep, init, [], self._pose_groups(kfs))
+                    groups = self._pose_groups(kfs, set(), present=used)
+                    result = self._isam.update(keep, init, [], groups)
             except (RuntimeError, IndexError, ValueError) as again:
                 last_exc = again
                 match = _INDETERMINATE_RE.search(str(again))
@@ -878,9 +908,14 @@ class Isam2Backend:
 
     def optimize_more(self, iterations: int = 3) -> None:
         """Run extra iSAM2 iterations with no new factors, relinearising whatever moved more than
-        the threshold regardless of `relinearize_skip` (converges the estimate)."""
+        the threshold regardless of `relinearize_skip` (converges the estimate). An iteration that
+        meets an indeterminate system rebuilds the graph as `update()` does."""
         for _ in range(iterations):
-            self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), (), force_relinearize=True)
+            empty, no_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            try:
+                self._solve(empty, no_values, (), set(), force_relinearize=True)
+            except (RuntimeError, IndexError, ValueError) as exc:
+                self._recover(empty, no_values, (), {}, exc)
 
     # ----------------------------------------------------------------- results
     @property
