@@ -312,6 +312,35 @@ def test_config_validation() -> None:
     assert BackendConfig.preset("kitti").mode == "stereo"
     with pytest.raises(ValueError, match="StereoCamera"):
         Isam2Backend(circle_scene(3, 20).camera.left, BackendConfig())
+    with pytest.raises(ValueError, match="thresholds"):
+        BackendConfig(relinearize_rotation=0.0)
+    with pytest.raises(ValueError, match="thresholds"):
+        BackendConfig(relinearize_threshold=-1.0)
+
+
+def test_relinearisation_thresholds_are_per_variable_type(noisy_scene: Scene) -> None:
+    # A variable's linearisation point moves only when iSAM2 relinearises it.
+    guess = perturb_poses(noisy_scene.world_from_cam, 0.02, 0.2, seed=1)
+    never = dict(relinearize_rotation=1e9, relinearize_translation=1e9, relinearize_landmark=1e9)
+
+    def moved(config: BackendConfig) -> tuple[int, int]:
+        lin = run(noisy_scene, config, guess).linearization_point()
+        poses = sum(
+            not np.allclose(matrix_from_pose3(lin.atPose3(X(k))), guess[k], atol=1e-12)
+            for k in range(len(guess))
+        )
+        points = {key: np.asarray(lin.atPoint3(key)) for key in lin.keys() if key not in poses_keys}
+        return poses, sum(not np.allclose(p, start[key], atol=1e-12) for key, p in points.items())
+
+    poses_keys = {X(k) for k in range(len(guess))}
+    lin0 = run(noisy_scene, BackendConfig(**never), guess).linearization_point()
+    start = {key: np.asarray(lin0.atPoint3(key)) for key in lin0.keys() if key not in poses_keys}
+    assert moved(BackendConfig(**never)) == (0, 0)
+    poses, points = moved(BackendConfig(**{**never, "relinearize_landmark": 1e-6}))
+    assert poses == 0 and points > len(start) // 2
+    poses, points = moved(BackendConfig(**{**never, "relinearize_translation": 1e-6}))
+    # All but the gauge-fixed first pose and the newest (checked at the next update only).
+    assert poses >= len(guess) - 2 and points == 0
 
 
 def test_pose_graph_keys_are_world_from_cam(clean_scene: Scene) -> None:

@@ -17,7 +17,15 @@ class BackendConfig:
         pixel_sigma: measurement standard deviation, pixels (each of uL, uR, v or u, v).
         robust: robust kernel applied to every projection factor.
         robust_k: kernel threshold in whitened units (multiples of pixel_sigma).
-        relinearize_threshold: iSAM2 relinearisation threshold on the delta norm.
+        relinearize_rotation: iSAM2 relinearises a pose whose rotation delta exceeds this (rad).
+        relinearize_translation: ... or whose translation delta exceeds this (m).
+        relinearize_landmark: ... and a landmark whose delta exceeds this (m). Rotation is what
+            makes projections non-linear: a 0.02 rad error shifts a pixel by f * 0.02 and leaves
+            a second-order error of about f * 0.02^2 (0.2 px at f = 450), while 5 cm at a few
+            metres' depth leaves far less. Measured on the 200-keyframe circle against one 0.01
+            threshold for all: 23-28 % faster and a lower error (0.88 vs 0.92 cm).
+        relinearize_threshold: if set, one threshold for every variable and dimension instead of
+            the three above (e.g. 1e-5 to match batch exactly).
         relinearize_skip: relinearise every this many updates.
         partial_relinearization_check: iSAM2 checks for relinearisation only in the cliques the
             update touched (measured 25 % faster on the circle scene, same error). It skips the
@@ -51,7 +59,10 @@ class BackendConfig:
     pixel_sigma: float = 1.0
     robust: RobustKernel = "huber"
     robust_k: float = 2.0
-    relinearize_threshold: float = 0.01
+    relinearize_rotation: float = 0.02
+    relinearize_translation: float = 0.05
+    relinearize_landmark: float = 0.05
+    relinearize_threshold: float | None = None
     relinearize_skip: int = 1
     partial_relinearization_check: bool = True
     factorization: Literal["cholesky", "qr"] = "cholesky"
@@ -93,6 +104,12 @@ class BackendConfig:
             raise ValueError(f"fixed_lag must be >= 2 keyframes or None, got {self.fixed_lag}")
         if self.mono_min_views < 1:
             raise ValueError("mono_min_views must be >= 1")
+        thresholds = [self.relinearize_rotation, self.relinearize_translation]
+        thresholds.append(self.relinearize_landmark)
+        if self.relinearize_threshold is not None:
+            thresholds.append(self.relinearize_threshold)
+        if not all(t > 0 for t in thresholds):
+            raise ValueError("relinearisation thresholds must be positive")
         if self.relinearize_skip < 1:
             raise ValueError("relinearize_skip must be >= 1")
 

@@ -147,7 +147,15 @@ class Isam2Backend:
         """ISAM2Params built from the config."""
         cfg = self.config
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(cfg.relinearize_threshold)
+        if cfg.relinearize_threshold is not None:
+            params.setRelinearizeThreshold(cfg.relinearize_threshold)
+        else:
+            # Per variable type (the first character of the key), per tangent dimension.
+            thresholds = gtsam.ISAM2ThresholdMap()
+            pose = [cfg.relinearize_rotation] * 3 + [cfg.relinearize_translation] * 3
+            thresholds.insert(("x", np.array(pose)))
+            thresholds.insert(("l", np.full(3, cfg.relinearize_landmark)))
+            params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = cfg.relinearize_skip
         params.setFactorization("CHOLESKY" if cfg.factorization == "cholesky" else "QR")
         if cfg.optimizer == "dogleg":
