@@ -65,25 +65,39 @@ def isam2_vs_batch(n: int, run_batch: bool, spacing_deg: float | None = None) ->
     compare_incremental_and_batch(scene, tag, run_batch, lambda k, backend: guess[k])
 
 
-def isam2_vs_batch_open_path(n: int, run_batch: bool) -> None:
-    """The same comparison along KITTI 00's real path (full smoothing, no window): exploration
-    with no loop, where each landmark is seen over a short stretch of the path."""
+def kitti00_path_scene(num_keyframes: int, what: str) -> Scene | None:
+    """Landmarks along KITTI 00's ground-truth path, every third frame a keyframe; None (and a
+    line saying `what` was skipped) when the data is absent."""
     gt_path = DATA / "kitti00_gt" / "KITTI_00_gt.txt"
     if not gt_path.exists():
-        print(f"open_path: skipped ({gt_path} not present)")
-        return
-    poses = load_kitti_poses(str(gt_path))[::3][:n]
-    scene = trajectory_scene(poses, pixel_noise=1.0, seed=0)
+        print(f"{what}: skipped ({gt_path} not present)")
+        return None
+    poses = load_kitti_poses(str(gt_path))[::3][:num_keyframes]
+    return trajectory_scene(poses, pixel_noise=1.0, seed=0)
+
+
+def odometry_guesses(scene: Scene) -> Callable[[int, Isam2Backend], np.ndarray]:
+    """Pose guesses as a front end gives them: the back end's previous estimate composed with a
+    noisy relative motion (0.001 rad, 0.02 m per keyframe)."""
     noisy = perturb_poses(scene.world_from_cam, 0.001, 0.02, seed=1)
 
-    def odometry_guess(k: int, backend: Isam2Backend) -> np.ndarray:
-        # Like a front end: the previous estimate composed with a noisy relative motion.
+    def guess(k: int, backend: Isam2Backend) -> np.ndarray:
         if k == 0:
             return scene.world_from_cam[0]
         rel = np.linalg.inv(scene.world_from_cam[k - 1]) @ noisy[k]
         return backend.pose(k - 1) @ rel
 
-    compare_incremental_and_batch(scene, f"{n},kitti00_path", run_batch, odometry_guess)
+    return guess
+
+
+def isam2_vs_batch_open_path(n: int, run_batch: bool) -> None:
+    """The same comparison along KITTI 00's real path (full smoothing, no window): exploration
+    with no loop, where each landmark is seen over a short stretch of the path."""
+    scene = kitti00_path_scene(n, "open_path")
+    if scene is not None:
+        compare_incremental_and_batch(
+            scene, f"{n},kitti00_path", run_batch, odometry_guesses(scene)
+        )
 
 
 def compare_incremental_and_batch(
@@ -163,22 +177,15 @@ def compare_incremental_and_batch(
 
 def fixed_lag_scaling(num_keyframes: int, lag: int) -> None:
     """Fixed-lag smoothing along KITTI 00's real path: per-update cost at keyframe 100 vs 1000."""
-    gt_path = DATA / "kitti00_gt" / "KITTI_00_gt.txt"
-    if not gt_path.exists():
-        print(f"fixed_lag: skipped ({gt_path} not present)")
+    scene = kitti00_path_scene(num_keyframes, "fixed_lag")
+    if scene is None:
         return
-    poses = load_kitti_poses(str(gt_path))[::3][:num_keyframes]
-    scene = trajectory_scene(poses, pixel_noise=1.0, seed=0)
-    guess_rel = perturb_poses(scene.world_from_cam, 0.001, 0.02, seed=1)
+    guess_of = odometry_guesses(scene)
     backend = Isam2Backend(scene.camera, BackendConfig(fixed_lag=lag))
     times = []
     cpu_times = []
     for k, obs in enumerate(scene.frames):
-        if k == 0:
-            g = scene.world_from_cam[0]
-        else:
-            rel = np.linalg.inv(scene.world_from_cam[k - 1]) @ guess_rel[k]
-            g = backend.pose(k - 1) @ rel
+        g = guess_of(k, backend)
         t, c = time.perf_counter(), time.process_time()
         backend.add_keyframe(k, g, obs.landmark_ids, obs.stereo)
         backend.update()

@@ -17,13 +17,13 @@ class BackendConfig:
         pixel_sigma: measurement standard deviation, pixels (each of uL, uR, v or u, v).
         robust: robust kernel applied to every projection factor.
         robust_k: kernel threshold in whitened units (multiples of pixel_sigma).
-        relinearize_rotation: iSAM2 relinearises a pose whose rotation delta exceeds this (rad).
-        relinearize_translation: ... or whose translation delta exceeds this (m).
-        relinearize_landmark: ... and a landmark whose delta exceeds this (m). Rotation is what
-            makes projections non-linear: a 0.02 rad error shifts a pixel by f * 0.02 and leaves
-            a second-order error of about f * 0.02^2 (0.2 px at f = 450), while 5 cm at a few
-            metres' depth leaves far less. Measured on the 200-keyframe circle against one 0.01
-            threshold for all: 23-28 % faster and a lower error (0.88 vs 0.92 cm).
+        relinearize_rotation: iSAM2 relinearises a pose whose rotation delta exceeds this (rad),
+        relinearize_translation: or whose translation delta exceeds this (m),
+        relinearize_landmark: and a landmark whose delta exceeds this (m). Looser translation and
+            landmark thresholds (0.02 rad, 0.05 m, 0.05 m) measured 23-28 % faster on the
+            200-keyframe circle at the same error, but 11 % worse than batch LM when the circle is
+            revisited, 0.85 instead of 0.72 px on the real KITTI 00 BA, and they let iSAM2 meet
+            indeterminate systems on long runs; hence 0.01 for all by default.
         relinearize_threshold: if set, one threshold for every variable and dimension instead of
             the three above (e.g. 1e-5 to match batch exactly).
         relinearize_skip: relinearise every this many updates.
@@ -59,9 +59,9 @@ class BackendConfig:
     pixel_sigma: float = 1.0
     robust: RobustKernel = "huber"
     robust_k: float = 2.0
-    relinearize_rotation: float = 0.02
-    relinearize_translation: float = 0.05
-    relinearize_landmark: float = 0.05
+    relinearize_rotation: float = 0.01
+    relinearize_translation: float = 0.01
+    relinearize_landmark: float = 0.01
     relinearize_threshold: float | None = None
     relinearize_skip: int = 1
     partial_relinearization_check: bool = True
