@@ -20,6 +20,7 @@ from vslam.io import (
     SequenceError,
     TrajectoryFormatError,
     interpolate_poses,
+    nearest_timestamps,
     open_sequence,
     read_euroc,
     read_kitti,
@@ -681,3 +682,15 @@ def test_real_kitti_seq_a() -> None:
     last = seq.frame(50)
     assert last.left.shape == (370, 1226) and last.right.dtype == np.uint8
     assert len(open_sequence(shared_data_dir("kitti_seqA"), max_frames=5)) == 5
+
+
+def test_nearest_timestamps_matches_unsorted_reference() -> None:
+    reference = np.array([3.0, 1.0, 2.0, 10.0])
+    rows, gap = nearest_timestamps(reference, [0.0, 1.4, 1.6, 2.5, 7.0, 12.0])
+    np.testing.assert_array_equal(rows, [1, 1, 2, 2, 3, 3])  # a tie (2.5) takes the earlier time
+    np.testing.assert_allclose(gap, [1.0, 0.4, 0.4, 0.5, 3.0, 2.0])
+    rows, gap = nearest_timestamps([5.0], [4.0, 6.5])
+    np.testing.assert_array_equal(rows, [0, 0])
+    np.testing.assert_allclose(gap, [1.0, 1.5])
+    with pytest.raises(ValueError, match="at least one"):
+        nearest_timestamps([], [1.0])

@@ -242,16 +242,14 @@ def _read_trajectory(path: Path):  # noqa: ANN202
 
 def _associate(est, est_t, gt, gt_t):  # noqa: ANN001, ANN202
     """Match poses by timestamp (nearest within 10 ms) when both have them, else by order."""
-    import numpy as np
+    from vslam.io import nearest_timestamps
 
     if est_t is None or gt_t is None:
         n = min(len(est), len(gt))
         return est[:n], gt[:n]
-    idx = np.clip(np.searchsorted(gt_t, est_t), 1, len(gt_t) - 1)
-    left, right = gt_t[idx - 1], gt_t[idx]
-    idx = np.where(np.abs(est_t - left) <= np.abs(est_t - right), idx - 1, idx)
-    ok = np.abs(gt_t[idx] - est_t) <= 0.01
-    return est[ok], gt[idx[ok]]
+    rows, gap = nearest_timestamps(gt_t, est_t)
+    ok = gap <= 0.01
+    return est[ok], gt[rows[ok]]
 
 
 @app.command()

@@ -13,6 +13,7 @@ from vslam.io.ply import read_ply, write_ply
 from vslam.io.readers import LAYOUTS, detect_layout, open_sequence, validate
 from vslam.io.trajectory import (
     Trajectory,
+    nearest_timestamps,
     read_euroc,
     read_kitti,
     read_tum,
@@ -32,6 +33,7 @@ __all__ = [
     "TrajectoryFormatError",
     "detect_layout",
     "interpolate_poses",
+    "nearest_timestamps",
     "open_sequence",
     "parse_kitti_calib",
     "read_euroc",

@@ -32,7 +32,7 @@ from vslam.io.base import (
     parse_float,
 )
 from vslam.io.errors import SequenceError
-from vslam.io.trajectory import read_tum, write_tum
+from vslam.io.trajectory import nearest_timestamps, read_tum, write_tum
 
 logger = logging.getLogger(__name__)
 
@@ -103,15 +103,7 @@ def _match_groundtruth(path: Path, timestamps: FloatArray) -> FloatArray:
         return poses
     if poses.shape[0] == 0:
         raise SequenceError(f"{path}: ground-truth count mismatch: no poses for {n} frames")
-    order = np.argsort(gt_t, kind="stable")
-    gt_sorted = gt_t[order]
-    idx = np.clip(np.searchsorted(gt_sorted, timestamps), 1, max(len(gt_sorted) - 1, 1))
-    lo = np.clip(idx - 1, 0, len(gt_sorted) - 1)
-    hi = np.clip(idx, 0, len(gt_sorted) - 1)
-    pick = np.where(
-        np.abs(gt_sorted[lo] - timestamps) <= np.abs(gt_sorted[hi] - timestamps), lo, hi
-    )
-    err = np.abs(gt_sorted[pick] - timestamps)
+    rows, err = nearest_timestamps(gt_t, timestamps)
     unmatched = np.flatnonzero(err > GT_MATCH_TOLERANCE_S)
     if unmatched.size:
         i = int(unmatched[0])
@@ -120,7 +112,7 @@ def _match_groundtruth(path: Path, timestamps: FloatArray) -> FloatArray:
             f"{unmatched.size} frame(s) have no pose within {GT_MATCH_TOLERANCE_S * 1e3:g} ms "
             f"(first: frame {i} at t={timestamps[i]:.6f} s)"
         )
-    return poses[order[pick]]
+    return poses[rows]
 
 
 class FolderSequence(ImageStereoSequence):

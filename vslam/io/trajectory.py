@@ -37,6 +37,30 @@ class Trajectory(NamedTuple):
     timestamps: FloatArray
 
 
+def nearest_timestamps(
+    reference: np.ndarray, queries: np.ndarray
+) -> tuple[NDArray[np.int64], FloatArray]:
+    """For each query time, the row of `reference` nearest to it, and how far it is.
+
+    Args:
+        reference: (N,) seconds, in any order, N >= 1.
+        queries: (M,) seconds.
+    Returns:
+        (M,) int64 rows of `reference` and (M,) float64 absolute time differences, seconds.
+    """
+    ref = np.asarray(reference, dtype=np.float64).reshape(-1)
+    q = np.asarray(queries, dtype=np.float64).reshape(-1)
+    if ref.size == 0:
+        raise ValueError("nearest_timestamps needs at least one reference timestamp")
+    order = np.argsort(ref, kind="stable")
+    ts = ref[order]
+    idx = np.clip(np.searchsorted(ts, q), 1, max(len(ts) - 1, 1))
+    lo = np.clip(idx - 1, 0, len(ts) - 1)
+    hi = np.clip(idx, 0, len(ts) - 1)
+    best = np.where(np.abs(ts[lo] - q) <= np.abs(ts[hi] - q), lo, hi)
+    return order[best].astype(np.int64), np.abs(ts[best] - q)
+
+
 def _check_poses(poses: np.ndarray) -> FloatArray:
     T = np.asarray(poses, dtype=np.float64)
     if T.ndim == 2 and T.shape == (4, 4):

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.geometry.camera import StereoCamera
-from vslam.io import SequenceError, open_sequence, read_ply, read_tum
+from vslam.io import SequenceError, nearest_timestamps, open_sequence, read_ply, read_tum
 from vslam.viewer.config import ViewerConfig
 from vslam.viewer.viewer import SlamViewer
 
@@ -53,20 +53,13 @@ def _match_keyframes(timestamps: FloatArray, kf_timestamps: FloatArray, path: Pa
     """Rows of `timestamps` nearest to each keyframe timestamp (ValueError if none is close)."""
     if not len(kf_timestamps):
         return np.zeros(0, np.int64)
-    order = np.argsort(timestamps)
-    ts = timestamps[order]
-    pos = np.clip(np.searchsorted(ts, kf_timestamps), 1, max(len(ts) - 1, 1))
-    left = np.clip(pos - 1, 0, len(ts) - 1)
-    right = np.clip(pos, 0, len(ts) - 1)
-    best = np.where(
-        np.abs(ts[left] - kf_timestamps) <= np.abs(ts[right] - kf_timestamps), left, right
-    )
-    far = np.abs(ts[best] - kf_timestamps) > TIMESTAMP_TOL_S
+    rows, gap = nearest_timestamps(timestamps, kf_timestamps)
+    far = gap > TIMESTAMP_TOL_S
     if far.any():
         raise ValueError(
             f"{path}: {int(far.sum())} keyframe timestamps match no trajectory_tum.txt row"
         )
-    return order[best].astype(np.int64)
+    return rows
 
 
 def _open_run_sequence(summary: dict[str, Any], sequence: str | Path | None) -> Any:
