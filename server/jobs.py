@@ -73,6 +73,17 @@ class _Slot:
     viewer: LiveViewer | None = None
 
 
+def stop_process(proc: Any, wait_s: float, escalate_s: float) -> None:
+    """Give a child process `wait_s` seconds to exit, then terminate it, then kill it, waiting
+    `escalate_s` seconds after each step."""
+    proc.join(timeout=wait_s)
+    for stop in (proc.terminate, proc.kill):
+        if not proc.is_alive():
+            return
+        stop()
+        proc.join(timeout=escalate_s)
+
+
 class JobManager:
     """Owns the worker processes; thread-safe `wake`, `cancel`, `abort` for the API."""
 
@@ -165,13 +176,7 @@ class JobManager:
                 proc.terminate()
         deadline = time.monotonic() + 5
         for proc in procs:
-            proc.join(timeout=max(0.1, deadline - time.monotonic()))
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(timeout=2)
-            if proc.is_alive():
-                proc.kill()
-                proc.join(timeout=2)
+            stop_process(proc, max(0.1, deadline - time.monotonic()), 2)
         for slot in self._slots:
             if slot.conn is not None:
                 slot.conn.close()

@@ -39,6 +39,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
+from server.jobs import stop_process
 from server.models import iso
 from server.options import SessionCreate
 from server.settings import Settings
@@ -209,7 +210,7 @@ class LiveSession:
             self._executor.submit(_quietly, conn.send, ("stop",))
         if proc is not None:
             # Not on the I/O thread (which may wait on the worker): join, then terminate.
-            await asyncio.to_thread(_stop_process, proc)
+            await asyncio.to_thread(stop_process, proc, 3, 3)
         if conn is not None:
             self._executor.submit(_quietly, conn.close)
         self._executor.shutdown(wait=False)
@@ -396,16 +397,6 @@ def _quietly(fn: Any, *args: Any) -> None:
         fn(*args)
     except OSError:
         pass
-
-
-def _stop_process(proc: Any) -> None:
-    proc.join(timeout=3)
-    if proc.is_alive():
-        proc.terminate()
-        proc.join(timeout=3)
-    if proc.is_alive():
-        proc.kill()
-        proc.join(timeout=3)
 
 
 class SessionManager:
