@@ -246,6 +246,83 @@ def test_degenerate_monocular_input_does_not_raise(clean_scene: Scene) -> None:
     assert backend.num_keyframes == 4
 
 
+def _outlier_factors_on_pose(backend: Isam2Backend, kf: int, outliers: np.ndarray) -> int:
+    """How many stereo factors of keyframe `kf` in the solver carry one of `outliers` (K, 3)."""
+    count = 0
+    graph = backend.factor_graph()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if isinstance(f, gtsam.GenericStereoFactor3D) and f.keys()[0] == X(kf):
+            z = f.measured()
+            if np.isclose(outliers, [z.uL(), z.uR(), z.v()]).all(axis=1).any():
+                count += 1
+    return count
+
+
+def test_outlier_test_waits_for_the_estimate_to_settle(outlier_scene: Scene) -> None:
+    # A measurement is tested `outlier_check_delay` solves after it arrives and removed at the
+    # update after that: keyframe 0's gross outliers stay through update `delay` and go at the
+    # next one (as long as their landmarks keep another stereo measurement).
+    delay = 3
+    backend = Isam2Backend(outlier_scene.camera, BackendConfig(outlier_check_delay=delay))
+    guess = perturb_poses(outlier_scene.world_from_cam, 0.02, 0.2, seed=1)
+    frame0 = outlier_scene.frames[0]
+    outliers = frame0.stereo[frame0.is_outlier]
+    assert len(outliers) >= 5
+    counts = []
+    for k in range(delay + 2):
+        obs = outlier_scene.frames[k]
+        backend.add_keyframe(k, guess[k], obs.landmark_ids, obs.stereo)
+        backend.update()
+        counts.append(_outlier_factors_on_pose(backend, 0, outliers))
+    in_graph = counts[0]
+    assert in_graph >= 0.8 * len(outliers)  # the 50 px init gate lets most gross ones in
+    assert counts[:-1] == [in_graph] * (delay + 1)
+    # Outliers that created their landmark keep it company: the good views that followed
+    # failed the init gate against its wrong position, so it has no other measurement.
+    assert counts[-1] <= in_graph - 3
+
+
+def test_monocular_landmark_that_cannot_spare_a_view_is_dropped(clean_scene: Scene) -> None:
+    # A two-view monocular landmark with one view 30 px off across the epipolar line (rows;
+    # the cameras move sideways), which no depth can explain: the robust solve splits the
+    # error, both views fail the chi-square test, and removing either would leave its depth
+    # free. The landmark is dropped whole instead, and comes back from later, good views.
+    frames = clean_scene.frames
+    common = set(frames[0].landmark_ids.tolist())
+    for k in range(1, 6):
+        common &= set(frames[k].landmark_ids.tolist())
+    lid = min(common)
+    config = BackendConfig(
+        mode="mono", mono_min_views=2, mono_min_parallax_deg=1.0, outlier_check_delay=1
+    )
+    backend = Isam2Backend(clean_scene.camera.left, config)
+    truth = clean_scene.landmarks
+    for k in range(8):
+        obs = frames[k]
+        uv = obs.mono.copy()
+        if k == 1:
+            uv[obs.landmark_ids == lid, 1] += 30.0
+        if k in (1, 2):
+            # Views 0 and 1 make the landmark; view 2 is withheld so it has only two.
+            keep = obs.landmark_ids != lid if k == 2 else np.ones(len(uv), dtype=bool)
+        else:
+            keep = np.ones(len(uv), dtype=bool)
+        guesses = {int(i): truth[i] for i in obs.landmark_ids[keep]}
+        backend.add_keyframe(
+            k,
+            clean_scene.world_from_cam[k],
+            obs.landmark_ids[keep],
+            uv[keep],
+            landmark_guesses=guesses,
+        )
+        assert not backend.update().recovered
+    assert backend.dropped_landmarks >= 1
+    ids, points = backend.landmarks()
+    assert lid in ids.tolist()  # re-made from views 3 on
+    np.testing.assert_allclose(points[ids.tolist().index(lid)], truth[lid], atol=1e-3)
+
+
 def test_indeterminate_system_is_recovered_without_losing_the_map(clean_scene: Scene) -> None:
     # mono_min_views=1 lets single-view landmarks in: GTSAM throws IndeterminantLinearSystem.
     config = BackendConfig(mode="mono", mono_min_views=1, mono_min_parallax_deg=0.0)

@@ -47,10 +47,15 @@ class BackendConfig:
         min_pose_observations: a keyframe with fewer valid observations is tied to the previous
             keyframe by a weak odometry factor so the system stays well determined.
         odometry_rot_sigma, odometry_trans_sigma: sigmas of that factor (rad, m).
-        outlier_chi2_stereo, outlier_chi2_mono: after the update that adds a measurement, it is
-            removed from the graph (in the next update) when its squared whitened residual exceeds
-            this (95 % chi-square quantiles for 3 and 2 dof); None keeps every measurement. A
-            landmark always keeps enough measurements to stay determined.
+        outlier_chi2_stereo, outlier_chi2_mono: `outlier_check_delay` solves after a measurement
+            is added, it is removed from the graph (in the next update) when its squared whitened
+            residual exceeds this (95 % chi-square quantiles for 3 and 2 dof); None keeps every
+            measurement. A landmark always keeps enough measurements to stay determined.
+        outlier_check_delay: solves to wait before that test. iSAM2 takes one Gauss-Newton step
+            per update, so right after its first update a new keyframe's residuals still show its
+            initial guess. On the real monocular BA, testing at once removed 5.7 % of the
+            measurements, 98 % of which fit within the gate at the final estimate; after 5 solves
+            0.4 % are flagged.
         extra_iterations: extra iSAM2 update() calls after each keyframe (0 = one update).
         evaluate_error: ask iSAM2 for the error before and after each update (costs time).
     """
@@ -82,6 +87,7 @@ class BackendConfig:
     odometry_trans_sigma: float = 0.5
     outlier_chi2_stereo: float | None = 7.815
     outlier_chi2_mono: float | None = 5.991
+    outlier_check_delay: int = 5
     extra_iterations: int = 0
     evaluate_error: bool = False
 
@@ -112,6 +118,8 @@ class BackendConfig:
             raise ValueError("relinearisation thresholds must be positive")
         if self.relinearize_skip < 1:
             raise ValueError("relinearize_skip must be >= 1")
+        if self.outlier_check_delay < 0:
+            raise ValueError(f"outlier_check_delay must be >= 0, got {self.outlier_check_delay}")
 
     def with_(self, **changes: object) -> BackendConfig:
         """A copy with some fields changed."""

@@ -13,6 +13,7 @@ import logging
 import math
 import re
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import gtsam
@@ -69,6 +70,9 @@ class UpdateReport:
     duration_ms: float
 
 
+_MEASUREMENT_FACTORS = (gtsam.GenericStereoFactor3D, gtsam.GenericProjectionFactorCal3_S2)
+
+
 @dataclass
 class _MonoTrack:
     """Monocular observations of a landmark not yet in the graph."""
@@ -122,6 +126,9 @@ class Isam2Backend:
         self._scale_fixed = cfg.mode == "stereo"
         self._constraining = 0
         self._pending_removals: list[int] = []
+        # Measurements waiting for their chi-square test: (solve count when added, slot, factor).
+        self._cull_queue: deque[tuple[int, int, gtsam.NonlinearFactor]] = deque()
+        self._solves = 0
         self._lm_stereo_count: dict[int, int] = {}
         self._lm_mono_count: dict[int, int] = {}
         # Full smoothing only: keyframes that observe each landmark, and the keyframes covisible
@@ -129,6 +136,7 @@ class Isam2Backend:
         self._lm_observers: dict[int, list[int]] = {}
         self._pending_covisible: set[int] = set()
         self.reports: list[UpdateReport] = []
+        self.dropped_landmarks = 0  # monocular landmarks removed by the outlier test
 
     # ----------------------------------------------------------------- construction helpers
     def _robust(self, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
@@ -511,7 +519,15 @@ class Isam2Backend:
                 return 0
             if np.linalg.norm(self.pinhole.project(p_cam)[0] - uv) > cfg.max_init_reprojection:
                 return 0
-        self._pending_values.insert(self._lkey(lid), gtsam.Point3(*point))
+        # GTSAM linearises the new factors at the poses' linearisation point, which may lag the
+        # estimate by up to the relinearisation threshold: a near point in front of the
+        # estimate can be behind that pose, where the factor gives no information.
+        theta = self._isam2().getLinearizationPoint()
+        point3 = gtsam.Point3(*point)
+        for k, _ in views:
+            if theta.exists(X(k)) and theta.atPose3(X(k)).transformTo(point3)[2] <= 0.05:
+                return 0
+        self._pending_values.insert(self._lkey(lid), point3)
         self._pending_landmarks[lid] = point
         for k, uv in views:
             self._pending_graph.add(
@@ -598,7 +614,7 @@ class Isam2Backend:
         covisible: set[int],
         force_relinearize: bool = False,
     ) -> gtsam.ISAM2Result | None:
-        removals, self._pending_removals = self._pending_removals, []
+        removals, self._pending_removals = sorted(set(self._pending_removals)), []
         if not self.fixed_lag:
             result = self._isam.update(
                 graph,
@@ -616,58 +632,122 @@ class Isam2Backend:
             self._landmark_stamp.clear()
             self._isam.update(graph, values, stamps, removals)
             result = self._isam.getISAM2Result()
-        if graph.size():
-            self._schedule_outlier_removal(graph, result)
+        self._solves += 1
+        fresh = self._queue_for_outlier_test(graph, result) if graph.size() else []
+        self._schedule_outlier_removal(fresh)
         return result
 
-    def _schedule_outlier_removal(
+    def _queue_for_outlier_test(
         self, graph: gtsam.NonlinearFactorGraph, result: gtsam.ISAM2Result
-    ) -> None:
-        """Mark the just-added measurements whose residual fails the chi-square test.
-
-        They are removed at the next update (ORB-SLAM-style culling after a robust solve), as long
-        as their landmark keeps a stereo measurement (stereo) or two views (mono).
-        """
-        cfg = self.config
-        if cfg.outlier_chi2_stereo is None and cfg.outlier_chi2_mono is None:
-            return
+    ) -> list[tuple[int, int, gtsam.NonlinearFactor]]:
+        """Queue the just-added measurements for the chi-square test `outlier_check_delay`
+        solves from now; returns them."""
         indices = list(result.getNewFactorsIndices())
         if len(indices) != graph.size():
-            return
-        estimates = gtsam.Values()
-        inv_var = 1.0 / cfg.pixel_sigma**2
+            return []
+        fresh = []
         for slot, i in zip(indices, range(graph.size()), strict=True):
             factor = graph.at(i)
-            if isinstance(factor, gtsam.GenericStereoFactor3D):
-                limit = cfg.outlier_chi2_stereo
-                stereo = True
-            elif isinstance(factor, gtsam.GenericProjectionFactorCal3_S2):
-                limit = cfg.outlier_chi2_mono
-                stereo = False
-            else:
-                continue
-            if limit is None:
-                continue
-            pose_key, point_key = factor.keys()
-            for key in (pose_key, point_key):
-                if not estimates.exists(key):
-                    if key == pose_key:
-                        estimates.insert(key, self._isam.calculateEstimatePose3(key))
-                    else:
-                        estimates.insert(key, self._isam.calculateEstimatePoint3(key))
-            residual = factor.unwhitenedError(estimates)
-            if float(residual @ residual) * inv_var <= limit:
-                continue
-            lid = int(gtsam.Symbol(point_key).index()) // 64
-            n_stereo = self._lm_stereo_count.get(lid, 0)
-            n_mono = self._lm_mono_count.get(lid, 0)
-            if stereo and n_stereo >= 2:
-                self._lm_stereo_count[lid] = n_stereo - 1
-            elif not stereo and (n_stereo >= 1 or n_mono >= 3):
-                self._lm_mono_count[lid] = n_mono - 1
-            else:
-                continue
-            self._pending_removals.append(int(slot))
+            if isinstance(factor, _MEASUREMENT_FACTORS):
+                fresh.append((self._solves, int(slot), factor))
+        self._cull_queue.extend(fresh)
+        return fresh
+
+    def _schedule_outlier_removal(
+        self, fresh: list[tuple[int, int, gtsam.NonlinearFactor]]
+    ) -> None:
+        """Mark measurements for removal at the next update.
+
+        - `fresh` (just added): those whose landmark the solve put behind the camera. GTSAM's
+          factor gives such a point no information, so once relinearised there it would make
+          the system indeterminate.
+        - Queued ones `outlier_check_delay` solves old: those whose residual fails the
+          chi-square test at the estimate of that moment (ORB-SLAM-style culling after a robust
+          solve).
+
+        A measurement goes only if its landmark keeps a stereo measurement (stereo) or two views
+        (mono); a monocular landmark that cannot spare it is dropped whole.
+        """
+        cfg = self.config
+        due = []
+        while self._cull_queue and self._solves - self._cull_queue[0][0] >= cfg.outlier_check_delay:
+            due.append(self._cull_queue.popleft())
+        if cfg.outlier_chi2_stereo is None and cfg.outlier_chi2_mono is None:
+            due = []
+        if not due and not fresh:
+            return
+        solver_graph = None
+        if due:
+            solver_graph = self._isam2().getFactorsUnsafe()
+        estimates = gtsam.Values()
+        inv_var = 1.0 / cfg.pixel_sigma**2
+        dropped = 0
+        for chi2_test, entries in ((False, fresh), (True, due)):
+            for _, slot, factor in entries:
+                stereo = isinstance(factor, gtsam.GenericStereoFactor3D)
+                limit = cfg.outlier_chi2_stereo if stereo else cfg.outlier_chi2_mono
+                if chi2_test and limit is None:
+                    continue
+                pose_key, point_key = factor.keys()
+                lid = int(gtsam.Symbol(point_key).index()) // 64
+                if point_key != self._lkey(lid) or not (
+                    self._in_solver(pose_key) and self._in_solver(point_key)
+                ):
+                    continue  # marginalised or dropped meanwhile
+                if (
+                    solver_graph is not None
+                    and chi2_test
+                    and not (
+                        solver_graph.exists(slot) and solver_graph.at(slot).equals(factor, 1e-12)
+                    )
+                ):
+                    continue
+                for key in (pose_key, point_key):
+                    if not estimates.exists(key):
+                        if key == pose_key:
+                            estimates.insert(key, self._isam.calculateEstimatePose3(key))
+                        else:
+                            estimates.insert(key, self._isam.calculateEstimatePoint3(key))
+                if chi2_test:
+                    residual = factor.unwhitenedError(estimates)
+                    if float(residual @ residual) * inv_var <= limit:
+                        continue
+                else:
+                    pose = estimates.atPose3(pose_key)
+                    if pose.transformTo(estimates.atPoint3(point_key))[2] > 0.05:
+                        continue
+                n_stereo = self._lm_stereo_count.get(lid, 0)
+                n_mono = self._lm_mono_count.get(lid, 0)
+                if not chi2_test and n_stereo == 0:
+                    n_mono = 0  # a monocular point behind a camera diverged: drop it whole
+                if stereo and n_stereo >= 2:
+                    self._lm_stereo_count[lid] = n_stereo - 1
+                elif not stereo and (n_stereo >= 1 or n_mono >= 3):
+                    self._lm_mono_count[lid] = n_mono - 1
+                elif not stereo and n_stereo == 0:
+                    # With one view left its depth would be free, and a point behind its
+                    # cameras gets no information: either way the landmark would make the
+                    # system indeterminate, so it goes (a later sighting starts anew).
+                    self._drop_landmark(lid, point_key)
+                    dropped += 1
+                    continue
+                else:
+                    continue
+                self._pending_removals.append(slot)
+        if dropped:
+            log.debug("outlier test: dropped %d monocular landmarks", dropped)
+
+    def _drop_landmark(self, lid: int, key: int) -> None:
+        """Remove every factor on landmark `lid` (variable `key`) at the next update; GTSAM then
+        removes the variable. A later observation of `lid` creates a new variable."""
+        self._pending_removals.extend(int(i) for i in self._isam2().getVariableIndex().at(key))
+        self._lm_in_graph.discard(lid)
+        self._lm_generation[lid] = self._lm_generation.get(lid, 0) + 1
+        self._lm_mono_count.pop(lid, None)
+        self._lm_stereo_count.pop(lid, None)
+        self._lm_observers.pop(lid, None)
+        self._landmark_stamp.pop(lid, None)
+        self.dropped_landmarks += 1
 
     def _pose_groups(
         self, kfs: tuple[int, ...], covisible: set[int], present: set[int] | None = None
@@ -735,6 +815,7 @@ class Isam2Backend:
         every new measurement is dropped (new keyframes keep an odometry tie).
         """
         self._pending_removals = []
+        self._cull_queue.clear()  # slots refer to the solver being replaced
         match = _INDETERMINATE_RE.search(str(exc))
         log.warning(
             "iSAM2 update failed near %s; rebuilding without the culprit",
@@ -755,8 +836,10 @@ class Isam2Backend:
                 culprits |= self._degenerate_landmarks(old_factors, graph, theta, values)
             culprit_landmarks = {c for c in culprits if gtsam.Symbol(c).chr() == ord("l")}
             keep = gtsam.NonlinearFactorGraph()
+            orphaned: set[int] = set()  # poses that lose factors with the dropped landmarks
             for f in old_factors:
                 if level >= 2 and culprit_landmarks.intersection(f.keys()):
+                    orphaned.update(k for k in f.keys() if gtsam.Symbol(k).chr() == ord("x"))
                     continue
                 keep.push_back(f)
             dropped = 0
@@ -785,6 +868,19 @@ class Isam2Backend:
                     [self.config.odometry_rot_sigma] * 3 + [self.config.odometry_trans_sigma] * 3
                 )
             )
+            # Dropping landmarks can cut poses loose from the map (monocular: only their scale,
+            # or all of a few keyframes after a turn): tie each such pose to the keyframe before
+            # it at the current relative estimate, which holds what the landmarks no longer do
+            # without pulling the map.
+            for key in sorted(orphaned - new_pose_keys, key=lambda k: gtsam.Symbol(k).index()):
+                prev = self._previous_in_graph(int(gtsam.Symbol(key).index()), used)
+                if prev is None or not theta.exists(key):
+                    continue
+                if not init.exists(key):
+                    init.insert(key, theta.atPose3(key))
+                    used.add(key)
+                rel = init.atPose3(X(prev)).between(init.atPose3(key))
+                keep.add(gtsam.BetweenFactorPose3(X(prev), key, rel, sig))
             for k in kfs:
                 pose = values.atPose3(X(k))
                 prev = self._previous_in_graph(k, used)
@@ -811,7 +907,9 @@ class Isam2Backend:
                     result = self._isam.update(keep, init, [], groups)
             except (RuntimeError, IndexError, ValueError) as again:
                 last_exc = again
+
                 match = _INDETERMINATE_RE.search(str(again))
+                log.debug("recovery level %d failed near %s", level, match[0] if match else again)
                 if match:
                     culprits.add(gtsam.symbol(match.group(1), int(match.group(2))))
                 continue
