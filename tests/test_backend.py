@@ -260,11 +260,11 @@ def _outlier_factors_on_pose(backend: Isam2Backend, kf: int, outliers: np.ndarra
 
 
 def test_outlier_test_waits_for_the_estimate_to_settle(outlier_scene: Scene) -> None:
-    # A measurement is tested `outlier_check_delay` solves after it arrives and removed at the
-    # update after that: keyframe 0's gross outliers stay through update `delay` and go at the
-    # next one (as long as their landmarks keep another stereo measurement).
+    # A stereo measurement is tested `outlier_check_delay_stereo` solves after it arrives and
+    # removed at the update after that: keyframe 0's gross outliers stay through update `delay`
+    # and go at the next one (as long as their landmarks keep another stereo measurement).
     delay = 3
-    backend = Isam2Backend(outlier_scene.camera, BackendConfig(outlier_check_delay=delay))
+    backend = Isam2Backend(outlier_scene.camera, BackendConfig(outlier_check_delay_stereo=delay))
     guess = perturb_poses(outlier_scene.world_from_cam, 0.02, 0.2, seed=1)
     frame0 = outlier_scene.frames[0]
     outliers = frame0.stereo[frame0.is_outlier]
@@ -294,7 +294,7 @@ def test_monocular_landmark_that_cannot_spare_a_view_is_dropped(clean_scene: Sce
         common &= set(frames[k].landmark_ids.tolist())
     lid = min(common)
     config = BackendConfig(
-        mode="mono", mono_min_views=2, mono_min_parallax_deg=1.0, outlier_check_delay=1
+        mode="mono", mono_min_views=2, mono_min_parallax_deg=1.0, outlier_check_delay_mono=1
     )
     backend = Isam2Backend(clean_scene.camera.left, config)
     truth = clean_scene.landmarks

@@ -47,15 +47,19 @@ class BackendConfig:
         min_pose_observations: a keyframe with fewer valid observations is tied to the previous
             keyframe by a weak odometry factor so the system stays well determined.
         odometry_rot_sigma, odometry_trans_sigma: sigmas of that factor (rad, m).
-        outlier_chi2_stereo, outlier_chi2_mono: `outlier_check_delay` solves after a measurement
-            is added, it is removed from the graph (in the next update) when its squared whitened
-            residual exceeds this (95 % chi-square quantiles for 3 and 2 dof); None keeps every
-            measurement. A landmark always keeps enough measurements to stay determined.
-        outlier_check_delay: solves to wait before that test. iSAM2 takes one Gauss-Newton step
-            per update, so right after its first update a new keyframe's residuals still show its
-            initial guess. On the real monocular BA, testing at once removed 5.7 % of the
-            measurements, 98 % of which fit within the gate at the final estimate; after 5 solves
-            0.4 % are flagged.
+        outlier_chi2_stereo, outlier_chi2_mono: a measurement is removed from the graph (at the
+            next update) when its squared whitened residual exceeds this, tested the number of
+            solves below after it was added (95 % chi-square quantiles for 3 and 2 dof); None
+            keeps every measurement. A landmark always keeps enough measurements to stay
+            determined; a monocular one that cannot spare the view is dropped whole.
+        outlier_check_delay_stereo, outlier_check_delay_mono: solves to wait before that test.
+            iSAM2 takes one Gauss-Newton step per update. A stereo landmark is fixed by one view,
+            so the first step already places a new keyframe well, and testing at once measured
+            best (KITTI 00 path, 400 keyframes, four seeds: 3-29 % lower mean pose error than
+            after 5 solves in three). A monocular keyframe's residuals right after its first
+            update still show its initial guess: on the real BA, testing at once removed 5.7 % of
+            the measurements, 98 % of which fit the gate at the final estimate, and cut
+            keyframes loose after a turn; after 5 solves 0.4 % are flagged.
         extra_iterations: extra iSAM2 update() calls after each keyframe (0 = one update).
         evaluate_error: ask iSAM2 for the error before and after each update (costs time).
     """
@@ -87,7 +91,8 @@ class BackendConfig:
     odometry_trans_sigma: float = 0.5
     outlier_chi2_stereo: float | None = 7.815
     outlier_chi2_mono: float | None = 5.991
-    outlier_check_delay: int = 5
+    outlier_check_delay_stereo: int = 0
+    outlier_check_delay_mono: int = 5
     extra_iterations: int = 0
     evaluate_error: bool = False
 
@@ -118,8 +123,8 @@ class BackendConfig:
             raise ValueError("relinearisation thresholds must be positive")
         if self.relinearize_skip < 1:
             raise ValueError("relinearize_skip must be >= 1")
-        if self.outlier_check_delay < 0:
-            raise ValueError(f"outlier_check_delay must be >= 0, got {self.outlier_check_delay}")
+        if min(self.outlier_check_delay_stereo, self.outlier_check_delay_mono) < 0:
+            raise ValueError("outlier check delays must be >= 0 solves")
 
     def with_(self, **changes: object) -> BackendConfig:
         """A copy with some fields changed."""

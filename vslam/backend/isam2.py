@@ -71,6 +71,7 @@ class UpdateReport:
 
 
 _MEASUREMENT_FACTORS = (gtsam.GenericStereoFactor3D, gtsam.GenericProjectionFactorCal3_S2)
+_Queued = tuple[int, int, gtsam.NonlinearFactor]  # (solve count when added, slot, factor)
 
 
 @dataclass
@@ -126,8 +127,9 @@ class Isam2Backend:
         self._scale_fixed = cfg.mode == "stereo"
         self._constraining = 0
         self._pending_removals: list[int] = []
-        # Measurements waiting for their chi-square test: (solve count when added, slot, factor).
-        self._cull_queue: deque[tuple[int, int, gtsam.NonlinearFactor]] = deque()
+        # Measurements waiting for their chi-square test, stereo and monocular (the delays
+        # differ): (solve count when added, slot, factor).
+        self._cull_queues: tuple[deque[_Queued], deque[_Queued]] = (deque(), deque())
         self._solves = 0
         self._lm_stereo_count: dict[int, int] = {}
         self._lm_mono_count: dict[int, int] = {}
@@ -639,9 +641,8 @@ class Isam2Backend:
 
     def _queue_for_outlier_test(
         self, graph: gtsam.NonlinearFactorGraph, result: gtsam.ISAM2Result
-    ) -> list[tuple[int, int, gtsam.NonlinearFactor]]:
-        """Queue the just-added measurements for the chi-square test `outlier_check_delay`
-        solves from now; returns them."""
+    ) -> list[_Queued]:
+        """Queue the just-added measurements for their chi-square test; returns them."""
         indices = list(result.getNewFactorsIndices())
         if len(indices) != graph.size():
             return []
@@ -649,29 +650,32 @@ class Isam2Backend:
         for slot, i in zip(indices, range(graph.size()), strict=True):
             factor = graph.at(i)
             if isinstance(factor, _MEASUREMENT_FACTORS):
-                fresh.append((self._solves, int(slot), factor))
-        self._cull_queue.extend(fresh)
+                entry = (self._solves, int(slot), factor)
+                fresh.append(entry)
+                self._cull_queues[isinstance(factor, gtsam.GenericProjectionFactorCal3_S2)].append(
+                    entry
+                )
         return fresh
 
-    def _schedule_outlier_removal(
-        self, fresh: list[tuple[int, int, gtsam.NonlinearFactor]]
-    ) -> None:
+    def _schedule_outlier_removal(self, fresh: list[_Queued]) -> None:
         """Mark measurements for removal at the next update.
 
         - `fresh` (just added): those whose landmark the solve put behind the camera. GTSAM's
           factor gives such a point no information, so once relinearised there it would make
           the system indeterminate.
-        - Queued ones `outlier_check_delay` solves old: those whose residual fails the
-          chi-square test at the estimate of that moment (ORB-SLAM-style culling after a robust
-          solve).
+        - Queued ones `outlier_check_delay_stereo` / `_mono` solves old: those whose residual
+          fails the chi-square test at the estimate of that moment (ORB-SLAM-style culling
+          after a robust solve).
 
         A measurement goes only if its landmark keeps a stereo measurement (stereo) or two views
         (mono); a monocular landmark that cannot spare it is dropped whole.
         """
         cfg = self.config
         due = []
-        while self._cull_queue and self._solves - self._cull_queue[0][0] >= cfg.outlier_check_delay:
-            due.append(self._cull_queue.popleft())
+        delays = (cfg.outlier_check_delay_stereo, cfg.outlier_check_delay_mono)
+        for queue, delay in zip(self._cull_queues, delays, strict=True):
+            while queue and self._solves - queue[0][0] >= delay:
+                due.append(queue.popleft())
         if cfg.outlier_chi2_stereo is None and cfg.outlier_chi2_mono is None:
             due = []
         if not due and not fresh:
@@ -815,7 +819,8 @@ class Isam2Backend:
         every new measurement is dropped (new keyframes keep an odometry tie).
         """
         self._pending_removals = []
-        self._cull_queue.clear()  # slots refer to the solver being replaced
+        for queue in self._cull_queues:
+            queue.clear()  # slots refer to the solver being replaced
         match = _INDETERMINATE_RE.search(str(exc))
         log.warning(
             "iSAM2 update failed near %s; rebuilding without the culprit",
