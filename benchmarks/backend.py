@@ -282,9 +282,10 @@ def real_ba(folder: Path) -> None:
         "real_ba_initial_rmse_px", reprojection_rmse(camera, init_poses, init_points, frames), "px"
     )
     # Incremental: every frame a keyframe, mono factors, landmark guesses from the VO state.
-    config = BackendConfig(
-        mode="mono", mono_min_views=2, mono_min_parallax_deg=0.5, max_init_reprojection=10.0
-    )
+    # The default 50 px gate on new observations: a 10 px one rejected 8,942 observations
+    # (7 %) that fit the converged map, because they are judged against the VO guess of the
+    # new pose, and left iSAM2 at 0.70 px against batch LM's 0.47.
+    config = BackendConfig(mode="mono", mono_min_views=2, mono_min_parallax_deg=0.5)
     backend = Isam2Backend(camera, config)
     t0 = time.perf_counter()
     for k, (ids, uv) in enumerate(frames):
