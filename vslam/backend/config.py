@@ -22,8 +22,9 @@ class BackendConfig:
         relinearize_landmark: and a landmark whose delta exceeds this (m). Looser translation and
             landmark thresholds (0.02 rad, 0.05 m, 0.05 m) measured 23-28 % faster on the
             200-keyframe circle at the same error, but 11 % worse than batch LM when the circle is
-            revisited, 0.85 instead of 0.72 px on the real KITTI 00 BA, and they let iSAM2 meet
-            indeterminate systems on long runs; hence 0.01 for all by default.
+            revisited, 0.85 instead of 0.72 px on the real KITTI 00 BA (with its former 10 px
+            observation gate), and they let iSAM2 meet indeterminate systems on long runs; hence
+            0.01 for all by default.
         relinearize_threshold: if set, one threshold for every variable and dimension instead of
             the three above (e.g. 1e-5 to match batch exactly).
         relinearize_skip: relinearise every this many updates.

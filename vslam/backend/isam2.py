@@ -514,19 +514,18 @@ class Isam2Backend:
             point = self._triangulate_dlt(poses, [uv for _, uv in views])
         if point is None or not np.isfinite(point).all():
             return 0
-        for pose, (_, uv) in zip(poses, views, strict=True):
+        # GTSAM linearises the new factors at the poses' linearisation point, which may lag the
+        # estimate by up to the relinearisation threshold: a near point in front of the
+        # estimate can be behind that pose, where the factor gives no information.
+        theta = self._isam2().getLinearizationPoint()
+        point3 = gtsam.Point3(*point)
+        for pose, (k, uv) in zip(poses, views, strict=True):
             p_cam = invert_se3(pose)
             p_cam = p_cam[:3, :3] @ point + p_cam[:3, 3]
             if p_cam[2] <= 0.05:
                 return 0
             if np.linalg.norm(self.pinhole.project(p_cam)[0] - uv) > cfg.max_init_reprojection:
                 return 0
-        # GTSAM linearises the new factors at the poses' linearisation point, which may lag the
-        # estimate by up to the relinearisation threshold: a near point in front of the
-        # estimate can be behind that pose, where the factor gives no information.
-        theta = self._isam2().getLinearizationPoint()
-        point3 = gtsam.Point3(*point)
-        for k, _ in views:
             if theta.exists(X(k)) and theta.atPose3(X(k)).transformTo(point3)[2] <= 0.05:
                 return 0
         self._pending_values.insert(self._lkey(lid), point3)
@@ -680,9 +679,7 @@ class Isam2Backend:
             due = []
         if not due and not fresh:
             return
-        solver_graph = None
-        if due:
-            solver_graph = self._isam2().getFactorsUnsafe()
+        solver_graph = self._isam2().getFactorsUnsafe()
         estimates = gtsam.Values()
         inv_var = 1.0 / cfg.pixel_sigma**2
         dropped = 0
@@ -698,14 +695,10 @@ class Isam2Backend:
                     self._in_solver(pose_key) and self._in_solver(point_key)
                 ):
                     continue  # marginalised or dropped meanwhile
-                if (
-                    solver_graph is not None
-                    and chi2_test
-                    and not (
-                        solver_graph.exists(slot) and solver_graph.at(slot).equals(factor, 1e-12)
-                    )
+                if chi2_test and not (
+                    solver_graph.exists(slot) and solver_graph.at(slot).equals(factor, 1e-12)
                 ):
-                    continue
+                    continue  # no longer in that slot
                 for key in (pose_key, point_key):
                     if not estimates.exists(key):
                         if key == pose_key:
@@ -722,19 +715,17 @@ class Isam2Backend:
                         continue
                 n_stereo = self._lm_stereo_count.get(lid, 0)
                 n_mono = self._lm_mono_count.get(lid, 0)
-                if not chi2_test and n_stereo == 0:
-                    n_mono = 0  # a monocular point behind a camera diverged: drop it whole
-                if stereo and n_stereo >= 2:
-                    self._lm_stereo_count[lid] = n_stereo - 1
-                elif not stereo and (n_stereo >= 1 or n_mono >= 3):
-                    self._lm_mono_count[lid] = n_mono - 1
-                elif not stereo and n_stereo == 0:
-                    # With one view left its depth would be free, and a point behind its
-                    # cameras gets no information: either way the landmark would make the
-                    # system indeterminate, so it goes (a later sighting starts anew).
+                if not stereo and n_stereo == 0 and (not chi2_test or n_mono < 3):
+                    # A monocular point behind a camera has diverged, and one with a single
+                    # view left would have a free depth: either way the landmark would make the
+                    # system indeterminate, so it goes whole (a later sighting starts anew).
                     self._drop_landmark(lid, point_key)
                     dropped += 1
                     continue
+                if stereo and n_stereo >= 2:
+                    self._lm_stereo_count[lid] = n_stereo - 1
+                elif not stereo:
+                    self._lm_mono_count[lid] = n_mono - 1
                 else:
                     continue
                 self._pending_removals.append(slot)
@@ -912,7 +903,6 @@ class Isam2Backend:
                     result = self._isam.update(keep, init, [], groups)
             except (RuntimeError, IndexError, ValueError) as again:
                 last_exc = again
-
                 match = _INDETERMINATE_RE.search(str(again))
                 log.debug("recovery level %d failed near %s", level, match[0] if match else again)
                 if match:
