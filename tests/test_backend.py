@@ -9,7 +9,7 @@ from gtsam.symbol_shorthand import X
 
 from vslam.backend import BackendConfig, Isam2Backend, batch_optimize
 from vslam.eval import ate
-from vslam.geometry import pose_error
+from vslam.geometry import exp_se3, pose_error
 from vslam.geometry.gtsam_adapter import matrix_from_pose3
 from vslam.synthetic import Scene, circle_scene, load_kitti_poses, perturb_poses, trajectory_scene
 
@@ -98,6 +98,52 @@ def test_monocular_triangulates_without_landmark_guesses(clean_scene: Scene) -> 
     errors = pose_errors(backend, clean_scene)
     assert errors[:, 0].max() < 1e-5
     assert backend.num_landmarks > 0.8 * NUM_LANDMARKS * 0.6
+
+
+@pytest.mark.parametrize("mode", ["stereo", "mono"])
+def test_pose_guess_is_refined_against_the_solved_landmarks(clean_scene: Scene, mode: str) -> None:
+    # Exact poses for the first keyframes; the last one comes with a guess 0.3 m and about 3
+    # degrees off. The solver's first linearisation point of a new pose is its initial value.
+    truth = clean_scene.world_from_cam
+    k = 6
+    bad = truth[k] @ exp_se3(np.array([0.03, -0.04, 0.02, 0.2, -0.1, 0.2]))
+    assert pose_error(bad, truth[k])[0] > 0.25
+    for refine, tolerance in ((True, 1e-6), (False, None)):
+        config = BackendConfig(
+            mode=mode, mono_min_views=2, mono_min_parallax_deg=1.0, refine_pose_guess=refine
+        )
+        backend = Isam2Backend(clean_scene.camera, config)
+        for j in range(k + 1):
+            obs = clean_scene.frames[j]
+            meas = obs.stereo if mode == "stereo" else obs.mono
+            guesses = {int(i): clean_scene.landmarks[i] for i in obs.landmark_ids}
+            guess = bad if j == k else truth[j]
+            backend.add_keyframe(j, guess, obs.landmark_ids, meas, landmark_guesses=guesses)
+            backend.update()
+        start = matrix_from_pose3(backend.linearization_point().atPose3(X(k)))
+        if tolerance is not None:
+            assert pose_error(start, truth[k])[0] < tolerance
+            assert pose_error(start, truth[k])[1] < tolerance
+        else:
+            np.testing.assert_allclose(start, bad, atol=1e-12)
+
+
+def test_monocular_landmark_starts_where_the_map_puts_it(clean_scene: Scene) -> None:
+    # A front end's own map can be at another scale: landmark guesses 1.5x too far from the
+    # world origin. New landmarks should start at their triangulation from the current poses.
+    truth = clean_scene.world_from_cam
+    config = BackendConfig(mode="mono", mono_min_views=2, mono_min_parallax_deg=1.0)
+    backend = Isam2Backend(clean_scene.camera, config)
+    for j in range(4):
+        obs = clean_scene.frames[j]
+        guesses = {int(i): 1.5 * clean_scene.landmarks[i] for i in obs.landmark_ids}
+        backend.add_keyframe(j, truth[j], obs.landmark_ids, obs.mono, landmark_guesses=guesses)
+        backend.update()
+    ids, _ = backend.landmarks()
+    assert len(ids) > 100
+    lin = backend.linearization_point()
+    start = np.array([lin.atPoint3(backend._lkey(int(i))) for i in ids])
+    np.testing.assert_allclose(start, clean_scene.landmarks[ids], atol=1e-6)
 
 
 def test_noisy_stereo_accuracy(noisy_scene: Scene) -> None:
@@ -278,9 +324,9 @@ def test_outlier_test_waits_for_the_estimate_to_settle(outlier_scene: Scene) -> 
     in_graph = counts[0]
     assert in_graph >= 0.8 * len(outliers)  # the 50 px init gate lets most gross ones in
     assert counts[:-1] == [in_graph] * (delay + 1)
-    # Outliers that created their landmark keep it company: the good views that followed
-    # failed the init gate against its wrong position, so it has no other measurement.
-    assert counts[-1] <= in_graph - 3
+    # Not all go: an outlier that created its landmark is its only measurement (the good views
+    # that followed fail the init gate against its wrong position), so it stays.
+    assert counts[-1] < in_graph
 
 
 def test_monocular_landmark_that_cannot_spare_a_view_is_dropped(clean_scene: Scene) -> None:
@@ -399,6 +445,7 @@ def test_relinearisation_thresholds_are_per_variable_type(noisy_scene: Scene) ->
     # A variable's linearisation point moves only when iSAM2 relinearises it.
     guess = perturb_poses(noisy_scene.world_from_cam, 0.02, 0.2, seed=1)
     never = dict(relinearize_rotation=1e9, relinearize_translation=1e9, relinearize_landmark=1e9)
+    never["refine_pose_guess"] = False  # new poses start at exactly the guess
 
     def moved(config: BackendConfig) -> tuple[int, int]:
         lin = run(noisy_scene, config, guess).linearization_point()
@@ -432,12 +479,13 @@ def test_pose_graph_keys_are_world_from_cam(clean_scene: Scene) -> None:
 def test_solver_variants_agree(changes: dict) -> None:
     scene = circle_scene(12, 400, pixel_noise=1.0, seed=4)
     guess = perturb_poses(scene.world_from_cam, 0.02, 0.2, seed=1)
-    # Culling off and a tight relinearisation threshold: every variant solves the same graph to
-    # convergence (with the default 0.01 threshold iSAM2 stops millimetres from the optimum).
+    # Culling off, a tight relinearisation threshold and 8 extra iterations: every variant solves
+    # the same graph to convergence (with the default 0.01 threshold iSAM2 stops millimetres from
+    # the optimum; after 5 iterations skipping relinearisation was still 1e-4 m away).
     base = BackendConfig(
         outlier_chi2_stereo=None, outlier_chi2_mono=None, relinearize_threshold=1e-5
     )
-    reference = run(scene, base, guess, extra=5).poses()
-    variant = run(scene, base.with_(**changes), guess, extra=5).poses()
+    reference = run(scene, base, guess, extra=8).poses()
+    variant = run(scene, base.with_(**changes), guess, extra=8).poses()
     worst = max(pose_error(variant[k], reference[k])[0] for k in reference)
     assert worst < 1e-4

@@ -32,7 +32,13 @@ class BackendConfig:
             update touched (measured 25 % faster on the circle scene, same error). It skips the
             subtree under a clique that did not move, so a weakly seen landmark can stay about
             1e-4 m from the batch optimum; turn it off when iSAM2 must match batch exactly.
-        factorization: "cholesky" or "qr".
+        factorization: "cholesky" or "qr". On monocular problems the scale of a stretch of
+            keyframes is weakly determined (pose-Hessian eigenvalue 6e-4 against 1e12 for the
+            gauge prior on KITTI 00's BA with every second frame), and Cholesky, which squares the
+            condition number, then meets numerically indeterminate systems that a rebuild solves
+            (6 recoveries on that run); QR had none on any of 12 variants of the real BA, at the
+            same error, but took 1.4-2.9x as long on the denser ones (68 against 28 s on all 250
+            frames), hence Cholesky by default.
         optimizer: "gauss_newton" or "dogleg".
         fixed_lag: number of keyframes kept in a sliding window (None = full smoothing).
         min_disparity: stereo observations with a smaller disparity (px) are gated out.
@@ -61,6 +67,12 @@ class BackendConfig:
             update still show its initial guess: on the real BA, testing at once removed 5.7 % of
             the measurements, 98 % of which fit the gate at the final estimate, and cut
             keyframes loose after a turn; after 5 solves 0.4 % are flagged.
+        refine_pose_guess: before a keyframe enters iSAM2, refine its pose guess against the
+            landmarks already solved (pose only, robust Gauss-Newton; kept only if it lowers the
+            robust cost; needs 10 such observations). iSAM2 linearises a new pose once at its
+            guess and takes one step, so a guess from another map (a front end's VO state,
+            another scale) can leave it diverging: on the real KITTI 00 BA with every second
+            frame and a 20-keyframe window, 139 px RMSE without it, 0.46 px with it.
         extra_iterations: extra iSAM2 update() calls after each keyframe (0 = one update).
         evaluate_error: ask iSAM2 for the error before and after each update (costs time).
     """
@@ -94,6 +106,7 @@ class BackendConfig:
     outlier_chi2_mono: float | None = 5.991
     outlier_check_delay_stereo: int = 0
     outlier_check_delay_mono: int = 5
+    refine_pose_guess: bool = True
     extra_iterations: int = 0
     evaluate_error: bool = False
 

@@ -29,6 +29,7 @@ from vslam.geometry.gtsam_adapter import (
     matrix_from_pose3,
     pose3_from_matrix,
 )
+from vslam.geometry.resection import refine_pose, stereo_residuals
 from vslam.geometry.se3 import FloatArray, check_se3, invert_se3
 
 log = logging.getLogger(__name__)
@@ -258,6 +259,10 @@ class Isam2Backend:
             log.warning("keyframe %d: invalid pose guess, using the previous pose", kf_id)
             world_from_cam = prev
         cfg = self.config
+        if cfg.refine_pose_guess:
+            world_from_cam = self._refine_pose_guess(
+                world_from_cam, landmark_ids, measurements, mono_ids, mono_uv
+            )
         stamp = float(timestamp) if timestamp is not None else float(len(self._kf_order))
         first = not self._kf_order
         prev_id = self._kf_order[-1] if self._kf_order else None
@@ -334,6 +339,58 @@ class Isam2Backend:
                 )
                 self._scale_fixed = True
         return accepted
+
+    def _refine_pose_guess(
+        self,
+        world_from_cam: FloatArray,
+        landmark_ids: np.ndarray | None,
+        measurements: np.ndarray | None,
+        mono_ids: np.ndarray | None,
+        mono_uv: np.ndarray | None,
+    ) -> FloatArray:
+        """The pose guess refined against the landmarks already solved (pose-only, robust),
+        or the guess itself when too few are seen or the refinement does not lower the cost."""
+        cfg = self.config
+        points: list[FloatArray] = []
+        rows: list[tuple[float, float, float]] = []
+
+        def collect(ids: np.ndarray | None, meas: np.ndarray | None, stereo_rows: bool) -> None:
+            if ids is None or meas is None:
+                return
+            id_arr = np.asarray(ids, dtype=np.int64).reshape(-1)
+            z_arr = np.asarray(meas, dtype=np.float64)
+            if z_arr.ndim != 2 or len(z_arr) != len(id_arr):
+                return  # add_keyframe reports the shape error
+            for lid, z in zip(id_arr.tolist(), z_arr, strict=True):
+                if lid not in self._lm_in_graph or not np.isfinite(z).all():
+                    continue
+                pos = self._landmark_guess(lid)
+                if pos is None:
+                    continue
+                points.append(pos)
+                rows.append((z[0], z[1], z[2]) if stereo_rows else (z[0], np.nan, z[1]))
+
+        stereo_rows = cfg.mode == "stereo"
+        if measurements is not None and np.asarray(measurements).ndim == 2:
+            stereo_rows = stereo_rows and np.asarray(measurements).shape[1] == 3
+        collect(landmark_ids, measurements, stereo_rows)
+        collect(mono_ids, mono_uv, False)
+        if len(points) < max(10, cfg.min_pose_observations):
+            return world_from_cam
+        pts, meas3 = np.asarray(points), np.asarray(rows)
+        camera = self.stereo if self.stereo is not None else StereoCamera(self.pinhole, 1.0)
+        delta = cfg.robust_k * cfg.pixel_sigma
+
+        def cost(pose: FloatArray) -> float:
+            res, _ = stereo_residuals(invert_se3(pose), pts, meas3, camera)
+            a = np.abs(res)
+            a = np.where(np.isfinite(a), a, 1e6)
+            return float(np.sum(np.where(a <= delta, 0.5 * a * a, delta * (a - 0.5 * delta))))
+
+        refined = refine_pose(world_from_cam, pts, meas3, camera, iterations=10, huber_delta=delta)
+        if not np.isfinite(refined).all() or cost(refined) >= cost(world_from_cam):
+            return world_from_cam
+        return refined
 
     def _in_window(self, kf_id: int) -> bool:
         if kf_id in self._pending_kfs:
@@ -509,10 +566,16 @@ class Isam2Backend:
         parallax = math.degrees(math.acos(min(1.0, max(-1.0, min(cosines)))))
         if parallax < cfg.mono_min_parallax_deg:
             return 0
-        point = track.guess
+        # The caller's guess may be at another scale or pose than the map (a front end's own
+        # state); triangulating from the current pose estimates is consistent with the map.
+        # Keep whichever reprojects better into the views.
+        candidates = [track.guess, self._triangulate_dlt(poses, [uv for _, uv in views])]
+        point = min(
+            (c for c in candidates if c is not None and np.isfinite(c).all()),
+            key=lambda c: self._view_error(c, poses, views),
+            default=None,
+        )
         if point is None:
-            point = self._triangulate_dlt(poses, [uv for _, uv in views])
-        if point is None or not np.isfinite(point).all():
             return 0
         # GTSAM linearises the new factors at the poses' linearisation point, which may lag the
         # estimate by up to the relinearisation threshold: a near point in front of the
@@ -541,6 +604,27 @@ class Isam2Backend:
         self._lm_mono_count[lid] = len(views)
         del self._mono_tracks[lid]
         return 1
+
+    def _view_error(
+        self, point: FloatArray, poses: list[FloatArray], views: list[tuple[int, FloatArray]]
+    ) -> float:
+        """Sum of squared reprojection errors (px^2) of `point` into the views; inf if it is
+        behind one of them, or so far that its rays from the cameras meet at less than the
+        minimum parallax (its depth would be undetermined)."""
+        total = 0.0
+        rays = []
+        for pose, (_, uv) in zip(poses, views, strict=True):
+            p_cam = invert_se3(pose)
+            p_cam = p_cam[:3, :3] @ point + p_cam[:3, 3]
+            if p_cam[2] <= 0.05:
+                return math.inf
+            total += float(np.sum((self.pinhole.project(p_cam)[0] - uv) ** 2))
+            rays.append((point - pose[:3, 3]) / np.linalg.norm(p_cam))
+        cos_min = min(float(np.dot(a, b)) for a in rays for b in rays)
+        parallax = math.degrees(math.acos(min(1.0, max(-1.0, cos_min))))
+        if parallax < self.config.mono_min_parallax_deg:
+            return math.inf
+        return total
 
     def _triangulate_dlt(self, poses: list[FloatArray], uvs: list[FloatArray]) -> FloatArray | None:
         rows = []

@@ -31,10 +31,11 @@ from vslam.frames import StereoFrame
 from vslam.frontend.config import FrontendConfig
 from vslam.frontend.features import detect_features
 from vslam.frontend.keyframes import KeyframePolicy
-from vslam.frontend.pose import estimate_pose, refine_pose, stereo_residuals
+from vslam.frontend.pose import estimate_pose
 from vslam.frontend.stereo import match_stereo
 from vslam.frontend.tracking import predict_pixels, track_features
 from vslam.geometry.camera import StereoCamera
+from vslam.geometry.resection import refine_pose, stereo_residuals
 from vslam.geometry.se3 import invert_se3, make_se3, transform_points
 
 logger = logging.getLogger(__name__)
