@@ -72,7 +72,10 @@ class BackendConfig:
             robust cost; needs 10 such observations). iSAM2 linearises a new pose once at its
             guess and takes one step, so a guess from another map (a front end's VO state,
             another scale) can leave it diverging: on the real KITTI 00 BA with every second
-            frame and a 20-keyframe window, 139 px RMSE without it, 0.46 px with it.
+            frame and a 20-keyframe window, 139 px RMSE without it, 0.46 px with it. None (the
+            default) refines in monocular mode only: stereo keyframes are placed well by their
+            first step, and refining them measured 2-9 % higher final pose error (circle, KITTI
+            00 path, fixed lag), as a pose that starts close to the map is relinearised less.
         extra_iterations: extra iSAM2 update() calls after each keyframe (0 = one update).
         evaluate_error: ask iSAM2 for the error before and after each update (costs time).
     """
@@ -106,7 +109,7 @@ class BackendConfig:
     outlier_chi2_mono: float | None = 5.991
     outlier_check_delay_stereo: int = 0
     outlier_check_delay_mono: int = 5
-    refine_pose_guess: bool = True
+    refine_pose_guess: bool | None = None
     extra_iterations: int = 0
     evaluate_error: bool = False
 

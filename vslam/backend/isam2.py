@@ -75,6 +75,12 @@ _MEASUREMENT_FACTORS = (gtsam.GenericStereoFactor3D, gtsam.GenericProjectionFact
 _Queued = tuple[int, int, gtsam.NonlinearFactor]  # (solve count when added, slot, factor)
 
 
+def _spread_deg(directions: FloatArray) -> float:
+    """Largest angle (degrees) between any two of the (V, 3) directions."""
+    unit = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    return math.degrees(math.acos(float(np.clip((unit @ unit.T).min(), -1.0, 1.0))))
+
+
 @dataclass
 class _MonoTrack:
     """Monocular observations of a landmark not yet in the graph."""
@@ -125,6 +131,8 @@ class Isam2Backend:
         self._frozen_landmarks: dict[int, FloatArray] = {}
         self._lm_generation: dict[int, int] = {}
         self._mono_tracks: dict[int, _MonoTrack] = {}
+        # Keyframe poses looked up while staging; the estimate only changes at update().
+        self._pose_cache: dict[int, tuple[FloatArray, FloatArray, gtsam.Pose3 | None]] = {}
         self._scale_fixed = cfg.mode == "stereo"
         self._constraining = 0
         self._pending_removals: list[int] = []
@@ -259,7 +267,8 @@ class Isam2Backend:
             log.warning("keyframe %d: invalid pose guess, using the previous pose", kf_id)
             world_from_cam = prev
         cfg = self.config
-        if cfg.refine_pose_guess:
+        refine = cfg.refine_pose_guess
+        if refine or (refine is None and cfg.mode == "mono"):
             world_from_cam = self._refine_pose_guess(
                 world_from_cam, landmark_ids, measurements, mono_ids, mono_uv
             )
@@ -555,44 +564,36 @@ class Isam2Backend:
         views = [(k, uv) for k, uv in track.views if self._in_window(k)]
         if len(views) < cfg.mono_min_views:
             return 0
-        poses = [self._pose_guess(k) for k, _ in views]
-        if any(p is None for p in poses):
+        cached = [self._cached_pose(k) for k, _ in views]
+        if any(c is None for c in cached):
             return 0
-        rays = []
-        for pose, (_, uv) in zip(poses, views, strict=True):
-            ray = pose[:3, :3] @ self.pinhole.unproject(uv)[0]
-            rays.append(ray / np.linalg.norm(ray))
-        cosines = [float(np.dot(a, b)) for a in rays for b in rays]
-        parallax = math.degrees(math.acos(min(1.0, max(-1.0, min(cosines)))))
-        if parallax < cfg.mono_min_parallax_deg:
+        world_from = np.stack([c[0] for c in cached])  # (V, 4, 4)
+        cam_from = np.stack([c[1] for c in cached])
+        uvs = np.stack([uv for _, uv in views])  # (V, 2)
+        rays = np.einsum("vij,vj->vi", world_from[:, :3, :3], self.pinhole.unproject(uvs))
+        if _spread_deg(rays) < cfg.mono_min_parallax_deg:
             return 0
         # The caller's guess may be at another scale or pose than the map (a front end's own
         # state); triangulating from the current pose estimates is consistent with the map.
         # Keep whichever reprojects better into the views.
-        candidates = [track.guess, self._triangulate_dlt(poses, [uv for _, uv in views])]
-        point = min(
-            (c for c in candidates if c is not None and np.isfinite(c).all()),
-            key=lambda c: self._view_error(c, poses, views),
-            default=None,
-        )
-        if point is None:
+        best, best_err = None, None
+        for point in (track.guess, self._triangulate_dlt(cam_from, uvs)):
+            if point is None or not np.isfinite(point).all():
+                continue
+            err = self._view_errors(point, world_from, cam_from, uvs)
+            if err is not None and (best_err is None or np.sum(err**2) < np.sum(best_err**2)):
+                best, best_err = point, err
+        if best is None or best_err is None or best_err.max() > cfg.max_init_reprojection:
             return 0
         # GTSAM linearises the new factors at the poses' linearisation point, which may lag the
         # estimate by up to the relinearisation threshold: a near point in front of the
         # estimate can be behind that pose, where the factor gives no information.
-        theta = self._isam2().getLinearizationPoint()
-        point3 = gtsam.Point3(*point)
-        for pose, (k, uv) in zip(poses, views, strict=True):
-            p_cam = invert_se3(pose)
-            p_cam = p_cam[:3, :3] @ point + p_cam[:3, 3]
-            if p_cam[2] <= 0.05:
-                return 0
-            if np.linalg.norm(self.pinhole.project(p_cam)[0] - uv) > cfg.max_init_reprojection:
-                return 0
-            if theta.exists(X(k)) and theta.atPose3(X(k)).transformTo(point3)[2] <= 0.05:
+        point3 = gtsam.Point3(*best)
+        for _, _, theta_pose in cached:
+            if theta_pose is not None and theta_pose.transformTo(point3)[2] <= 0.05:
                 return 0
         self._pending_values.insert(self._lkey(lid), point3)
-        self._pending_landmarks[lid] = point
+        self._pending_landmarks[lid] = best
         for k, uv in views:
             self._pending_graph.add(
                 gtsam.GenericProjectionFactorCal3_S2(
@@ -605,35 +606,39 @@ class Isam2Backend:
         del self._mono_tracks[lid]
         return 1
 
-    def _view_error(
-        self, point: FloatArray, poses: list[FloatArray], views: list[tuple[int, FloatArray]]
-    ) -> float:
-        """Sum of squared reprojection errors (px^2) of `point` into the views; inf if it is
-        behind one of them, or so far that its rays from the cameras meet at less than the
-        minimum parallax (its depth would be undetermined)."""
-        total = 0.0
-        rays = []
-        for pose, (_, uv) in zip(poses, views, strict=True):
-            p_cam = invert_se3(pose)
-            p_cam = p_cam[:3, :3] @ point + p_cam[:3, 3]
-            if p_cam[2] <= 0.05:
-                return math.inf
-            total += float(np.sum((self.pinhole.project(p_cam)[0] - uv) ** 2))
-            rays.append((point - pose[:3, 3]) / np.linalg.norm(p_cam))
-        cos_min = min(float(np.dot(a, b)) for a in rays for b in rays)
-        parallax = math.degrees(math.acos(min(1.0, max(-1.0, cos_min))))
-        if parallax < self.config.mono_min_parallax_deg:
-            return math.inf
-        return total
+    def _cached_pose(self, kf_id: int) -> tuple[FloatArray, FloatArray, gtsam.Pose3 | None] | None:
+        """(world_from_cam, cam_from_world, pose at iSAM2's linearisation point or None) of a
+        keyframe, cached until the next update (the estimate does not change in between)."""
+        if kf_id not in self._pose_cache:
+            pose = self._pose_guess(kf_id)
+            if pose is None:
+                return None
+            key = X(kf_id)
+            theta = self._isam2().getLinearizationPoint() if self._in_solver(key) else None
+            at_theta = theta.atPose3(key) if theta is not None and theta.exists(key) else None
+            self._pose_cache[kf_id] = (pose, invert_se3(pose), at_theta)
+        return self._pose_cache[kf_id]
 
-    def _triangulate_dlt(self, poses: list[FloatArray], uvs: list[FloatArray]) -> FloatArray | None:
-        rows = []
-        K = self.pinhole.K
-        for pose, uv in zip(poses, uvs, strict=True):
-            P = K @ invert_se3(pose)[:3, :]
-            rows.append(uv[0] * P[2] - P[0])
-            rows.append(uv[1] * P[2] - P[1])
-        _, _, Vt = np.linalg.svd(np.asarray(rows))
+    def _view_errors(
+        self, point: FloatArray, world_from: FloatArray, cam_from: FloatArray, uvs: FloatArray
+    ) -> FloatArray | None:
+        """(V,) reprojection errors (px) of `point` (3,) into the views, or None if it is behind
+        one of them, or so far that its rays from the cameras meet at less than the minimum
+        parallax (its depth would be undetermined)."""
+        p_cam = np.einsum("vij,j->vi", cam_from[:, :3, :3], point) + cam_from[:, :3, 3]
+        if (p_cam[:, 2] <= 0.05).any():
+            return None
+        if _spread_deg(point - world_from[:, :3, 3]) < self.config.mono_min_parallax_deg:
+            return None
+        return np.linalg.norm(self.pinhole.project(p_cam) - uvs, axis=1)
+
+    def _triangulate_dlt(self, cam_from: FloatArray, uvs: FloatArray) -> FloatArray | None:
+        """DLT triangulation (3,) world frame from (V, 4, 4) cam_from_world and (V, 2) pixels."""
+        P = np.einsum("ij,vjk->vik", self.pinhole.K, cam_from[:, :3, :])  # (V, 3, 4)
+        rows = np.concatenate(
+            [uvs[:, :1] * P[:, 2] - P[:, 0], uvs[:, 1:] * P[:, 2] - P[:, 1]], axis=0
+        )
+        _, _, Vt = np.linalg.svd(rows)
         h = Vt[-1]
         if abs(h[3]) < 1e-12:
             return None
@@ -643,6 +648,7 @@ class Isam2Backend:
     def update(self) -> UpdateReport:
         """Add everything staged since the last update to iSAM2 and solve incrementally."""
         t0 = time.perf_counter()
+        self._pose_cache.clear()
         graph, values = self._pending_graph, self._pending_values
         kfs = tuple(self._pending_kfs)
         new_landmarks = dict(self._pending_landmarks)
@@ -689,6 +695,7 @@ class Isam2Backend:
             duration_ms=(time.perf_counter() - t0) * 1e3,
         )
         self.reports.append(report)
+        self._pose_cache.clear()
         return report
 
     def _solve(
@@ -1095,6 +1102,7 @@ class Isam2Backend:
         """Run extra iSAM2 iterations with no new factors, relinearising whatever moved more than
         the threshold regardless of `relinearize_skip` (converges the estimate). An iteration that
         meets an indeterminate system rebuilds the graph as `update()` does."""
+        self._pose_cache.clear()
         for _ in range(iterations):
             empty, no_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
             try:
