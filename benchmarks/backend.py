@@ -3,7 +3,8 @@
 Prints one `name = value` summary line per figure. Not a test: nothing here asserts timings.
 
     python benchmarks/backend.py [--sizes 50 100 200 400] [--spacing-deg 3.6]
-        [--open-path-sizes 200] [--skip-batch-above 400] [--only circle|open_path|fixed_lag|real]
+        [--open-path-sizes 200] [--skip-batch-above 400]
+        [--only circle|open_path|fixed_lag|real|real_variants]
 """
 
 from __future__ import annotations
@@ -268,6 +269,68 @@ def reprojection_rmse(camera: PinholeCamera, poses: dict, points: dict, frames: 
     return float(np.sqrt(np.mean(errs)))
 
 
+REAL_BA_CONFIG = BackendConfig(mode="mono", mono_min_views=2, mono_min_parallax_deg=0.5)
+THREE_VIEWS = {"mono_min_views": 3, "mono_min_parallax_deg": 1.5}  # the library default rule
+
+
+def incremental_real_ba(
+    camera: PinholeCamera,
+    poses: np.ndarray,
+    landmarks: np.ndarray,
+    frames: list,
+    config: BackendConfig,
+) -> Isam2Backend:
+    """Every frame a keyframe, mono factors, pose and landmark guesses from the VO state
+    (`poses` (N, 4, 4), `landmarks` (M, 3)); then 3 extra iterations."""
+    backend = Isam2Backend(camera, config)
+    for k, (ids, uv) in enumerate(frames):
+        # Like a front end would: express the VO state relative to the current estimate.
+        delta = np.eye(4) if k == 0 else backend.pose(k - 1) @ np.linalg.inv(poses[k - 1])
+        guesses = {int(i): delta[:3, :3] @ landmarks[i] + delta[:3, 3] for i in ids.tolist()}
+        backend.add_keyframe(k, delta @ poses[k], ids, uv, landmark_guesses=guesses)
+        backend.update()
+    backend.optimize_more(3)
+    return backend
+
+
+def real_ba_variants(folder: Path) -> None:
+    """Robustness of the incremental monocular BA: the same problem fed every 2nd or 3rd
+    frame, in reverse, from a later frame, with a fixed-lag window or other settings; RMSE,
+    time and recoveries of each (Cholesky, then QR for the first three)."""
+    if not folder.exists():
+        print(f"real_ba_variants: skipped ({folder} not present)")
+        return
+    camera, poses, landmarks, frames = load_kitti00_ba(folder)
+    variants: list[tuple[str, slice, dict]] = [
+        ("every2", slice(None, None, 2), {}),
+        ("every3", slice(None, None, 3), {}),
+        ("reversed", slice(None, None, -1), {}),
+        ("from25", slice(25, None), {}),
+        ("from100", slice(100, None), {}),
+        ("odd_frames", slice(1, None, 2), {}),
+        ("every2,lag20", slice(None, None, 2), {"fixed_lag": 20}),
+        ("every2,skip5", slice(None, None, 2), {"relinearize_skip": 5}),
+        ("every2,3views", slice(None, None, 2), THREE_VIEWS),
+        ("every2,qr", slice(None, None, 2), {"factorization": "qr"}),
+        ("every3,qr", slice(None, None, 3), {"factorization": "qr"}),
+        ("reversed,qr", slice(None, None, -1), {"factorization": "qr"}),
+    ]
+    for name, part, changes in variants:
+        index = list(range(len(frames)))[part]
+        sub_frames = [frames[i] for i in index]
+        t0 = time.perf_counter()
+        backend = incremental_real_ba(
+            camera, poses[index], landmarks, sub_frames, REAL_BA_CONFIG.with_(**changes)
+        )
+        elapsed = time.perf_counter() - t0
+        lids, pts = backend.landmarks()
+        points = dict(zip(lids.tolist(), pts, strict=True))
+        rmse = reprojection_rmse(camera, backend.poses(), points, sub_frames)
+        summary(f"real_ba_rmse_px@{name}", rmse, "px")
+        summary(f"real_ba_time_s@{name}", elapsed, "s")
+        summary(f"real_ba_recoveries@{name}", sum(r.recovered for r in backend.reports))
+
+
 def real_ba(folder: Path) -> None:
     """KITTI 00 monocular BA: incremental iSAM2 over frames vs one batch LM."""
     if not folder.exists():
@@ -285,16 +348,8 @@ def real_ba(folder: Path) -> None:
     # The default 50 px gate on new observations: a 10 px one rejected 8,942 observations
     # (7 %) that fit the converged map, because they are judged against the VO guess of the
     # new pose, and left iSAM2 at 0.70 px against batch LM's 0.47.
-    config = BackendConfig(mode="mono", mono_min_views=2, mono_min_parallax_deg=0.5)
-    backend = Isam2Backend(camera, config)
     t0 = time.perf_counter()
-    for k, (ids, uv) in enumerate(frames):
-        # Like a front end would: express the VO state relative to the current estimate.
-        delta = np.eye(4) if k == 0 else backend.pose(k - 1) @ np.linalg.inv(poses[k - 1])
-        guesses = {int(i): delta[:3, :3] @ landmarks[i] + delta[:3, 3] for i in ids.tolist()}
-        backend.add_keyframe(k, delta @ poses[k], ids, uv, landmark_guesses=guesses)
-        backend.update()
-    backend.optimize_more(3)
+    backend = incremental_real_ba(camera, poses, landmarks, frames, REAL_BA_CONFIG)
     isam_time = time.perf_counter() - t0
     lids, pts = backend.landmarks()
     isam_rmse = reprojection_rmse(
@@ -365,7 +420,10 @@ def main() -> int:
     parser.add_argument("--fixed-lag-keyframes", type=int, default=1100)
     parser.add_argument("--lag", type=int, default=10)
     parser.add_argument(
-        "--only", choices=["circle", "open_path", "fixed_lag", "real"], default=None
+        "--only",
+        choices=["circle", "open_path", "fixed_lag", "real", "real_variants"],
+        default=None,
+        help="run one part (real_variants runs only when asked: about 4 minutes)",
     )
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -379,6 +437,8 @@ def main() -> int:
         fixed_lag_scaling(args.fixed_lag_keyframes, args.lag)
     if args.only in (None, "real"):
         real_ba(DATA / "kitti00_ba")
+    if args.only == "real_variants":
+        real_ba_variants(DATA / "kitti00_ba")
     return 0
 
 
