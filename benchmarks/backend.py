@@ -319,9 +319,13 @@ def real_ba_variants(folder: Path) -> None:
         index = list(range(len(frames)))[part]
         sub_frames = [frames[i] for i in index]
         t0 = time.perf_counter()
-        backend = incremental_real_ba(
-            camera, poses[index], landmarks, sub_frames, REAL_BA_CONFIG.with_(**changes)
-        )
+        try:
+            backend = incremental_real_ba(
+                camera, poses[index], landmarks, sub_frames, REAL_BA_CONFIG.with_(**changes)
+            )
+        except RuntimeError as exc:  # a failure is a figure too: print it, run the rest
+            print(f"real_ba_failed@{name} = {exc}", flush=True)
+            continue
         elapsed = time.perf_counter() - t0
         lids, pts = backend.landmarks()
         points = dict(zip(lids.tolist(), pts, strict=True))
