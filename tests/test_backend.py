@@ -369,10 +369,18 @@ def test_monocular_landmark_that_cannot_spare_a_view_is_dropped(clean_scene: Sce
     np.testing.assert_allclose(points[ids.tolist().index(lid)], truth[lid], atol=1e-3)
 
 
-def test_indeterminate_system_is_recovered_without_losing_the_map(clean_scene: Scene) -> None:
+@pytest.mark.parametrize("factorization", ["cholesky", "qr"])
+def test_indeterminate_system_is_recovered_without_losing_the_map(
+    clean_scene: Scene, factorization: str
+) -> None:
     # mono_min_views=1 lets single-view landmarks in: GTSAM throws IndeterminantLinearSystem.
-    config = BackendConfig(mode="mono", mono_min_views=1, mono_min_parallax_deg=0.0)
+    # With QR it can also surface only at back-substitution (seen on the real BA, every second
+    # frame with relinearize_skip 5), which update() therefore runs itself.
+    config = BackendConfig(
+        mode="mono", mono_min_views=1, mono_min_parallax_deg=0.0, factorization=factorization
+    )
     backend = Isam2Backend(clean_scene.camera.left, config)
+    assert backend.uses_qr == (factorization == "qr")
     landmark_guess = {i: clean_scene.landmarks[i] for i in range(len(clean_scene.landmarks))}
     obs0 = clean_scene.frames[0]
     backend.add_keyframe(
@@ -384,6 +392,7 @@ def test_indeterminate_system_is_recovered_without_losing_the_map(clean_scene: S
     )
     report = backend.update()
     assert report.recovered
+    assert backend.uses_qr  # a monocular Cholesky solver that needed a rebuild switches to QR
     obs1 = clean_scene.frames[1]
     backend.add_keyframe(
         1,

@@ -38,7 +38,10 @@ class BackendConfig:
             condition number, then meets numerically indeterminate systems that a rebuild solves
             (6 recoveries on that run); QR had none on any of 12 variants of the real BA, at the
             same error, but took 1.4-2.9x as long on the denser ones (68 against 28 s on all 250
-            frames), hence Cholesky by default.
+            frames), hence Cholesky by default, and a monocular solver switches to QR for the
+            rest of the run after its first rebuild (`Isam2Backend.uses_qr`). Cholesky can also
+            go wrong silently there: with relinearize_skip 5 on every second frame the recent
+            frames' RMSE rose to 400 px before any exception; QR from the start gave 0.457 px.
         optimizer: "gauss_newton" or "dogleg".
         fixed_lag: number of keyframes kept in a sliding window (None = full smoothing).
         min_disparity: stereo observations with a smaller disparity (px) are gated out.

@@ -116,6 +116,7 @@ class Isam2Backend:
         sigma = cfg.pixel_sigma
         self._stereo_noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(3, sigma))
         self._mono_noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma))
+        self._qr_fallback = False
         self._isam = self._make_solver()
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
@@ -176,7 +177,7 @@ class Isam2Backend:
             thresholds.insert(("l", np.full(3, cfg.relinearize_landmark)))
             params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = cfg.relinearize_skip
-        params.setFactorization("CHOLESKY" if cfg.factorization == "cholesky" else "QR")
+        params.setFactorization("QR" if self.uses_qr else "CHOLESKY")
         if cfg.optimizer == "dogleg":
             params.setOptimizationParams(gtsam.ISAM2DoglegParams())
         else:
@@ -187,6 +188,12 @@ class Isam2Backend:
         params.findUnusedFactorSlots = True
         params.enablePartialRelinearizationCheck = cfg.partial_relinearization_check
         return params
+
+    @property
+    def uses_qr(self) -> bool:
+        """The solver factorises with QR: configured, or switched to after a monocular
+        Cholesky update met a numerically indeterminate system."""
+        return self.config.factorization == "qr" or self._qr_fallback
 
     def _make_solver(self) -> gtsam.ISAM2 | gtsam.IncrementalFixedLagSmoother:
         if self.config.fixed_lag is None:
@@ -724,6 +731,11 @@ class Isam2Backend:
             self._landmark_stamp.clear()
             self._isam.update(graph, values, stamps, removals)
             result = self._isam.getISAM2Result()
+        if self.uses_qr:
+            # QR does not check pivots while eliminating; back-substitution (run lazily when an
+            # estimate is asked for) is where a rank-deficient system throws. Run it here so the
+            # caller of update() gets the recovery, not the caller of pose().
+            self._isam2().getDelta()
         self._solves += 1
         fresh = self._queue_for_outlier_test(graph, result) if graph.size() else []
         self._schedule_outlier_removal(fresh)
@@ -895,14 +907,20 @@ class Isam2Backend:
     ) -> gtsam.ISAM2Result | None:
         """Rebuild the solver from its factors, dropping progressively more until it solves.
 
-        Called when an iSAM2 update raised `exc`. Level 0 drops the new factors on the variable
-        GTSAM named; level 1 every new landmark; from level 2 on, old factors on every landmark
-        GTSAM names go too (that landmark is lost, the rest of the map is kept); from level 20 on
-        every new measurement is dropped (new keyframes keep an odometry tie).
+        Called when an iSAM2 update raised `exc`. A monocular Cholesky solver is rebuilt with QR
+        from then on. Level 0 drops the new factors on the variable GTSAM named; level 1 every
+        new landmark; from level 2 on, old factors on every landmark GTSAM names go too (that
+        landmark is lost, the rest of the map is kept); from level 20 on every new measurement is
+        dropped (new keyframes keep an odometry tie).
         """
         self._pending_removals = []
         for queue in self._cull_queues:
             queue.clear()  # slots refer to the solver being replaced
+        if self.config.mode == "mono" and not self.uses_qr:
+            # Cholesky squares the condition number of the weakly determined monocular scale;
+            # QR had no recoveries on any variant of the real BA (see BackendConfig).
+            self._qr_fallback = True
+            log.info("monocular system ill-conditioned for Cholesky: factorising with QR from now")
         match = _INDETERMINATE_RE.search(str(exc))
         log.warning(
             "iSAM2 update failed near %s; rebuilding without the culprit",
@@ -992,6 +1010,8 @@ class Isam2Backend:
                 else:
                     groups = self._pose_groups(kfs, set(), present=used)
                     result = self._isam.update(keep, init, [], groups)
+                if self.uses_qr:
+                    self._isam2().getDelta()  # see _solve
             except (RuntimeError, IndexError, ValueError) as again:
                 last_exc = again
                 match = _INDETERMINATE_RE.search(str(again))
