@@ -434,6 +434,15 @@ def test_fixed_lag_window_bounds_the_problem(kitti00_gt) -> None:
     assert result.rmse < 1.0  # ~400 m of path with 0.5 px noise, no loop closure
 
 
+def test_monocular_relinearise_skip_is_warned_about(caplog: pytest.LogCaptureFixture) -> None:
+    camera = circle_scene(4, 50, seed=1).camera.left
+    with caplog.at_level("WARNING", logger="vslam.backend.isam2"):
+        Isam2Backend(camera, BackendConfig(mode="mono"))
+        assert not caplog.records
+        Isam2Backend(camera, BackendConfig(mode="mono", relinearize_skip=5))
+    assert "relinearize_skip=5 in monocular mode" in caplog.text
+
+
 def test_config_validation() -> None:
     with pytest.raises(ValueError, match="mode"):
         BackendConfig(mode="lidar")  # type: ignore[arg-type]

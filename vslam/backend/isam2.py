@@ -116,6 +116,13 @@ class Isam2Backend:
         sigma = cfg.pixel_sigma
         self._stereo_noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(3, sigma))
         self._mono_noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma))
+        if cfg.mode == "mono" and cfg.relinearize_skip > 1:
+            log.warning(
+                "relinearize_skip=%d in monocular mode: new landmarks stay linearised at their "
+                "first depth guess between relinearisations, which can make the map diverge; "
+                "use 1 (see BackendConfig.relinearize_skip)",
+                cfg.relinearize_skip,
+            )
         self._qr_fallback = False
         self._isam = self._make_solver()
         self._pending_graph = gtsam.NonlinearFactorGraph()
