@@ -310,6 +310,8 @@ def real_ba_variants(folder: Path) -> None:
         ("odd_frames", slice(1, None, 2), {}),
         ("every2,lag20", slice(None, None, 2), {"fixed_lag": 20}),
         ("every2,skip5", slice(None, None, 2), {"relinearize_skip": 5}),
+        ("all,skip5", slice(None), {"relinearize_skip": 5}),
+        ("every2,lag20,skip5", slice(None, None, 2), {"fixed_lag": 20, "relinearize_skip": 5}),
         ("every2,3views", slice(None, None, 2), THREE_VIEWS),
         ("every2,qr", slice(None, None, 2), {"factorization": "qr"}),
         ("every3,qr", slice(None, None, 3), {"factorization": "qr"}),

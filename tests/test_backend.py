@@ -434,13 +434,35 @@ def test_fixed_lag_window_bounds_the_problem(kitti00_gt) -> None:
     assert result.rmse < 1.0  # ~400 m of path with 0.5 px noise, no loop closure
 
 
-def test_monocular_relinearise_skip_is_warned_about(caplog: pytest.LogCaptureFixture) -> None:
+def test_monocular_skip_still_relinearises_the_new_variables(clean_scene: Scene) -> None:
+    # With relinearize_skip 5, updates 1-4 relinearise nothing in iSAM2; in monocular mode the
+    # variables added in the last 5 updates are relinearised anyway (their start is poor).
+    guess = perturb_poses(clean_scene.world_from_cam, 0.02, 0.2, seed=2, keep_first=2)
+    for mode, relinearised in (("mono", True), ("stereo", False)):
+        config = BackendConfig(
+            mode=mode, relinearize_skip=5, mono_min_views=2, refine_pose_guess=False
+        )
+        backend = Isam2Backend(clean_scene.camera, config)
+        starts: dict[int, gtsam.Pose3] = {}
+        for k in range(4):
+            obs = clean_scene.frames[k]
+            meas = obs.stereo if mode == "stereo" else obs.mono
+            backend.add_keyframe(k, guess[k], obs.landmark_ids, meas)
+            backend.update()
+            starts.setdefault(k, backend.linearization_point().atPose3(X(k)))
+        lin = backend.linearization_point()
+        moved = [not lin.atPose3(X(k)).equals(starts[k], 1e-12) for k in range(1, 4)]
+        assert any(moved) == relinearised, mode
+
+
+def test_monocular_fixed_lag_skip_is_warned_about(caplog: pytest.LogCaptureFixture) -> None:
     camera = circle_scene(4, 50, seed=1).camera.left
     with caplog.at_level("WARNING", logger="vslam.backend.isam2"):
-        Isam2Backend(camera, BackendConfig(mode="mono"))
-        assert not caplog.records
         Isam2Backend(camera, BackendConfig(mode="mono", relinearize_skip=5))
-    assert "relinearize_skip=5 in monocular mode" in caplog.text
+        Isam2Backend(camera, BackendConfig(mode="mono", fixed_lag=10))
+        assert not caplog.records
+        Isam2Backend(camera, BackendConfig(mode="mono", relinearize_skip=5, fixed_lag=10))
+    assert "relinearize_skip=5 is ignored in monocular fixed-lag mode" in caplog.text
 
 
 def test_config_validation() -> None:

@@ -27,11 +27,14 @@ class BackendConfig:
             0.01 for all by default.
         relinearize_threshold: if set, one threshold for every variable and dimension instead of
             the three above (e.g. 1e-5 to match batch exactly).
-        relinearize_skip: relinearise every this many updates. Keep 1 in monocular mode: a new
-            monocular landmark's depth is poorly known when it enters (its linear solution moved
-            5-9 m from the start on the real KITTI 00 BA), and between relinearisations the
-            recent stretch's scale drifts on a stale linearisation; with 5, every second frame,
-            RMSE 3.6 px and 24 rebuilds against 0.46 px with 1. The back end logs a warning.
+        relinearize_skip: relinearise every this many updates. In monocular mode the variables
+            added in the last `relinearize_skip` updates are still relinearised at every update
+            (iSAM2's noRelinKeys hold the rest): a new monocular landmark's depth is poorly known
+            when it enters (its linear solution moved 5-9 m from the start on the real KITTI 00
+            BA), and skipping them let the recent stretch's scale drift on a stale linearisation
+            (every second frame with 5: 3.6 px and 24 rebuilds; now 0.47 px, 1 rebuild). GTSAM's
+            fixed-lag smoother takes no such keys, so monocular fixed-lag runs relinearise every
+            update (with a warning).
         partial_relinearization_check: iSAM2 checks for relinearisation only in the cliques the
             update touched (measured 25 % faster on the circle scene, same error). It skips the
             subtree under a clique that did not move, so a weakly seen landmark can stay about

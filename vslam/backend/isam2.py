@@ -116,15 +116,17 @@ class Isam2Backend:
         sigma = cfg.pixel_sigma
         self._stereo_noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(3, sigma))
         self._mono_noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma))
-        if cfg.mode == "mono" and cfg.relinearize_skip > 1:
+        if cfg.mode == "mono" and cfg.relinearize_skip > 1 and cfg.fixed_lag is not None:
             log.warning(
-                "relinearize_skip=%d in monocular mode: new landmarks stay linearised at their "
-                "first depth guess between relinearisations, which can make the map diverge; "
-                "use 1 (see BackendConfig.relinearize_skip)",
+                "relinearize_skip=%d is ignored in monocular fixed-lag mode (GTSAM's fixed-lag "
+                "smoother cannot relinearise only the new landmarks; see "
+                "BackendConfig.relinearize_skip): relinearising every update",
                 cfg.relinearize_skip,
             )
         self._qr_fallback = False
         self._isam = self._make_solver()
+        self._isam_updates = 0  # update() calls on the current solver
+        self._young: deque[set[int]] = deque(maxlen=max(1, cfg.relinearize_skip))
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._pending_kfs: list[int] = []
@@ -183,7 +185,7 @@ class Isam2Backend:
             thresholds.insert(("x", np.array(pose)))
             thresholds.insert(("l", np.full(3, cfg.relinearize_landmark)))
             params.setRelinearizeThreshold(thresholds)
-        params.relinearizeSkip = cfg.relinearize_skip
+        params.relinearizeSkip = self._relinearize_skip
         params.setFactorization("QR" if self.uses_qr else "CHOLESKY")
         if cfg.optimizer == "dogleg":
             params.setOptimizationParams(gtsam.ISAM2DoglegParams())
@@ -201,6 +203,17 @@ class Isam2Backend:
         """The solver factorises with QR: configured, or switched to after a monocular
         Cholesky update met a numerically indeterminate system."""
         return self.config.factorization == "qr" or self._qr_fallback
+
+    @property
+    def _relinearize_skip(self) -> int:
+        cfg = self.config
+        return 1 if cfg.mode == "mono" and cfg.fixed_lag is not None else cfg.relinearize_skip
+
+    def _solver_keys(self) -> list[int]:
+        """Keys of the keyframes and landmarks in the solver (as of the last update)."""
+        keys = [X(k) for k in self._kf_in_graph]
+        keys.extend(self._lkey(lid) for lid in self._lm_in_graph)
+        return keys
 
     def _make_solver(self) -> gtsam.ISAM2 | gtsam.IncrementalFixedLagSmoother:
         if self.config.fixed_lag is None:
@@ -722,12 +735,26 @@ class Isam2Backend:
     ) -> gtsam.ISAM2Result | None:
         removals, self._pending_removals = sorted(set(self._pending_removals)), []
         if not self.fixed_lag:
+            no_relin = None
+            skip = self._relinearize_skip
+            self._isam_updates += 1
+            if self.config.mode == "mono" and skip > 1 and not force_relinearize:
+                self._young.append(set(values.keys()))
+                if self._isam_updates % skip:
+                    # Between the relinearising updates, still relinearise what entered in the
+                    # last `skip` updates: a new monocular landmark's depth is poorly known.
+                    young = set().union(*self._young)
+                    no_relin = gtsam.KeyList()
+                    for key in self._solver_keys():
+                        if key not in young:
+                            no_relin.push_back(key)
+                    force_relinearize = True
             result = self._isam.update(
                 graph,
                 values,
                 removals,
                 self._pose_groups(kfs, covisible),
-                None,
+                no_relin,
                 None,
                 force_relinearize,
             )
@@ -1008,6 +1035,7 @@ class Isam2Backend:
                 if init.exists(c):
                     keep.add(gtsam.PriorFactorPose3(c, init.atPose3(c), sig))
             self._isam = self._make_solver()
+            self._isam_updates = 1  # the rebuild below
             self._pending_removals = []
             try:
                 if self.fixed_lag:
