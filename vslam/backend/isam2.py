@@ -77,7 +77,7 @@ _Queued = tuple[int, int, gtsam.NonlinearFactor]  # (solve count when added, slo
 
 def _spread_deg(directions: FloatArray) -> float:
     """Largest angle (degrees) between any two of the (V, 3) directions."""
-    unit = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    unit = directions / (np.linalg.norm(directions, axis=1, keepdims=True) + 1e-12)
     return math.degrees(math.acos(float(np.clip((unit @ unit.T).min(), -1.0, 1.0))))
 
 
@@ -1130,15 +1130,12 @@ class Isam2Backend:
             if pose.transformTo(points[point_key])[2] <= 0.05:
                 behind.add(point_key)
             centres.setdefault(point_key, []).append(np.asarray(pose.translation()))
-        limit = math.radians(self.config.mono_min_parallax_deg) / 2
+        limit_deg = self.config.mono_min_parallax_deg / 2
         flagged = set(behind - has_stereo)
         for key, cs in centres.items():
             if key in has_stereo or key in flagged:
                 continue
-            rays = np.asarray(cs) - points[key]
-            rays /= np.linalg.norm(rays, axis=1, keepdims=True) + 1e-12
-            spread = math.acos(float(np.clip((rays @ rays.T).min(), -1.0, 1.0)))
-            if spread < limit:
+            if _spread_deg(np.asarray(cs) - points[key]) < limit_deg:
                 flagged.add(key)
         log.info("recovery: %d degenerate monocular landmarks", len(flagged))
         return flagged
