@@ -270,6 +270,21 @@ def test_degenerate_stereo_input_does_not_raise(clean_scene: Scene) -> None:
     assert all(np.isfinite(p).all() for p in backend.poses().values())
 
 
+def test_wrongly_shaped_measurements_are_refused_before_anything_is_staged(
+    clean_scene: Scene,
+) -> None:
+    backend = Isam2Backend(clean_scene.camera, BackendConfig())
+    obs = clean_scene.frames[0]
+    pose = clean_scene.world_from_cam[0]
+    with pytest.raises(ValueError, match=r"stereo measurements must be \(K, 3\)"):
+        backend.add_keyframe(0, pose, obs.landmark_ids, obs.mono)
+    with pytest.raises(ValueError, match=r"mono_uv must be \(J, 2\)"):
+        backend.add_keyframe(0, pose, mono_ids=obs.landmark_ids, mono_uv=obs.stereo)
+    backend.add_keyframe(0, pose, obs.landmark_ids, obs.stereo)  # the same id is still free
+    backend.update()
+    assert backend.keyframe_ids == [0]
+
+
 def test_degenerate_monocular_input_does_not_raise(clean_scene: Scene) -> None:
     backend = Isam2Backend(clean_scene.camera.left, BackendConfig(mode="mono"))
     for k in range(4):

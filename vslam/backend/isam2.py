@@ -294,11 +294,21 @@ class Isam2Backend:
             log.warning("keyframe %d: invalid pose guess, using the previous pose", kf_id)
             world_from_cam = prev
         cfg = self.config
+        ids = meas = extra_ids = extra_uv = None
+        if landmark_ids is not None and measurements is not None:
+            ids = np.asarray(landmark_ids, dtype=np.int64).reshape(-1)
+            meas = np.asarray(measurements, dtype=np.float64)
+            width = 3 if cfg.mode == "stereo" else 2
+            if meas.shape != (len(ids), width):
+                raise ValueError(f"{cfg.mode} measurements must be (K, {width}), got {meas.shape}")
+        if mono_ids is not None and mono_uv is not None:
+            extra_ids = np.asarray(mono_ids, dtype=np.int64).reshape(-1)
+            extra_uv = np.asarray(mono_uv, dtype=np.float64)
+            if extra_uv.shape != (len(extra_ids), 2):
+                raise ValueError(f"mono_uv must be (J, 2), got {extra_uv.shape}")
         refine = cfg.refine_pose_guess
         if refine or (refine is None and cfg.mode == "mono"):
-            world_from_cam = self._refine_pose_guess(
-                world_from_cam, landmark_ids, measurements, mono_ids, mono_uv
-            )
+            world_from_cam = self._refine_pose_guess(world_from_cam, ids, meas, extra_ids, extra_uv)
         stamp = float(timestamp) if timestamp is not None else float(len(self._kf_order))
         first = not self._kf_order
         prev_id = self._kf_order[-1] if self._kf_order else None
@@ -319,23 +329,11 @@ class Isam2Backend:
         cam_from_world = invert_se3(world_from_cam)
         accepted = 0
         self._constraining = 0
-        if landmark_ids is not None and measurements is not None:
-            ids = np.asarray(landmark_ids, dtype=np.int64).reshape(-1)
-            meas = np.asarray(measurements, dtype=np.float64)
-            if cfg.mode == "stereo":
-                if meas.shape != (len(ids), 3):
-                    raise ValueError(f"stereo measurements must be (K, 3), got {meas.shape}")
-                accepted += self._add_stereo(kf_id, cam_from_world, ids, meas, guesses)
-            else:
-                if meas.shape != (len(ids), 2):
-                    raise ValueError(f"mono measurements must be (K, 2), got {meas.shape}")
-                accepted += self._add_mono(kf_id, cam_from_world, ids, meas, guesses)
-        if mono_ids is not None and mono_uv is not None:
-            ids = np.asarray(mono_ids, dtype=np.int64).reshape(-1)
-            uv = np.asarray(mono_uv, dtype=np.float64)
-            if uv.shape != (len(ids), 2):
-                raise ValueError(f"mono_uv must be (J, 2), got {uv.shape}")
-            accepted += self._add_mono(kf_id, cam_from_world, ids, uv, guesses)
+        if ids is not None and meas is not None:
+            add = self._add_stereo if cfg.mode == "stereo" else self._add_mono
+            accepted += add(kf_id, cam_from_world, ids, meas, guesses)
+        if extra_ids is not None and extra_uv is not None:
+            accepted += self._add_mono(kf_id, cam_from_world, extra_ids, extra_uv, guesses)
         if prev_id is not None:
             rel = None
             if odometry is not None:
@@ -379,24 +377,25 @@ class Isam2Backend:
     def _refine_pose_guess(
         self,
         world_from_cam: FloatArray,
-        landmark_ids: np.ndarray | None,
-        measurements: np.ndarray | None,
-        mono_ids: np.ndarray | None,
-        mono_uv: np.ndarray | None,
+        ids: NDArray[np.int64] | None,
+        meas: FloatArray | None,
+        mono_ids: NDArray[np.int64] | None,
+        mono_uv: FloatArray | None,
     ) -> FloatArray:
         """The pose guess refined against the landmarks already solved (pose-only, robust),
-        or the guess itself when too few are seen or the refinement does not lower the cost."""
+        or the guess itself when too few are seen or the refinement does not lower the cost.
+
+        `ids`/`meas` are add_keyframe's checked (K,) ids and (K, 3) or (K, 2) measurements,
+        `mono_ids`/`mono_uv` its (J,) ids and (J, 2) pixels."""
         cfg = self.config
         points: list[FloatArray] = []
         rows: list[tuple[float, float, float]] = []
 
-        def collect(ids: np.ndarray | None, meas: np.ndarray | None, stereo_rows: bool) -> None:
-            if ids is None or meas is None:
+        def collect(
+            id_arr: NDArray[np.int64] | None, z_arr: FloatArray | None, stereo_rows: bool
+        ) -> None:
+            if id_arr is None or z_arr is None:
                 return
-            id_arr = np.asarray(ids, dtype=np.int64).reshape(-1)
-            z_arr = np.asarray(meas, dtype=np.float64)
-            if z_arr.ndim != 2 or len(z_arr) != len(id_arr):
-                return  # add_keyframe reports the shape error
             for lid, z in zip(id_arr.tolist(), z_arr, strict=True):
                 if lid not in self._lm_in_graph or not np.isfinite(z).all():
                     continue
@@ -406,10 +405,7 @@ class Isam2Backend:
                 points.append(pos)
                 rows.append((z[0], z[1], z[2]) if stereo_rows else (z[0], np.nan, z[1]))
 
-        stereo_rows = cfg.mode == "stereo"
-        if measurements is not None and np.asarray(measurements).ndim == 2:
-            stereo_rows = stereo_rows and np.asarray(measurements).shape[1] == 3
-        collect(landmark_ids, measurements, stereo_rows)
+        collect(ids, meas, cfg.mode == "stereo")
         collect(mono_ids, mono_uv, False)
         if len(points) < max(10, cfg.min_pose_observations):
             return world_from_cam
