@@ -544,3 +544,90 @@ def test_solver_variants_agree(changes: dict) -> None:
     variant = run(scene, base.with_(**changes), guess, extra=8).poses()
     worst = max(pose_error(variant[k], reference[k])[0] for k in reference)
     assert worst < 1e-4
+
+
+def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
+    """Feed a 16-camera scene with seeded hostile input: garbage, NaN, infinite and duplicated
+    measurements, foreign ids, NaN, flipped, far-off and repeated pose guesses, empty
+    keyframes, skipped updates and extra iterations, in a seeded configuration."""
+    scene = circle_scene(16, 400, pixel_noise=1.0, seed=5)
+    rng = np.random.default_rng(seed)
+    mode = str(rng.choice(["stereo", "mono"]))
+    changes: dict = {"mode": mode}
+    if rng.random() < 0.3:
+        changes["fixed_lag"] = int(rng.integers(3, 8))
+    if rng.random() < 0.3:
+        changes["factorization"] = "qr"
+    if rng.random() < 0.3:
+        changes["relinearize_skip"] = int(rng.integers(2, 6))
+    if rng.random() < 0.2:
+        changes["robust"] = str(rng.choice(["cauchy", "tukey", "none"]))
+    if rng.random() < 0.2:
+        changes["refine_pose_guess"] = bool(rng.random() < 0.5)
+    config = BackendConfig(**changes)
+    camera = scene.camera if mode == "stereo" else scene.camera.left
+    guess = perturb_poses(
+        scene.world_from_cam, float(rng.uniform(0, 0.2)), float(rng.uniform(0, 1.0)), seed=seed
+    )
+    backend = Isam2Backend(camera, config)
+    order = list(range(len(scene.frames)))
+    if rng.random() < 0.3:
+        order = order[::2]
+    for step, k in enumerate(order):
+        obs = scene.frames[k]
+        meas = (obs.stereo if mode == "stereo" else obs.mono).copy()
+        ids = obs.landmark_ids.copy()
+        if rng.random() < 0.5 and step > 0:
+            for kind in rng.choice(8, size=rng.integers(1, 4), replace=False):
+                sel = rng.random(len(ids)) < rng.uniform(0.0, 0.6)
+                shape = (int(sel.sum()), meas.shape[1])
+                if kind == 0:
+                    meas[sel] = np.nan
+                elif kind == 1:
+                    meas[sel] = np.inf * rng.choice([-1, 1], size=shape)
+                elif kind == 2:
+                    meas[sel] = rng.uniform(-1e9, 1e9, size=shape)
+                elif kind == 3 and mode == "stereo":  # negative disparity
+                    meas[sel, 1] = meas[sel, 0] + rng.uniform(0, 50, sel.sum())
+                elif kind == 4:
+                    meas[sel] += rng.normal(0, 300, size=shape)
+                elif kind == 5:
+                    ids[sel] = rng.choice(ids, size=sel.sum())  # duplicates
+                elif kind == 6:
+                    ids[sel] = rng.integers(10**6, 10**6 + 50, size=sel.sum())  # foreign ids
+                elif kind == 7 and mode == "stereo":  # vanishing disparity
+                    meas[sel, 1] = meas[sel, 0] - 1e-9
+        g = guess[k].copy()
+        r = rng.random()
+        if r < 0.05 and step:
+            g = np.full((4, 4), np.nan)
+        elif r < 0.1:
+            g[:3, :3] = g[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # facing backwards
+        elif r < 0.15 and step:
+            g = guess[order[step - 1]]
+        elif r < 0.2:
+            g[:3, 3] += rng.normal(0, 50, 3)
+        if rng.random() < 0.05:
+            ids, meas = ids[:0], meas[:0]
+        backend.add_keyframe(step, g, ids, meas)
+        if rng.random() < 0.8 or step == len(order) - 1:
+            backend.update()
+        if rng.random() < 0.05:
+            backend.optimize_more(2)
+    return backend, config
+
+
+# Seeds 1, 11, 21, 30 and 34 each broke the back end before its fixes: a keyframe cut loose from
+# the map by the outlier test (QR then put landmarks 1e15 m away, Cholesky could not be
+# recovered), measurement counts left stale by a rebuild (a landmark GTSAM had removed was still
+# asked for), and a pose-guess refinement that moved a backwards-facing guess 200 km away.
+@pytest.mark.parametrize("seed", [1, 2, 3, 11, 21, 30, 34])
+def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
+    backend, config = _hostile_run(seed)
+    poses = backend.poses()
+    assert poses and all(np.isfinite(p).all() for p in poses.values())
+    _, points = backend.landmarks()
+    # Nothing diverges: the scene spans 20 m and no landmark is accepted beyond max_depth.
+    assert np.isfinite(points).all() and np.abs(points).max() < 10 * config.max_depth
+    if config.fixed_lag is None:
+        assert np.isfinite(backend.marginal_covariance(backend.keyframe_ids[-1])).all()

@@ -419,8 +419,17 @@ class Isam2Backend:
             a = np.where(np.isfinite(a), a, 1e6)
             return float(np.sum(np.where(a <= delta, 0.5 * a * a, delta * (a - 0.5 * delta))))
 
+        def inliers(pose: FloatArray) -> int:
+            res, _ = stereo_residuals(invert_se3(pose), pts, meas3, camera)
+            return int(np.sum(np.abs(res).max(axis=1) <= 3 * delta))
+
         refined = refine_pose(world_from_cam, pts, meas3, camera, iterations=10, huber_delta=delta)
         if not np.isfinite(refined).all() or cost(refined) >= cost(world_from_cam):
+            return world_from_cam
+        # A lower cost alone is not enough: from a guess that puts the map behind the camera,
+        # the cheapest pose can be one kilometres away that sees every point at the image
+        # centre, which fits none of them.
+        if inliers(refined) < max(cfg.min_pose_observations, inliers(world_from_cam)):
             return world_from_cam
         return refined
 
@@ -466,6 +475,7 @@ class Isam2Backend:
         with np.errstate(invalid="ignore", divide="ignore"):
             depth = stereo.disparity_to_depth(disparity)
             good = finite & (disparity >= cfg.min_disparity) & (depth <= cfg.max_depth)
+            good &= depth >= cfg.min_depth
         _, first = np.unique(ids, return_index=True)
         unique = np.zeros(n, dtype=bool)
         unique[first] = True
@@ -864,6 +874,109 @@ class Isam2Backend:
                 self._pending_removals.append(slot)
         if dropped:
             log.debug("outlier test: dropped %d monocular landmarks", dropped)
+        if self._pending_removals and self._removals_may_cut_keyframes_loose(solver_graph):
+            self._tie_loose_keyframes(solver_graph)
+
+    def _removals_may_cut_keyframes_loose(self, solver_graph: gtsam.NonlinearFactorGraph) -> bool:
+        """Whether the pending removals take a quarter of some keyframe's factors, or leave it
+        fewer than twice `min_pose_observations` (the cheap test before the connectivity check).
+
+        The chi-square test takes about 5 % of a keyframe's measurements when its pose is right
+        (the test's false alarms); when most of them fail together the pose is wrong, and its
+        links to the map may be what goes."""
+        removed: dict[int, int] = {}
+        for slot in set(self._pending_removals):
+            if solver_graph.exists(slot):
+                for key in solver_graph.at(slot).keys():
+                    if gtsam.Symbol(key).chr() == ord("x"):
+                        removed[key] = removed.get(key, 0) + 1
+        index = self._isam2().getVariableIndex()
+        floor = 2 * self.config.min_pose_observations
+        for key, n in removed.items():
+            total = len(index.at(key))
+            if 4 * n >= total or total - n < floor:
+                return True
+        return False
+
+    def _tie_loose_keyframes(self, solver_graph: gtsam.NonlinearFactorGraph) -> None:
+        """Tie keyframes that the pending removals would cut off from the gauge to the map.
+
+        The outlier test removes measurements one by one; when a keyframe's pose is wrong (a
+        bad guess), most of its measurements of the map fail together, and what is left can be
+        a keyframe, or a group of keyframes sharing only their own landmarks, that nothing ties
+        to the first pose: a free rigid motion, which Cholesky refuses and QR turns into a map
+        thousands of kilometres wide. Two keyframes count as linked when they share at least
+        `min_pose_observations` landmarks, or a factor (odometry, prior, marginal). Each
+        group without the gauge is tied to the keyframe before it by an odometry factor at the
+        current relative estimate (as a keyframe that arrives with too few known landmarks is).
+        Priors and fixed-lag marginals anchor the keyframes they hold.
+        """
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        removed = set(self._pending_removals)
+        # This update's keyframes are in the solver but not yet in _kf_in_graph.
+        in_solver = [k for k in self._kf_order if self._in_solver(X(k))]
+        kf_index = {X(k): i for i, k in enumerate(in_solver)}
+        lm_index: dict[int, int] = {}
+        rows: list[int] = []
+        cols: list[int] = []
+        links: list[tuple[int, int]] = []
+        anchored: set[int] = set()
+        for slot in range(solver_graph.size()):
+            if slot in removed or not solver_graph.exists(slot):
+                continue
+            factor = solver_graph.at(slot)
+            keys = factor.keys()
+            poses = [kf_index[k] for k in keys if k in kf_index]
+            if not poses:
+                continue
+            if isinstance(factor, _MEASUREMENT_FACTORS):
+                rows.append(poses[0])
+                cols.append(lm_index.setdefault(keys[1], len(lm_index)))
+                continue
+            links.extend((poses[0], p) for p in poses[1:])
+            if not isinstance(factor, gtsam.BetweenFactorPose3):
+                anchored.update(poses)  # the gauge prior, or a marginal of the past
+        n = len(kf_index)
+        if n == 0:
+            return
+        incidence = coo_matrix(
+            (np.ones(len(rows)), (np.asarray(rows), np.asarray(cols))), shape=(n, len(lm_index))
+        ).tocsr()
+        shared = (incidence @ incidence.T).tocoo()
+        keep = (shared.data >= self.config.min_pose_observations) & (shared.row != shared.col)
+        a = np.concatenate([shared.row[keep], [i for i, _ in links]]).astype(np.int64)
+        b = np.concatenate([shared.col[keep], [j for _, j in links]]).astype(np.int64)
+        adjacency = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+        _, label = connected_components(adjacency, directed=False)
+        good = {int(label[i]) for i in anchored}
+        order = [k for k in self._kf_order if X(k) in kf_index]
+        sig = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([self.config.odometry_rot_sigma] * 3 + [self.config.odometry_trans_sigma] * 3)
+        )
+        for pos, k in enumerate(order):
+            group = int(label[kf_index[X(k)]])
+            if group in good:
+                continue
+            tied = [j for j in order[:pos] if int(label[kf_index[X(j)]]) in good]
+            if not tied:
+                tied = [j for j in order[pos + 1 :] if int(label[kf_index[X(j)]]) in good][:1]
+            if not tied:
+                return  # nothing anchored at all: the gauge prior itself is gone
+            prev = tied[-1]
+            rel = self._isam.calculateEstimatePose3(X(prev)).between(
+                self._isam.calculateEstimatePose3(X(k))
+            )
+            self._pending_graph.add(gtsam.BetweenFactorPose3(X(prev), X(k), rel, sig))
+            good.add(group)
+            log.warning(
+                "keyframe %d (and %d more) lost its link to the map in the outlier test; tied "
+                "to keyframe %d by an odometry factor",
+                k,
+                int(np.sum(label == group)) - 1,
+                prev,
+            )
 
     def _drop_landmark(self, lid: int, key: int) -> None:
         """Remove every factor on landmark `lid` (variable `key`) at the next update; GTSAM then
@@ -965,6 +1078,15 @@ class Isam2Backend:
         new_lm_keys = {self._lkey(lid) for lid in new_landmarks}
         new_pose_keys = {X(k) for k in kfs}
         last_exc: Exception = exc
+        anchor_all = False
+        # Ten times the odometry sigmas: enough to make every pose determined, too weak to move
+        # one that its measurements fix (their information is thousands of times larger).
+        weak = gtsam.noiseModel.Diagonal.Sigmas(
+            10
+            * np.array(
+                [self.config.odometry_rot_sigma] * 3 + [self.config.odometry_trans_sigma] * 3
+            )
+        )
         for level in range(40):
             if level == 2:
                 # Many marginal landmarks at once: find them all rather than one per rebuild.
@@ -1030,6 +1152,10 @@ class Isam2Backend:
             for c in culprits - culprit_landmarks:
                 if init.exists(c):
                     keep.add(gtsam.PriorFactorPose3(c, init.atPose3(c), sig))
+            if anchor_all:
+                for key in used:
+                    if gtsam.Symbol(key).chr() == ord("x"):
+                        keep.add(gtsam.PriorFactorPose3(key, init.atPose3(key), weak))
             self._isam = self._make_solver()
             self._isam_updates = 1  # the rebuild below
             self._pending_removals = []
@@ -1048,7 +1174,17 @@ class Isam2Backend:
                 match = _INDETERMINATE_RE.search(str(again))
                 log.debug("recovery level %d failed near %s", level, match[0] if match else again)
                 if match:
-                    culprits.add(gtsam.symbol(match.group(1), int(match.group(2))))
+                    named = gtsam.symbol(match.group(1), int(match.group(2)))
+                    if named in culprits and match.group(1) == "x" and not anchor_all:
+                        # A pose named again although its prior held it: the indeterminate
+                        # part is elsewhere in its clique (with a redescending kernel such as
+                        # Tukey, whole keyframes whose residuals all exceed it weigh nothing).
+                        anchor_all = True
+                        log.warning(
+                            "recovery: %s stays indeterminate; adding a weak prior on every pose",
+                            match.group(0),
+                        )
+                    culprits.add(named)
                 continue
             for lid in list(new_landmarks):
                 if self._lkey(lid) not in used:
@@ -1056,6 +1192,7 @@ class Isam2Backend:
             for lid in list(self._lm_in_graph):
                 if self._lkey(lid) not in used:
                     self._lm_in_graph.discard(lid)
+            self._recount_measurements(keep)
             log.info(
                 "recovered at level %d after dropping %d new factors (culprits %s)",
                 level,
@@ -1066,6 +1203,37 @@ class Isam2Backend:
         raise RuntimeError(
             "iSAM2 could not be recovered after dropping the new factors"
         ) from last_exc
+
+    def _recount_measurements(self, graph: gtsam.NonlinearFactorGraph) -> None:
+        """Reset each landmark's measurement counts (and observers) to what `graph`, the rebuilt
+        solver's factors, holds.
+
+        A rebuild drops factors, and whole landmarks, behind the counts' back. The outlier test
+        relies on them to leave every landmark a measurement; a stale count let it remove a
+        re-created landmark's only one, and GTSAM then removed the variable the map still named.
+        """
+        stereo: dict[int, int] = {}
+        mono: dict[int, int] = {}
+        observers: dict[int, list[int]] = {}
+        for i in range(graph.size()):
+            f = graph.at(i)
+            is_stereo = isinstance(f, gtsam.GenericStereoFactor3D)
+            if not is_stereo and not isinstance(f, gtsam.GenericProjectionFactorCal3_S2):
+                continue
+            pose_key, point_key = f.keys()
+            lid = int(gtsam.Symbol(point_key).index()) // 64
+            if point_key != self._lkey(lid):
+                continue
+            counts = stereo if is_stereo else mono
+            counts[lid] = counts.get(lid, 0) + 1
+            kf = int(gtsam.Symbol(pose_key).index())
+            seen = observers.setdefault(lid, [])
+            if kf not in seen:
+                seen.append(kf)
+        self._lm_stereo_count = stereo
+        self._lm_mono_count = mono
+        if not self.fixed_lag:
+            self._lm_observers = observers
 
     @staticmethod
     def _old_factors(
