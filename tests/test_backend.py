@@ -617,17 +617,21 @@ def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
     return backend, config
 
 
-# Seeds 1, 11, 21, 30 and 34 each broke the back end before its fixes: a keyframe cut loose from
-# the map by the outlier test (QR then put landmarks 1e15 m away, Cholesky could not be
-# recovered), measurement counts left stale by a rebuild (a landmark GTSAM had removed was still
-# asked for), and a pose-guess refinement that moved a backwards-facing guess 200 km away.
-@pytest.mark.parametrize("seed", [1, 2, 3, 11, 21, 30, 34])
+# Seeds 2, 3 and 126 are controls; every other one broke the back end before its fixes:
+# keyframes cut loose from the map by the outlier test (QR then put landmarks 1e15 m away,
+# Cholesky could not be recovered), also when they had few links to lose (77) or optimize_more
+# applied the removals (95); measurement counts left stale by a rebuild (21) or by a landmark
+# leaving the fixed-lag window (120), so a variable GTSAM had removed was still asked for; a
+# pose-guess refinement that moved a backwards-facing guess 200 km away (11); Tukey-weighted
+# landmarks with no information (128).
+@pytest.mark.parametrize("seed", [1, 2, 3, 11, 21, 30, 34, 77, 95, 120, 123, 126, 128])
 def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
     backend, config = _hostile_run(seed)
     poses = backend.poses()
     assert poses and all(np.isfinite(p).all() for p in poses.values())
     _, points = backend.landmarks()
-    # Nothing diverges: the scene spans 20 m and no landmark is accepted beyond max_depth.
-    assert np.isfinite(points).all() and np.abs(points).max() < 10 * config.max_depth
+    # Nothing diverges: the scene spans 20 m and no landmark is accepted beyond max_depth. (Under
+    # Tukey, landmarks whose every measurement weighs nothing are dropped: the map may be empty.)
+    assert np.isfinite(points).all() and np.all(np.abs(points) < 10 * config.max_depth)
     if config.fixed_lag is None:
         assert np.isfinite(backend.marginal_covariance(backend.keyframe_ids[-1])).all()

@@ -128,6 +128,9 @@ class Isam2Backend:
         self._isam_updates = 0  # update() calls on the current solver
         self._young: deque[set[int]] = deque(maxlen=max(1, cfg.relinearize_skip))
         self._pending_graph = gtsam.NonlinearFactorGraph()
+        # Odometry ties for keyframes that pending removals would cut loose (see
+        # _tie_loose_keyframes); applied with those removals.
+        self._pending_ties = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._pending_kfs: list[int] = []
         self._pending_landmarks: dict[int, FloatArray] = {}
@@ -145,6 +148,10 @@ class Isam2Backend:
         self._pose_cache: dict[int, tuple[FloatArray, FloatArray, gtsam.Pose3 | None]] = {}
         self._scale_fixed = cfg.mode == "stereo"
         self._constraining = 0
+        # Per keyframe: measurements of already known landmarks when it was added (its links to
+        # the map), and how many of its measurements the outlier test has removed since.
+        self._kf_links: dict[int, int] = {}
+        self._kf_removed: dict[int, int] = {}
         self._pending_removals: list[int] = []
         # Measurements waiting for their chi-square test, stereo and monocular (the delays
         # differ): (solve count when added, slot, factor).
@@ -334,6 +341,7 @@ class Isam2Backend:
             accepted += add(kf_id, cam_from_world, ids, meas, guesses)
         if extra_ids is not None and extra_uv is not None:
             accepted += self._add_mono(kf_id, cam_from_world, extra_ids, extra_uv, guesses)
+        self._kf_links[kf_id] = self._constraining
         if prev_id is not None:
             rel = None
             if odometry is not None:
@@ -740,6 +748,13 @@ class Isam2Backend:
         force_relinearize: bool = False,
     ) -> gtsam.ISAM2Result | None:
         removals, self._pending_removals = sorted(set(self._pending_removals)), []
+        if self._pending_ties.size():
+            # The odometry ties that keep keyframes on the map go in with the removals that
+            # would cut them loose, whichever update (or optimize_more) applies those.
+            combined = gtsam.NonlinearFactorGraph()
+            combined.push_back(graph)
+            combined.push_back(self._pending_ties)
+            graph, self._pending_ties = combined, gtsam.NonlinearFactorGraph()
         if not self.fixed_lag:
             no_relin = None
             skip = self._relinearize_skip
@@ -878,12 +893,14 @@ class Isam2Backend:
             self._tie_loose_keyframes(solver_graph)
 
     def _removals_may_cut_keyframes_loose(self, solver_graph: gtsam.NonlinearFactorGraph) -> bool:
-        """Whether the pending removals take a quarter of some keyframe's factors, or leave it
-        fewer than twice `min_pose_observations` (the cheap test before the connectivity check).
+        """Whether the pending removals take a quarter of some keyframe's factors, leave it
+        fewer than twice `min_pose_observations`, or bring the removals from it to half its
+        links to the map (the cheap test before the connectivity check).
 
         The chi-square test takes about 5 % of a keyframe's measurements when its pose is right
         (the test's false alarms); when most of them fail together the pose is wrong, and its
-        links to the map may be what goes."""
+        links to the map may be what goes. A keyframe that mostly starts landmarks of its own
+        has few links, and can lose them all in a small share of its factors."""
         removed: dict[int, int] = {}
         for slot in set(self._pending_removals):
             if solver_graph.exists(slot):
@@ -892,11 +909,15 @@ class Isam2Backend:
                         removed[key] = removed.get(key, 0) + 1
         index = self._isam2().getVariableIndex()
         floor = 2 * self.config.min_pose_observations
+        loose = False
         for key, n in removed.items():
+            kf = int(gtsam.Symbol(key).index())
+            self._kf_removed[kf] = self._kf_removed.get(kf, 0) + n
             total = len(index.at(key))
-            if 4 * n >= total or total - n < floor:
-                return True
-        return False
+            links = self._kf_links.get(kf, total)
+            if 4 * n >= total or total - n < floor or 0 < links <= 2 * self._kf_removed[kf]:
+                loose = True
+        return loose
 
     def _tie_loose_keyframes(self, solver_graph: gtsam.NonlinearFactorGraph) -> None:
         """Tie keyframes that the pending removals would cut off from the gauge to the map.
@@ -968,7 +989,7 @@ class Isam2Backend:
             rel = self._isam.calculateEstimatePose3(X(prev)).between(
                 self._isam.calculateEstimatePose3(X(k))
             )
-            self._pending_graph.add(gtsam.BetweenFactorPose3(X(prev), X(k), rel, sig))
+            self._pending_ties.add(gtsam.BetweenFactorPose3(X(prev), X(k), rel, sig))
             good.add(group)
             log.warning(
                 "keyframe %d (and %d more) lost its link to the map in the outlier test; tied "
@@ -1038,6 +1059,10 @@ class Isam2Backend:
             if key in leaving_set and lid not in self._landmark_stamp:
                 self._frozen_landmarks[lid] = np.asarray(self._isam.calculateEstimatePoint3(key))
                 self._lm_in_graph.discard(lid)
+                # A later sighting starts a new variable: its counts start from zero (a stale
+                # count let the outlier test remove the new variable's only measurement).
+                self._lm_stereo_count.pop(lid, None)
+                self._lm_mono_count.pop(lid, None)
         return len(leaving)
 
     def _recover(
@@ -1057,6 +1082,7 @@ class Isam2Backend:
         dropped (new keyframes keep an odometry tie).
         """
         self._pending_removals = []
+        self._pending_ties = gtsam.NonlinearFactorGraph()
         for queue in self._cull_queues:
             queue.clear()  # slots refer to the solver being replaced
         if self.config.mode == "mono" and not self.uses_qr:
@@ -1177,12 +1203,17 @@ class Isam2Backend:
                     named = gtsam.symbol(match.group(1), int(match.group(2)))
                     if named in culprits and match.group(1) == "x" and not anchor_all:
                         # A pose named again although its prior held it: the indeterminate
-                        # part is elsewhere in its clique (with a redescending kernel such as
-                        # Tukey, whole keyframes whose residuals all exceed it weigh nothing).
+                        # part is elsewhere in its clique. With a redescending kernel such as
+                        # Tukey, measurements whose residuals all exceed it weigh nothing, which
+                        # leaves keyframes and landmarks without information.
                         anchor_all = True
+                        uninformed = self._uninformed_landmarks(keep, init)
+                        culprits |= uninformed
                         log.warning(
-                            "recovery: %s stays indeterminate; adding a weak prior on every pose",
+                            "recovery: %s stays indeterminate; adding a weak prior on every pose "
+                            "and dropping %d landmarks that their measurements do not determine",
                             match.group(0),
+                            len(uninformed),
                         )
                     culprits.add(named)
                 continue
@@ -1203,6 +1234,21 @@ class Isam2Backend:
         raise RuntimeError(
             "iSAM2 could not be recovered after dropping the new factors"
         ) from last_exc
+
+    @staticmethod
+    def _uninformed_landmarks(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> set[int]:
+        """Landmark keys whose measurements in `graph`, linearised (robust weights included) at
+        `values`, leave a direction of the point without information."""
+        info: dict[int, np.ndarray] = {}
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if not isinstance(f, _MEASUREMENT_FACTORS):
+                continue
+            point_key = f.keys()[1]
+            A, _ = f.linearize(values).jacobian()
+            J = A[:, 6:9]  # keys are (pose, point): the point's 3 columns follow the pose's 6
+            info[point_key] = info.get(point_key, np.zeros((3, 3))) + J.T @ J
+        return {key for key, H in info.items() if np.linalg.eigvalsh(H)[0] < 1e-9}
 
     def _recount_measurements(self, graph: gtsam.NonlinearFactorGraph) -> None:
         """Reset each landmark's measurement counts (and observers) to what `graph`, the rebuilt
