@@ -45,6 +45,29 @@ def mean_pose_error(est: dict[int, np.ndarray], truth: np.ndarray) -> float:
     return float(np.mean([pose_error(est[k], truth[k])[0] for k in est]))
 
 
+def print_covisibility(scene: Scene, tag: str) -> None:
+    """How densely the scene's cameras share landmarks, the figure that bounds iSAM2's gain.
+
+    A new keyframe's factors reach every landmark it sees, and an exact update re-eliminates
+    the keyframes that share those landmarks (its covisible set) together: the larger that
+    fraction of the trajectory, the closer one incremental update comes to one batch iteration.
+    """
+    observers: dict[int, list[int]] = {}
+    for k, obs in enumerate(scene.frames):
+        for lid in obs.landmark_ids.tolist():
+            observers.setdefault(lid, []).append(k)
+    n = len(scene.frames)
+    covisible = [set() for _ in range(n)]
+    for cams in observers.values():
+        for k in cams:
+            covisible[k].update(cams)
+    summary(f"mean_track_length@{tag}", float(np.mean([len(c) for c in observers.values()])))
+    summary(f"max_track_length@{tag}", float(max(len(c) for c in observers.values())))
+    summary(
+        f"covisible_fraction@{tag}", float(np.mean([(len(c) - 1) / (n - 1) for c in covisible]))
+    )
+
+
 def isam2_vs_batch(n: int, run_batch: bool, spacing_deg: float | None = None) -> None:
     """Circle scene with n keyframes: iSAM2 per keyframe vs batch LM re-solve per keyframe.
 
@@ -62,6 +85,7 @@ def isam2_vs_batch(n: int, run_batch: bool, spacing_deg: float | None = None) ->
         seed=0,
     )
     tag = f"{n}" if spacing_deg is None else f"{n},spacing{spacing_deg:g}deg"
+    print_covisibility(scene, tag)
     guess = perturb_poses(scene.world_from_cam, 0.01, 0.1, seed=1)
     compare_incremental_and_batch(scene, tag, run_batch, lambda k, backend: guess[k])
 
@@ -96,6 +120,7 @@ def isam2_vs_batch_open_path(n: int, run_batch: bool) -> None:
     with no loop, where each landmark is seen over a short stretch of the path."""
     scene = kitti00_path_scene(n, "open_path")
     if scene is not None:
+        print_covisibility(scene, f"{n},kitti00_path")
         compare_incremental_and_batch(
             scene, f"{n},kitti00_path", run_batch, odometry_guesses(scene)
         )

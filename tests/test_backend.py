@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from vslam.backend import BackendConfig, Isam2Backend, batch_optimize
+from vslam.backend import BackendConfig, Isam2Backend, UndeterminedPoseError, batch_optimize
 from vslam.eval import ate
 from vslam.geometry import exp_se3, pose_error
 from vslam.geometry.gtsam_adapter import matrix_from_pose3
@@ -237,8 +237,15 @@ def test_marginal_covariance(noisy_scene: Scene) -> None:
 def test_degenerate_stereo_input_does_not_raise(clean_scene: Scene) -> None:
     backend = Isam2Backend(clean_scene.camera, BackendConfig())
     obs0 = clean_scene.frames[0]
-    backend.add_keyframe(0, clean_scene.world_from_cam[0], obs0.landmark_ids, obs0.stereo)
-    backend.update()
+    # A disparity that would put the point at the camera centre (depth 2e-7 m) is gated out.
+    backend.add_keyframe(
+        0,
+        clean_scene.world_from_cam[0],
+        np.append(obs0.landmark_ids, 90_000),
+        np.vstack([obs0.stereo, [1e9, -1e9, 200.0]]),
+    )
+    assert backend.update().gated == 1
+    assert 90_000 not in backend.landmarks()[0]
     bad = np.array(
         [
             [300.0, 300.0, 200.0],  # zero disparity
@@ -603,8 +610,8 @@ def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
             g = np.full((4, 4), np.nan)
         elif r < 0.1:
             g[:3, :3] = g[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # facing backwards
-        elif r < 0.15 and step:
-            g = guess[order[step - 1]]
+        elif r < 0.15:
+            g = guess[order[step - 1]] if step else g
         elif r < 0.2:
             g[:3, 3] += rng.normal(0, 50, 3)
         if rng.random() < 0.05:
@@ -617,14 +624,15 @@ def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
     return backend, config
 
 
-# Seeds 2, 3 and 126 are controls; every other one broke the back end before its fixes:
-# keyframes cut loose from the map by the outlier test (QR then put landmarks 1e15 m away,
-# Cholesky could not be recovered), also when they had few links to lose (77) or optimize_more
-# applied the removals (95); measurement counts left stale by a rebuild (21) or by a landmark
-# leaving the fixed-lag window (120), so a variable GTSAM had removed was still asked for; a
-# pose-guess refinement that moved a backwards-facing guess 200 km away (11); Tukey-weighted
-# landmarks with no information (128).
-@pytest.mark.parametrize("seed", [1, 2, 3, 11, 21, 30, 34, 77, 95, 120, 123, 126, 128])
+# Seeds 2 and 3 are controls. The others broke the back end before its fixes: keyframes cut loose
+# from the map by the outlier test (QR then put landmarks 1e15 m away, Cholesky could not be
+# recovered: 1, 30, 34), also when they had few links to lose (77, 123, 126); measurement
+# counts left stale by a rebuild (21) or by a landmark leaving the fixed-lag window (120), so a
+# variable GTSAM had removed was still asked for; a pose-guess refinement that moved a
+# backwards-facing guess 200 km away (11); Tukey-weighted landmarks with no information (128).
+# 95 and 250 broke intermediate versions of those fixes (ties not applied by optimize_more; a
+# last keyframe left free until the next update, with a NaN covariance from QR).
+@pytest.mark.parametrize("seed", [1, 2, 3, 11, 21, 30, 34, 77, 95, 120, 123, 126, 128, 250])
 def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
     backend, config = _hostile_run(seed)
     poses = backend.poses()
@@ -634,4 +642,28 @@ def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
     # Tukey, landmarks whose every measurement weighs nothing are dropped: the map may be empty.)
     assert np.isfinite(points).all() and np.all(np.abs(points) < 10 * config.max_depth)
     if config.fixed_lag is None:
-        assert np.isfinite(backend.marginal_covariance(backend.keyframe_ids[-1])).all()
+        try:
+            cov = backend.marginal_covariance(backend.keyframe_ids[-1])
+        except UndeterminedPoseError:
+            pytest.fail("the last keyframe is not determined by the factors in the solver")
+        assert np.isfinite(cov).all()
+
+
+def test_loose_keyframe_groups_are_tied_to_the_last_anchored_keyframe() -> None:
+    from vslam.backend.isam2 import _loose_keyframes
+
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+    K = gtsam.Cal3_S2Stereo(500.0, 500.0, 0.0, 320.0, 240.0, 0.5)
+    z = gtsam.StereoPoint2(330.0, 300.0, 240.0)
+
+    def sees(kf: int, lm: int) -> gtsam.NonlinearFactor:
+        return gtsam.GenericStereoFactor3D(z, noise, X(kf), gtsam.symbol("l", lm), K)
+
+    factors = [gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1))]
+    factors += [f for lm in range(6) for f in (sees(0, lm), sees(1, lm))]  # 0-1: six shared
+    factors += [sees(1, 10), sees(2, 10)]  # 2 shares one landmark only: loose
+    factors += [f for lm in range(20, 26) for f in (sees(3, lm), sees(4, lm))]  # 3-4: a loose pair
+    odometry = gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
+    factors += [gtsam.BetweenFactorPose3(X(4), X(5), gtsam.Pose3(), odometry)]  # 5 hangs on 4
+    assert _loose_keyframes(factors, [0, 1, 2, 3, 4, 5], min_shared=6) == [(2, 1), (3, 2)]
+    assert _loose_keyframes(factors[1:], [0, 1, 2, 3, 4, 5], min_shared=6) == []  # no gauge

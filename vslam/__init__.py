@@ -23,6 +23,7 @@ _EXPORTS = {
     "SequenceError": "vslam.io",
     "BackendConfig": "vslam.backend",
     "Isam2Backend": "vslam.backend",
+    "UndeterminedPoseError": "vslam.backend",
     "FrontendConfig": "vslam.frontend",
     "StereoTracker": "vslam.frontend",
     "Pipeline": "vslam.pipeline",

@@ -2,6 +2,12 @@
 
 from vslam.backend.batch import batch_optimize
 from vslam.backend.config import BackendConfig
-from vslam.backend.isam2 import Isam2Backend, UpdateReport
+from vslam.backend.isam2 import Isam2Backend, UndeterminedPoseError, UpdateReport
 
-__all__ = ["BackendConfig", "Isam2Backend", "UpdateReport", "batch_optimize"]
+__all__ = [
+    "BackendConfig",
+    "Isam2Backend",
+    "UndeterminedPoseError",
+    "UpdateReport",
+    "batch_optimize",
+]

@@ -53,8 +53,6 @@ class BackendConfig:
         fixed_lag: number of keyframes kept in a sliding window (None = full smoothing).
         min_disparity: stereo observations with a smaller disparity (px) are gated out.
         max_depth: observations triangulating beyond this depth (m) are gated out.
-        min_depth: and nearer than this (m): a disparity that large is a mismatch, and a point
-            at the camera centre gives iSAM2 Jacobians of 1e9 and more.
         far_as_mono: stereo observations failing the disparity gate become monocular factors
             when the landmark already exists.
         max_init_reprojection: a new observation of an existing landmark whose reprojection error
@@ -107,7 +105,6 @@ class BackendConfig:
     fixed_lag: int | None = None
     min_disparity: float = 0.5
     max_depth: float = 200.0
-    min_depth: float = 0.1
     far_as_mono: bool = True
     max_init_reprojection: float = 50.0
     mono_min_views: int = 3
@@ -151,10 +148,6 @@ class BackendConfig:
             thresholds.append(self.relinearize_threshold)
         if not all(t > 0 for t in thresholds):
             raise ValueError("relinearisation thresholds must be positive")
-        if not 0 <= self.min_depth < self.max_depth:
-            raise ValueError(
-                f"need 0 <= min_depth < max_depth, got {self.min_depth} and {self.max_depth}"
-            )
         if self.relinearize_skip < 1:
             raise ValueError("relinearize_skip must be >= 1")
         if min(self.outlier_check_delay_stereo, self.outlier_check_delay_mono) < 0:

@@ -71,7 +71,82 @@ class UpdateReport:
     duration_ms: float
 
 
+# A Gauss-Newton step larger than this (metres or radians) in any variable is a free direction
+# that QR solved (see Isam2Backend._check_qr_solution), not a correction.
+_QR_MAX_STEP = 1e6
+
+
+class UndeterminedPoseError(RuntimeError):
+    """A keyframe pose that the factors in the solver do not determine."""
+
+
 _MEASUREMENT_FACTORS = (gtsam.GenericStereoFactor3D, gtsam.GenericProjectionFactorCal3_S2)
+
+
+def _loose_keyframes(
+    factors: list[gtsam.NonlinearFactor], keyframes: list[int], min_shared: int
+) -> list[tuple[int, int]]:
+    """Groups of keyframes that `factors` leave without a link to the gauge, and where to tie
+    each: a list of (first keyframe of the group, keyframe to tie it to).
+
+    Two keyframes are linked when they share at least `min_shared` landmarks or a factor
+    (odometry, prior, marginal); priors and fixed-lag marginals anchor the keyframes they hold.
+    A group is tied to the last anchored keyframe before it (else the first one after it); the
+    groups after it may then use it. Empty when nothing is anchored at all.
+
+    Args:
+        factors: the factor graph's factors.
+        keyframes: (K,) keyframe ids in the graph, in the order they were added.
+        min_shared: landmarks two keyframes must share to be linked.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    kf_index = {X(k): i for i, k in enumerate(keyframes)}
+    n = len(kf_index)
+    lm_index: dict[int, int] = {}
+    rows: list[int] = []
+    cols: list[int] = []
+    links: list[tuple[int, int]] = []
+    anchored: set[int] = set()
+    for factor in factors:
+        keys = factor.keys()
+        poses = [kf_index[k] for k in keys if k in kf_index]
+        if not poses:
+            continue
+        if isinstance(factor, _MEASUREMENT_FACTORS):
+            rows.append(poses[0])
+            cols.append(lm_index.setdefault(keys[1], len(lm_index)))
+            continue
+        links.extend((poses[0], p) for p in poses[1:])
+        if not isinstance(factor, gtsam.BetweenFactorPose3):
+            anchored.update(poses)  # the gauge prior, or a marginal of the past
+    if n == 0 or not anchored:
+        return []
+    incidence = coo_matrix(
+        (np.ones(len(rows)), (np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64))),
+        shape=(n, len(lm_index)),
+    ).tocsr()
+    shared = (incidence @ incidence.T).tocoo()
+    keep = (shared.data >= min_shared) & (shared.row != shared.col)
+    a = np.concatenate([shared.row[keep], [i for i, _ in links]]).astype(np.int64)
+    b = np.concatenate([shared.col[keep], [j for _, j in links]]).astype(np.int64)
+    _, label = connected_components(
+        coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False
+    )
+    good = {int(label[i]) for i in anchored}
+    ties = []
+    for pos, k in enumerate(keyframes):
+        group = int(label[pos])
+        if group in good:
+            continue
+        before = [j for j in range(pos) if int(label[j]) in good]
+        after = [j for j in range(pos + 1, n) if int(label[j]) in good]
+        ties.append((k, keyframes[before[-1] if before else after[0]]))
+        good.add(group)
+    return ties
+
+
 _Queued = tuple[int, int, gtsam.NonlinearFactor]  # (solve count when added, slot, factor)
 
 
@@ -483,7 +558,6 @@ class Isam2Backend:
         with np.errstate(invalid="ignore", divide="ignore"):
             depth = stereo.disparity_to_depth(disparity)
             good = finite & (disparity >= cfg.min_disparity) & (depth <= cfg.max_depth)
-            good &= depth >= cfg.min_depth
         _, first = np.unique(ids, return_index=True)
         unique = np.zeros(n, dtype=bool)
         unique[first] = True
@@ -709,6 +783,10 @@ class Isam2Backend:
             result = self._solve(graph, values, kfs, covisible)
             for _ in range(self.config.extra_iterations):
                 result = self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), (), set())
+            if self._pending_ties.size():
+                # Keyframes the outlier test cut loose are free until their ties go in: apply
+                # the ties and those removals now (rare), not at the next update.
+                self._solve(gtsam.NonlinearFactorGraph(), gtsam.Values(), (), set())
         except (RuntimeError, IndexError, ValueError) as exc:
             result = self._recover(graph, values, kfs, new_landmarks, exc)
             recovered = True
@@ -787,14 +865,28 @@ class Isam2Backend:
             self._isam.update(graph, values, stamps, removals)
             result = self._isam.getISAM2Result()
         if self.uses_qr:
-            # QR does not check pivots while eliminating; back-substitution (run lazily when an
-            # estimate is asked for) is where a rank-deficient system throws. Run it here so the
-            # caller of update() gets the recovery, not the caller of pose().
-            self._isam2().getDelta()
+            self._check_qr_solution()
         self._solves += 1
         fresh = self._queue_for_outlier_test(graph, result) if graph.size() else []
         self._schedule_outlier_removal(fresh)
         return result
+
+    def _check_qr_solution(self) -> None:
+        """Back-substitute now, and refuse a step no real correction makes.
+
+        QR does not check pivots while eliminating; back-substitution (run lazily when an
+        estimate is asked for) is where a rank-deficient system throws, so it runs here and the
+        caller of update() gets the recovery, not the caller of pose(). A direction that the
+        factors leave free but not exactly so (a group of keyframes cut loose from the map)
+        does not throw at all: QR solves it, with steps of 1e11 m and more. A step beyond
+        `_QR_MAX_STEP` (m or rad) is treated as the indeterminate system it is.
+        """
+        step = np.abs(self._isam2().getDelta().vector())
+        if step.size and not step.max() < _QR_MAX_STEP:
+            raise RuntimeError(
+                f"QR solution has a step of {step.max():.3g} (m or rad): the system has a free "
+                "direction"
+            )
 
     def _queue_for_outlier_test(
         self, graph: gtsam.NonlinearFactorGraph, result: gtsam.ISAM2Result
@@ -926,78 +1018,36 @@ class Isam2Backend:
         bad guess), most of its measurements of the map fail together, and what is left can be
         a keyframe, or a group of keyframes sharing only their own landmarks, that nothing ties
         to the first pose: a free rigid motion, which Cholesky refuses and QR turns into a map
-        thousands of kilometres wide. Two keyframes count as linked when they share at least
-        `min_pose_observations` landmarks, or a factor (odometry, prior, marginal). Each
-        group without the gauge is tied to the keyframe before it by an odometry factor at the
-        current relative estimate (as a keyframe that arrives with too few known landmarks is).
-        Priors and fixed-lag marginals anchor the keyframes they hold.
+        thousands of kilometres wide. Each such group is tied to the keyframe before it by an
+        odometry factor at the current relative estimate (as a keyframe that arrives with too
+        few known landmarks is), applied with the removals.
         """
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
         removed = set(self._pending_removals)
+        factors = [
+            solver_graph.at(slot)
+            for slot in range(solver_graph.size())
+            if slot not in removed and solver_graph.exists(slot)
+        ]
         # This update's keyframes are in the solver but not yet in _kf_in_graph.
         in_solver = [k for k in self._kf_order if self._in_solver(X(k))]
-        kf_index = {X(k): i for i, k in enumerate(in_solver)}
-        lm_index: dict[int, int] = {}
-        rows: list[int] = []
-        cols: list[int] = []
-        links: list[tuple[int, int]] = []
-        anchored: set[int] = set()
-        for slot in range(solver_graph.size()):
-            if slot in removed or not solver_graph.exists(slot):
-                continue
-            factor = solver_graph.at(slot)
-            keys = factor.keys()
-            poses = [kf_index[k] for k in keys if k in kf_index]
-            if not poses:
-                continue
-            if isinstance(factor, _MEASUREMENT_FACTORS):
-                rows.append(poses[0])
-                cols.append(lm_index.setdefault(keys[1], len(lm_index)))
-                continue
-            links.extend((poses[0], p) for p in poses[1:])
-            if not isinstance(factor, gtsam.BetweenFactorPose3):
-                anchored.update(poses)  # the gauge prior, or a marginal of the past
-        n = len(kf_index)
-        if n == 0:
-            return
-        incidence = coo_matrix(
-            (np.ones(len(rows)), (np.asarray(rows), np.asarray(cols))), shape=(n, len(lm_index))
-        ).tocsr()
-        shared = (incidence @ incidence.T).tocoo()
-        keep = (shared.data >= self.config.min_pose_observations) & (shared.row != shared.col)
-        a = np.concatenate([shared.row[keep], [i for i, _ in links]]).astype(np.int64)
-        b = np.concatenate([shared.col[keep], [j for _, j in links]]).astype(np.int64)
-        adjacency = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
-        _, label = connected_components(adjacency, directed=False)
-        good = {int(label[i]) for i in anchored}
-        order = [k for k in self._kf_order if X(k) in kf_index]
-        sig = gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([self.config.odometry_rot_sigma] * 3 + [self.config.odometry_trans_sigma] * 3)
-        )
-        for pos, k in enumerate(order):
-            group = int(label[kf_index[X(k)]])
-            if group in good:
-                continue
-            tied = [j for j in order[:pos] if int(label[kf_index[X(j)]]) in good]
-            if not tied:
-                tied = [j for j in order[pos + 1 :] if int(label[kf_index[X(j)]]) in good][:1]
-            if not tied:
-                return  # nothing anchored at all: the gauge prior itself is gone
-            prev = tied[-1]
+        for k, prev in _loose_keyframes(factors, in_solver, self.config.min_pose_observations):
             rel = self._isam.calculateEstimatePose3(X(prev)).between(
                 self._isam.calculateEstimatePose3(X(k))
             )
-            self._pending_ties.add(gtsam.BetweenFactorPose3(X(prev), X(k), rel, sig))
-            good.add(group)
+            self._pending_ties.add(
+                gtsam.BetweenFactorPose3(X(prev), X(k), rel, self._odometry_noise())
+            )
             log.warning(
-                "keyframe %d (and %d more) lost its link to the map in the outlier test; tied "
-                "to keyframe %d by an odometry factor",
+                "keyframe %d lost its link to the map in the outlier test; tied to keyframe %d "
+                "by an odometry factor",
                 k,
-                int(np.sum(label == group)) - 1,
                 prev,
             )
+
+    def _odometry_noise(self, scale: float = 1.0) -> gtsam.noiseModel.Base:
+        cfg = self.config
+        sigmas = np.array([cfg.odometry_rot_sigma] * 3 + [cfg.odometry_trans_sigma] * 3)
+        return gtsam.noiseModel.Diagonal.Sigmas(scale * sigmas)
 
     def _drop_landmark(self, lid: int, key: int) -> None:
         """Remove every factor on landmark `lid` (variable `key`) at the next update; GTSAM then
@@ -1182,6 +1232,13 @@ class Isam2Backend:
                 for key in used:
                     if gtsam.Symbol(key).chr() == ord("x"):
                         keep.add(gtsam.PriorFactorPose3(key, init.atPose3(key), weak))
+            # What was dropped (and what the outlier test removed before) can leave groups of
+            # keyframes that nothing ties to the gauge: tie them as the outlier test does.
+            present = [k for k in self._kf_order if X(k) in used]
+            factors = [keep.at(i) for i in range(keep.size())]
+            for k, prev in _loose_keyframes(factors, present, self.config.min_pose_observations):
+                rel = init.atPose3(X(prev)).between(init.atPose3(X(k)))
+                keep.add(gtsam.BetweenFactorPose3(X(prev), X(k), rel, sig))
             self._isam = self._make_solver()
             self._isam_updates = 1  # the rebuild below
             self._pending_removals = []
@@ -1194,7 +1251,7 @@ class Isam2Backend:
                     groups = self._pose_groups(kfs, set(), present=used)
                     result = self._isam.update(keep, init, [], groups)
                 if self.uses_qr:
-                    self._isam2().getDelta()  # see _solve
+                    self._check_qr_solution()
             except (RuntimeError, IndexError, ValueError) as again:
                 last_exc = again
                 match = _INDETERMINATE_RE.search(str(again))
@@ -1428,10 +1485,22 @@ class Isam2Backend:
         """(6, 6) marginal covariance of a keyframe pose in GTSAM's Pose3 tangent space.
 
         Order (rx, ry, rz, tx, ty, tz): rad and metres, expressed in the camera (body) frame.
+
+        Raises:
+            KeyError: the keyframe is not in the solver (never added, or out of the window).
+            UndeterminedPoseError: the factors leave the pose free, so no finite covariance.
         """
         if kf_id not in self._kf_in_graph or not self._in_solver(X(kf_id)):
             raise KeyError(f"keyframe {kf_id} is not (or no longer) in the solver")
-        return np.asarray(self._isam.marginalCovariance(X(kf_id)), dtype=np.float64)
+        cov = np.asarray(self._isam.marginalCovariance(X(kf_id)), dtype=np.float64)
+        if not np.isfinite(cov).all():
+            # QR does not check pivots: a pose that its factors leave free (under Tukey, every
+            # measurement beyond the kernel weighs nothing) gets NaN here rather than an error.
+            raise UndeterminedPoseError(
+                f"keyframe {kf_id}: the current factors do not determine its pose (its marginal "
+                "covariance is not finite); a later update may tie it to the map"
+            )
+        return cov
 
     def factor_graph(self) -> gtsam.NonlinearFactorGraph:
         """A copy of the factor graph held by the solver (null slots dropped)."""
