@@ -630,9 +630,12 @@ def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
 # counts left stale by a rebuild (21) or by a landmark leaving the fixed-lag window (120), so a
 # variable GTSAM had removed was still asked for; a pose-guess refinement that moved a
 # backwards-facing guess 200 km away (11); Tukey-weighted landmarks with no information (128).
-# 95 and 250 broke intermediate versions of those fixes (ties not applied by optimize_more; a
-# last keyframe left free until the next update, with a NaN covariance from QR).
-@pytest.mark.parametrize("seed", [1, 2, 3, 11, 21, 30, 34, 77, 95, 120, 123, 126, 128, 250])
+# 95, 166, 250, 278 and 364 broke intermediate versions of those fixes (ties not applied by
+# optimize_more; a last keyframe left free until the next update, with a NaN covariance from QR;
+# a QR blow-up that named no variable for the recovery to act on, monocular).
+@pytest.mark.parametrize(
+    "seed", [1, 2, 3, 11, 21, 30, 34, 77, 95, 120, 123, 126, 128, 166, 250, 278, 364]
+)
 def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
     backend, config = _hostile_run(seed)
     poses = backend.poses()

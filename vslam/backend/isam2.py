@@ -881,11 +881,21 @@ class Isam2Backend:
         does not throw at all: QR solves it, with steps of 1e11 m and more. A step beyond
         `_QR_MAX_STEP` (m or rad) is treated as the indeterminate system it is.
         """
-        step = np.abs(self._isam2().getDelta().vector())
+        delta = self._isam2().getDelta()
+        step = np.abs(delta.vector())
         if step.size and not step.max() < _QR_MAX_STEP:
+            # Name the variable that moved most, as GTSAM names an indeterminate one, so that the
+            # recovery can act on it.
+            worst, largest = None, -1.0
+            for key in self._isam2().getLinearizationPoint().keys():
+                if delta.exists(key):
+                    m = float(np.nan_to_num(np.abs(delta.at(key)), nan=np.inf).max())
+                    if m > largest:
+                        worst, largest = key, m
+            name = gtsam.DefaultKeyFormatter(worst) if worst is not None else "?"
             raise RuntimeError(
-                f"QR solution has a step of {step.max():.3g} (m or rad): the system has a free "
-                "direction"
+                f"QR solution has a step of {step.max():.3g} (m or rad), largest at Symbol: "
+                f"{name}: the system has a free direction"
             )
 
     def _queue_for_outlier_test(
