@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import gtsam
 import numpy as np
 import pytest
@@ -633,8 +635,14 @@ def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
 # 95, 166, 250, 278 and 364 broke intermediate versions of those fixes (ties not applied by
 # optimize_more; a last keyframe left free until the next update, with a NaN covariance from QR;
 # a QR blow-up that named no variable for the recovery to act on, monocular).
+# VSLAM_FUZZ_SEEDS=N adds seeds 0..N-1 (a longer fuzz, on demand).
+_FUZZ_SEEDS = [1, 2, 3, 11, 21, 30, 34, 77, 95, 120, 123, 126, 128, 166, 250, 278, 364]
+
+
 @pytest.mark.parametrize(
-    "seed", [1, 2, 3, 11, 21, 30, 34, 77, 95, 120, 123, 126, 128, 166, 250, 278, 364]
+    "seed",
+    _FUZZ_SEEDS
+    + [s for s in range(int(os.environ.get("VSLAM_FUZZ_SEEDS", "0"))) if s not in _FUZZ_SEEDS],
 )
 def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
     backend, config = _hostile_run(seed)
