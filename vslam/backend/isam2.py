@@ -1167,12 +1167,7 @@ class Isam2Backend:
         anchor_all = False
         # Ten times the odometry sigmas: enough to make every pose determined, too weak to move
         # one that its measurements fix (their information is thousands of times larger).
-        weak = gtsam.noiseModel.Diagonal.Sigmas(
-            10
-            * np.array(
-                [self.config.odometry_rot_sigma] * 3 + [self.config.odometry_trans_sigma] * 3
-            )
-        )
+        weak = self._odometry_noise(10.0)
         for level in range(40):
             if level == 2:
                 # Many marginal landmarks at once: find them all rather than one per rebuild.
@@ -1206,11 +1201,7 @@ class Isam2Backend:
                     init.insert(key, src.atPose3(key))
                 else:
                     init.insert(key, src.atPoint3(key))
-            sig = gtsam.noiseModel.Diagonal.Sigmas(
-                np.array(
-                    [self.config.odometry_rot_sigma] * 3 + [self.config.odometry_trans_sigma] * 3
-                )
-            )
+            sig = self._odometry_noise()
             # Dropping landmarks can cut poses loose from the map (monocular: only their scale,
             # or all of a few keyframes after a turn): tie each such pose to the keyframe before
             # it at the current relative estimate, which holds what the landmarks no longer do
