@@ -289,9 +289,23 @@ def test_wrongly_shaped_measurements_are_refused_before_anything_is_staged(
         backend.add_keyframe(0, pose, obs.landmark_ids, obs.mono)
     with pytest.raises(ValueError, match=r"mono_uv must be \(J, 2\)"):
         backend.add_keyframe(0, pose, mono_ids=obs.landmark_ids, mono_uv=obs.stereo)
-    backend.add_keyframe(0, pose, obs.landmark_ids, obs.stereo)  # the same id is still free
+    with pytest.raises(ValueError, match="odometry has non-finite entries"):
+        backend.add_keyframe(
+            0, pose, obs.landmark_ids, obs.stereo, odometry=np.full((4, 4), np.nan)
+        )
+    with pytest.raises(ValueError, match=r"landmark_guesses\[7\] must be a 3-vector"):
+        backend.add_keyframe(0, pose, obs.landmark_ids, obs.stereo, landmark_guesses={7: [1, 2]})
+    # A guess that contradicts its stereo measurement (1 km off) gives way to triangulation; a
+    # NaN guess counts as none.
+    lid, other = int(obs.landmark_ids[0]), int(obs.landmark_ids[1])
+    far = clean_scene.landmarks[lid] + 1000.0
+    guesses = {lid: far, other: np.full(3, np.nan)}
+    backend.add_keyframe(0, pose, obs.landmark_ids, obs.stereo, landmark_guesses=guesses)
     backend.update()
-    assert backend.keyframe_ids == [0]
+    assert backend.keyframe_ids == [0]  # the refused calls left nothing behind
+    ids, points = backend.landmarks()
+    for i in (lid, other):
+        assert np.linalg.norm(points[ids == i][0] - clean_scene.landmarks[i]) < 1e-3
 
 
 def test_degenerate_monocular_input_does_not_raise(clean_scene: Scene) -> None:
@@ -456,6 +470,28 @@ def test_fixed_lag_window_bounds_the_problem(kitti00_gt) -> None:
     traj = np.array([est[k] for k in range(len(scene.frames))])
     result = ate(traj, scene.world_from_cam)
     assert result.rmse < 1.0  # ~400 m of path with 0.5 px noise, no loop closure
+
+
+def test_fixed_lag_window_counts_keyframes_not_seconds(clean_scene: Scene) -> None:
+    backend = Isam2Backend(clean_scene.camera, BackendConfig(fixed_lag=3))
+    for k in range(8):
+        obs = clean_scene.frames[k]
+        pose = clean_scene.world_from_cam[k]
+        backend.add_keyframe(k, pose, obs.landmark_ids, obs.stereo, timestamp=0.1 * k)
+        backend.update()
+    inside = []
+    for k in range(8):
+        try:
+            backend.marginal_covariance(k)
+            inside.append(k)
+        except KeyError:
+            pass
+    assert inside == [4, 5, 6, 7]  # 0.7 s of frames, but only the last 3 + 1 keyframes
+    with pytest.raises(ValueError, match="not before the previous"):
+        backend.add_keyframe(8, clean_scene.world_from_cam[8], timestamp=0.5)
+    with pytest.raises(ValueError, match="finite"):
+        backend.add_keyframe(8, clean_scene.world_from_cam[8], timestamp=float("nan"))
+    backend.add_keyframe(8, clean_scene.world_from_cam[8], timestamp=0.8)  # nothing was staged
 
 
 def test_monocular_skip_still_relinearises_the_new_variables(clean_scene: Scene) -> None:

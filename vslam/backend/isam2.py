@@ -211,7 +211,8 @@ class Isam2Backend:
         self._pending_landmarks: dict[int, FloatArray] = {}
         self._pending_gated = 0
         self._kf_order: list[int] = []
-        self._kf_stamp: dict[int, float] = {}
+        self._kf_stamp: dict[int, float] = {}  # the fixed-lag clock: keyframe ordinal
+        self._last_timestamp = -math.inf
         self._kf_in_graph: set[int] = set()
         self._lm_in_graph: set[int] = set()
         self._landmark_stamp: dict[int, float] = {}
@@ -357,11 +358,18 @@ class Isam2Backend:
                 existing landmarks (stereo mode; e.g. points without a right-image match).
             landmark_guesses: optional world positions (3,) for landmarks new to the graph; stereo
                 mode triangulates when absent.
-            timestamp: seconds (only orders the fixed-lag window; defaults to the keyframe count).
+            timestamp: seconds, checked to be finite and not decreasing. The fixed-lag window
+                counts keyframes, not seconds.
             odometry: optional (4, 4) prev_kf_from_cam: ties this keyframe to the previous one,
                 e.g. across a tracking loss.
         Returns:
             The number of observations accepted.
+        Raises:
+            ValueError: an id already added or not increasing, wrongly shaped measurements or
+                landmark guesses, a non-rigid or non-finite odometry, a timestamp that is not
+                finite or goes back, or a first pose guess that
+                is not a finite rigid transform (later ones fall back to the previous pose).
+                Nothing is staged then.
         """
         if kf_id in self._kf_stamp:
             raise ValueError(f"keyframe {kf_id} was already added")
@@ -388,14 +396,36 @@ class Isam2Backend:
             extra_uv = np.asarray(mono_uv, dtype=np.float64)
             if extra_uv.shape != (len(extra_ids), 2):
                 raise ValueError(f"mono_uv must be (J, 2), got {extra_uv.shape}")
+        if odometry is not None:
+            odometry = check_se3(odometry, f"keyframe {kf_id} odometry", 1e-4)
+        if timestamp is not None:
+            stamp = float(timestamp)
+            if not math.isfinite(stamp) or stamp < self._last_timestamp:
+                raise ValueError(
+                    f"keyframe {kf_id} timestamp {timestamp} must be finite and not before the "
+                    f"previous keyframe's ({self._last_timestamp})"
+                )
+            self._last_timestamp = stamp
+        guesses: dict[int, FloatArray] = {}
+        for lid, guess in (landmark_guesses or {}).items():
+            point = np.asarray(guess, dtype=np.float64)
+            if point.size != 3:
+                raise ValueError(
+                    f"landmark_guesses[{lid}] must be a 3-vector (m, world frame), "
+                    f"got shape {point.shape}"
+                )
+            if np.isfinite(point).all():  # a non-finite guess counts as none
+                guesses[int(lid)] = point.reshape(3)
         refine = cfg.refine_pose_guess
         if refine or (refine is None and cfg.mode == "mono"):
             world_from_cam = self._refine_pose_guess(world_from_cam, ids, meas, extra_ids, extra_uv)
-        stamp = float(timestamp) if timestamp is not None else float(len(self._kf_order))
         first = not self._kf_order
         prev_id = self._kf_order[-1] if self._kf_order else None
         self._kf_order.append(kf_id)
-        self._kf_stamp[kf_id] = stamp
+        # The fixed-lag smoother's clock counts keyframes: its window is `fixed_lag` keyframes
+        # whatever the timestamps. (With the pipeline's timestamps in seconds, a 10-keyframe
+        # window used to hold all 17 keyframes of kitti_seqA's 4.8 s.)
+        self._kf_stamp[kf_id] = float(len(self._kf_order) - 1)
         self._pending_kfs.append(kf_id)
         self._pending_values.insert(X(kf_id), pose3_from_matrix(world_from_cam))
         if first:
@@ -407,7 +437,6 @@ class Isam2Backend:
                     gtsam.noiseModel.Diagonal.Sigmas(sigmas),
                 )
             )
-        guesses = landmark_guesses or {}
         cam_from_world = invert_se3(world_from_cam)
         accepted = 0
         self._constraining = 0
@@ -581,8 +610,15 @@ class Isam2Backend:
             tri = stereo.triangulate(safe[new]) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
             for j, i in enumerate(np.flatnonzero(new).tolist()):
                 guess = guesses.get(id_list[i])
-                if guess is not None and np.isfinite(guess).all():
-                    tri[j] = np.asarray(guess, dtype=np.float64).reshape(3)
+                if guess is None:
+                    continue
+                # The caller's guess replaces the triangulation only where it fits the
+                # measurement: one 1e6 m off would stay there, as its only measurement is kept.
+                p = R @ guess + t
+                if p[2] > 0.05:
+                    err = np.abs(stereo.project(p[None])[0] - safe[i]).max()
+                    if err <= cfg.max_init_reprojection:
+                        tri[j] = guess
             positions[new] = tri
         with np.errstate(invalid="ignore"):
             p_cam = positions @ R.T + t
@@ -668,8 +704,8 @@ class Isam2Backend:
                 continue
             track = self._mono_tracks.setdefault(lid, _MonoTrack())
             track.views.append((kf_id, uv[i].copy()))
-            if lid in guesses and guesses[lid] is not None:
-                track.guess = np.asarray(guesses[lid], dtype=np.float64).reshape(3)
+            if lid in guesses:
+                track.guess = guesses[lid]
             if len(track.views) >= cfg.mono_min_views:
                 accepted += self._try_init_mono_landmark(lid, track, kf_id)
         return accepted
