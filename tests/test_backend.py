@@ -554,7 +554,10 @@ def test_relinearisation_thresholds_are_per_variable_type(noisy_scene: Scene) ->
             for k in range(len(guess))
         )
         points = {key: np.asarray(lin.atPoint3(key)) for key in lin.keys() if key not in poses_keys}
-        return poses, sum(not np.allclose(p, start[key], atol=1e-12) for key, p in points.items())
+        # (The outlier test may drop a different lone landmark in each run: compare the rest.)
+        return poses, sum(
+            not np.allclose(p, start[key], atol=1e-12) for key, p in points.items() if key in start
+        )
 
     poses_keys = {X(k) for k in range(len(guess))}
     lin0 = run(noisy_scene, BackendConfig(**never), guess).linearization_point()

@@ -74,6 +74,8 @@ class UpdateReport:
 # A Gauss-Newton step larger than this (metres or radians) in any variable is a free direction
 # that QR solved (see Isam2Backend._check_qr_solution), not a correction.
 _QR_MAX_STEP = 1e6
+# Solves after which a landmark's only stereo measurement is tested again.
+_LONE_RECHECK_SOLVES = 5
 
 
 class UndeterminedPoseError(RuntimeError):
@@ -232,6 +234,9 @@ class Isam2Backend:
         # Measurements waiting for their chi-square test, stereo and monocular (the delays
         # differ): (solve count when added, slot, factor).
         self._cull_queues: tuple[deque[_Queued], deque[_Queued]] = (deque(), deque())
+        # Stereo measurements that passed their test as their landmark's only one, tested again
+        # once the estimate has settled (see _schedule_outlier_removal).
+        self._recheck: deque[_Queued] = deque()
         self._solves = 0
         self._lm_stereo_count: dict[int, int] = {}
         self._lm_mono_count: dict[int, int] = {}
@@ -962,8 +967,12 @@ class Isam2Backend:
           fails the chi-square test at the estimate of that moment (ORB-SLAM-style culling
           after a robust solve).
 
+        - Stereo measurements that passed as their landmark's only one, `_LONE_RECHECK_SOLVES`
+          solves later: at the first test a new landmark fits by construction (it was just
+          triangulated from it), and only a settled keyframe shows whether it does.
+
         A measurement goes only if its landmark keeps a stereo measurement (stereo) or two views
-        (mono); a monocular landmark that cannot spare it is dropped whole.
+        (mono); a landmark that cannot spare it is dropped whole.
         """
         cfg = self.config
         due = []
@@ -971,15 +980,22 @@ class Isam2Backend:
         for queue, delay in zip(self._cull_queues, delays, strict=True):
             while queue and self._solves - queue[0][0] >= delay:
                 due.append(queue.popleft())
+        rechecks = []
+        while self._recheck and self._solves - self._recheck[0][0] >= _LONE_RECHECK_SOLVES:
+            rechecks.append(self._recheck.popleft())
         if cfg.outlier_chi2_stereo is None and cfg.outlier_chi2_mono is None:
-            due = []
-        if not due and not fresh:
+            due = rechecks = []
+        if not due and not fresh and not rechecks:
             return
         solver_graph = self._isam2().getFactorsUnsafe()
         estimates = gtsam.Values()
         inv_var = 1.0 / cfg.pixel_sigma**2
         dropped = 0
-        for chi2_test, entries in ((False, fresh), (True, due)):
+        for chi2_test, recheck, entries in (
+            (False, False, fresh),
+            (True, False, due),
+            (True, True, rechecks),
+        ):
             for _, slot, factor in entries:
                 stereo = isinstance(factor, gtsam.GenericStereoFactor3D)
                 limit = cfg.outlier_chi2_stereo if stereo else cfg.outlier_chi2_mono
@@ -1004,6 +1020,10 @@ class Isam2Backend:
                 if chi2_test:
                     residual = factor.unwhitenedError(estimates)
                     if float(residual @ residual) * inv_var <= limit:
+                        if stereo and not recheck and self._lm_stereo_count.get(lid, 0) <= 1:
+                            # A landmark's only measurement fits it as triangulated; test it
+                            # again once its keyframe has settled.
+                            self._recheck.append((self._solves, slot, factor))
                         continue
                 else:
                     pose = estimates.atPose3(pose_key)
@@ -1018,6 +1038,12 @@ class Isam2Backend:
                     self._drop_landmark(lid, point_key)
                     dropped += 1
                     continue
+                if stereo and n_stereo < 2 and n_mono == 0 and chi2_test:
+                    # A landmark whose one measurement does not fit it: its robust weight is
+                    # next to nothing, so nothing holds it (one drifted to 3.4 km). It goes.
+                    self._drop_landmark(lid, point_key)
+                    dropped += 1
+                    continue
                 if stereo and n_stereo >= 2:
                     self._lm_stereo_count[lid] = n_stereo - 1
                 elif not stereo:
@@ -1026,7 +1052,7 @@ class Isam2Backend:
                     continue
                 self._pending_removals.append(slot)
         if dropped:
-            log.debug("outlier test: dropped %d monocular landmarks", dropped)
+            log.debug("outlier test: dropped %d landmarks", dropped)
         if self._pending_removals and self._removals_may_cut_keyframes_loose(solver_graph):
             self._tie_loose_keyframes(solver_graph)
 
@@ -1181,6 +1207,7 @@ class Isam2Backend:
         self._pending_ties = gtsam.NonlinearFactorGraph()
         for queue in self._cull_queues:
             queue.clear()  # slots refer to the solver being replaced
+        self._recheck.clear()
         if self.config.mode == "mono" and not self.uses_qr:
             # Cholesky squares the condition number of the weakly determined monocular scale;
             # QR had no recoveries on any variant of the real BA (see BackendConfig).
@@ -1208,6 +1235,17 @@ class Isam2Backend:
             if level == 2:
                 # Many marginal landmarks at once: find them all rather than one per rebuild.
                 culprits |= self._degenerate_landmarks(old_factors, graph, theta, values)
+                everything = list(old_factors) + [graph.at(i) for i in range(graph.size())]
+                at = gtsam.Values(theta)
+                for key in values.keys():
+                    if not at.exists(key):
+                        at.insert(
+                            key,
+                            values.atPose3(key)
+                            if gtsam.Symbol(key).chr() == ord("x")
+                            else values.atPoint3(key),
+                        )
+                culprits |= self._uninformed_landmarks(everything, at)
             culprit_landmarks = {c for c in culprits if gtsam.Symbol(c).chr() == ord("l")}
             keep = gtsam.NonlinearFactorGraph()
             orphaned: set[int] = set()  # poses that lose factors with the dropped landmarks
@@ -1330,12 +1368,15 @@ class Isam2Backend:
         ) from last_exc
 
     @staticmethod
-    def _uninformed_landmarks(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> set[int]:
-        """Landmark keys whose measurements in `graph`, linearised (robust weights included) at
-        `values`, leave a direction of the point without information."""
+    def _uninformed_landmarks(
+        factors: gtsam.NonlinearFactorGraph | list[gtsam.NonlinearFactor], values: gtsam.Values
+    ) -> set[int]:
+        """Landmark keys whose measurements among `factors`, linearised (robust weights
+        included) at `values`, leave a direction of the point without information."""
+        if isinstance(factors, gtsam.NonlinearFactorGraph):
+            factors = [factors.at(i) for i in range(factors.size())]
         info: dict[int, np.ndarray] = {}
-        for i in range(graph.size()):
-            f = graph.at(i)
+        for f in factors:
             if not isinstance(f, _MEASUREMENT_FACTORS):
                 continue
             point_key = f.keys()[1]
