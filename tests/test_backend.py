@@ -717,3 +717,109 @@ def test_loose_keyframe_groups_are_tied_to_the_last_anchored_keyframe() -> None:
     factors += [gtsam.BetweenFactorPose3(X(4), X(5), gtsam.Pose3(), odometry)]  # 5 hangs on 4
     assert _loose_keyframes(factors, [0, 1, 2, 3, 4, 5], min_shared=6) == [(2, 1), (3, 2)]
     assert _loose_keyframes(factors[1:], [0, 1, 2, 3, 4, 5], min_shared=6) == []  # no gauge
+
+
+def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
+    """Like `_hostile_run`, through add_keyframe's keyword arguments: monocular extras with
+    gross errors, landmark guesses that are close, NaN, 1e6 m off or mirrored, odometry that is
+    right, 100 m off or NaN (refused, then the keyframe is added without it), repeated and jumping
+    timestamps, and gaps in the keyframe ids."""
+    scene = circle_scene(16, 400, pixel_noise=1.0, seed=5)
+    rng = np.random.default_rng(10_000 + seed)
+    mode = str(rng.choice(["stereo", "mono"]))
+    changes: dict = {"mode": mode}
+    for name, p, value in (
+        ("fixed_lag", 0.3, lambda: int(rng.integers(3, 8))),
+        ("factorization", 0.3, lambda: "qr"),
+        ("relinearize_skip", 0.3, lambda: int(rng.integers(2, 6))),
+        ("robust", 0.2, lambda: str(rng.choice(["cauchy", "tukey", "none"]))),
+        ("refine_pose_guess", 0.2, lambda: bool(rng.random() < 0.5)),
+        ("extra_iterations", 0.2, lambda: int(rng.integers(1, 3))),
+        ("mono_min_views", 0.2, lambda: int(rng.integers(2, 4))),
+    ):
+        if rng.random() < p:
+            changes[name] = value()
+    config = BackendConfig(**changes)
+    camera = scene.camera if mode == "stereo" else scene.camera.left
+    guess = perturb_poses(
+        scene.world_from_cam, float(rng.uniform(0, 0.2)), float(rng.uniform(0, 1.0)), seed=seed
+    )
+    backend = Isam2Backend(camera, config)
+    kf, stamp = -1, 0.0
+    for k, obs in enumerate(scene.frames):
+        meas = (obs.stereo if mode == "stereo" else obs.mono).copy()
+        ids = obs.landmark_ids.copy()
+        if rng.random() < 0.4 and k:
+            sel = rng.random(len(ids)) < rng.uniform(0, 0.5)
+            sigma = float(rng.choice([5, 300, 1e6]))
+            meas[sel] += rng.normal(0, sigma, size=(int(sel.sum()), meas.shape[1]))
+            if rng.random() < 0.3:
+                meas[rng.random(len(ids)) < 0.2] = np.nan
+        kw: dict = {}
+        if mode == "stereo" and rng.random() < 0.3:
+            sel = rng.random(len(ids)) < 0.3
+            sigma = float(rng.choice([1, 100]))
+            kw["mono_ids"] = ids[sel]
+            kw["mono_uv"] = obs.mono[sel] + rng.normal(0, sigma, size=(int(sel.sum()), 2))
+        if rng.random() < 0.3:
+            guesses = {}
+            for lid in ids[rng.random(len(ids)) < 0.3].tolist():
+                r = rng.random()
+                true = scene.landmarks[lid]
+                if r < 0.5:
+                    guesses[lid] = true + rng.normal(0, 0.1, 3)
+                elif r < 0.7:
+                    guesses[lid] = np.full(3, np.nan)
+                elif r < 0.9:
+                    guesses[lid] = true + rng.normal(0, 1e6, 3)
+                else:
+                    guesses[lid] = -true
+            kw["landmark_guesses"] = guesses
+        if rng.random() < 0.2 and k:
+            r = rng.random()
+            rel = np.linalg.inv(scene.world_from_cam[k - 1]) @ scene.world_from_cam[k]
+            if r < 0.3:
+                rel = np.full((4, 4), np.nan)
+            elif r < 0.6:
+                rel[:3, 3] += rng.normal(0, 100, 3)
+            kw["odometry"] = rel
+        if rng.random() < 0.3:
+            stamp += float(rng.choice([0.0, 0.1, 5.0]))
+            kw["timestamp"] = stamp
+        kf += int(rng.integers(1, 4))
+        g = guess[k].copy()
+        r = rng.random()
+        if r < 0.05 and k:
+            g = np.full((4, 4), np.nan)
+        elif r < 0.1:
+            g[:3, :3] = g[:3, :3] @ np.diag([-1.0, 1.0, -1.0])
+        elif r < 0.2:
+            g[:3, 3] += rng.normal(0, 50, 3)
+        if "odometry" in kw and not np.isfinite(kw["odometry"]).all():
+            with pytest.raises(ValueError, match="odometry has non-finite entries"):
+                backend.add_keyframe(kf, g, ids, meas, **kw)
+            del kw["odometry"]
+        backend.add_keyframe(kf, g, ids, meas, **kw)
+        if rng.random() < 0.8 or k == len(scene.frames) - 1:
+            backend.update()
+        if rng.random() < 0.05:
+            backend.optimize_more(2)
+    return backend, config
+
+
+# Each of these broke the back end before its fixes: a NaN odometry crashed in an SVD (12, 25,
+# 52); landmarks that GTSAM had marginalised or removed were still asked for (3, 21, 29, 58),
+# once leaving a keyframe with no pose to fall back on for a NaN guess (39); rebuilds that could
+# not be recovered (5, 28).
+@pytest.mark.parametrize(
+    "seed",
+    [3, 5, 12, 21, 25, 28, 29, 39, 52, 58]
+    + [s for s in range(int(os.environ.get("VSLAM_FUZZ_SEEDS", "0"))) if s > 58],
+)
+def test_hostile_keyword_arguments_never_break_the_back_end(seed: int) -> None:
+    backend, config = _hostile_keywords_run(seed)
+    assert all(np.isfinite(p).all() for p in backend.poses().values())
+    _, points = backend.landmarks()
+    assert np.isfinite(points).all() and np.all(np.abs(points) < 10 * config.max_depth)
+    if config.fixed_lag is None:
+        assert np.isfinite(backend.marginal_covariance(backend.keyframe_ids[-1])).all()

@@ -1035,15 +1035,17 @@ class Isam2Backend:
                     # A monocular point behind a camera has diverged, and one with a single
                     # view left would have a free depth: either way the landmark would make the
                     # system indeterminate, so it goes whole (a later sighting starts anew).
-                    self._drop_landmark(lid, point_key)
-                    dropped += 1
+                    dropped += self._drop_landmark(lid, point_key)
                     continue
                 if stereo and n_stereo < 2 and n_mono == 0 and chi2_test:
                     # A landmark whose one measurement does not fit it: its robust weight is
                     # next to nothing, so nothing holds it (one drifted to 3.4 km). It goes.
-                    self._drop_landmark(lid, point_key)
-                    dropped += 1
+                    dropped += self._drop_landmark(lid, point_key)
                     continue
+                if not chi2_test and not (
+                    solver_graph.exists(slot) and solver_graph.at(slot).equals(factor, 1e-12)
+                ):
+                    continue  # (fixed lag) marginalised in the solve that added it
                 if stereo and n_stereo >= 2:
                     self._lm_stereo_count[lid] = n_stereo - 1
                 elif not stereo:
@@ -1121,10 +1123,18 @@ class Isam2Backend:
         sigmas = np.array([cfg.odometry_rot_sigma] * 3 + [cfg.odometry_trans_sigma] * 3)
         return gtsam.noiseModel.Diagonal.Sigmas(scale * sigmas)
 
-    def _drop_landmark(self, lid: int, key: int) -> None:
+    def _drop_landmark(self, lid: int, key: int) -> bool:
         """Remove every factor on landmark `lid` (variable `key`) at the next update; GTSAM then
-        removes the variable. A later observation of `lid` creates a new variable."""
-        self._pending_removals.extend(int(i) for i in self._isam2().getVariableIndex().at(key))
+        removes the variable. A later observation of `lid` creates a new variable.
+
+        Returns False, and drops nothing, when a fixed-lag marginal holds the landmark: removing
+        that factor would take the prior of every variable it holds with it (once 110 landmarks).
+        """
+        graph = self._isam2().getFactorsUnsafe()
+        slots = [int(i) for i in self._isam2().getVariableIndex().at(key)]
+        if not all(isinstance(graph.at(i), _MEASUREMENT_FACTORS) for i in slots if graph.exists(i)):
+            return False
+        self._pending_removals.extend(slots)
         self._lm_in_graph.discard(lid)
         self._lm_generation[lid] = self._lm_generation.get(lid, 0) + 1
         self._lm_mono_count.pop(lid, None)
@@ -1132,6 +1142,7 @@ class Isam2Backend:
         self._lm_observers.pop(lid, None)
         self._landmark_stamp.pop(lid, None)
         self.dropped_landmarks += 1
+        return True
 
     def _pose_groups(
         self, kfs: tuple[int, ...], covisible: set[int], present: set[int] | None = None
@@ -1223,6 +1234,14 @@ class Isam2Backend:
         culprits: set[int] = set()
         if match:
             culprits.add(gtsam.symbol(match.group(1), int(match.group(2))))
+        # A later solve of the same update (ties, extra iterations) may have removed variables
+        # that this update's factors name: those factors cannot be kept.
+        named = [graph.at(i) for i in range(graph.size())]
+        available = [f for f in named if all(theta.exists(k) or values.exists(k) for k in f.keys())]
+        if len(available) < len(named):
+            graph = gtsam.NonlinearFactorGraph()
+            for f in available:
+                graph.push_back(f)
         old_factors = self._old_factors(old, graph)
         new_lm_keys = {self._lkey(lid) for lid in new_landmarks}
         new_pose_keys = {X(k) for k in kfs}
