@@ -76,6 +76,9 @@ class UpdateReport:
 _QR_MAX_STEP = 1e6
 # Solves after which a landmark's only stereo measurement is tested again.
 _LONE_RECHECK_SOLVES = 5
+# A keyframe that moves more than this since its measurements were tested has them tested again.
+_RETEST_MOVE_M = 0.25
+_RETEST_MOVE_RAD = 0.05
 
 
 class UndeterminedPoseError(RuntimeError):
@@ -237,6 +240,7 @@ class Isam2Backend:
         # Stereo measurements that passed their test as their landmark's only one, tested again
         # once the estimate has settled (see _schedule_outlier_removal).
         self._recheck: deque[_Queued] = deque()
+        self._tested_pose: dict[int, gtsam.Pose3] = {}  # keyframe pose when last tested
         self._solves = 0
         self._lm_stereo_count: dict[int, int] = {}
         self._lm_mono_count: dict[int, int] = {}
@@ -909,7 +913,7 @@ class Isam2Backend:
             self._check_qr_solution()
         self._solves += 1
         fresh = self._queue_for_outlier_test(graph, result) if graph.size() else []
-        self._schedule_outlier_removal(fresh)
+        self._schedule_outlier_removal(fresh, covisible.union(kfs))
         return result
 
     def _check_qr_solution(self) -> None:
@@ -957,7 +961,40 @@ class Isam2Backend:
                 )
         return fresh
 
-    def _schedule_outlier_removal(self, fresh: list[_Queued]) -> None:
+    def _moved_keyframe_measurements(self, candidates: set[int]) -> list[_Queued]:
+        """The measurements of keyframes among `candidates` that moved more than
+        `_RETEST_MOVE_M` / `_RETEST_MOVE_RAD` since their measurements were last tested.
+
+        A test only holds at the estimate of its moment. A keyframe that arrived with a bad
+        guess and was corrected later (50 m in the fuzz tests) leaves measurements that fitted
+        the wrong pose, among them the only ones of its own landmarks, which then drift in the
+        robust kernel's tail (one to 29 km)."""
+        out: list[_Queued] = []
+        graph = self._isam2().getFactorsUnsafe()
+        index = self._isam2().getVariableIndex()
+        for k in candidates:
+            if not self._in_solver(X(k)):
+                continue
+            now = self._isam.calculateEstimatePose3(X(k))
+            then = self._tested_pose.get(k)
+            if then is None:
+                self._tested_pose[k] = now
+                continue
+            rel = then.between(now)
+            if (
+                np.linalg.norm(rel.translation()) <= _RETEST_MOVE_M
+                and np.linalg.norm(gtsam.Rot3.Logmap(rel.rotation())) <= _RETEST_MOVE_RAD
+            ):
+                continue
+            self._tested_pose[k] = now
+            for slot in index.at(X(k)):
+                if graph.exists(slot) and isinstance(graph.at(slot), _MEASUREMENT_FACTORS):
+                    out.append((self._solves, int(slot), graph.at(slot)))
+        return out
+
+    def _schedule_outlier_removal(
+        self, fresh: list[_Queued], active: set[int] = frozenset()
+    ) -> None:
         """Mark measurements for removal at the next update.
 
         - `fresh` (just added): those whose landmark the solve put behind the camera. GTSAM's
@@ -983,6 +1020,8 @@ class Isam2Backend:
         rechecks = []
         while self._recheck and self._solves - self._recheck[0][0] >= _LONE_RECHECK_SOLVES:
             rechecks.append(self._recheck.popleft())
+        if active and not self.fixed_lag:
+            rechecks.extend(self._moved_keyframe_measurements(active))
         if cfg.outlier_chi2_stereo is None and cfg.outlier_chi2_mono is None:
             due = rechecks = []
         if not due and not fresh and not rechecks:
