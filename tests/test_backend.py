@@ -811,10 +811,11 @@ def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
 # 52); landmarks that GTSAM had marginalised or removed were still asked for (3, 21, 29, 58),
 # once leaving a keyframe with no pose to fall back on for a NaN guess (39); rebuilds that could
 # not be recovered (5, 28); landmarks kilometres away after their keyframe, which had come with
-# a guess 50 m off, was corrected (75, 102, 244, 285: monocular and stereo).
+# a guess 50 m off, was corrected (75, 102, 244, 285: monocular and stereo); rebuilds that no
+# level recovered until the last resort (weak priors on every landmark, QR): 210, 543.
 @pytest.mark.parametrize(
     "seed",
-    [3, 5, 12, 21, 25, 28, 29, 39, 52, 58, 75, 102, 244, 285]
+    [3, 5, 12, 21, 25, 28, 29, 39, 52, 58, 75, 102, 210, 244, 285, 543]
     + [s for s in range(int(os.environ.get("VSLAM_FUZZ_SEEDS", "0"))) if s > 58],
 )
 def test_hostile_keyword_arguments_never_break_the_back_end(seed: int) -> None:

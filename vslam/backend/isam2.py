@@ -74,6 +74,8 @@ class UpdateReport:
 # A Gauss-Newton step larger than this (metres or radians) in any variable is a free direction
 # that QR solved (see Isam2Backend._check_qr_solution), not a correction.
 _QR_MAX_STEP = 1e6
+# Recovery level from which every landmark gets a weak prior too (the levels run to 39).
+_LAST_RESORT_LEVEL = 30
 # Solves after which a landmark's only stereo measurement is tested again.
 _LONE_RECHECK_SOLVES = 5
 # A keyframe that moves more than this since its measurements were tested has them tested again.
@@ -1289,6 +1291,7 @@ class Isam2Backend:
         # Ten times the odometry sigmas: enough to make every pose determined, too weak to move
         # one that its measurements fix (their information is thousands of times larger).
         weak = self._odometry_noise(10.0)
+        weak_point = gtsam.noiseModel.Isotropic.Sigma(3, 10.0 * self.config.odometry_trans_sigma)
         for level in range(40):
             if level == 2:
                 # Many marginal landmarks at once: find them all rather than one per rebuild.
@@ -1365,6 +1368,17 @@ class Isam2Backend:
                 for key in used:
                     if gtsam.Symbol(key).chr() == ord("x"):
                         keep.add(gtsam.PriorFactorPose3(key, init.atPose3(key), weak))
+            if level >= _LAST_RESORT_LEVEL:
+                # Still failing: a weak prior on every landmark as well, so that no variable can
+                # be free. It keeps the map, at a bias far below the measurements' information.
+                # And QR: a pose 170 m off in a 20 m scene left a system whose eigenvalues span
+                # 0.04 to 1e12, positive definite, yet refused by Cholesky at every level.
+                if not self.uses_qr:
+                    self._qr_fallback = True
+                    log.warning("recovery: factorising with QR from now")
+                for key in used:
+                    if gtsam.Symbol(key).chr() != ord("x"):
+                        keep.add(gtsam.PriorFactorPoint3(key, init.atPoint3(key), weak_point))
             # What was dropped (and what the outlier test removed before) can leave groups of
             # keyframes that nothing ties to the gauge: tie them as the outlier test does.
             present = [k for k in self._kf_order if X(k) in used]
