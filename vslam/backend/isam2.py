@@ -157,6 +157,18 @@ def _loose_keyframes(
 _Queued = tuple[int, int, gtsam.NonlinearFactor]  # (solve count when added, slot, factor)
 
 
+def _values_of(keys: set[int], theta: gtsam.Values, values: gtsam.Values) -> gtsam.Values:
+    """The poses and points of `keys`, from `theta` where it has them, else from `values`."""
+    out = gtsam.Values()
+    for key in keys:
+        src = theta if theta.exists(key) else values
+        if gtsam.Symbol(key).chr() == ord("x"):
+            out.insert(key, src.atPose3(key))
+        else:
+            out.insert(key, src.atPoint3(key))
+    return out
+
+
 def _spread_deg(directions: FloatArray) -> float:
     """Largest angle (degrees) between any two of the (V, 3) directions."""
     unit = directions / (np.linalg.norm(directions, axis=1, keepdims=True) + 1e-12)
@@ -324,6 +336,11 @@ class Isam2Backend:
     # ----------------------------------------------------------------- keys and lookups
     def _lkey(self, landmark_id: int) -> int:
         return L(landmark_id * 64 + self._lm_generation.get(landmark_id, 0))
+
+    def _landmark_id(self, key: int) -> int | None:
+        """The landmark id whose current variable is `key`; None for a stale generation."""
+        lid = int(gtsam.Symbol(key).index()) // 64
+        return lid if key == self._lkey(lid) else None
 
     def _in_solver(self, key: int) -> bool:
         return bool(self._isam2().valueExists(key))
@@ -536,23 +553,28 @@ class Isam2Backend:
         camera = self.stereo if self.stereo is not None else StereoCamera(self.pinhole, 1.0)
         delta = cfg.robust_k * cfg.pixel_sigma
 
-        def cost(pose: FloatArray) -> float:
+        def score(pose: FloatArray) -> tuple[float, int]:
+            """Huber cost and inlier count (every residual within 3 deltas) of `pose`."""
             res, _ = stereo_residuals(invert_se3(pose), pts, meas3, camera)
             a = np.abs(res)
+            inliers = int(np.sum(a.max(axis=1) <= 3 * delta))
             a = np.where(np.isfinite(a), a, 1e6)
-            return float(np.sum(np.where(a <= delta, 0.5 * a * a, delta * (a - 0.5 * delta))))
-
-        def inliers(pose: FloatArray) -> int:
-            res, _ = stereo_residuals(invert_se3(pose), pts, meas3, camera)
-            return int(np.sum(np.abs(res).max(axis=1) <= 3 * delta))
+            cost = np.sum(np.where(a <= delta, 0.5 * a * a, delta * (a - 0.5 * delta)))
+            return float(cost), inliers
 
         refined = refine_pose(world_from_cam, pts, meas3, camera, iterations=10, huber_delta=delta)
-        if not np.isfinite(refined).all() or cost(refined) >= cost(world_from_cam):
+        if not np.isfinite(refined).all():
             return world_from_cam
+        (cost_refined, inliers_refined), (cost_guess, inliers_guess) = (
+            score(refined),
+            score(world_from_cam),
+        )
         # A lower cost alone is not enough: from a guess that puts the map behind the camera,
         # the cheapest pose can be one kilometres away that sees every point at the image
         # centre, which fits none of them.
-        if inliers(refined) < max(cfg.min_pose_observations, inliers(world_from_cam)):
+        if cost_refined >= cost_guess or inliers_refined < max(
+            cfg.min_pose_observations, inliers_guess
+        ):
             return world_from_cam
         return refined
 
@@ -1031,6 +1053,10 @@ class Isam2Backend:
         solver_graph = self._isam2().getFactorsUnsafe()
         estimates = gtsam.Values()
         inv_var = 1.0 / cfg.pixel_sigma**2
+
+        def in_slot(slot: int, factor: gtsam.NonlinearFactor) -> bool:
+            return bool(solver_graph.exists(slot) and solver_graph.at(slot).equals(factor, 1e-12))
+
         dropped = 0
         for chi2_test, recheck, entries in (
             (False, False, fresh),
@@ -1043,14 +1069,10 @@ class Isam2Backend:
                 if chi2_test and limit is None:
                     continue
                 pose_key, point_key = factor.keys()
-                lid = int(gtsam.Symbol(point_key).index()) // 64
-                if point_key != self._lkey(lid) or not (
-                    self._in_solver(pose_key) and self._in_solver(point_key)
-                ):
+                lid = self._landmark_id(point_key)
+                if lid is None or not (self._in_solver(pose_key) and self._in_solver(point_key)):
                     continue  # marginalised or dropped meanwhile
-                if chi2_test and not (
-                    solver_graph.exists(slot) and solver_graph.at(slot).equals(factor, 1e-12)
-                ):
+                if chi2_test and not in_slot(slot, factor):
                     continue  # no longer in that slot
                 for key in (pose_key, point_key):
                     if not estimates.exists(key):
@@ -1083,9 +1105,7 @@ class Isam2Backend:
                     # next to nothing, so nothing holds it (one drifted to 3.4 km). It goes.
                     dropped += self._drop_landmark(lid, point_key)
                     continue
-                if not chi2_test and not (
-                    solver_graph.exists(slot) and solver_graph.at(slot).equals(factor, 1e-12)
-                ):
+                if not chi2_test and not in_slot(slot, factor):
                     continue  # (fixed lag) marginalised in the solve that added it
                 if stereo and n_stereo >= 2:
                     self._lm_stereo_count[lid] = n_stereo - 1
@@ -1297,16 +1317,8 @@ class Isam2Backend:
                 # Many marginal landmarks at once: find them all rather than one per rebuild.
                 culprits |= self._degenerate_landmarks(old_factors, graph, theta, values)
                 everything = list(old_factors) + [graph.at(i) for i in range(graph.size())]
-                at = gtsam.Values(theta)
-                for key in values.keys():
-                    if not at.exists(key):
-                        at.insert(
-                            key,
-                            values.atPose3(key)
-                            if gtsam.Symbol(key).chr() == ord("x")
-                            else values.atPoint3(key),
-                        )
-                culprits |= self._uninformed_landmarks(everything, at)
+                keys = set(theta.keys()) | set(values.keys())
+                culprits |= self._uninformed_landmarks(everything, _values_of(keys, theta, values))
             culprit_landmarks = {c for c in culprits if gtsam.Symbol(c).chr() == ord("l")}
             keep = gtsam.NonlinearFactorGraph()
             orphaned: set[int] = set()  # poses that lose factors with the dropped landmarks
@@ -1329,13 +1341,7 @@ class Isam2Backend:
                 else:
                     keep.push_back(f)
             used = set(keep.keyVector())
-            init = gtsam.Values()
-            for key in used:
-                src = theta if theta.exists(key) else values
-                if gtsam.Symbol(key).chr() == ord("x"):
-                    init.insert(key, src.atPose3(key))
-                else:
-                    init.insert(key, src.atPoint3(key))
+            init = _values_of(used, theta, values)
             sig = self._odometry_noise()
             # Dropping landmarks can cut poses loose from the map (monocular: only their scale,
             # or all of a few keyframes after a turn): tie each such pose to the keyframe before
@@ -1411,7 +1417,9 @@ class Isam2Backend:
                         # Tukey, measurements whose residuals all exceed it weigh nothing, which
                         # leaves keyframes and landmarks without information.
                         anchor_all = True
-                        uninformed = self._uninformed_landmarks(keep, init)
+                        uninformed = self._uninformed_landmarks(
+                            [keep.at(i) for i in range(keep.size())], init
+                        )
                         culprits |= uninformed
                         log.warning(
                             "recovery: %s stays indeterminate; adding a weak prior on every pose "
@@ -1441,12 +1449,10 @@ class Isam2Backend:
 
     @staticmethod
     def _uninformed_landmarks(
-        factors: gtsam.NonlinearFactorGraph | list[gtsam.NonlinearFactor], values: gtsam.Values
+        factors: list[gtsam.NonlinearFactor], values: gtsam.Values
     ) -> set[int]:
         """Landmark keys whose measurements among `factors`, linearised (robust weights
         included) at `values`, leave a direction of the point without information."""
-        if isinstance(factors, gtsam.NonlinearFactorGraph):
-            factors = [factors.at(i) for i in range(factors.size())]
         info: dict[int, np.ndarray] = {}
         for f in factors:
             if not isinstance(f, _MEASUREMENT_FACTORS):
@@ -1474,8 +1480,8 @@ class Isam2Backend:
             if not is_stereo and not isinstance(f, gtsam.GenericProjectionFactorCal3_S2):
                 continue
             pose_key, point_key = f.keys()
-            lid = int(gtsam.Symbol(point_key).index()) // 64
-            if point_key != self._lkey(lid):
+            lid = self._landmark_id(point_key)
+            if lid is None:
                 continue
             counts = stereo if is_stereo else mono
             counts[lid] = counts.get(lid, 0) + 1
