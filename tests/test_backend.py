@@ -812,11 +812,22 @@ def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
 # once leaving a keyframe with no pose to fall back on for a NaN guess (39); rebuilds that could
 # not be recovered (5, 28); landmarks kilometres away after their keyframe, which had come with
 # a guess 50 m off, was corrected (75, 102, 244, 285: monocular and stereo); rebuilds that no
-# level recovered until the last resort (weak priors on every landmark, QR): 210, 543.
+# level recovered until the last resort (weak priors on every landmark, QR): 210, 543; landmarks
+# that drifted kilometres away after their tests, left by a rebuild or a corrected keyframe,
+# found by the sweep for landmarks beyond max_depth (stereo 152, 158, 556, 740; monocular 521,
+# 625, 689, 771).
+_KEYWORD_FUZZ_SEEDS = [3, 5, 12, 21, 25, 28, 29, 39, 52, 58, 75, 102, 152, 158, 210, 244, 285]
+_KEYWORD_FUZZ_SEEDS += [521, 543, 556, 625, 689, 740, 771]
+
+
 @pytest.mark.parametrize(
     "seed",
-    [3, 5, 12, 21, 25, 28, 29, 39, 52, 58, 75, 102, 210, 244, 285, 543]
-    + [s for s in range(int(os.environ.get("VSLAM_FUZZ_SEEDS", "0"))) if s > 58],
+    _KEYWORD_FUZZ_SEEDS
+    + [
+        s
+        for s in range(int(os.environ.get("VSLAM_FUZZ_SEEDS", "0")))
+        if s not in _KEYWORD_FUZZ_SEEDS
+    ],
 )
 def test_hostile_keyword_arguments_never_break_the_back_end(seed: int) -> None:
     backend, config = _hostile_keywords_run(seed)

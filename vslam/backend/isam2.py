@@ -78,6 +78,10 @@ _QR_MAX_STEP = 1e6
 _LAST_RESORT_LEVEL = 30
 # Solves after which a landmark's only stereo measurement is tested again.
 _LONE_RECHECK_SOLVES = 5
+# Rounds of removing landmarks that drifted beyond max_depth, within one update; the sweep that
+# finds them covers this many landmarks per update on average (see _remove_far_landmarks).
+_FAR_RETEST_ROUNDS = 3
+_FAR_SWEEP_LANDMARKS = 2000
 # A keyframe that moves more than this since its measurements were tested has them tested again.
 _RETEST_MOVE_M = 0.25
 _RETEST_MOVE_RAD = 0.05
@@ -264,6 +268,8 @@ class Isam2Backend:
         self._pending_covisible: set[int] = set()
         self.reports: list[UpdateReport] = []
         self.dropped_landmarks = 0  # monocular landmarks removed by the outlier test
+        self._since_far_sweep = 0  # updates since the last sweep for drifted landmarks
+        self.far_tested = 0  # landmarks that sweep found beyond max_depth (tested again)
 
     # ----------------------------------------------------------------- construction helpers
     def _robust(self, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
@@ -861,6 +867,9 @@ class Isam2Backend:
             recovered = True
         self._kf_in_graph.update(kfs)
         self._lm_in_graph.update(k for k in new_landmarks if self._in_solver(self._lkey(k)))
+        self._since_far_sweep += 1
+        if recovered or self._since_far_sweep * _FAR_SWEEP_LANDMARKS >= len(self._lm_in_graph):
+            recovered |= self._remove_far_landmarks(new_landmarks)
         err_before = err_after = None
         if self.config.evaluate_error and result is not None:
             try:
@@ -940,6 +949,33 @@ class Isam2Backend:
         self._schedule_outlier_removal(fresh, covisible.union(kfs))
         return result
 
+    def _remove_far_landmarks(self, new_landmarks: dict[int, FloatArray]) -> bool:
+        """Test the measurements of landmarks that drifted beyond `max_depth` and apply the
+        removals at once (up to `_FAR_RETEST_ROUNDS` solves), so that the estimate the caller
+        gets does not hold them. Returns whether a solve needed the recovery.
+
+        The sweep looks at every landmark, so update() runs it every update only while the map
+        has at most `_FAR_SWEEP_LANDMARKS` of them, and proportionally less often beyond (every
+        12th update on the real KITTI 00 BA's 23,000), as well as after every recovery.
+        """
+        self._since_far_sweep = 0
+        recovered = False
+        for _ in range(_FAR_RETEST_ROUNDS):
+            far = self._far_landmark_measurements()
+            if not far:
+                break
+            pending = len(self._pending_removals)
+            self._schedule_outlier_removal([], extra=far)
+            if len(self._pending_removals) == pending:
+                break  # every such measurement fits
+            empty, no_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            try:
+                self._solve(empty, no_values, (), set())
+            except (RuntimeError, IndexError, ValueError) as exc:
+                self._recover(empty, no_values, (), new_landmarks, exc)
+                recovered = True
+        return recovered
+
     def _check_qr_solution(self) -> None:
         """Back-substitute now, and refuse a step no real correction makes.
 
@@ -1016,8 +1052,50 @@ class Isam2Backend:
                     out.append((self._solves, int(slot), graph.at(slot)))
         return out
 
+    def _far_landmark_measurements(self) -> list[_Queued]:
+        """The measurements of landmarks estimated farther than `max_depth` from every keyframe.
+
+        The depth gate keeps such points out when they are triangulated, so one found there has
+        drifted: a measurement that passed its test at the estimate of that moment (a keyframe
+        placed 50 m off, a landmark guess 1e6 m off) no longer holds it, and it sits in the
+        robust kernel's tail, kilometres away. Its measurements are tested again at the current
+        estimate; those that fit keep it. (A monocular map is in the units of its pose guesses.)
+        """
+        cfg = self.config
+        if not self._lm_in_graph or (
+            cfg.outlier_chi2_stereo is None and cfg.outlier_chi2_mono is None
+        ):
+            return []
+        est = self._isam.calculateEstimate()
+        keys = np.asarray(est.keys(), dtype=np.uint64)
+        point_keys = keys[(keys >> np.uint64(56)) == ord("l")]
+        points = gtsam.utilities.extractPoint3(est).reshape(-1, 3)
+        # The solver's keyframes only (the window, in fixed-lag mode), so the cost does not grow
+        # with the trajectory; a landmark is only tested, not dropped, for being far from them.
+        centres = gtsam.utilities.extractPose3(est).reshape(-1, 12)[:, 9:]
+        if not len(points) or not len(centres) or len(points) != len(point_keys):
+            return []
+        from scipy.spatial import cKDTree
+
+        distance, _ = cKDTree(centres).query(points)
+        far = point_keys[~(distance <= cfg.max_depth)]
+        self.far_tested += int(far.size)
+        if not far.size:
+            return []
+        graph = self._isam2().getFactorsUnsafe()
+        index = self._isam2().getVariableIndex()
+        out: list[_Queued] = []
+        for key in far.tolist():
+            for slot in index.at(key):
+                if graph.exists(slot) and isinstance(graph.at(slot), _MEASUREMENT_FACTORS):
+                    out.append((self._solves, int(slot), graph.at(slot)))
+        return out
+
     def _schedule_outlier_removal(
-        self, fresh: list[_Queued], active: set[int] = frozenset()
+        self,
+        fresh: list[_Queued],
+        active: set[int] = frozenset(),
+        extra: list[_Queued] | tuple[()] = (),
     ) -> None:
         """Mark measurements for removal at the next update.
 
@@ -1031,6 +1109,8 @@ class Isam2Backend:
         - Stereo measurements that passed as their landmark's only one, `_LONE_RECHECK_SOLVES`
           solves later: at the first test a new landmark fits by construction (it was just
           triangulated from it), and only a settled keyframe shows whether it does.
+        - The measurements of keyframes in `active` that moved since their test, and `extra`
+          ones (landmarks that drifted beyond `max_depth`): tested again at the estimate.
 
         A measurement goes only if its landmark keeps a stereo measurement (stereo) or two views
         (mono); a landmark that cannot spare it is dropped whole.
@@ -1046,6 +1126,7 @@ class Isam2Backend:
             rechecks.append(self._recheck.popleft())
         if active and not self.fixed_lag:
             rechecks.extend(self._moved_keyframe_measurements(active))
+        rechecks.extend(extra)
         if cfg.outlier_chi2_stereo is None and cfg.outlier_chi2_mono is None:
             due = rechecks = []
         if not due and not fresh and not rechecks:
@@ -1584,6 +1665,7 @@ class Isam2Backend:
                 self._solve(empty, no_values, (), set(), force_relinearize=True)
             except (RuntimeError, IndexError, ValueError) as exc:
                 self._recover(empty, no_values, (), {}, exc)
+        self._remove_far_landmarks({})
 
     # ----------------------------------------------------------------- results
     @property
