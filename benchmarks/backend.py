@@ -3,7 +3,7 @@
 Prints one `name = value` summary line per figure. Not a test: nothing here asserts timings.
 
     python benchmarks/backend.py [--sizes 50 100 200 400] [--spacing-deg 3.6]
-        [--open-path-sizes 200] [--skip-batch-above 400]
+        [--view-angle-deg 30] [--open-path-sizes 200] [--skip-batch-above 400]
         [--only circle|open_path|fixed_lag|real|real_variants]
 """
 
@@ -68,12 +68,16 @@ def print_covisibility(scene: Scene, tag: str) -> None:
     )
 
 
-def isam2_vs_batch(n: int, run_batch: bool, spacing_deg: float | None = None) -> None:
+def isam2_vs_batch(
+    n: int, run_batch: bool, spacing_deg: float | None = None, view_angle_deg: float | None = None
+) -> None:
     """Circle scene with n keyframes: iSAM2 per keyframe vs batch LM re-solve per keyframe.
 
     By default the n cameras share one revolution (denser as n grows). With `spacing_deg` they
     keep that angular spacing and go round as many times as needed (revisits, as a robot
-    circling a site would), which keeps the scene's density fixed.
+    circling a site would), which keeps the scene's density fixed. `view_angle_deg` (the
+    scene's `max_view_angle_deg`, 60 by default) sets the arc over which each landmark is seen,
+    and with it how many keyframes share landmarks (the covisibility line).
     """
     turns = 1.0 if spacing_deg is None else n * spacing_deg / 360.0
     scene = circle_scene(
@@ -83,8 +87,11 @@ def isam2_vs_batch(n: int, run_batch: bool, spacing_deg: float | None = None) ->
         turns=turns,
         helix_height=0.0 if spacing_deg is None else 0.5 * turns,
         seed=0,
+        **({} if view_angle_deg is None else {"max_view_angle_deg": view_angle_deg}),
     )
     tag = f"{n}" if spacing_deg is None else f"{n},spacing{spacing_deg:g}deg"
+    if view_angle_deg is not None:
+        tag += f",view{view_angle_deg:g}deg"
     print_covisibility(scene, tag)
     guess = perturb_poses(scene.world_from_cam, 0.01, 0.1, seed=1)
     compare_incremental_and_batch(scene, tag, run_batch, lambda k, backend: guess[k])
@@ -442,6 +449,12 @@ def main() -> int:
         help="keep this camera spacing and add turns instead of densifying one circle",
     )
     parser.add_argument(
+        "--view-angle-deg",
+        type=float,
+        default=None,
+        help="circle scene: landmarks seen within this angle of their normal (default 60)",
+    )
+    parser.add_argument(
         "--open-path-sizes",
         type=int,
         nargs="*",
@@ -460,7 +473,12 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING)
     if args.only in (None, "circle"):
         for n in args.sizes:
-            isam2_vs_batch(n, run_batch=n <= args.skip_batch_above, spacing_deg=args.spacing_deg)
+            isam2_vs_batch(
+                n,
+                run_batch=n <= args.skip_batch_above,
+                spacing_deg=args.spacing_deg,
+                view_angle_deg=args.view_angle_deg,
+            )
     if args.only in (None, "open_path"):
         for n in args.open_path_sizes:
             isam2_vs_batch_open_path(n, run_batch=n <= args.skip_batch_above)
