@@ -815,9 +815,9 @@ def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
 # level recovered until the last resort (weak priors on every landmark, QR): 210, 543; landmarks
 # that drifted kilometres away after their tests, left by a rebuild or a corrected keyframe,
 # found by the sweep for landmarks beyond max_depth (stereo 152, 158, 556, 740; monocular 521,
-# 625, 689, 771).
-_KEYWORD_FUZZ_SEEDS = [3, 5, 12, 21, 25, 28, 29, 39, 52, 58, 75, 102, 152, 158, 210, 244, 285]
-_KEYWORD_FUZZ_SEEDS += [521, 543, 556, 625, 689, 740, 771]
+# 625, 689, 771), and fixed-lag ones that only dropping them whole removed (201, 610).
+_KEYWORD_FUZZ_SEEDS = [3, 5, 12, 21, 25, 28, 29, 39, 52, 58, 75, 102, 152, 158, 201, 210, 244]
+_KEYWORD_FUZZ_SEEDS += [285, 521, 543, 556, 610, 625, 689, 740, 771]
 
 
 @pytest.mark.parametrize(

@@ -81,7 +81,7 @@ _LONE_RECHECK_SOLVES = 5
 # Rounds of removing landmarks that drifted beyond max_depth, within one update; the sweep that
 # finds them covers this many landmarks per update on average (see _remove_far_landmarks).
 _FAR_RETEST_ROUNDS = 3
-_FAR_SWEEP_LANDMARKS = 2000
+_FAR_SWEEP_LANDMARKS = 500
 # A keyframe that moves more than this since its measurements were tested has them tested again.
 _RETEST_MOVE_M = 0.25
 _RETEST_MOVE_RAD = 0.05
@@ -956,18 +956,19 @@ class Isam2Backend:
 
         The sweep looks at every landmark, so update() runs it every update only while the map
         has at most `_FAR_SWEEP_LANDMARKS` of them, and proportionally less often beyond (every
-        12th update on the real KITTI 00 BA's 23,000), as well as after every recovery.
+        6th update on KITTI 00's open path at 3,000 landmarks, 2.7 % of iSAM2's time there;
+        every 47th on the real KITTI 00 BA's 23,000), as well as after every recovery.
         """
         self._since_far_sweep = 0
         recovered = False
         for _ in range(_FAR_RETEST_ROUNDS):
-            far = self._far_landmark_measurements()
-            if not far:
+            whole, partial = self._far_landmarks()
+            if not whole and not partial:
                 break
             pending = len(self._pending_removals)
-            self._schedule_outlier_removal([], extra=far)
+            self._schedule_outlier_removal([], extra=partial, drop=whole)
             if len(self._pending_removals) == pending:
-                break  # every such measurement fits
+                break  # every such landmark keeps measurements that fit it
             empty, no_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
             try:
                 self._solve(empty, no_values, (), set())
@@ -1052,50 +1053,69 @@ class Isam2Backend:
                     out.append((self._solves, int(slot), graph.at(slot)))
         return out
 
-    def _far_landmark_measurements(self) -> list[_Queued]:
-        """The measurements of landmarks estimated farther than `max_depth` from every keyframe.
+    def _far_landmarks(self) -> tuple[list[int], list[_Queued]]:
+        """Landmarks estimated farther than `max_depth` from every keyframe in the solver.
 
         The depth gate keeps such points out when they are triangulated, so one found there has
         drifted: a measurement that passed its test at the estimate of that moment (a keyframe
         placed 50 m off, a landmark guess 1e6 m off) no longer holds it, and it sits in the
-        robust kernel's tail, kilometres away. Its measurements are tested again at the current
-        estimate; those that fit keep it. (A monocular map is in the units of its pose guesses.)
+        robust kernel's tail, kilometres away. Its measurements are tested at the current
+        estimate: returns the ids of those landmarks none of whose measurements fits (they go
+        whole), and the measurements of the others (tested again one by one by
+        `_schedule_outlier_removal`). A monocular map is in the units of its pose guesses.
         """
         cfg = self.config
         if not self._lm_in_graph or (
             cfg.outlier_chi2_stereo is None and cfg.outlier_chi2_mono is None
         ):
-            return []
+            return [], []
         est = self._isam.calculateEstimate()
         keys = np.asarray(est.keys(), dtype=np.uint64)
         point_keys = keys[(keys >> np.uint64(56)) == ord("l")]
         points = gtsam.utilities.extractPoint3(est).reshape(-1, 3)
         # The solver's keyframes only (the window, in fixed-lag mode), so the cost does not grow
-        # with the trajectory; a landmark is only tested, not dropped, for being far from them.
+        # with the trajectory; being far from them only gets a landmark's measurements tested.
         centres = gtsam.utilities.extractPose3(est).reshape(-1, 12)[:, 9:]
         if not len(points) or not len(centres) or len(points) != len(point_keys):
-            return []
+            return [], []
         from scipy.spatial import cKDTree
 
         distance, _ = cKDTree(centres).query(points)
         far = point_keys[~(distance <= cfg.max_depth)]
         self.far_tested += int(far.size)
-        if not far.size:
-            return []
         graph = self._isam2().getFactorsUnsafe()
         index = self._isam2().getVariableIndex()
-        out: list[_Queued] = []
+        inv_var = 1.0 / cfg.pixel_sigma**2
+
+        def fits(factor: gtsam.NonlinearFactor) -> bool:
+            stereo = isinstance(factor, gtsam.GenericStereoFactor3D)
+            limit = cfg.outlier_chi2_stereo if stereo else cfg.outlier_chi2_mono
+            residual = factor.unwhitenedError(est)
+            return limit is None or float(residual @ residual) * inv_var <= limit
+
+        whole: list[int] = []
+        partial: list[_Queued] = []
         for key in far.tolist():
-            for slot in index.at(key):
-                if graph.exists(slot) and isinstance(graph.at(slot), _MEASUREMENT_FACTORS):
-                    out.append((self._solves, int(slot), graph.at(slot)))
-        return out
+            lid = self._landmark_id(key)
+            if lid is None:
+                continue
+            queued = [
+                (self._solves, int(slot), graph.at(slot))
+                for slot in index.at(key)
+                if graph.exists(slot) and isinstance(graph.at(slot), _MEASUREMENT_FACTORS)
+            ]
+            if queued and not any(fits(factor) for _, _, factor in queued):
+                whole.append(lid)
+            else:
+                partial.extend(queued)
+        return whole, partial
 
     def _schedule_outlier_removal(
         self,
         fresh: list[_Queued],
         active: set[int] = frozenset(),
         extra: list[_Queued] | tuple[()] = (),
+        drop: list[int] | tuple[()] = (),
     ) -> None:
         """Mark measurements for removal at the next update.
 
@@ -1111,6 +1131,7 @@ class Isam2Backend:
           triangulated from it), and only a settled keyframe shows whether it does.
         - The measurements of keyframes in `active` that moved since their test, and `extra`
           ones (landmarks that drifted beyond `max_depth`): tested again at the estimate.
+        - Every measurement of the landmarks in `drop` (drifted, and none of them fits).
 
         A measurement goes only if its landmark keeps a stereo measurement (stereo) or two views
         (mono); a landmark that cannot spare it is dropped whole.
@@ -1129,7 +1150,7 @@ class Isam2Backend:
         rechecks.extend(extra)
         if cfg.outlier_chi2_stereo is None and cfg.outlier_chi2_mono is None:
             due = rechecks = []
-        if not due and not fresh and not rechecks:
+        if not due and not fresh and not rechecks and not drop:
             return
         solver_graph = self._isam2().getFactorsUnsafe()
         estimates = gtsam.Values()
@@ -1138,7 +1159,8 @@ class Isam2Backend:
         def in_slot(slot: int, factor: gtsam.NonlinearFactor) -> bool:
             return bool(solver_graph.exists(slot) and solver_graph.at(slot).equals(factor, 1e-12))
 
-        dropped = 0
+        start = len(self._pending_removals)
+        dropped = sum(self._drop_landmark(lid, self._lkey(lid)) for lid in drop)
         for chi2_test, recheck, entries in (
             (False, False, fresh),
             (True, False, due),
@@ -1197,20 +1219,24 @@ class Isam2Backend:
                 self._pending_removals.append(slot)
         if dropped:
             log.debug("outlier test: dropped %d landmarks", dropped)
-        if self._pending_removals and self._removals_may_cut_keyframes_loose(solver_graph):
+        new = self._pending_removals[start:]
+        if new and self._removals_may_cut_keyframes_loose(solver_graph, new):
             self._tie_loose_keyframes(solver_graph)
 
-    def _removals_may_cut_keyframes_loose(self, solver_graph: gtsam.NonlinearFactorGraph) -> bool:
-        """Whether the pending removals take a quarter of some keyframe's factors, leave it
-        fewer than twice `min_pose_observations`, or bring the removals from it to half its
-        links to the map (the cheap test before the connectivity check).
+    def _removals_may_cut_keyframes_loose(
+        self, solver_graph: gtsam.NonlinearFactorGraph, slots: list[int]
+    ) -> bool:
+        """Whether the removals of `slots` (pending ones not counted before) take a quarter of
+        some keyframe's factors, leave it fewer than twice `min_pose_observations`, or bring the
+        removals from it to half its links to the map (the cheap test before the connectivity
+        check).
 
         The chi-square test takes about 5 % of a keyframe's measurements when its pose is right
         (the test's false alarms); when most of them fail together the pose is wrong, and its
         links to the map may be what goes. A keyframe that mostly starts landmarks of its own
         has few links, and can lose them all in a small share of its factors."""
         removed: dict[int, int] = {}
-        for slot in set(self._pending_removals):
+        for slot in set(slots):
             if solver_graph.exists(slot):
                 for key in solver_graph.at(slot).keys():
                     if gtsam.Symbol(key).chr() == ord("x"):
@@ -1244,6 +1270,8 @@ class Isam2Backend:
             for slot in range(solver_graph.size())
             if slot not in removed and solver_graph.exists(slot)
         ]
+        # Ties already pending (an earlier test of the same update) hold their keyframes.
+        factors += [self._pending_ties.at(i) for i in range(self._pending_ties.size())]
         # This update's keyframes are in the solver but not yet in _kf_in_graph.
         in_solver = [k for k in self._kf_order if self._in_solver(X(k))]
         for k, prev in _loose_keyframes(factors, in_solver, self.config.min_pose_observations):
