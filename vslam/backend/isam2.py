@@ -401,9 +401,8 @@ class Isam2Backend:
         Raises:
             ValueError: an id already added or not increasing, wrongly shaped measurements or
                 landmark guesses, a non-rigid or non-finite odometry, a timestamp that is not
-                finite or goes back, or a first pose guess that
-                is not a finite rigid transform (later ones fall back to the previous pose).
-                Nothing is staged then.
+                finite or goes back, or a first pose guess that is not a finite rigid transform
+                (later ones fall back to the previous pose). Nothing is staged then.
         """
         if kf_id in self._kf_stamp:
             raise ValueError(f"keyframe {kf_id} was already added")
@@ -1031,8 +1030,6 @@ class Isam2Backend:
         the wrong pose, among them the only ones of its own landmarks, which then drift in the
         robust kernel's tail (one to 29 km)."""
         out: list[_Queued] = []
-        graph = self._isam2().getFactorsUnsafe()
-        index = self._isam2().getVariableIndex()
         for k in candidates:
             if not self._in_solver(X(k)):
                 continue
@@ -1048,10 +1045,26 @@ class Isam2Backend:
             ):
                 continue
             self._tested_pose[k] = now
-            for slot in index.at(X(k)):
-                if graph.exists(slot) and isinstance(graph.at(slot), _MEASUREMENT_FACTORS):
-                    out.append((self._solves, int(slot), graph.at(slot)))
+            out.extend(self._measurements_on(X(k)))
         return out
+
+    def _measurements_on(self, key: int) -> list[_Queued]:
+        """The solver's measurement factors on variable `key`, queued as of this solve."""
+        graph = self._isam2().getFactorsUnsafe()
+        return [
+            (self._solves, int(slot), graph.at(slot))
+            for slot in self._isam2().getVariableIndex().at(key)
+            if graph.exists(slot) and isinstance(graph.at(slot), _MEASUREMENT_FACTORS)
+        ]
+
+    def _fits(self, factor: gtsam.NonlinearFactor, values: gtsam.Values) -> bool:
+        """Whether a measurement passes its chi-square test at `values` (always, when its
+        test is off)."""
+        cfg = self.config
+        stereo = isinstance(factor, gtsam.GenericStereoFactor3D)
+        limit = cfg.outlier_chi2_stereo if stereo else cfg.outlier_chi2_mono
+        residual = factor.unwhitenedError(values)
+        return limit is None or float(residual @ residual) * (1.0 / cfg.pixel_sigma**2) <= limit
 
     def _far_landmarks(self) -> tuple[list[int], list[_Queued]]:
         """Landmarks estimated farther than `max_depth` from every keyframe in the solver.
@@ -1083,28 +1096,14 @@ class Isam2Backend:
         distance, _ = cKDTree(centres).query(points)
         far = point_keys[~(distance <= cfg.max_depth)]
         self.far_tested += int(far.size)
-        graph = self._isam2().getFactorsUnsafe()
-        index = self._isam2().getVariableIndex()
-        inv_var = 1.0 / cfg.pixel_sigma**2
-
-        def fits(factor: gtsam.NonlinearFactor) -> bool:
-            stereo = isinstance(factor, gtsam.GenericStereoFactor3D)
-            limit = cfg.outlier_chi2_stereo if stereo else cfg.outlier_chi2_mono
-            residual = factor.unwhitenedError(est)
-            return limit is None or float(residual @ residual) * inv_var <= limit
-
         whole: list[int] = []
         partial: list[_Queued] = []
         for key in far.tolist():
             lid = self._landmark_id(key)
             if lid is None:
                 continue
-            queued = [
-                (self._solves, int(slot), graph.at(slot))
-                for slot in index.at(key)
-                if graph.exists(slot) and isinstance(graph.at(slot), _MEASUREMENT_FACTORS)
-            ]
-            if queued and not any(fits(factor) for _, _, factor in queued):
+            queued = self._measurements_on(key)
+            if queued and not any(self._fits(factor, est) for _, _, factor in queued):
                 whole.append(lid)
             else:
                 partial.extend(queued)
@@ -1154,7 +1153,6 @@ class Isam2Backend:
             return
         solver_graph = self._isam2().getFactorsUnsafe()
         estimates = gtsam.Values()
-        inv_var = 1.0 / cfg.pixel_sigma**2
 
         def in_slot(slot: int, factor: gtsam.NonlinearFactor) -> bool:
             return bool(solver_graph.exists(slot) and solver_graph.at(slot).equals(factor, 1e-12))
@@ -1184,8 +1182,7 @@ class Isam2Backend:
                         else:
                             estimates.insert(key, self._isam.calculateEstimatePoint3(key))
                 if chi2_test:
-                    residual = factor.unwhitenedError(estimates)
-                    if float(residual @ residual) * inv_var <= limit:
+                    if self._fits(factor, estimates):
                         if stereo and not recheck and self._lm_stereo_count.get(lid, 0) <= 1:
                             # A landmark's only measurement fits it as triangulated; test it
                             # again once its keyframe has settled.
@@ -1585,14 +1582,13 @@ class Isam2Backend:
         observers: dict[int, list[int]] = {}
         for i in range(graph.size()):
             f = graph.at(i)
-            is_stereo = isinstance(f, gtsam.GenericStereoFactor3D)
-            if not is_stereo and not isinstance(f, gtsam.GenericProjectionFactorCal3_S2):
+            if not isinstance(f, _MEASUREMENT_FACTORS):
                 continue
             pose_key, point_key = f.keys()
             lid = self._landmark_id(point_key)
             if lid is None:
                 continue
-            counts = stereo if is_stereo else mono
+            counts = stereo if isinstance(f, gtsam.GenericStereoFactor3D) else mono
             counts[lid] = counts.get(lid, 0) + 1
             kf = int(gtsam.Symbol(pose_key).index())
             seen = observers.setdefault(lid, [])
