@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 
 import gtsam
 import numpy as np
@@ -594,30 +595,40 @@ def test_solver_variants_agree(changes: dict) -> None:
     assert worst < 1e-4
 
 
-def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
-    """Feed a 16-camera scene with seeded hostile input: garbage, NaN, infinite and duplicated
-    measurements, foreign ids, NaN, flipped, far-off and repeated pose guesses, empty
-    keyframes, skipped updates and extra iterations, in a seeded configuration."""
+def _fuzz_start(
+    rng: np.random.Generator, seed: int, *extra: tuple[str, float, Callable[[], object]]
+) -> tuple[Scene, BackendConfig, np.ndarray, Isam2Backend]:
+    """The fuzzers' common start: a 16-camera circle, a configuration drawn from `rng` (stereo
+    or mono; fixed lag, QR, relinearize_skip, another kernel, pose refinement, then each of
+    `extra`, every one with its probability), perturbed pose guesses and the back end."""
     scene = circle_scene(16, 400, pixel_noise=1.0, seed=5)
-    rng = np.random.default_rng(seed)
     mode = str(rng.choice(["stereo", "mono"]))
     changes: dict = {"mode": mode}
-    if rng.random() < 0.3:
-        changes["fixed_lag"] = int(rng.integers(3, 8))
-    if rng.random() < 0.3:
-        changes["factorization"] = "qr"
-    if rng.random() < 0.3:
-        changes["relinearize_skip"] = int(rng.integers(2, 6))
-    if rng.random() < 0.2:
-        changes["robust"] = str(rng.choice(["cauchy", "tukey", "none"]))
-    if rng.random() < 0.2:
-        changes["refine_pose_guess"] = bool(rng.random() < 0.5)
+    for name, p, value in (
+        ("fixed_lag", 0.3, lambda: int(rng.integers(3, 8))),
+        ("factorization", 0.3, lambda: "qr"),
+        ("relinearize_skip", 0.3, lambda: int(rng.integers(2, 6))),
+        ("robust", 0.2, lambda: str(rng.choice(["cauchy", "tukey", "none"]))),
+        ("refine_pose_guess", 0.2, lambda: bool(rng.random() < 0.5)),
+        *extra,
+    ):
+        if rng.random() < p:
+            changes[name] = value()
     config = BackendConfig(**changes)
     camera = scene.camera if mode == "stereo" else scene.camera.left
     guess = perturb_poses(
         scene.world_from_cam, float(rng.uniform(0, 0.2)), float(rng.uniform(0, 1.0)), seed=seed
     )
-    backend = Isam2Backend(camera, config)
+    return scene, config, guess, Isam2Backend(camera, config)
+
+
+def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
+    """Feed a 16-camera scene with seeded hostile input: garbage, NaN, infinite and duplicated
+    measurements, foreign ids, NaN, flipped, far-off and repeated pose guesses, empty
+    keyframes, skipped updates and extra iterations, in a seeded configuration."""
+    rng = np.random.default_rng(seed)
+    scene, config, guess, backend = _fuzz_start(rng, seed)
+    mode = config.mode
     order = list(range(len(scene.frames)))
     if rng.random() < 0.3:
         order = order[::2]
@@ -724,27 +735,14 @@ def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
     gross errors, landmark guesses that are close, NaN, 1e6 m off or mirrored, odometry that is
     right, 100 m off or NaN (refused, then the keyframe is added without it), repeated and jumping
     timestamps, and gaps in the keyframe ids."""
-    scene = circle_scene(16, 400, pixel_noise=1.0, seed=5)
     rng = np.random.default_rng(10_000 + seed)
-    mode = str(rng.choice(["stereo", "mono"]))
-    changes: dict = {"mode": mode}
-    for name, p, value in (
-        ("fixed_lag", 0.3, lambda: int(rng.integers(3, 8))),
-        ("factorization", 0.3, lambda: "qr"),
-        ("relinearize_skip", 0.3, lambda: int(rng.integers(2, 6))),
-        ("robust", 0.2, lambda: str(rng.choice(["cauchy", "tukey", "none"]))),
-        ("refine_pose_guess", 0.2, lambda: bool(rng.random() < 0.5)),
+    scene, config, guess, backend = _fuzz_start(
+        rng,
+        seed,
         ("extra_iterations", 0.2, lambda: int(rng.integers(1, 3))),
         ("mono_min_views", 0.2, lambda: int(rng.integers(2, 4))),
-    ):
-        if rng.random() < p:
-            changes[name] = value()
-    config = BackendConfig(**changes)
-    camera = scene.camera if mode == "stereo" else scene.camera.left
-    guess = perturb_poses(
-        scene.world_from_cam, float(rng.uniform(0, 0.2)), float(rng.uniform(0, 1.0)), seed=seed
     )
-    backend = Isam2Backend(camera, config)
+    mode = config.mode
     kf, stamp = -1, 0.0
     for k, obs in enumerate(scene.frames):
         meas = (obs.stereo if mode == "stereo" else obs.mono).copy()
