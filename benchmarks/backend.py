@@ -180,6 +180,7 @@ def compare_incremental_and_batch(
     params.setMaxIterations(20)
     params.setRelativeErrorTol(1e-5)
     iterations = 0
+    solve_s, solve_iterations = [], []
     t0, c0 = time.perf_counter(), time.process_time()
     batch_est = gtsam.Values()
     for k in range(n):
@@ -193,8 +194,11 @@ def compare_incremental_and_batch(
                 values.insert(key, pose3_from_matrix(guesses[sym.index()]))
             else:
                 values.insert(key, lin.atPoint3(key))
+        t = time.perf_counter()
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         batch_est = optimizer.optimize()
+        solve_s.append(time.perf_counter() - t)
+        solve_iterations.append(optimizer.iterations())
         iterations += optimizer.iterations()
         values = batch_est
     batch_total = time.perf_counter() - t0
@@ -206,6 +210,19 @@ def compare_incremental_and_batch(
     summary(f"batch_mean_pose_error@{tag}", mean_pose_error(batch_poses, scene.world_from_cam), "m")
     summary(f"isam2_vs_batch_ratio@{tag}", batch_total / isam_total)
     summary(f"isam2_vs_batch_cpu_ratio@{tag}", batch_cpu / isam_cpu)
+    # The same comparison per update, over the last 10 keyframes (the ratio above is over the
+    # whole run, whose early updates re-eliminate nearly everything), and what bounds it: one
+    # iSAM2 update against one batch LM iteration on the same graph. The per-update ratio is
+    # (LM iterations per solve) divided by that fraction.
+    isam_last10_ms = 1e3 * float(np.mean(per_update[-10:]))
+    batch_last10_ms = 1e3 * float(np.mean(solve_s[-10:]))
+    lm_iteration_ms = 1e3 * sum(solve_s[-10:]) / max(1, sum(solve_iterations[-10:]))
+    summary(f"isam2_ms_per_update_last10@{tag}", isam_last10_ms, "ms")
+    summary(f"batch_ms_per_solve_last10@{tag}", batch_last10_ms, "ms")
+    summary(f"batch_lm_iterations_per_solve_last10@{tag}", float(np.mean(solve_iterations[-10:])))
+    summary(f"batch_ms_per_lm_iteration_last10@{tag}", lm_iteration_ms, "ms")
+    summary(f"isam2_update_over_lm_iteration_last10@{tag}", isam_last10_ms / lm_iteration_ms)
+    summary(f"isam2_vs_batch_ratio_last10@{tag}", batch_last10_ms / isam_last10_ms)
 
 
 def fixed_lag_scaling(num_keyframes: int, lag: int) -> None:
