@@ -20,6 +20,9 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 from numpy.typing import NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from vslam.backend.config import BackendConfig
 from vslam.geometry.camera import PinholeCamera, StereoCamera
@@ -110,9 +113,6 @@ def _loose_keyframes(
         keyframes: (K,) keyframe ids in the graph, in the order they were added.
         min_shared: landmarks two keyframes must share to be linked.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     kf_index = {X(k): i for i, k in enumerate(keyframes)}
     n = len(kf_index)
     lm_index: dict[int, int] = {}
@@ -1091,8 +1091,6 @@ class Isam2Backend:
         centres = gtsam.utilities.extractPose3(est).reshape(-1, 12)[:, 9:]
         if not len(points) or not len(centres) or len(points) != len(point_keys):
             return [], []
-        from scipy.spatial import cKDTree
-
         distance, _ = cKDTree(centres).query(points)
         far = point_keys[~(distance <= cfg.max_depth)]
         self.far_tested += int(far.size)
