@@ -179,7 +179,6 @@ def compare_incremental_and_batch(
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(20)
     params.setRelativeErrorTol(1e-5)
-    iterations = 0
     solve_s, solve_iterations = [], []
     t0, c0 = time.perf_counter(), time.process_time()
     batch_est = gtsam.Values()
@@ -199,14 +198,13 @@ def compare_incremental_and_batch(
         batch_est = optimizer.optimize()
         solve_s.append(time.perf_counter() - t)
         solve_iterations.append(optimizer.iterations())
-        iterations += optimizer.iterations()
         values = batch_est
     batch_total = time.perf_counter() - t0
     batch_cpu = time.process_time() - c0
     batch_poses = {k: matrix_from_pose3(batch_est.atPose3(X(k))) for k in range(n)}
     summary(f"batch_total_s@{tag}", batch_total, "s")
     summary(f"batch_ms_per_update@{tag}", 1e3 * batch_total / n, "ms")
-    summary(f"batch_lm_iterations_per_solve@{tag}", iterations / n)
+    summary(f"batch_lm_iterations_per_solve@{tag}", sum(solve_iterations) / n)
     summary(f"batch_mean_pose_error@{tag}", mean_pose_error(batch_poses, scene.world_from_cam), "m")
     summary(f"isam2_vs_batch_ratio@{tag}", batch_total / isam_total)
     summary(f"isam2_vs_batch_cpu_ratio@{tag}", batch_cpu / isam_cpu)
