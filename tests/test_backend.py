@@ -685,17 +685,18 @@ def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
 # 95, 166, 250, 278 and 364 broke intermediate versions of those fixes (ties not applied by
 # optimize_more; a last keyframe left free until the next update, with a NaN covariance from QR;
 # a QR blow-up that named no variable for the recovery to act on, monocular).
-# VSLAM_FUZZ_SEEDS=N adds seeds 0..N-1 (a longer fuzz, on demand).
 _FUZZ_SEEDS = [1, 2, 3, 11, 21, 30, 34, 77, 95, 120, 123, 126, 128, 166, 250, 278, 364]
 
 
-@pytest.mark.parametrize(
-    "seed",
-    _FUZZ_SEEDS
-    + [s for s in range(int(os.environ.get("VSLAM_FUZZ_SEEDS", "0"))) if s not in _FUZZ_SEEDS],
-)
-def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
-    backend, config = _hostile_run(seed)
+def _with_fuzz_seeds(seeds: list[int]) -> list[int]:
+    """`seeds`, then 0..N-1 for VSLAM_FUZZ_SEEDS=N (a longer fuzz, on demand)."""
+    more = range(int(os.environ.get("VSLAM_FUZZ_SEEDS", "0")))
+    return seeds + [s for s in more if s not in seeds]
+
+
+def _assert_sound(backend: Isam2Backend, config: BackendConfig) -> None:
+    """What a fuzzed back end must still give: finite poses, a map that did not diverge, and
+    (full smoothing) a determined last keyframe."""
     poses = backend.poses()
     assert poses and all(np.isfinite(p).all() for p in poses.values())
     _, points = backend.landmarks()
@@ -708,6 +709,11 @@ def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
         except UndeterminedPoseError:
             pytest.fail("the last keyframe is not determined by the factors in the solver")
         assert np.isfinite(cov).all()
+
+
+@pytest.mark.parametrize("seed", _with_fuzz_seeds(_FUZZ_SEEDS))
+def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
+    _assert_sound(*_hostile_run(seed))
 
 
 def test_loose_keyframe_groups_are_tied_to_the_last_anchored_keyframe() -> None:
@@ -818,19 +824,6 @@ _KEYWORD_FUZZ_SEEDS = [3, 5, 12, 21, 25, 28, 29, 39, 52, 58, 75, 102, 152, 158, 
 _KEYWORD_FUZZ_SEEDS += [285, 521, 543, 556, 610, 625, 689, 740, 771]
 
 
-@pytest.mark.parametrize(
-    "seed",
-    _KEYWORD_FUZZ_SEEDS
-    + [
-        s
-        for s in range(int(os.environ.get("VSLAM_FUZZ_SEEDS", "0")))
-        if s not in _KEYWORD_FUZZ_SEEDS
-    ],
-)
+@pytest.mark.parametrize("seed", _with_fuzz_seeds(_KEYWORD_FUZZ_SEEDS))
 def test_hostile_keyword_arguments_never_break_the_back_end(seed: int) -> None:
-    backend, config = _hostile_keywords_run(seed)
-    assert all(np.isfinite(p).all() for p in backend.poses().values())
-    _, points = backend.landmarks()
-    assert np.isfinite(points).all() and np.all(np.abs(points) < 10 * config.max_depth)
-    if config.fixed_lag is None:
-        assert np.isfinite(backend.marginal_covariance(backend.keyframe_ids[-1])).all()
+    _assert_sound(*_hostile_keywords_run(seed))
