@@ -14,10 +14,10 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/vslam
-COPY pyproject.toml README.md ./
+COPY pyproject.toml constraints.txt README.md ./
 COPY vslam ./vslam
 COPY server ./server
-RUN pip install . && rm -rf build
+RUN pip install -c constraints.txt . && rm -rf build
 
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin vslam \
     && mkdir -p /data \
