@@ -5,7 +5,7 @@ Run it with `vslam serve` (see the README's "Service" section) or build the ASGI
     from server import Settings, create_app
     app = create_app(Settings(data_dir="/var/lib/vslam", workers=2))
 
-Imports are lazy: the worker processes import `server.worker` without loading FastAPI.
+Imports are lazy: the worker processes import `server.workers` without loading FastAPI.
 """
 
 from __future__ import annotations

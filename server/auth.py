@@ -11,7 +11,6 @@ import hmac
 import logging
 import re
 
-from fastapi import HTTPException, Request
 from fastapi.responses import JSONResponse
 from starlette.websockets import WebSocket
 
@@ -39,17 +38,6 @@ def token_ok(expected: str | None, headers: dict | object, query_token: str | No
         return True
     given = _presented(headers, query_token)
     return given is not None and hmac.compare_digest(given.encode(), expected.encode())
-
-
-def require_token(request: Request) -> None:
-    """FastAPI dependency: 401 unless the request carries the API token (when one is set)."""
-    expected = request.app.state.ctx.settings.token
-    if not token_ok(expected, request.headers, request.query_params.get("token")):
-        raise HTTPException(
-            status_code=401,
-            detail="missing or invalid API token (Authorization: Bearer <token>)",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
 
 
 async def deny(websocket: WebSocket, status: int, detail: str, code: str) -> None:

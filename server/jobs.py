@@ -244,7 +244,7 @@ class JobManager:
 
     # ------------------------------------------------------------------ workers
     def _spawn(self, slot: _Slot) -> None:
-        from server.worker import job_worker_main
+        from server.workers.job_process import job_worker_main
 
         parent_end, child_end = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(

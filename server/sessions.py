@@ -159,7 +159,7 @@ class LiveSession:
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
         ctx = mp.get_context("spawn")
-        from server.worker import session_worker_main
+        from server.workers.session_process import session_worker_main
 
         parent_end, child_end = ctx.Pipe(duplex=True)
         options = self.request.model_dump(exclude={"calibration"})

@@ -1,0 +1,43 @@
+"""Liveness and the API documentation.
+
+GET    /healthz                       (never needs the token)
+GET    /docs, /openapi.json
+"""
+
+from __future__ import annotations
+
+from typing import Any
+from urllib.parse import quote
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import JSONResponse, Response
+
+from server.api.deps import require_token
+
+router = APIRouter()
+
+
+@router.get("/healthz", tags=["service"])
+async def healthz(request: Request) -> dict[str, Any]:
+    """Liveness (never needs the token)."""
+    from vslam import __version__
+
+    ctx = getattr(request.app.state, "ctx", None)
+    return {
+        "status": "ok",
+        "version": __version__,
+        "workers_alive": ctx.jobs.workers_alive() if ctx else 0,
+    }
+
+
+@router.get("/openapi.json", include_in_schema=False, dependencies=[Depends(require_token)])
+async def openapi(request: Request) -> JSONResponse:
+    return JSONResponse(request.app.openapi())
+
+
+@router.get("/docs", include_in_schema=False, dependencies=[Depends(require_token)])
+async def docs(request: Request) -> Response:
+    token = request.query_params.get("token")
+    url = "/openapi.json" + (f"?token={quote(token, safe='')}" if token else "")
+    return get_swagger_ui_html(openapi_url=url, title="vslam API")

@@ -1,0 +1,416 @@
+"""Batch jobs: upload, list, status, cancel, delete, results and the events WebSocket.
+
+POST   /v1/jobs                       multipart: file=<zip>, options=<JSON JobOptions>
+                                      (mode "slam": stereo sequence; "sfm": image set)
+GET    /v1/jobs?limit=&offset=&state=&mode=
+GET    /v1/jobs/{id}
+POST   /v1/jobs/{id}/cancel
+DELETE /v1/jobs/{id}
+GET    /v1/jobs/{id}/trajectory?format=tum|kitti|euroc[&keyframes=true]
+GET    /v1/jobs/{id}/map.ply | /summary | /results.zip
+WS     /v1/jobs/{id}/events
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import uuid
+from contextlib import suppress
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.responses import FileResponse, JSONResponse, Response
+from pydantic import ValidationError
+from starlette.websockets import WebSocket, WebSocketDisconnect
+
+from server import db
+from server.api.deps import (
+    Ctx,
+    Job,
+    ServiceContext,
+    find_job,
+    job_or_404,
+    require_token,
+    upload_limits,
+)
+from server.api.errors import ERRORS, ApiError, errors_text
+from server.auth import authorize_websocket, deny
+from server.models import ErrorBody, JobList, JobMode, JobOut, JobState, job_out, results_kind
+from server.options import LAYOUT_PRESETS, JobOptions, pipeline_config
+from server.uploads import (
+    Limits,
+    UploadError,
+    extract_zip,
+    locate_images,
+    locate_sequence,
+    open_and_validate,
+    receive_upload,
+    relative_message,
+    remove_tree,
+    validate_images,
+)
+from server.workers.common import RESULTS_ZIP
+
+log = logging.getLogger(__name__)
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
+#: WebSockets authenticate in their handler (a refused handshake is answered before `accept`).
+streams = APIRouter(tags=["jobs"])
+
+_TRAJECTORY_FILES = {
+    "tum": ("trajectory_tum.txt", "text/plain"),
+    "kitti": ("trajectory_kitti.txt", "text/plain"),
+    "euroc": ("trajectory_euroc.csv", "text/csv"),
+}
+
+
+def _prepare_upload(staging: Path, options: JobOptions, limits: Limits) -> dict[str, Any]:
+    """Extract, locate and fully validate an upload (runs in a thread)."""
+    from vslam.io import SequenceError
+
+    dest = staging / "sequence"
+    extracted = extract_zip(staging / "upload.zip", dest, limits)
+    (staging / "upload.zip").unlink(missing_ok=True)
+    if options.mode == "sfm":
+        root = locate_images(dest)
+        try:
+            names = validate_images(root)
+        except SequenceError as exc:
+            raise ApiError(422, "invalid_images", relative_message(str(exc), dest)) from None
+        return {
+            "layout": "images",
+            "preset": None,
+            "frames": len(names),
+            "sequence_path": str(root.relative_to(staging)),
+            "extracted": extracted,
+        }
+    try:
+        root, layout = locate_sequence(dest)
+    except SequenceError as exc:
+        raise ApiError(422, "unknown_layout", relative_message(str(exc), dest)) from None
+    try:
+        frames, _ = open_and_validate(root, options.max_frames)
+    except (SequenceError, ValueError) as exc:
+        raise ApiError(422, "invalid_sequence", relative_message(str(exc), dest)) from None
+    preset = options.preset or LAYOUT_PRESETS.get(layout, "default")
+    try:
+        pipeline_config(options.model_dump(), preset)
+    except (ValueError, KeyError) as exc:
+        raise ApiError(422, "bad_options", f"invalid options: {exc}") from None
+    return {
+        "layout": layout,
+        "preset": preset,
+        "frames": frames,
+        "sequence_path": str(root.relative_to(staging)),
+        "extracted": extracted,
+    }
+
+
+_UPLOAD_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "Zip of a KITTI, EuRoC or vslam-folder sequence "
+                            "(mode slam) or of monocular images (mode sfm), at the root or "
+                            "inside one top-level folder.",
+                        },
+                        "options": {
+                            "type": "string",
+                            "description": "JSON JobOptions, e.g. "
+                            '{"preset": "kitti", "max_frames": 100, "backend": true, '
+                            '"keyframes": {"max_gap": 8}} or '
+                            '{"mode": "sfm", "matching": "exhaustive", "max_image_size": 1200}',
+                        },
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=JobOut,
+    openapi_extra=_UPLOAD_BODY,
+    responses={
+        **ERRORS,
+        400: {"model": ErrorBody, "description": "Not a zip, empty, unsafe member names."},
+        413: {"model": ErrorBody, "description": "Upload, uncompressed size or file count limit."},
+        415: {"model": ErrorBody, "description": "Not a multipart/form-data body."},
+        422: {
+            "model": ErrorBody,
+            "description": "Unknown layout, bad sequence, too few or corrupt images (sfm) or "
+            "bad options.",
+        },
+        429: {"model": ErrorBody, "description": "Too many queued jobs."},
+    },
+)
+async def submit_job(
+    request: Request, ctx: Ctx, limits: Annotated[Limits, Depends(upload_limits)]
+) -> JSONResponse:
+    """Upload a zipped sequence (or, with `"mode": "sfm"`, a zipped set of monocular images);
+    it is validated completely (every image decoded) before it is queued."""
+    settings = ctx.settings
+    queued = await asyncio.to_thread(ctx.store.count, db.QUEUED)
+    if queued >= settings.max_queued_jobs:
+        raise ApiError(429, "queue_full", f"{queued} jobs are queued; try again later")
+    job_id = uuid.uuid4().hex
+    staging = settings.uploads_dir / job_id
+    staging.mkdir(parents=True)
+    try:
+        upload = await receive_upload(
+            request.headers.get("content-type"),
+            request.headers.get("content-length"),
+            request.stream(),
+            staging / "upload.zip",
+            limits,
+        )
+        try:
+            options = JobOptions.model_validate_json(upload.options or "{}")
+        except ValidationError as exc:
+            raise ApiError(422, "bad_options", f"invalid options: {errors_text(exc)}") from None
+        async with ctx.validation:
+            prepared = await asyncio.to_thread(_prepare_upload, staging, options, limits)
+        job_dir = ctx.jobs.job_dir(job_id)
+        job_dir.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(staging, job_dir)
+        extracted = prepared["extracted"]
+        job = await asyncio.to_thread(
+            lambda: ctx.store.create(
+                job_id,
+                name=upload.filename,
+                layout=prepared["layout"],
+                preset=prepared["preset"],
+                options=options.model_dump(exclude_defaults=True),
+                sequence_path=prepared["sequence_path"],
+                frames_total=prepared["frames"],
+                input_bytes=upload.size,
+                input_files=extracted.files,
+                ignored_files=extracted.ignored,
+                mode=options.mode,
+            )
+        )
+    except UploadError as exc:
+        raise ApiError(exc.status, exc.code, exc.message) from None
+    finally:
+        remove_tree(staging)
+    ctx.jobs.wake()
+    log.info(
+        "job %s queued: %s job, %s, %s layout, %d frames, preset %s",
+        job_id,
+        options.mode,
+        upload.filename,
+        prepared["layout"],
+        prepared["frames"],
+        prepared["preset"],
+    )
+    return JSONResponse(job_out(job), status_code=202, headers={"Location": f"/v1/jobs/{job_id}"})
+
+
+@router.get("", response_model=JobList, responses=ERRORS)
+def list_jobs(
+    ctx: Ctx,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+    state: JobState | None = None,
+    mode: JobMode | None = None,
+) -> dict[str, Any]:
+    """Jobs, newest first (optionally only those in `state` / of `mode`)."""
+    items, total = ctx.store.list_jobs(limit=limit, offset=offset, state=state, mode=mode)
+    next_offset = offset + len(items) if offset + len(items) < total else None
+    return {
+        "items": [job_out(j) for j in items],
+        "total": total,
+        "limit": limit,
+        "offset": offset,
+        "next_offset": next_offset,
+    }
+
+
+@router.get("/{job_id}", response_model=JobOut, responses=ERRORS)
+def get_job(job: Job) -> dict[str, Any]:
+    """Status, progress, counts, timing and error message of a job."""
+    return job_out(job)
+
+
+@router.post(
+    "/{job_id}/cancel",
+    response_model=JobOut,
+    status_code=202,
+    responses={**ERRORS, 409: {"model": ErrorBody, "description": "The job already ended."}},
+)
+def cancel_job(job: Job, ctx: Ctx) -> JSONResponse:
+    """Cancel a queued job (at once) or a running one (it stops after the current frame; an SfM
+    job within about a second, or after feature matching when it is matching).
+    202 while the cancellation is under way, 200 if the job is already canceled."""
+    job_id = job["id"]
+    if job["state"] == db.CANCELED:
+        return JSONResponse(job_out(job), status_code=200)
+    if job["state"] in db.TERMINAL:
+        raise ApiError(409, "already_finished", f"job {job_id} already {job['state']}")
+    outcome = ctx.jobs.cancel(job_id)
+    job = job_or_404(job_id, ctx)  # read again
+    if outcome == "not_active" and job["state"] in (db.SUCCEEDED, db.FAILED):
+        raise ApiError(409, "already_finished", f"job {job_id} already {job['state']}")
+    return JSONResponse(job_out(job), status_code=200 if job["state"] == db.CANCELED else 202)
+
+
+@router.delete("/{job_id}", status_code=204, responses=ERRORS)
+def delete_job(job: Job, ctx: Ctx) -> Response:
+    """Delete a job and every file it has (a running job is stopped first)."""
+    job_id = job["id"]
+    ctx.viewers.close(job_id)
+    ctx.jobs.abort(job_id)
+    ctx.store.delete(job_id)
+    remove_tree(ctx.jobs.job_dir(job_id))
+    log.info("job %s deleted", job_id)
+    return Response(status_code=204)
+
+
+def result_file(ctx: ServiceContext, job: dict[str, Any], name: str) -> Path:
+    """A result file of a succeeded job, or of a failed SfM job whose partial results are kept
+    (its `results` is "partial"; its summary says complete=false)."""
+    job_id = job["id"]
+    if results_kind(job) is None:
+        raise ApiError(
+            409,
+            "no_results",
+            f"job {job_id} is {job['state']}; only a succeeded job (or a failed SfM job with "
+            "partial results) has results",
+        )
+    path = ctx.jobs.results_dir(job_id) / name
+    if not path.is_file():
+        raise ApiError(404, "not_found", f"job {job_id} has no {name}")
+    return path
+
+
+_RESULT_ERRORS = {
+    **ERRORS,
+    409: {"model": ErrorBody, "description": "The job has no results (not succeeded)."},
+}
+
+
+@router.get(
+    "/{job_id}/trajectory",
+    response_class=FileResponse,
+    responses={**_RESULT_ERRORS, 200: {"content": {"text/plain": {}}}},
+)
+def job_trajectory(
+    job: Job,
+    ctx: Ctx,
+    format: Literal["tum", "kitti", "euroc"] = "tum",  # noqa: A002
+    keyframes: bool = False,
+) -> FileResponse:
+    """The estimated trajectory (every frame, or only the keyframes in TUM format).
+
+    SfM jobs: one row per registered image, in image-name order; the TUM timestamp (and the
+    EuRoC one, in ns) is the image's index in that order, the scale arbitrary."""
+    if keyframes:
+        if format != "tum":
+            raise ApiError(422, "invalid_request", "keyframes=true is only available as tum")
+        if job["mode"] == "sfm":
+            raise ApiError(422, "invalid_request", "keyframes=true applies to SLAM jobs only")
+        name, media = "keyframes_tum.txt", "text/plain"
+    else:
+        name, media = _TRAJECTORY_FILES[format]
+    path = result_file(ctx, job, name)
+    return FileResponse(path, media_type=media, filename=f"{job['id']}_{name}")
+
+
+@router.get("/{job_id}/map.ply", response_class=FileResponse, responses=_RESULT_ERRORS)
+def job_map(job: Job, ctx: Ctx) -> FileResponse:
+    """The landmark map (SfM: the 3D points, with colours) as a binary PLY point cloud."""
+    path = result_file(ctx, job, "map.ply")
+    return FileResponse(
+        path, media_type="application/octet-stream", filename=f"{job['id']}_map.ply"
+    )
+
+
+@router.get("/{job_id}/summary", responses=_RESULT_ERRORS)
+def job_summary(job: Job, ctx: Ctx) -> FileResponse:
+    """summary.json: counts, fps, stage timings; ATE/RPE/drift when there is ground truth.
+    SfM jobs: `status`, `complete`, `registered_images`, `total_images`, `unregistered_images`
+    (with reasons), `mean_reprojection_error_px`, cameras, timings."""
+    return FileResponse(result_file(ctx, job, "summary.json"), media_type="application/json")
+
+
+@router.get("/{job_id}/results.zip", response_class=FileResponse, responses=_RESULT_ERRORS)
+def job_results(job: Job, ctx: Ctx) -> FileResponse:
+    """Everything `vslam run` writes (plus the EuRoC trajectory), zipped; for SfM jobs what
+    `vslam sfm` writes, including the COLMAP model in `sparse/0/`."""
+    path = result_file(ctx, job, RESULTS_ZIP)
+    return FileResponse(path, media_type="application/zip", filename=f"{job['id']}_results.zip")
+
+
+async def _until_disconnect(websocket: WebSocket) -> None:
+    """Read (and ignore) what the client sends until it disconnects."""
+    with suppress(WebSocketDisconnect, RuntimeError):
+        while (await websocket.receive())["type"] != "websocket.disconnect":
+            pass
+
+
+@streams.websocket("/v1/jobs/{job_id}/events")
+async def job_events(websocket: WebSocket, job_id: str) -> None:
+    """Job events: first `{"type": "state", "job": ...}` (the current record), then `progress`,
+    `pose`, `keyframe`, `map`, `lost` and `state` events; closed after the terminal state.
+    SfM jobs send `progress` (`stage`, `fraction`, `frames_total`) and `state` events only."""
+    if not await authorize_websocket(websocket):
+        return
+    ctx: ServiceContext = websocket.app.state.ctx
+    if await asyncio.to_thread(find_job, ctx, job_id) is None:
+        await deny(websocket, 404, f"no job {job_id!r}", "not_found")
+        return
+    sub = ctx.hub.subscribe(job_id)  # before reading the state: no event falls in between
+    watcher: asyncio.Task | None = None
+    try:
+        await websocket.accept()
+        job = await asyncio.to_thread(ctx.store.get, job_id)
+        if job is None:
+            await websocket.close(1000, "job deleted")
+            return
+        await websocket.send_json({"type": "state", "job": job_out(job)})
+        if job["state"] in db.TERMINAL:
+            await websocket.close(1000)
+            return
+        watcher = asyncio.create_task(_until_disconnect(websocket))
+        while True:
+            getter = asyncio.ensure_future(sub.queue.get())
+            done, _ = await asyncio.wait(
+                {getter, watcher}, timeout=1.0, return_when=asyncio.FIRST_COMPLETED
+            )
+            if watcher in done:
+                getter.cancel()
+                return
+            if getter not in done:  # quiet: make sure the job did not end unnoticed
+                getter.cancel()
+                job = await asyncio.to_thread(ctx.store.get, job_id)
+                if job is None or job["state"] in db.TERMINAL:
+                    if job is not None:
+                        await websocket.send_json({"type": "state", "job": job_out(job)})
+                    await websocket.close(1000)
+                    return
+                continue
+            event = getter.result()
+            await websocket.send_json(event)
+            if event.get("type") == "state" and event["job"]["state"] in db.TERMINAL:
+                await websocket.close(1000)
+                return
+    except (WebSocketDisconnect, RuntimeError, OSError):
+        pass
+    finally:
+        ctx.hub.unsubscribe(sub)
+        if watcher is not None:
+            watcher.cancel()

@@ -1,0 +1,130 @@
+"""What every worker process shares: the start-up, the "server is gone" signal, the JSON of
+pipeline events, and publishing a results folder in one step."""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import tempfile
+import traceback
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+#: Written next to what `vslam.outputs.write_outputs` writes (`OUTPUT_FILES`).
+EUROC_FILE = "trajectory_euroc.csv"
+RESULTS_ZIP = "results.zip"
+
+
+class ParentGone(Exception):
+    """The server process is gone (pipe broken or re-parented)."""
+
+
+def init_process(log_level: str) -> None:
+    """Set up a freshly spawned worker: logging at `log_level`, SIGINT ignored."""
+    # Ctrl-C in a terminal goes to the whole process group: the server handles it and stops us.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.basicConfig(
+        level=getattr(logging, log_level.upper(), logging.INFO),
+        format="%(levelname)s %(name)s[%(process)d]: %(message)s",
+    )
+
+
+def pose_payload(world_from_cam: np.ndarray, timestamp: float) -> dict[str, Any]:
+    """A pose as a 4x4 nested list (world_from_cam) and as a TUM row."""
+    from vslam.geometry import quat_xyzw_from_matrix
+
+    T = np.asarray(world_from_cam, dtype=np.float64)
+    q = quat_xyzw_from_matrix(T[:3, :3])
+    t = T[:3, 3]
+    return {
+        "world_from_cam": T.tolist(),
+        "tum": [float(timestamp), *map(float, t), *map(float, q)],
+    }
+
+
+def event_payload(event: object) -> dict[str, Any] | None:
+    """JSON-ready dict of a pipeline event (None for events not forwarded)."""
+    from vslam.pipeline import FrameTracked, KeyframeAdded, MapUpdated, TrackingLost
+
+    if isinstance(event, FrameTracked):
+        return {
+            "type": "pose",
+            "index": int(event.index),
+            "timestamp": float(event.timestamp),
+            "status": event.status,
+            "keyframe": bool(event.is_keyframe),
+            "inliers": int(event.num_inliers),
+            "fps": float(event.fps),
+            **pose_payload(event.world_from_cam, event.timestamp),
+        }
+    if isinstance(event, KeyframeAdded):
+        return {
+            "type": "keyframe",
+            "index": int(event.index),
+            "observations": int(event.num_observations),
+            "new_landmarks": len(event.new_landmark_ids),
+            "world_from_cam": np.asarray(event.world_from_cam).tolist(),
+        }
+    if isinstance(event, MapUpdated):
+        return {
+            "type": "map",
+            "keyframes": {
+                str(k): np.asarray(v).tolist() for k, v in sorted(event.keyframe_poses.items())
+            },
+            "active_landmarks": len(event.landmark_ids),
+            "update_ms": float(event.update_ms),
+        }
+    if isinstance(event, TrackingLost):
+        return {
+            "type": "lost",
+            "index": int(event.index),
+            "timestamp": float(event.timestamp),
+            "reason": event.reason,
+        }
+    return None
+
+
+def zip_results(folder: Path) -> None:
+    """results.zip of every result file (subfolders too, e.g. an SfM job's `sparse/0/`), written
+    under a temporary name then renamed. Hidden files and folders are left out."""
+    files = sorted(
+        p
+        for p in folder.rglob("*")
+        if p.is_file()
+        and not any(part.startswith(".") for part in p.relative_to(folder).parts)
+        and p.relative_to(folder).as_posix() != RESULTS_ZIP
+    )
+    fd, tmp = tempfile.mkstemp(prefix=".results.", suffix=".zip", dir=folder)
+    os.close(fd)
+    try:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for path in files:
+                zf.write(path, arcname=path.relative_to(folder).as_posix())
+        os.replace(tmp, folder / RESULTS_ZIP)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def publish_results(work: Path, results: Path) -> None:
+    """Zip `work` and rename it to `results` (which then appears complete, in one step)."""
+    zip_results(work)
+    if results.exists():
+        shutil.rmtree(results)
+    os.replace(work, results)
+
+
+def internal_failure(job_id: str, exc: Exception, job_root: Path) -> tuple[str, str, dict]:
+    """The (state, error, fields) of a job that hit an unexpected error (logged with its trace;
+    paths in the message are made relative to the job folder)."""
+    from server.uploads import relative_message
+
+    log.error("job %s failed:\n%s", job_id, traceback.format_exc())
+    message = relative_message(f"{type(exc).__name__}: {exc}", job_root)
+    return "failed", f"internal error: {message}", {}

@@ -1,0 +1,150 @@
+"""The live-session worker process: one `Pipeline` fed frame by frame (see `server.workers`)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import time
+import traceback
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.workers.common import event_payload, init_process
+
+log = logging.getLogger(__name__)
+
+
+def _decode(data: bytes, what: str) -> np.ndarray:
+    import cv2
+
+    buf = np.frombuffer(data, dtype=np.uint8)
+    try:
+        img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if buf.size else None
+    except cv2.error as exc:  # e.g. over OPENCV_IO_MAX_IMAGE_PIXELS
+        raise ValueError(f"{what} image cannot be decoded ({str(exc).strip()[-120:]})") from None
+    if img is None or img.size == 0:
+        raise ValueError(f"{what} image is not a decodable PNG or JPEG")
+    return img
+
+
+def _snapshot(pipeline: Any, what: str, processed: int) -> bytes:
+    from vslam.io import write_euroc, write_kitti, write_ply, write_tum
+
+    with tempfile.TemporaryDirectory(prefix="vslam-session-") as tmp:
+        path = Path(tmp) / "out"
+        if processed == 0:
+            poses = np.zeros((0, 4, 4))
+            stamps = np.zeros(0)
+            points = np.zeros((0, 3))
+            grey = np.zeros(0, dtype=np.uint8)
+        else:
+            result = pipeline.finish(complete=False)
+            poses, stamps = result.world_from_cam, result.timestamps
+            finite = np.isfinite(result.landmarks).all(axis=1)
+            points, grey = result.landmarks[finite], result.landmark_colors[finite]
+        if what == "tum":
+            write_tum(path, poses, stamps)
+        elif what == "kitti":
+            write_kitti(path, poses)
+        elif what == "euroc":
+            write_euroc(path, poses, stamps)
+        elif what == "map":
+            colors = np.repeat(grey[:, None], 3, axis=1).astype(np.uint8)
+            write_ply(path, points, colors)
+        else:
+            raise ValueError(f"unknown snapshot {what!r}")
+        return path.read_bytes()
+
+
+def session_worker_main(
+    conn: Connection, calibration: dict[str, Any], options: dict[str, Any], log_level: str = "info"
+) -> None:
+    """Entry point of a live-session process (see the module docstring)."""
+    init_process(log_level)
+    parent = os.getppid()
+    try:
+        from server.options import Calibration, pipeline_config
+        from vslam.frames import StereoFrame
+        from vslam.pipeline import Pipeline
+
+        camera = Calibration(**calibration).camera()
+        pipeline = Pipeline(camera, pipeline_config(options, options.get("preset") or "default"))
+    except Exception as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    events: list[dict[str, Any]] = []
+    pipeline.subscribe(lambda ev: events.append(event_payload(ev) or {}))
+    conn.send(("ready", os.getpid()))
+    processed = 0
+    keyframes = 0
+    landmarks = 0
+    last_t: float | None = None
+    while True:
+        try:
+            if not conn.poll(1.0):
+                if os.getppid() != parent:
+                    return
+                continue
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        kind = message[0]
+        if kind == "stop":
+            return
+        try:
+            if kind == "frame":
+                _, seq, timestamp, left_bytes, right_bytes = message
+                t0 = time.perf_counter()
+                try:
+                    left = _decode(left_bytes, "left")
+                    right = _decode(right_bytes, "right")
+                    if last_t is not None and timestamp <= last_t:
+                        raise ValueError(
+                            f"timestamp {timestamp} is not after the previous frame's {last_t}"
+                        )
+                    frame = StereoFrame(
+                        index=processed, timestamp=timestamp, left=left, right=right
+                    )
+                    t_decoded = time.perf_counter()
+                    events.clear()
+                    pipeline.process(frame)
+                except ValueError as exc:
+                    error = {"type": "error", "frame": seq, "error": str(exc)}
+                    conn.send(("frame", {"reply": error, "events": []}))
+                    continue
+                processed += 1
+                last_t = timestamp
+                t1 = time.perf_counter()
+                pose = next((e for e in events if e.get("type") == "pose"), None)
+                extra = [e for e in events if e.get("type") in ("map", "keyframe", "lost")]
+                keyframes += sum(1 for e in extra if e["type"] == "keyframe")
+                landmarks += sum(e.get("new_landmarks", 0) for e in extra)
+                reply = {
+                    "type": "pose",
+                    "frame": seq,
+                    **(pose or {}),
+                    "decode_ms": round(1e3 * (t_decoded - t0), 3),
+                    "process_ms": round(1e3 * (t1 - t_decoded), 3),
+                    "keyframes": keyframes,
+                    "landmarks": landmarks,
+                }
+                conn.send(("frame", {"reply": reply, "events": extra}))
+            elif kind == "snapshot":
+                conn.send(("snapshot", _snapshot(pipeline, message[1], processed)))
+        except (BrokenPipeError, EOFError, OSError):
+            return
+        except Exception as exc:  # a bug must not kill the session silently
+            log.error("session worker: %s", traceback.format_exc())
+            error = {"type": "error", "error": f"internal error: {type(exc).__name__}: {exc}"}
+            try:
+                if kind == "frame":
+                    error["frame"] = message[1]
+                    conn.send(("frame", {"reply": error, "events": []}))
+                else:
+                    conn.send(("error", error["error"]))
+            except OSError:
+                return
