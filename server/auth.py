@@ -9,19 +9,11 @@ from __future__ import annotations
 
 import hmac
 import logging
-import re
 
 from fastapi.responses import JSONResponse
 from starlette.websockets import WebSocket
 
 log = logging.getLogger(__name__)
-
-_REDACT = re.compile(r"(?i)([?&]token=)[^&\s\"]*")
-
-
-def redact(text: str) -> str:
-    """`text` with every `token=` query value replaced by `***` (for access logs)."""
-    return _REDACT.sub(r"\1***", text)
 
 
 def _presented(headers: dict | object, query_token: str | None) -> str | None:

@@ -4,6 +4,7 @@ zips of sequences, polling with deadlines."""
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
 import signal
@@ -12,12 +13,13 @@ import subprocess
 import sys
 import time
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import cv2
 import httpx
+from websockets.sync.client import connect
 
 
 def free_port() -> int:
@@ -83,12 +85,14 @@ class ServiceProcess:
         workers: int = 2,
         env: dict[str, str] | None = None,
         log_path: Path | None = None,
+        log_level: str = "warning",
     ) -> None:
         self.data_dir = Path(data_dir)
         self.token = token
         self.workers = workers
         self.extra_env = dict(env or {})
         self.log_path = log_path or self.data_dir.parent / f"{self.data_dir.name}.log"
+        self.log_level = log_level
         self.proc: subprocess.Popen | None = None
         self.port = 0
 
@@ -128,7 +132,7 @@ class ServiceProcess:
             "--workers",
             str(self.workers),
             "--log-level",
-            "warning",
+            self.log_level,
         ]
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = self.log_path.open("ab")
@@ -169,6 +173,61 @@ class ServiceProcess:
         assert self.proc is not None
         self.proc.kill()
         self.proc.wait(timeout=10)
+
+
+# ---------------------------------------------------------------------------- clients
+def submit(client: httpx.Client, data: bytes, options: dict | None = None, name: str = "s.zip"):
+    files = {"file": (name, data, "application/zip")}
+    form = {"options": json.dumps(options)} if options is not None else None
+    return client.post("/v1/jobs", files=files, data=form)
+
+
+def get_job(client: httpx.Client, job_id: str) -> dict:
+    r = client.get(f"/v1/jobs/{job_id}")
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def wait_state(client: httpx.Client, job_id: str, states: set[str], timeout: float = 120.0):
+    return wait_for(
+        lambda: (j := get_job(client, job_id))["state"] in states and j,
+        timeout,
+        f"job {job_id} to reach {sorted(states)}",
+    )
+
+
+def wait_running(client: httpx.Client, job_id: str, timeout: float = 120.0) -> dict:
+    """Until the job runs and has processed at least one frame."""
+    return wait_for(
+        lambda: (
+            (j := get_job(client, job_id))["state"] == "running"
+            and j["progress"]["frames_done"] > 0
+            and j
+        ),
+        timeout,
+        f"job {job_id} to be running",
+    )
+
+
+def ws_connect(url: str, token: str | None = None, **kwargs):
+    headers = {"Authorization": f"Bearer {token}"} if token else None
+    return connect(
+        url, additional_headers=headers, proxy=None, max_size=None, compression=None, **kwargs
+    )
+
+
+def ws_messages(ws, timeout: float = 120.0) -> Iterator[dict]:
+    """JSON messages until the server closes the socket."""
+    from websockets.exceptions import ConnectionClosedOK
+
+    deadline = time.monotonic() + timeout
+    while True:
+        remaining = deadline - time.monotonic()
+        assert remaining > 0, "no close from the server before the deadline"
+        try:
+            yield json.loads(ws.recv(timeout=remaining))
+        except ConnectionClosedOK:
+            return
 
 
 # ---------------------------------------------------------------------------- zips

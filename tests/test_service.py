@@ -30,15 +30,20 @@ from conftest import require_data
 from service_helpers import (
     ServiceProcess,
     child_pids,
+    get_job,
     pid_alive,
     ping_pong_sequence,
+    submit,
     wait_for,
+    wait_running,
+    wait_state,
+    ws_connect,
+    ws_messages,
     zip_folder,
     zip_members,
 )
 from typer.testing import CliRunner
 from websockets.exceptions import InvalidStatus
-from websockets.sync.client import connect
 
 from server.sessions import encode_frame
 from server.settings import is_loopback
@@ -101,63 +106,9 @@ def client(server: ServiceProcess) -> Iterator[httpx.Client]:
         yield c
 
 
-def submit(client: httpx.Client, data: bytes, options: dict | None = None, name: str = "s.zip"):
-    files = {"file": (name, data, "application/zip")}
-    form = {"options": json.dumps(options)} if options is not None else None
-    return client.post("/v1/jobs", files=files, data=form)
-
-
-def get_job(client: httpx.Client, job_id: str) -> dict:
-    r = client.get(f"/v1/jobs/{job_id}")
-    assert r.status_code == 200, r.text
-    return r.json()
-
-
-def wait_state(client: httpx.Client, job_id: str, states: set[str], timeout: float = 120.0):
-    return wait_for(
-        lambda: (j := get_job(client, job_id))["state"] in states and j,
-        timeout,
-        f"job {job_id} to reach {sorted(states)}",
-    )
-
-
-def wait_running(client: httpx.Client, job_id: str, timeout: float = 120.0) -> dict:
-    """Until the job runs and has processed at least one frame."""
-    return wait_for(
-        lambda: (
-            (j := get_job(client, job_id))["state"] == "running"
-            and j["progress"]["frames_done"] > 0
-            and j
-        ),
-        timeout,
-        f"job {job_id} to be running",
-    )
-
-
 def assert_healthy(svc: ServiceProcess) -> None:
     r = httpx.get(f"{svc.url}/healthz", timeout=10, trust_env=False)
     assert r.status_code == 200 and r.json()["status"] == "ok"
-
-
-def ws_connect(url: str, token: str | None = None, **kwargs):
-    headers = {"Authorization": f"Bearer {token}"} if token else None
-    return connect(
-        url, additional_headers=headers, proxy=None, max_size=None, compression=None, **kwargs
-    )
-
-
-def ws_messages(ws, timeout: float = 120.0) -> Iterator[dict]:
-    """JSON messages until the server closes the socket."""
-    from websockets.exceptions import ConnectionClosedOK
-
-    deadline = time.monotonic() + timeout
-    while True:
-        remaining = deadline - time.monotonic()
-        assert remaining > 0, "no close from the server before the deadline"
-        try:
-            yield json.loads(ws.recv(timeout=remaining))
-        except ConnectionClosedOK:
-            return
 
 
 def calibration(seq: Path) -> dict:
@@ -241,7 +192,7 @@ def test_serve_refuses_a_public_host_without_a_token(monkeypatch: pytest.MonkeyP
 
 
 def test_tokens_in_query_strings_are_masked_in_the_access_log() -> None:
-    from vslam.commands.serve import _RedactTokens
+    from server.logs import RedactTokens
 
     record = logging.LogRecord(
         "uvicorn.access",
@@ -252,7 +203,7 @@ def test_tokens_in_query_strings_are_masked_in_the_access_log() -> None:
         ("127.0.0.1:5000", "GET", f"/v1/jobs/x/events?a=1&token={TOKEN}&b=2", "1.1", 101),
         None,
     )
-    assert _RedactTokens().filter(record)
+    assert RedactTokens().filter(record)
     assert TOKEN not in record.getMessage()
     assert "?a=1&token=***&b=2" in record.getMessage()
 

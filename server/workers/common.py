@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from server.logs import redact_root_handlers
+
 log = logging.getLogger(__name__)
 
 #: Written next to what `vslam.outputs.write_outputs` writes (`OUTPUT_FILES`).
@@ -34,6 +36,7 @@ def init_process(log_level: str) -> None:
         level=getattr(logging, log_level.upper(), logging.INFO),
         format="%(levelname)s %(name)s[%(process)d]: %(message)s",
     )
+    redact_root_handlers()
 
 
 def pose_payload(world_from_cam: np.ndarray, timestamp: float) -> dict[str, Any]:

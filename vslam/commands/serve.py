@@ -3,21 +3,11 @@
 from __future__ import annotations
 
 import logging
+import logging.config
 from pathlib import Path
 from typing import Annotated
 
 import typer
-
-
-class _RedactTokens(logging.Filter):
-    """Masks `?token=` values in uvicorn's access log lines."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        from server.auth import redact
-
-        if isinstance(record.args, tuple):
-            record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
-        return True
 
 
 def register(app: typer.Typer) -> None:
@@ -77,11 +67,11 @@ def register(app: typer.Typer) -> None:
                 err=True,
             )
             raise typer.Exit(2)
+        from server.logs import log_config
+
         level = settings.log_level.lower()
-        logging.basicConfig(
-            level=getattr(logging, level.upper(), logging.INFO),
-            format="%(levelname)s %(name)s: %(message)s",
-        )
+        logging_config = log_config(level)  # tokens in URLs masked on every handler
+        logging.config.dictConfig(logging_config)
         if not is_loopback(settings.host) and settings.token is None:
             logging.getLogger("vslam.serve").warning(
                 "serving on %s WITHOUT authentication (--insecure)", settings.host
@@ -90,9 +80,9 @@ def register(app: typer.Typer) -> None:
 
         from server.app import create_app
 
-        logging.getLogger("uvicorn.access").addFilter(_RedactTokens())
         uvicorn.run(
             create_app(settings),
+            log_config=logging_config,
             host=settings.host,
             port=settings.port,
             log_level=level,
