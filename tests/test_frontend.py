@@ -395,8 +395,13 @@ def test_tracker_never_raises_on_bad_first_frames() -> None:
     scene = TwoPlaneScene(seed=12)
     blank = np.zeros((H, W), np.uint8)
     frames = [StereoFrame(0, 0.0, blank, blank), scene.frame(1, 0.0), scene.frame(2, 0.1)]
-    _, res = _run_scene(frames)
-    assert [r.status for r in res] == ["lost", "initialized", "tracking"]
+    tracker, res = _run_scene(frames[:1])
+    assert res[0].status == "not_initialized" and res[0].world_from_cam is None
+    assert res[0].cam_from_world is None and not tracker.initialized
+    assert tracker.world_from_cam is None  # no pose until a frame starts the map
+    res += [tracker.process(f) for f in frames[1:]]
+    assert [r.status for r in res] == ["not_initialized", "initialized", "tracking"]
+    np.testing.assert_allclose(res[1].world_from_cam, np.eye(4))  # the map starts here
 
 
 def test_update_map_rebases_pose_and_landmarks() -> None:

@@ -143,8 +143,8 @@ def run(
             left_paths = getattr(seq, "left_paths", None)
             image_names = (
                 [
-                    str(Path(left_paths[row]).resolve().relative_to(sequence.resolve()))
-                    for row in result.keyframe_indices.tolist()
+                    str(Path(left_paths[frame]).resolve().relative_to(sequence.resolve()))
+                    for frame in result.frame_indices[result.keyframe_indices].tolist()
                 ]
                 if left_paths is not None
                 else None

@@ -58,14 +58,16 @@ def build_summary(
         "keyframes": len(result.keyframe_indices),
         "landmarks": len(result.landmark_ids),
         "lost_frames": [int(i) for i in result.lost_frames],
+        "uninitialized_frames": [int(i) for i in result.uninitialized_frames],
         "fps": round(float(result.fps), 3),
         "timings_ms_per_frame": {k: round(float(v), 3) for k, v in result.timings_ms.items()},
     }
     if groundtruth is not None:
         gt = np.asarray(groundtruth)
         n = len(result.world_from_cam)
-        if len(gt) >= n and n >= 3:
-            summary["evaluation"] = evaluate(result.world_from_cam, gt[:n], mode="se3")
+        rows = result.frame_indices  # frames before the map started have no pose
+        if n >= 3 and rows.min() >= 0 and rows.max() < len(gt):
+            summary["evaluation"] = evaluate(result.world_from_cam, gt[rows], mode="se3")
         else:
             summary["evaluation"] = None
             log.warning("ground truth has %d poses for %d frames; not evaluated", len(gt), n)

@@ -39,10 +39,13 @@ def init_process(log_level: str) -> None:
     redact_root_handlers()
 
 
-def pose_payload(world_from_cam: np.ndarray, timestamp: float) -> dict[str, Any]:
-    """A pose as a 4x4 nested list (world_from_cam) and as a TUM row."""
+def pose_payload(world_from_cam: np.ndarray | None, timestamp: float) -> dict[str, Any]:
+    """A pose as a 4x4 nested list (world_from_cam) and as a TUM row (both None without a
+    pose: a frame before the map started)."""
     from vslam.geometry import quat_xyzw_from_matrix
 
+    if world_from_cam is None:
+        return {"world_from_cam": None, "tum": None}
     T = np.asarray(world_from_cam, dtype=np.float64)
     q = quat_xyzw_from_matrix(T[:3, :3])
     t = T[:3, 3]

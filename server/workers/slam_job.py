@@ -164,7 +164,7 @@ def run_slam_job(
         if viewer is not None and result.complete:
             shown = _show_result(viewer, result)
         fields = {
-            "frames_done": len(result.timestamps),
+            "frames_done": len(result.timestamps) + len(result.uninitialized_frames),
             "frames_total": total,
             "fps": round(float(result.fps), 3),
             "keyframes": len(result.keyframe_indices),

@@ -7,9 +7,11 @@ world positions, drop outliers, decide on a keyframe. At a keyframe: report the 
 monocular) observations of the tracked inliers, detect new corners in empty grid cells,
 stereo-match and triangulate them and register them as new landmarks.
 
-On too few inliers the frame is "lost" (pose = motion prior); following frames first try to
-re-track the last good frame's landmarks, then start a new map segment from the current stereo
-pair at the predicted pose ("reinitialized").
+Until a frame can start the map (enough triangulated stereo corners), frames are
+"not_initialized" and have no pose; the first frame that can defines the world frame. On too few
+inliers later on the frame is "lost" (pose = motion prior); following frames first try to re-track
+the last good frame's landmarks, then start a new map segment from the current stereo pair at the
+predicted pose ("reinitialized").
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from vslam.geometry.se3 import invert_se3, make_se3, transform_points
 
 logger = logging.getLogger(__name__)
 
-Status = Literal["initialized", "tracking", "lost", "reinitialized"]
+Status = Literal["not_initialized", "initialized", "tracking", "lost", "reinitialized"]
 
 _MAX_KF_HISTORY = 500
 
@@ -55,9 +57,11 @@ class FrameResult:
 
     Attributes:
         index: frame index. timestamp: seconds.
-        world_from_cam: (4, 4) float64 front-end pose estimate of the left camera.
-        status: ``"initialized"`` (first map), ``"tracking"``, ``"lost"`` (pose = motion prior)
-            or ``"reinitialized"`` (new map segment placed at the predicted pose).
+        world_from_cam: (4, 4) float64 front-end pose estimate of the left camera; None while
+            ``status`` is ``"not_initialized"``.
+        status: ``"not_initialized"`` (no map yet: the frame could not start one, no pose),
+            ``"initialized"`` (first map), ``"tracking"``, ``"lost"`` (pose = motion prior) or
+            ``"reinitialized"`` (new map segment placed at the predicted pose).
         is_keyframe: the frame is a keyframe (observations and new landmarks are filled).
         num_tracked: landmarks KLT-tracked into this frame (before RANSAC).
         num_inliers: pose inliers (landmarks kept).
@@ -83,7 +87,7 @@ class FrameResult:
 
     index: int
     timestamp: float
-    world_from_cam: NDArray[np.float64]
+    world_from_cam: NDArray[np.float64] | None
     status: Status
     is_keyframe: bool
     num_tracked: int
@@ -102,9 +106,9 @@ class FrameResult:
     num_landmarks: int = 0
 
     @property
-    def cam_from_world(self) -> NDArray[np.float64]:
-        """(4, 4) inverse of ``world_from_cam``."""
-        return invert_se3(self.world_from_cam)
+    def cam_from_world(self) -> NDArray[np.float64] | None:
+        """(4, 4) inverse of ``world_from_cam`` (None without a pose)."""
+        return None if self.world_from_cam is None else invert_se3(self.world_from_cam)
 
 
 @dataclass
@@ -186,8 +190,13 @@ class StereoTracker:
 
     # ------------------------------------------------------------------ properties
     @property
+    def initialized(self) -> bool:
+        """A frame has started the map (frames before it had no pose)."""
+        return self._initialized
+
+    @property
     def world_from_cam(self) -> NDArray[np.float64] | None:
-        """(4, 4) pose of the last processed frame (None before the first frame)."""
+        """(4, 4) pose of the last processed frame (None before the map started)."""
         return None if self._T_prev is None else self._T_prev.copy()
 
     @property
@@ -209,10 +218,12 @@ class StereoTracker:
     def process(self, frame: StereoFrame) -> FrameResult:
         """Process one rectified stereo frame; never raises on a bad image.
 
+        A frame the front end cannot use is "lost", or "not_initialized" before the map started.
+
         Args:
             frame: the next frame (indices should increase).
         Returns:
-            :class:`FrameResult` (a pose for every frame).
+            :class:`FrameResult` (a pose for every frame once the map has started).
         """
         t0 = time.perf_counter()
         timings = {"detect": 0.0, "stereo": 0.0, "track": 0.0, "ransac": 0.0}
@@ -220,10 +231,18 @@ class StereoTracker:
         try:
             result = self._process(frame, predicted, timings)
         except (cv2.error, np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
-            logger.warning("frame %d: front end failed (%s); marking lost", frame.index, exc)
-            result = self._mark_lost(frame, predicted, 0, 0, timings)
+            logger.warning("frame %d: front end failed (%s)", frame.index, exc)
+            result = self._unusable(frame, predicted, timings)
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return result
+
+    def _unusable(
+        self, frame: StereoFrame, predicted: NDArray[np.float64], timings: dict[str, float]
+    ) -> FrameResult:
+        """A frame nothing could be measured in: lost, or not initialised before the map."""
+        if not self._initialized:
+            return self._not_initialized(frame, timings)
+        return self._mark_lost(frame, predicted, 0, 0, timings)
 
     def _process(
         self, frame: StereoFrame, predicted: NDArray[np.float64], timings: dict[str, float]
@@ -293,6 +312,20 @@ class StereoTracker:
         while len(self._kf_poses) > _MAX_KF_HISTORY:
             self._kf_poses.popitem(last=False)
         return prev, odom
+
+    def _not_initialized(self, frame: StereoFrame, timings: dict[str, float]) -> FrameResult:
+        """A frame before the map: no pose, nothing kept (the next frame tries to start it)."""
+        return FrameResult(
+            index=frame.index,
+            timestamp=frame.timestamp,
+            world_from_cam=None,
+            status="not_initialized",
+            is_keyframe=False,
+            num_tracked=0,
+            num_inliers=0,
+            timings_ms=timings,
+            segment=self._segment,
+        )
 
     def _mark_lost(
         self,
@@ -385,19 +418,7 @@ class StereoTracker:
         if len(lm) < self.config.min_init_landmarks:
             logger.info("frame %d: initialisation failed (%d landmarks)", frame.index, len(lm))
             if not self._initialized:
-                # Nothing to keep: stay uninitialised, hold the pose.
-                self._push_pose(world_from_cam, frame.timestamp)
-                return FrameResult(
-                    index=frame.index,
-                    timestamp=frame.timestamp,
-                    world_from_cam=world_from_cam.copy(),
-                    status="lost",
-                    is_keyframe=False,
-                    num_tracked=0,
-                    num_inliers=0,
-                    timings_ms=timings,
-                    segment=self._segment,
-                )
+                return self._not_initialized(frame, timings)
             return self._mark_lost(frame, world_from_cam, 0, 0, timings)
         if self._initialized:
             self._segment += 1

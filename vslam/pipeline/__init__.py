@@ -8,7 +8,13 @@ from vslam.pipeline.events import (
     MapUpdated,
     TrackingLost,
 )
-from vslam.pipeline.pipeline import Pipeline, PipelineConfig, PipelineResult, run_sequence
+from vslam.pipeline.pipeline import (
+    NoMapError,
+    Pipeline,
+    PipelineConfig,
+    PipelineResult,
+    run_sequence,
+)
 
 __all__ = [
     "Event",
@@ -16,6 +22,7 @@ __all__ = [
     "FrameTracked",
     "KeyframeAdded",
     "MapUpdated",
+    "NoMapError",
     "Pipeline",
     "PipelineConfig",
     "PipelineResult",

@@ -18,8 +18,9 @@ class FrameTracked:
 
     Attributes:
         index: frame index. timestamp: seconds.
-        world_from_cam: (4, 4) float64 pose of the left camera (best current estimate).
-        status: "initialized" | "tracking" | "lost" | "reinitialized".
+        world_from_cam: (4, 4) float64 pose of the left camera (best current estimate); None
+            when status is "not_initialized" (no map yet, so no pose).
+        status: "not_initialized" | "initialized" | "tracking" | "lost" | "reinitialized".
         is_keyframe: the frame became a keyframe.
         num_inliers: pose inliers.
         fps: frames per second over the run so far.
@@ -27,7 +28,7 @@ class FrameTracked:
 
     index: int
     timestamp: float
-    world_from_cam: NDArray[np.float64]
+    world_from_cam: NDArray[np.float64] | None
     status: str
     is_keyframe: bool
     num_inliers: int

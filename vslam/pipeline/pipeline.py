@@ -16,6 +16,7 @@ from vslam.frontend import FrameResult, FrontendConfig, StereoTracker
 from vslam.frontend import preset as frontend_preset
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import invert_se3
+from vslam.io.errors import SequenceError
 from vslam.pipeline.events import (
     EventBus,
     FrameTracked,
@@ -28,6 +29,11 @@ from vslam.pipeline.events import (
 log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
+
+
+class NoMapError(SequenceError):
+    """No frame of a whole run could start a map (every one was black, over-exposed, textureless
+    or otherwise unusable), so the run has no pose to report."""
 
 
 @dataclass(frozen=True)
@@ -78,20 +84,24 @@ class _FrameRecord:
     index: int
     timestamp: float
     status: str
-    keyframe: int  # frame index of the reference keyframe
-    kf_from_cam: FloatArray  # (4, 4) pose relative to that keyframe
+    keyframe: int  # frame index of the reference keyframe (-1: not initialised, no pose)
+    kf_from_cam: FloatArray | None  # (4, 4) pose relative to that keyframe
 
 
 @dataclass
 class PipelineResult:
     """Everything a run produced.
 
+    The N rows are the frames with a pose: every processed frame from the one that started the
+    map on. Frames before it could not start a map and have no pose; they are only listed in
+    `uninitialized_frames`.
+
     Attributes:
         camera: the stereo calibration used.
-        timestamps: (N,) seconds of every processed frame.
-        world_from_cam: (N, 4, 4) final pose of every frame (keyframes optimised, the others
+        timestamps: (N,) seconds of every frame with a pose.
+        world_from_cam: (N, 4, 4) final pose of those frames (keyframes optimised, the others
             attached to their keyframe).
-        keyframe_indices: (K,) frame indices of the keyframes.
+        keyframe_indices: (K,) rows (into the per-frame arrays) of the keyframes.
         landmark_ids: (L,) int64; landmarks: (L, 3) float64 metres, world frame.
         landmark_colors: (L,) uint8 grey level of each landmark in the image it was created in.
         statuses: per-frame tracking status.
@@ -99,6 +109,9 @@ class PipelineResult:
         timings_ms: mean per-stage milliseconds per frame.
         fps: frames per second over the whole run (decoding included when run() read the images).
         complete: False if the run was stopped before the end of the sequence.
+        frame_indices: (N,) int64 frame index (`StereoFrame.index`) of every row; empty when
+            built without it, then filled with 0..N-1.
+        uninitialized_frames: indices of the frames before the map started (no pose).
     """
 
     camera: StereoCamera
@@ -116,6 +129,15 @@ class PipelineResult:
     keyframe_observations: dict[int, tuple[NDArray[np.int64], FloatArray]] = field(
         default_factory=dict, repr=False
     )
+    frame_indices: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    uninitialized_frames: list[int] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        n = len(self.timestamps)
+        if len(self.frame_indices) == 0 and n:
+            self.frame_indices = np.arange(n, dtype=np.int64)
+        if len(self.frame_indices) != n:
+            raise ValueError(f"{len(self.frame_indices)} frame indices for {n} frames")
 
     @property
     def keyframe_poses(self) -> FloatArray:
@@ -169,6 +191,13 @@ class Pipeline:
         result = self.tracker.process(frame)
         for stage, ms in result.timings_ms.items():
             self._timings[stage] = self._timings.get(stage, 0.0) + ms
+        if result.world_from_cam is None:  # no map yet: no pose, nothing for the back end
+            self._frames.append(
+                _FrameRecord(result.index, result.timestamp, result.status, -1, None)
+            )
+            self._processing_s += time.perf_counter() - t0
+            self._emit_tracked(result, None)
+            return result
         if result.is_keyframe:
             self._kf_poses[result.index] = result.world_from_cam.copy()
             self._kf_obs[result.index] = (result.observation_ids, result.observations)
@@ -194,23 +223,25 @@ class Pipeline:
             _FrameRecord(result.index, result.timestamp, result.status, kf, kf_from_cam)
         )
         self._processing_s += time.perf_counter() - t0
+        self._emit_tracked(result, self._kf_poses[kf] @ kf_from_cam)
+        if result.status == "lost":
+            self.events.emit(TrackingLost(result.index, result.timestamp, "too few inliers"))
+        return result
+
+    def _emit_tracked(self, result: FrameResult, world_from_cam: FloatArray | None) -> None:
         n = len(self._frames)
         fps = n / self._processing_s if self._processing_s > 0 else 0.0
-        pose = self._kf_poses[kf] @ self._frames[-1].kf_from_cam
         self.events.emit(
             FrameTracked(
                 result.index,
                 result.timestamp,
-                pose,
+                world_from_cam,
                 result.status,
                 result.is_keyframe,
                 result.num_inliers,
                 fps,
             )
         )
-        if result.status == "lost":
-            self.events.emit(TrackingLost(result.index, result.timestamp, "too few inliers"))
-        return result
 
     def _remember_colors(self, frame: StereoFrame, result: FrameResult) -> None:
         ids = result.observation_ids
@@ -284,6 +315,9 @@ class Pipeline:
             progress: show a tqdm progress bar.
             should_stop: polled between frames; True stops the run (result.complete = False).
             on_frame: called with (frames done, total or -1) after every frame.
+
+        Raises:
+            NoMapError: the whole input was processed and no frame could start a map.
         """
         total = len(frames) if hasattr(frames, "__len__") else -1  # type: ignore[arg-type]
         iterator: Iterable[StereoFrame] = frames
@@ -316,6 +350,13 @@ class Pipeline:
         if bar is not None:
             bar.close()
         self._timings["decode"] = 1e3 * decode_s
+        if complete and not self._kf_poses:
+            need = self.config.frontend.min_init_landmarks
+            raise NoMapError(
+                f"none of the {len(self._frames)} frames could start a map: none had the "
+                f"{need} stereo points a map needs (are the images black, over-exposed or "
+                "without texture, or does the calibration not fit them?)"
+            )
         return self.finish(complete=complete, started=t0)
 
     def finish(self, complete: bool = True, started: float | None = None) -> PipelineResult:
@@ -325,6 +366,9 @@ class Pipeline:
             complete: the whole input was processed.
             started: perf_counter() time the run started (fps then covers decoding and these
                 final iterations); by default fps covers frame processing only.
+        Returns:
+            the result; before any frame started the map it has no rows (every frame processed
+            so far is in `uninitialized_frames`).
         """
         if self.backend is not None and self.config.final_iterations and complete:
             self.backend.optimize_more(self.config.final_iterations)
@@ -335,32 +379,36 @@ class Pipeline:
         else:
             ids = np.array(sorted(self._vo_landmarks), dtype=np.int64)
             pts = np.array([self._vo_landmarks[i] for i in ids.tolist()]).reshape(-1, 3)
-        n = len(self._frames)
+        posed = [rec for rec in self._frames if rec.kf_from_cam is not None]
+        n = len(posed)
         poses = np.empty((n, 4, 4))
-        for i, rec in enumerate(self._frames):
+        for i, rec in enumerate(posed):
             poses[i] = kf_poses[rec.keyframe] @ rec.kf_from_cam
         kf_idx = np.array(sorted(k for k in kf_poses), dtype=np.int64)
-        pos_of_index = {rec.index: i for i, rec in enumerate(self._frames)}
+        pos_of_index = {rec.index: i for i, rec in enumerate(posed)}
         kf_rows = np.array([pos_of_index[k] for k in kf_idx.tolist()], dtype=np.int64)
         colors = np.array([self._landmark_color.get(i, 128) for i in ids.tolist()], dtype=np.uint8)
         wall = time.perf_counter() - started if started is not None else self._processing_s
-        timings = {k: v / max(n, 1) for k, v in self._timings.items()}
+        processed = len(self._frames)
+        timings = {k: v / max(processed, 1) for k, v in self._timings.items()}
         return PipelineResult(
             camera=self.camera,
-            timestamps=np.array([r.timestamp for r in self._frames]),
+            timestamps=np.array([r.timestamp for r in posed], dtype=np.float64),
             world_from_cam=poses,
             keyframe_indices=kf_rows,
             landmark_ids=ids,
             landmarks=pts,
             landmark_colors=colors,
-            statuses=[r.status for r in self._frames],
-            lost_frames=[r.index for r in self._frames if r.status == "lost"],
+            statuses=[r.status for r in posed],
+            lost_frames=[r.index for r in posed if r.status == "lost"],
             timings_ms=timings,
-            fps=n / wall if wall > 0 else 0.0,
+            fps=processed / wall if wall > 0 else 0.0,
             complete=complete,
             keyframe_observations={
                 int(k): self._kf_obs[k] for k in kf_idx.tolist() if k in self._kf_obs
             },
+            frame_indices=np.array([r.index for r in posed], dtype=np.int64),
+            uninitialized_frames=[r.index for r in self._frames if r.kf_from_cam is None],
         )
 
 

@@ -157,6 +157,9 @@ class MapModel:
             self._status = "lost"
 
     def _on_frame(self, ev: FrameTracked) -> None:
+        if ev.world_from_cam is None:  # no map yet: a status, nothing to draw
+            self._status, self._fps = ev.status, float(ev.fps)
+            return
         pose = np.asarray(ev.world_from_cam, dtype=np.float64)
         if ev.is_keyframe and ev.index not in self._kf_slot:
             self._set_keyframe(ev.index, pose)  # visual odometry only: no KeyframeAdded

@@ -1,0 +1,162 @@
+"""The service against hostile input data: unusable first frames, absurd calibrations, huge images.
+
+A real `vslam serve` subprocess on 127.0.0.1 (tests/service_helpers.py), real kitti_seqA frames
+made hostile in a temporary folder (tests/sequence_helpers.py), real HTTP and WebSockets.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from sequence_helpers import write_kitti_with_bad_start
+from service_helpers import ServiceProcess, wait_for, zip_folder
+from websockets.sync.client import connect
+
+from server.sessions import encode_frame
+
+TOKEN = "input-token-51c2"
+TERMINAL = {"succeeded", "failed", "canceled"}
+KITTI_CALIBRATION = {
+    "fx": 707.0912,
+    "fy": 707.0912,
+    "cx": 601.8873,
+    "cy": 183.1104,
+    "baseline": 0.5372,
+    "width": 1226,
+    "height": 370,
+}
+#: 10000 x 10000 px: over the service's 2**26 px (67 megapixel) decoding limit.
+HUGE_SIDE = 10_000
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]:
+    root = tmp_path_factory.mktemp("input_server")
+    svc = ServiceProcess(root / "data", token=TOKEN, workers=1).start()
+    yield svc
+    svc.stop()
+
+
+@pytest.fixture
+def client(server: ServiceProcess) -> Iterator[httpx.Client]:
+    with server.client(trust_env=False) as c:
+        yield c
+
+
+def submit(client: httpx.Client, data: bytes, options: dict | None = None) -> httpx.Response:
+    form = {"options": json.dumps(options)} if options is not None else None
+    return client.post("/v1/jobs", files={"file": ("s.zip", data, "application/zip")}, data=form)
+
+
+def wait_done(client: httpx.Client, job_id: str) -> dict:
+    return wait_for(
+        lambda: (j := client.get(f"/v1/jobs/{job_id}").json())["state"] in TERMINAL and j,
+        300,
+        f"job {job_id} to end",
+    )
+
+
+def ws_connect(url: str):
+    return connect(
+        url,
+        additional_headers={"Authorization": f"Bearer {TOKEN}"},
+        proxy=None,
+        max_size=None,
+        compression=None,
+    )
+
+
+def next_reply(ws) -> dict:
+    """The next per-frame reply (pose / dropped / error), skipping map and keyframe events."""
+    while True:
+        msg = json.loads(ws.recv(timeout=120))
+        if msg["type"] in ("pose", "dropped", "error"):
+            return msg
+
+
+def png(img: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return buf.tobytes()
+
+
+def no_opencv_internals(text: str) -> None:
+    for internal in (".cpp", "/io/opencv", "OpenCV(", "Assertion failed", "Traceback"):
+        assert internal not in text, text
+
+
+# ----------------------------------------------------------------------------- first frames
+@pytest.mark.data
+@pytest.mark.slow
+def test_job_whose_first_frames_cannot_start_a_map(client: httpx.Client, tmp_path: Path) -> None:
+    seq = write_kitti_with_bad_start(tmp_path / "seq", (0, 255, 128), frames=8)
+    r = submit(client, zip_folder(seq), {"preset": "kitti"})
+    assert r.status_code == 202, r.text
+    job = wait_done(client, r.json()["id"])
+    assert job["state"] == "succeeded", job
+    assert job["progress"]["frames_done"] == 8
+    summary = client.get(f"/v1/jobs/{job['id']}/summary").json()
+    assert summary["uninitialized_frames"] == [0, 1, 2]
+    assert summary["frames"] == 5
+    tum = client.get(f"/v1/jobs/{job['id']}/trajectory", params={"format": "tum"}).text
+    stamps = [float(line.split()[0]) for line in tum.splitlines() if not line.startswith("#")]
+    np.testing.assert_allclose(stamps, np.arange(3, 8) / 10.0, atol=1e-6)
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_job_where_no_frame_can_start_a_map_fails_clearly(
+    client: httpx.Client, tmp_path: Path
+) -> None:
+    seq = write_kitti_with_bad_start(tmp_path / "seq", (0, 255, 128, 0), frames=4)
+    r = submit(client, zip_folder(seq))
+    assert r.status_code == 202, r.text
+    job = wait_done(client, r.json()["id"])
+    assert job["state"] == "failed"
+    assert job["error"].startswith("none of the 4 frames could start a map"), job["error"]
+    assert "internal error" not in job["error"] and "KeyError" not in job["error"]
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_session_frames_before_the_map_are_not_initialised(
+    client: httpx.Client, server: ServiceProcess, tmp_path: Path
+) -> None:
+    seq = write_kitti_with_bad_start(tmp_path / "seq", (0, 255, 128), frames=6)
+    r = client.post("/v1/sessions", json={"calibration": KITTI_CALIBRATION, "preset": "kitti"})
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    pairs = [
+        ((seq / "image_l" / f"{i:06d}.png").read_bytes(), (seq / "image_r" / f"{i:06d}.png"))
+        for i in range(6)
+    ]
+    replies = []
+    with ws_connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
+        assert json.loads(ws.recv(timeout=30))["type"] == "hello"
+        for i, (left, right) in enumerate(pairs):
+            ws.send(encode_frame(0.1 * i, left, right.read_bytes(), frame=i))
+            replies.append(next_reply(ws))
+            if i == 2:  # only unusable frames so far: an empty trajectory, not an error
+                r = client.get(f"/v1/sessions/{sid}/trajectory", params={"format": "tum"})
+                rows = [ln for ln in r.text.splitlines() if ln and not ln.startswith("#")]
+                assert r.status_code == 200 and rows == [], r.text
+                info = client.get(f"/v1/sessions/{sid}").json()
+                assert info["last_status"] == "not_initialized" and info["last_pose"] is None
+    assert [m["type"] for m in replies] == ["pose"] * 6, replies
+    assert [m["status"] for m in replies] == ["not_initialized"] * 3 + [
+        "initialized",
+        "tracking",
+        "tracking",
+    ]
+    assert all(m["world_from_cam"] is None and m["tum"] is None for m in replies[:3])
+    assert np.allclose(replies[3]["world_from_cam"], np.eye(4))
+    assert replies[5]["world_from_cam"][2][3] > 1.0  # about 1 m forward per frame
+    info = client.get(f"/v1/sessions/{sid}").json()
+    assert info["frames_processed"] == 6 and info["frames_failed"] == 0
+    assert client.delete(f"/v1/sessions/{sid}").status_code == 204
