@@ -317,8 +317,8 @@ def make_folder(root: Path, n: int = 3, **calib: object) -> Path:
 @pytest.mark.parametrize(
     ("overrides", "needle"),
     [
-        ({"baseline": -0.1}, "baseline must be positive"),
-        ({"fx": 0}, "focal lengths must be positive"),
+        ({"baseline": -0.1}, r"baseline = -0.1 m must be positive \(the right camera"),
+        ({"fx": 0}, "fx = 0 px must be positive"),
         ({"fy": "abc"}, "cannot parse number 'abc'"),
         ({"width": 63}, r"differs from the expected 63x48"),
     ],
@@ -434,7 +434,7 @@ def test_kitti_missing_calib(tmp_path: Path) -> None:
 
 def test_kitti_negative_baseline(tmp_path: Path) -> None:
     root = make_kitti(tmp_path / "k", p1_tx=+300.0)
-    with pytest.raises(SequenceError, match="calib.txt: stereo baseline must be positive"):
+    with pytest.raises(SequenceError, match="calib.txt: baseline = -0.428.* m must be positive"):
         open_sequence(root)
 
 

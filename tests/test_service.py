@@ -616,7 +616,7 @@ def _bad_cases(seq: Path) -> dict[str, tuple[bytes, int, str, str]]:
             ),
             422,
             "invalid_sequence",
-            "calib.yaml: focal lengths must be positive",
+            "calib.yaml: fx = -225 px must be positive",
         ),
         "unparsable calibration": (
             _variant(seq, replace={"calib.yaml": b"fx: [unclosed"}),

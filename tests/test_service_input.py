@@ -14,7 +14,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from sequence_helpers import write_kitti_with_bad_start
+from sequence_helpers import write_kitti_with_bad_start, write_kitti_with_fx
 from service_helpers import ServiceProcess, wait_for, zip_folder
 from websockets.sync.client import connect
 
@@ -160,3 +160,66 @@ def test_session_frames_before_the_map_are_not_initialised(
     info = client.get(f"/v1/sessions/{sid}").json()
     assert info["frames_processed"] == 6 and info["frames_failed"] == 0
     assert client.delete(f"/v1/sessions/{sid}").status_code == 204
+
+
+# ----------------------------------------------------------------------------- calibrations
+ABSURD_SESSIONS = [
+    ("fx", 1e300),
+    ("fx", 5e-324),
+    ("fy", 5e-324),
+    ("baseline", 5e-324),
+    ("baseline", 537.2),
+    ("cx", 1e308),
+    ("cy", -40.0),
+]
+
+
+@pytest.mark.parametrize(("field", "value"), ABSURD_SESSIONS)
+def test_session_with_an_absurd_calibration_is_refused(
+    client: httpx.Client, field: str, value: float
+) -> None:
+    before = client.get("/v1/sessions").json()
+    body = {"calibration": KITTI_CALIBRATION | {field: value}}
+    r = client.post("/v1/sessions", json=body)
+    if r.status_code == 201:  # the defect: do not let it hold a slot for the next tests
+        client.delete(f"/v1/sessions/{r.json()['id']}")
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert f"{field} = {value!r}".removesuffix(".0") in detail, detail
+    assert client.get("/v1/sessions").json() == before  # no session slot is held
+
+
+def test_session_with_all_three_tiny_is_refused(client: httpx.Client) -> None:
+    tiny = {"fx": 5e-324, "fy": 5e-324, "baseline": 5e-324}
+    r = client.post("/v1/sessions", json={"calibration": KITTI_CALIBRATION | tiny})
+    assert r.status_code == 422 and "fx = 5e-324 px is outside" in r.json()["detail"]
+    r = client.post("/v1/sessions", content=b'{"calibration": {"fx": NaN}}')
+    assert r.status_code == 422
+
+
+@pytest.mark.data
+@pytest.mark.parametrize(("fx", "words"), [(1e300, "fx = 1e+300 px"), (5e-324, "fx = 5e-324 px")])
+def test_job_with_an_absurd_calib_txt_is_refused(
+    client: httpx.Client, tmp_path: Path, fx: float, words: str
+) -> None:
+    seq = write_kitti_with_fx(tmp_path / "seq", fx)
+    r = submit(client, zip_folder(seq))
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert detail.startswith(f"calib.txt: {words} is outside 0.1 to 100 times"), detail
+
+
+@pytest.mark.data
+def test_job_with_a_principal_point_outside_the_image_is_refused(
+    client: httpx.Client, tmp_path: Path
+) -> None:
+    seq = write_kitti_with_bad_start(tmp_path / "seq", (), frames=3)
+    rows = (seq / "calib.txt").read_text().splitlines()
+    for k in (0, 1):
+        values = rows[k].split()
+        values[2] = "1e308"
+        rows[k] = " ".join(values)
+    (seq / "calib.txt").write_text("\n".join(rows) + "\n")
+    r = submit(client, zip_folder(seq))
+    assert r.status_code == 422, r.text
+    assert "calib.txt: cx = 1e+308 px is outside the image" in r.json()["detail"]

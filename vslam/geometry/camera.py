@@ -13,6 +13,103 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
+#: Focal length bounds, as multiples of the larger image side. 0.1x is a 157 degree field of
+#: view across that side (2 atan(5)); a rectified pinhole image cannot show much more (a fisheye
+#: must be rectified first). 100x is a 0.6 degree telephoto; a longer focal length leaves no
+#: parallax to track over a whole image. Real rigs sit near 0.5x..2x (KITTI 0.58x, EuRoC 0.61x).
+FOCAL_FACTOR_RANGE: tuple[float, float] = (0.1, 100.0)
+#: Stereo baseline bounds, metres. 1 mm is below the smallest stereo modules (phones, endoscopes:
+#: a few millimetres); at 700 px focal length it gives 0.7 px of disparity at 1 m, so no depth.
+#: 10 m is beyond any rigid rig (cars ~0.5 m, survey rigs a few metres); a value in millimetres
+#: given as metres (537.2 for KITTI's 0.5372) lands above it.
+BASELINE_RANGE_M: tuple[float, float] = (1e-3, 10.0)
+
+
+class CalibrationError(ValueError):
+    """A calibration value is missing its sense (not finite, not positive, out of range).
+
+    Attributes:
+        field: the offending value's name (fx, fy, cx, cy, baseline, width or height).
+    """
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def _num(value: float) -> str:
+    """`value` as typed, without a trailing ".0" (1e+300, 5e-324, -707, 0.5372)."""
+    text = repr(float(value))
+    return text[:-2] if text.endswith(".0") else text
+
+
+def _bound(value: float) -> str:
+    """A range bound for a message, 6 significant digits (122.6, 122600)."""
+    return f"{value:.6g}"
+
+
+def check_stereo_calibration(
+    fx: float, fy: float, cx: float, cy: float, baseline: float, width: int, height: int
+) -> None:
+    """Check that a rectified stereo calibration makes physical sense, at the door.
+
+    Every input (the CLI's sequence readers, a job's calib.txt / calib.yaml, a live session's
+    calibration) goes through this one check, so an absurd value is refused with a message
+    naming it before any work starts.
+
+    Args:
+        fx, fy: focal lengths, pixels: finite, within FOCAL_FACTOR_RANGE x max(width, height).
+        cx, cy: principal point, pixels: inside the image, [-0.5, width - 0.5] x
+            [-0.5, height - 0.5] (pixel-centre convention).
+        baseline: metres, within BASELINE_RANGE_M.
+        width, height: image size, pixels: positive integers.
+    Raises:
+        CalibrationError: the first value out of range; `field` names it.
+    """
+    for name, side in (("width", width), ("height", height)):
+        ok = isinstance(side, int | np.integer) and not isinstance(side, bool) and side > 0
+        if not ok:
+            raise CalibrationError(
+                name, f"{name} = {side!r} must be a positive whole number of pixels"
+            )
+    values = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline}
+    for name, value in values.items():
+        if isinstance(value, bool) or not np.isfinite(value):
+            raise CalibrationError(name, f"{name} = {value!r} is not a finite number")
+    for name, unit, why in (
+        ("fx", "px", ""),
+        ("fy", "px", ""),
+        ("baseline", "m", " (the right camera to the right of the left one)"),
+    ):
+        if values[name] <= 0:
+            raise CalibrationError(
+                name, f"{name} = {_num(values[name])} {unit} must be positive{why}"
+            )
+    side = max(int(width), int(height))
+    lo, hi = FOCAL_FACTOR_RANGE[0] * side, FOCAL_FACTOR_RANGE[1] * side
+    for name in ("fx", "fy"):
+        if not lo <= values[name] <= hi:
+            raise CalibrationError(
+                name,
+                f"{name} = {_num(values[name])} px is outside {_bound(FOCAL_FACTOR_RANGE[0])} "
+                f"to {_bound(FOCAL_FACTOR_RANGE[1])} times the larger image side ({_bound(lo)} "
+                f"to {_bound(hi)} px for {width}x{height})",
+            )
+    for name, size in (("cx", width), ("cy", height)):
+        if not -0.5 <= values[name] <= size - 0.5:
+            raise CalibrationError(
+                name,
+                f"{name} = {_num(values[name])} px is outside the image (-0.5 to "
+                f"{_bound(size - 0.5)} px)",
+            )
+    b_lo, b_hi = BASELINE_RANGE_M
+    if not b_lo <= baseline <= b_hi:
+        hint = " (metres, not millimetres?)" if baseline > b_hi else ""
+        raise CalibrationError(
+            "baseline",
+            f"baseline = {_num(baseline)} m is outside {_bound(b_lo)} to {_bound(b_hi)} m{hint}",
+        )
+
 
 def _as_points(points: np.ndarray, dim: int, name: str) -> FloatArray:
     arr = np.asarray(points, dtype=np.float64)

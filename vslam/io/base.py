@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import re
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -12,7 +13,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.frames import StereoFrame
-from vslam.geometry.camera import PinholeCamera, StereoCamera
+from vslam.geometry.camera import (
+    CalibrationError,
+    PinholeCamera,
+    StereoCamera,
+    check_stereo_calibration,
+)
 from vslam.io.errors import SequenceError
 
 logger = logging.getLogger(__name__)
@@ -44,8 +50,6 @@ def natural_key(path: Path) -> list[object]:
 def find_images(root: str | Path) -> list[str]:
     """Image files under `root`, recursively (hidden entries and `__MACOSX/` skipped), as POSIX
     paths relative to it, in natural order ("img2" before "img10"). `root` must be a folder."""
-    import os
-
     found: list[Path] = []
     base = Path(root)
     for dirpath, dirnames, filenames in os.walk(base):
@@ -122,23 +126,16 @@ def make_stereo_camera(
     height: int,
     source: Path | str,
 ) -> StereoCamera:
-    """A rectified StereoCamera, raising SequenceError naming `source` on invalid values.
+    """A rectified StereoCamera, raising SequenceError naming `source` and the field when a value
+    is out of range (see `vslam.geometry.camera.check_stereo_calibration`).
 
     Args:
         fx, fy, cx, cy: pixels; baseline: metres (> 0); width, height: pixels (> 0).
     """
-    for key, value in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy), ("baseline", baseline)):
-        if not np.isfinite(value):
-            raise SequenceError(f"{source}: {key} = {value} is not finite")
-    if fx <= 0 or fy <= 0:
-        raise SequenceError(f"{source}: focal lengths must be positive, got fx={fx}, fy={fy}")
-    if baseline <= 0:
-        raise SequenceError(
-            f"{source}: stereo baseline must be positive (right camera to the right of the left "
-            f"one), got {baseline} m"
-        )
-    if int(width) <= 0 or int(height) <= 0:
-        raise SequenceError(f"{source}: image size must be positive, got {width}x{height}")
+    try:
+        check_stereo_calibration(fx, fy, cx, cy, baseline, width, height)
+    except CalibrationError as exc:
+        raise SequenceError(f"{source}: {exc}") from None
     pin = PinholeCamera(
         fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy), width=int(width), height=int(height)
     )
