@@ -694,3 +694,27 @@ def test_nearest_timestamps_matches_unsorted_reference() -> None:
     np.testing.assert_allclose(gap, [1.0, 1.5])
     with pytest.raises(ValueError, match="at least one"):
         nearest_timestamps([], [1.0])
+
+
+def test_image_over_the_pixel_limit_names_the_file_and_its_size(tmp_path: Path) -> None:
+    """OpenCV's pixel limit (OPENCV_IO_MAX_IMAGE_PIXELS, read once per process): a subprocess
+    with a 1,000 px limit opens a 64x48 sequence; the error is ours, not OpenCV's source path."""
+    import subprocess
+    import sys
+
+    root = make_folder(tmp_path / "s")
+    code = "from vslam.io import open_sequence; import sys; open_sequence(sys.argv[1])"
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(root)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=os.environ | {"OPENCV_IO_MAX_IMAGE_PIXELS": "1000"},
+    )
+    assert proc.returncode != 0
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last == (
+        f"vslam.io.errors.SequenceError: {root}/left/000000.png: image of 64x48 px "
+        "(0.00307 megapixels) is over the decoding limit of 0.001 megapixels"
+    ), proc.stderr
+    assert ".cpp" not in proc.stderr and "Assertion failed" not in proc.stderr

@@ -602,7 +602,7 @@ def _bad_cases(seq: Path) -> dict[str, tuple[bytes, int, str, str]]:
             _variant(seq, replace={"left/000003.png": _png(np.zeros((8000, 9000), np.uint8))}),
             422,
             "invalid_sequence",
-            "left/000003.png: unreadable image",
+            "left/000003.png: image of 9000x8000 px (72 megapixels) is over the decoding limit",
         ),
         "bad calibration": (
             _variant(

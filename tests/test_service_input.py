@@ -223,3 +223,50 @@ def test_job_with_a_principal_point_outside_the_image_is_refused(
     r = submit(client, zip_folder(seq))
     assert r.status_code == 422, r.text
     assert "calib.txt: cx = 1e+308 px is outside the image" in r.json()["detail"]
+
+
+# ----------------------------------------------------------------------------- huge images
+@pytest.fixture(scope="module")
+def huge_png() -> bytes:
+    """A 100-megapixel PNG (uniform, so about 100 KB)."""
+    return png(np.zeros((HUGE_SIDE, HUGE_SIDE), np.uint8))
+
+
+def test_job_with_a_100_megapixel_image_names_the_file_and_its_size(
+    client: httpx.Client, tmp_path: Path, huge_png: bytes
+) -> None:
+    seq = tmp_path / "seq"
+    for side in ("left", "right"):
+        (seq / side).mkdir(parents=True)
+        (seq / side / "000000.png").write_bytes(huge_png)
+        (seq / side / "000001.png").write_bytes(huge_png)
+    calib = KITTI_CALIBRATION | {"width": HUGE_SIDE, "height": HUGE_SIDE}
+    calib |= {"cx": 4999.5, "cy": 4999.5, "fx": 7000.0, "fy": 7000.0}
+    (seq / "calib.yaml").write_text("".join(f"{k}: {v}\n" for k, v in calib.items()))
+    r = submit(client, zip_folder(seq))
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert detail == (
+        "left/000000.png: image of 10000x10000 px (100 megapixels) is over the decoding limit "
+        "of 67.1 megapixels"
+    ), detail
+    no_opencv_internals(detail)
+
+
+def test_session_frame_of_100_megapixels_is_a_clean_error(
+    client: httpx.Client, server: ServiceProcess, huge_png: bytes
+) -> None:
+    r = client.post("/v1/sessions", json={"calibration": KITTI_CALIBRATION})
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    with ws_connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
+        json.loads(ws.recv(timeout=30))
+        ws.send(encode_frame(0.0, huge_png, huge_png, frame=7))
+        msg = next_reply(ws)
+    assert msg["type"] == "error" and msg["frame"] == 7
+    assert msg["error"] == (
+        "left image cannot be decoded: image of 10000x10000 px (100 megapixels) is over the "
+        "decoding limit of 67.1 megapixels"
+    ), msg
+    no_opencv_internals(msg["error"])
+    assert client.delete(f"/v1/sessions/{sid}").status_code == 204

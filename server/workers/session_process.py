@@ -25,7 +25,9 @@ def _decode(data: bytes, what: str) -> np.ndarray:
     try:
         img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if buf.size else None
     except cv2.error as exc:  # e.g. over OPENCV_IO_MAX_IMAGE_PIXELS
-        raise ValueError(f"{what} image cannot be decoded ({str(exc).strip()[-120:]})") from None
+        from vslam.io.base import decode_failure
+
+        raise ValueError(f"{what} image cannot be decoded: {decode_failure(exc, data)}") from None
     if img is None or img.size == 0:
         raise ValueError(f"{what} image is not a decodable PNG or JPEG")
     return img

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import io
 import logging
 import os
 import re
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image
 
 from vslam.frames import StereoFrame
 from vslam.geometry.camera import (
@@ -80,6 +83,46 @@ def list_images(folder: Path, what: str) -> list[Path]:
     return files
 
 
+#: OpenCV's default CV_IO_MAX_IMAGE_PIXELS (the environment variable OPENCV_IO_MAX_IMAGE_PIXELS
+#: overrides it; the service lowers it).
+DEFAULT_MAX_IMAGE_PIXELS = 1 << 30
+
+
+def _max_image_pixels() -> int:
+    try:
+        return int(os.environ.get("OPENCV_IO_MAX_IMAGE_PIXELS", DEFAULT_MAX_IMAGE_PIXELS))
+    except ValueError:
+        return DEFAULT_MAX_IMAGE_PIXELS
+
+
+def _header_size(image: Path | bytes) -> tuple[int, int] | None:
+    """(width, height) from the image file's header (Pillow reads no pixels), None if unknown."""
+    source = io.BytesIO(image) if isinstance(image, bytes) else image
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(source) as img:
+                return int(img.size[0]), int(img.size[1])
+    except (OSError, ValueError, Image.DecompressionBombError):
+        return None
+
+
+def decode_failure(exc: cv2.error, image: Path | bytes) -> str:
+    """Why OpenCV could not decode `image` (a file or its bytes), in words for the user.
+
+    OpenCV's message carries its own source path and assertion; this says what is wrong with the
+    image instead: over the pixel limit, its size in pixels.
+    """
+    if "CV_IO_MAX_IMAGE_PIXELS" in str(exc.err):
+        limit = f"the decoding limit of {_max_image_pixels() / 1e6:.3g} megapixels"
+        size = _header_size(image)
+        if size is None:
+            return f"image has more pixels than {limit}"
+        w, h = size
+        return f"image of {w}x{h} px ({w * h / 1e6:.3g} megapixels) is over {limit}"
+    return f"unreadable image (the decoder failed: {exc.err})"
+
+
 def read_gray(path: Path) -> GrayImage:
     """Read an image file as (H, W) uint8 grayscale (colour images are converted).
 
@@ -90,8 +133,8 @@ def read_gray(path: Path) -> GrayImage:
         raise SequenceError(f"{path}: image file is missing")
     try:
         img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    except cv2.error as exc:  # pragma: no cover - OpenCV normally returns None instead
-        raise SequenceError(f"{path}: unreadable image ({exc})") from exc
+    except cv2.error as exc:  # over the pixel limit; other failures return None
+        raise SequenceError(f"{path}: {decode_failure(exc, path)}") from None
     if img is None or img.size == 0:
         raise SequenceError(f"{path}: unreadable or corrupt image (cv2.imread returned None)")
     if img.ndim != 2 or img.dtype != np.uint8:  # pragma: no cover - IMREAD_GRAYSCALE ensures it
