@@ -404,6 +404,71 @@ def test_tracker_never_raises_on_bad_first_frames() -> None:
     np.testing.assert_allclose(res[1].world_from_cam, np.eye(4))  # the map starts here
 
 
+def _inject(monkeypatch: pytest.MonkeyPatch, name: str, error: Exception | None) -> None:
+    """Make the tracker's `name` (a function it calls per frame) raise `error`, or, with None,
+    a real cv2.error from OpenCV (KLT between images of different sizes)."""
+
+    def failing(*args: object, **kwargs: object) -> object:
+        if error is not None:
+            raise error
+        small = np.zeros((8, 8), np.uint8)
+        pts = np.zeros((1, 1, 2), np.float32)
+        return cv2.calcOpticalFlowPyrLK(small, np.zeros((9, 9), np.uint8), pts, None)
+
+    monkeypatch.setattr(f"vslam.frontend.tracker.{name}", failing)
+
+
+@pytest.mark.parametrize("error", [ValueError("bug"), TypeError("bug"), KeyError("bug")])
+@pytest.mark.parametrize("name", ["estimate_pose", "detect_features"])
+def test_tracker_lets_python_bugs_surface(
+    monkeypatch: pytest.MonkeyPatch, name: str, error: Exception
+) -> None:
+    """Only what OpenCV and NumPy raise on degenerate data makes a frame lost; a bug raises."""
+    scene = TwoPlaneScene(seed=12)
+    tracker = StereoTracker(CAM, synthetic_config())
+    if name == "estimate_pose":  # runs on every tracked frame; detect_features at the start
+        tracker.process(scene.frame(0, 0.0))
+    _inject(monkeypatch, name, error)
+    with pytest.raises(type(error), match="bug"):
+        tracker.process(scene.frame(1, 0.1))
+
+
+def test_tracker_opencv_failure_marks_the_frame_lost(monkeypatch: pytest.MonkeyPatch) -> None:
+    scene = TwoPlaneScene(seed=12)
+    tracker = StereoTracker(CAM, synthetic_config())
+    _inject(monkeypatch, "detect_features", None)
+    first = tracker.process(scene.frame(0, 0.0))
+    assert first.status == "not_initialized"  # before the map: no pose rather than lost
+    monkeypatch.undo()
+    assert tracker.process(scene.frame(1, 0.0)).status == "initialized"
+    _inject(monkeypatch, "estimate_pose", None)
+    assert tracker.process(scene.frame(2, 0.1)).status == "lost"
+    monkeypatch.undo()
+    assert tracker.process(scene.frame(3, 0.15)).status == "tracking"
+
+
+@pytest.mark.data
+@pytest.mark.parametrize("kind", ["black", "white", "noise", "flipped"])
+def test_tracker_kitti_degenerate_frames(kind: str) -> None:
+    """Genuinely unusable real frames: not initialised at the start, lost mid-sequence."""
+    cam, frames, _ = kitti_frames(4)
+    rng = np.random.default_rng(3)
+    left = frames[1].left
+    bad = {
+        "black": lambda: np.zeros_like(left),
+        "white": lambda: np.full_like(left, 255),
+        "noise": lambda: rng.integers(0, 256, left.shape, dtype=np.uint8),
+        "flipped": lambda: left[::-1, ::-1].copy(),
+    }[kind]
+    tracker = StereoTracker(cam, FrontendConfig.kitti())
+    start = tracker.process(StereoFrame(0, 0.0, bad(), bad()))
+    assert start.status == "not_initialized" and start.world_from_cam is None
+    assert tracker.process(frames[0]).status == "initialized"
+    mid = tracker.process(StereoFrame(1, 0.1, bad(), bad()))
+    assert mid.status == "lost" and np.isfinite(mid.world_from_cam).all()
+    assert tracker.process(frames[2]).status in ("tracking", "reinitialized")
+
+
 def test_update_map_rebases_pose_and_landmarks() -> None:
     scene = TwoPlaneScene(seed=13)
     step = 0.15

@@ -44,6 +44,16 @@ logger = logging.getLogger(__name__)
 
 Status = Literal["not_initialized", "initialized", "tracking", "lost", "reinitialized"]
 
+#: What OpenCV and NumPy raise when an image or the geometry is degenerate (a frame where
+#: they do is "lost"): cv2.error for OpenCV's failed checks, LinAlgError for a singular or
+#: non-converging decomposition, FloatingPointError for an invalid operation when NumPy's
+#: error state is set to raise. Anything else is a bug and propagates.
+NUMERIC_ERRORS: tuple[type[Exception], ...] = (
+    cv2.error,
+    np.linalg.LinAlgError,
+    FloatingPointError,
+)
+
 _MAX_KF_HISTORY = 500
 
 
@@ -218,7 +228,9 @@ class StereoTracker:
     def process(self, frame: StereoFrame) -> FrameResult:
         """Process one rectified stereo frame; never raises on a bad image.
 
-        A frame the front end cannot use is "lost", or "not_initialized" before the map started.
+        A frame the front end cannot use (wrong size, or one where OpenCV or NumPy fail on
+        degenerate data, see ``NUMERIC_ERRORS``) is "lost", or "not_initialized" before the map
+        started. Other exceptions are bugs and propagate.
 
         Args:
             frame: the next frame (indices should increase).
@@ -228,11 +240,26 @@ class StereoTracker:
         t0 = time.perf_counter()
         timings = {"detect": 0.0, "stereo": 0.0, "track": 0.0, "ransac": 0.0}
         predicted = self._predict(frame.timestamp)
-        try:
-            result = self._process(frame, predicted, timings)
-        except (cv2.error, np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
-            logger.warning("frame %d: front end failed (%s)", frame.index, exc)
+        h, w = frame.left.shape
+        if self.camera.width <= 0 or self.camera.height <= 0:
+            left = dataclasses.replace(self.camera.left, width=w, height=h)
+            self.camera = StereoCamera(left, self.camera.baseline)
+        if (h, w) != (self.camera.height, self.camera.width):
+            logger.warning(
+                "frame %d: image size %dx%d differs from the camera's %dx%d; frame skipped",
+                frame.index,
+                w,
+                h,
+                self.camera.width,
+                self.camera.height,
+            )
             result = self._unusable(frame, predicted, timings)
+        else:
+            try:
+                result = self._process(frame, predicted, timings)
+            except NUMERIC_ERRORS as exc:
+                logger.warning("frame %d: front end failed (%s)", frame.index, exc)
+                result = self._unusable(frame, predicted, timings)
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return result
 
@@ -247,15 +274,6 @@ class StereoTracker:
     def _process(
         self, frame: StereoFrame, predicted: NDArray[np.float64], timings: dict[str, float]
     ) -> FrameResult:
-        h, w = frame.left.shape
-        if self.camera.width <= 0 or self.camera.height <= 0:
-            left = dataclasses.replace(self.camera.left, width=w, height=h)
-            self.camera = StereoCamera(left, self.camera.baseline)
-        if (h, w) != (self.camera.height, self.camera.width):
-            raise ValueError(
-                f"image size {w}x{h} differs from the camera's "
-                f"{self.camera.width}x{self.camera.height}"
-            )
         if not self._initialized:
             return self._initialize(frame, predicted, "initialized", timings)
         if self._lost_count > 0:
