@@ -1,9 +1,11 @@
 """Real sequences made hostile for tests: kitti_seqA frames copied to a temporary KITTI-layout
-folder with unusable first frames or an absurd calibration."""
+folder with unusable first frames or an absurd calibration; `vslam run` on them."""
 
 from __future__ import annotations
 
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -41,3 +43,13 @@ def write_kitti_with_fx(dest: Path, fx: float, frames: int = 3) -> Path:
     p0[0] = p1[0] = fx
     (dest / "calib.txt").write_text("\n".join(" ".join(f"{v:.17g}" for v in p) for p in (p0, p1)))
     return dest
+
+
+def vslam_run(seq: Path, out: Path) -> subprocess.CompletedProcess[str]:
+    """`vslam run SEQ --out OUT --no-progress` in a subprocess (the real console path)."""
+    return subprocess.run(
+        [sys.executable, "-m", "vslam.cli", "run", str(seq), "--out", str(out), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )

@@ -10,14 +10,12 @@ from __future__ import annotations
 
 import math
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
 from conftest import REPO_ROOT, require_data
-from sequence_helpers import write_kitti_with_fx
+from sequence_helpers import vslam_run, write_kitti_with_fx
 
 from vslam.geometry.camera import CalibrationError, check_stereo_calibration
 from vslam.io import SequenceError, open_sequence
@@ -97,12 +95,7 @@ def test_real_sequences_open() -> None:
 @pytest.mark.data
 def test_cli_rejects_an_absurd_kitti_calibration(tmp_path: Path) -> None:
     seq = write_kitti_with_fx(tmp_path / "seq", 1e300)
-    proc = subprocess.run(
-        [sys.executable, "-m", "vslam.cli", "run", str(seq), "--out", str(tmp_path / "out")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = vslam_run(seq, tmp_path / "out")
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr
     assert "calib.txt: fx = 1e+300 px is outside 0.1 to 100 times" in proc.stderr
@@ -113,12 +106,7 @@ def test_cli_rejects_an_absurd_folder_calibration(tmp_path: Path) -> None:
     shutil.copytree(SAMPLE, seq)
     calib = yaml.safe_load((seq / "calib.yaml").read_text()) | {"cx": 1e308}
     (seq / "calib.yaml").write_text(yaml.safe_dump(calib))
-    proc = subprocess.run(
-        [sys.executable, "-m", "vslam.cli", "run", str(seq), "--out", str(tmp_path / "out")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = vslam_run(seq, tmp_path / "out")
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr
     assert "calib.yaml: cx = 1e+308 px is outside the image (-0.5 to 319.5 px)" in proc.stderr

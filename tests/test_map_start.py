@@ -9,13 +9,11 @@ frame at all ends with a clear error, in the library and through `vslam run` (a 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from sequence_helpers import write_kitti_with_bad_start
+from sequence_helpers import vslam_run, write_kitti_with_bad_start
 
 from vslam.eval import ate
 from vslam.frames import StereoFrame
@@ -142,15 +140,6 @@ def test_uninitialised_frame_of_a_blank_image_is_not_lost() -> None:
 
 
 # ----------------------------------------------------------------------------- CLI
-def vslam_run(seq: Path, out: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "vslam.cli", "run", str(seq), "--out", str(out), "--no-progress"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-
-
 @pytest.mark.data
 def test_cli_runs_a_sequence_with_a_bad_start(bad_start: Path, tmp_path: Path) -> None:
     proc = vslam_run(bad_start, tmp_path / "out")
