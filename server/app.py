@@ -1,7 +1,8 @@
 """The FastAPI application: `create_app(settings)` builds the service context (job store,
 worker processes, live sessions, viewers) in the app's lifespan and mounts one router per
 resource (`server.api.routes`: jobs, viewers, sessions, health). Every route but `/healthz`
-needs the API token when one is configured; error bodies are `server.api.errors`'."""
+needs an API key when one is configured (`server.keys`), and each key sees only its tenant's
+jobs and sessions; error bodies are `server.api.errors`'."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from server.api.routes import health, jobs, sessions, viewers
 from server.db import JobStore
 from server.events import EventHub
 from server.jobs import JobManager
+from server.keys import load_keyring
 from server.sessions import SessionManager
 from server.settings import Settings
 from server.uploads import remove_tree
@@ -27,8 +29,13 @@ log = logging.getLogger(__name__)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    """The service as an ASGI app. Worker processes start with the app's lifespan."""
+    """The service as an ASGI app. Worker processes start with the app's lifespan.
+
+    Raises:
+        server.keys.ApiKeyError: the API keys configured are malformed.
+    """
     settings = settings or Settings()
+    keyring = load_keyring(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -51,12 +58,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             sessions=session_manager,
             validation=asyncio.Semaphore(max(1, min(4, settings.workers))),
             viewers=ViewerRegistry(settings.viewer_host, settings.max_viewers),
+            keyring=keyring,
         )
+        keys = keyring.keys
         log.info(
             "vslam service: data %s, %d worker(s), auth %s",
             settings.data_dir,
             settings.workers,
-            "on" if settings.token else "off",
+            f"on ({len(keys)} key(s), {len({k.name for k in keys})} tenant(s))" if keys else "off",
         )
         try:
             yield

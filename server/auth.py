@@ -1,22 +1,27 @@
-"""Bearer-token authentication (on when `VSLAM_API_TOKEN` is set).
+"""Authentication of requests: the API key presented maps to a `Principal` (tenant, role).
 
-HTTP routes and WebSockets accept the token as `Authorization: Bearer <token>` or as a
-`?token=<token>` query parameter (browsers cannot set headers on a WebSocket or a download
-link). Tokens are compared in constant time. `/healthz` is always open.
+HTTP routes and WebSockets accept the key as `Authorization: Bearer <key>` or as a
+`?token=<key>` query parameter (browsers cannot set headers on a WebSocket or a download
+link). Keys are looked up by their SHA-256, compared in constant time (`server.keys`).
+Authentication is on as soon as one key is configured; `/healthz` is always open.
 """
 
 from __future__ import annotations
 
-import hmac
 import logging
 
 from fastapi.responses import JSONResponse
 from starlette.websockets import WebSocket
 
+from server.keys import Keyring, Principal
+
 log = logging.getLogger(__name__)
 
+UNAUTHORIZED = "missing or invalid API key (Authorization: Bearer <key>)"
 
-def _presented(headers: dict | object, query_token: str | None) -> str | None:
+
+def presented_key(headers: dict | object, query_token: str | None) -> str | None:
+    """The key a request carries: its bearer token, else its `?token=` parameter."""
     auth = headers.get("authorization")  # type: ignore[attr-defined]
     if auth:
         scheme, _, value = auth.partition(" ")
@@ -25,11 +30,11 @@ def _presented(headers: dict | object, query_token: str | None) -> str | None:
     return query_token or None
 
 
-def token_ok(expected: str | None, headers: dict | object, query_token: str | None) -> bool:
-    if expected is None:
-        return True
-    given = _presented(headers, query_token)
-    return given is not None and hmac.compare_digest(given.encode(), expected.encode())
+def principal_of(
+    keyring: Keyring, headers: dict | object, query_token: str | None
+) -> Principal | None:
+    """The caller's `Principal`, or None when the key is missing or unknown."""
+    return keyring.authenticate(presented_key(headers, query_token))
 
 
 async def deny(websocket: WebSocket, status: int, detail: str, code: str) -> None:
@@ -42,10 +47,10 @@ async def deny(websocket: WebSocket, status: int, detail: str, code: str) -> Non
         await websocket.close(code=1008, reason=detail[:120])
 
 
-async def authorize_websocket(websocket: WebSocket) -> bool:
-    """True if the handshake carries the token; otherwise refuses it with 401 and returns False."""
-    expected = websocket.app.state.ctx.settings.token
-    if token_ok(expected, websocket.headers, websocket.query_params.get("token")):
-        return True
-    await deny(websocket, 401, "missing or invalid API token", "unauthorized")
-    return False
+async def authorize_websocket(websocket: WebSocket) -> Principal | None:
+    """The principal of the handshake's key; otherwise refuses it with 401 and returns None."""
+    keyring = websocket.app.state.ctx.keyring
+    principal = principal_of(keyring, websocket.headers, websocket.query_params.get("token"))
+    if principal is None:
+        await deny(websocket, 401, UNAUTHORIZED, "unauthorized")
+    return principal

@@ -7,8 +7,10 @@ state and attempt the worker was given, so a late message from a worker that was
 (server restart, cancel timeout) can never overwrite the record.
 
 Schema 2 added `mode` ('slam' | 'sfm'), `fraction` and `stage` (SfM progress) and
-`partial_results`; a schema-1 store is migrated in place when it is opened (`ALTER TABLE ...
-ADD COLUMN`, existing jobs become 'slam' jobs).
+`partial_results`; schema 3 added `owner` (the tenant of the API key that submitted the job).
+An older store is migrated in place when it is opened (`ALTER TABLE ... ADD COLUMN`): existing
+jobs become 'slam' jobs of the tenant 'admin' (the single shared token's), so after the upgrade
+only admin keys see them.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = (
     "queued",
@@ -66,7 +68,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     mode             TEXT NOT NULL DEFAULT 'slam',
     fraction         REAL,
     stage            TEXT,
-    partial_results  INTEGER NOT NULL DEFAULT 0
+    partial_results  INTEGER NOT NULL DEFAULT 0,
+    owner            TEXT NOT NULL DEFAULT 'admin'
 );
 CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (state, created_at);
 CREATE INDEX IF NOT EXISTS jobs_by_created ON jobs (created_at);
@@ -78,7 +81,10 @@ _ADDED_COLUMNS: dict[str, str] = {
     "fraction": "REAL",
     "stage": "TEXT",
     "partial_results": "INTEGER NOT NULL DEFAULT 0",
+    "owner": "TEXT NOT NULL DEFAULT 'admin'",
 }
+#: Indexes on added columns (created after the columns are).
+_ADDED_INDEXES = "CREATE INDEX IF NOT EXISTS jobs_by_owner ON jobs (owner, created_at);"
 
 #: Columns a worker's progress report may set.
 _PROGRESS_FIELDS = frozenset(
@@ -133,6 +139,7 @@ class JobStore:
             except sqlite3.OperationalError as exc:  # another process added it first
                 if "duplicate column" not in str(exc).lower():
                     raise
+        conn.executescript(_ADDED_INDEXES)
 
     # ------------------------------------------------------------------ connections
     def _conn(self) -> sqlite3.Connection:
@@ -175,11 +182,17 @@ class JobStore:
         return _row(row)
 
     def list_jobs(
-        self, limit: int = 50, offset: int = 0, state: str | None = None, mode: str | None = None
+        self,
+        limit: int = 50,
+        offset: int = 0,
+        state: str | None = None,
+        mode: str | None = None,
+        owner: str | None = None,
     ) -> tuple[list[dict[str, Any]], int]:
-        """(jobs newest first, total count), optionally only those in `state` / of `mode`."""
+        """(jobs newest first, total count), optionally only those in `state` / of `mode` /
+        of tenant `owner`."""
         conds, args = [], []
-        for column, value in (("state", state), ("mode", mode)):
+        for column, value in (("state", state), ("mode", mode), ("owner", owner)):
             if value:
                 conds.append(f"{column} = ?")
                 args.append(value)
@@ -212,13 +225,14 @@ class JobStore:
         input_files: int,
         ignored_files: int,
         mode: str = "slam",
+        owner: str = "admin",
     ) -> dict[str, Any]:
         now = time.time()
         with self._tx() as conn:
             conn.execute(
                 "INSERT INTO jobs (id, state, created_at, updated_at, name, layout, preset, "
                 "options, sequence_path, frames_total, input_bytes, input_files, ignored_files, "
-                "mode) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "mode, owner) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     job_id,
                     QUEUED,
@@ -234,6 +248,7 @@ class JobStore:
                     input_files,
                     ignored_files,
                     mode,
+                    owner,
                 ),
             )
         job = self.get(job_id)

@@ -37,6 +37,7 @@ class Timing(BaseModel):
 
 class JobOut(BaseModel):
     id: str
+    owner: str = Field(description="Tenant (API key name) that submitted the job.")
     mode: JobMode = Field(description="'slam' (stereo sequence) or 'sfm' (monocular image set).")
     state: JobState
     results: Literal["complete", "partial"] | None = Field(
@@ -77,6 +78,7 @@ class JobList(BaseModel):
 
 class SessionOut(BaseModel):
     id: str
+    owner: str = Field(description="Tenant (API key name) that created the session.")
     state: Literal["starting", "ready", "streaming", "failed", "closed"]
     preset: str
     calibration: Calibration
@@ -130,6 +132,7 @@ def job_out(job: dict[str, Any]) -> dict[str, Any]:
         fraction = done / total if total else 0.0
     return {
         "id": job["id"],
+        "owner": job["owner"],
         "mode": job.get("mode") or "slam",
         "state": job["state"],
         "results": results,

@@ -124,8 +124,11 @@ def encode_frame(timestamp: float, left: bytes, right: bytes, frame: int | None 
 class LiveSession:
     """One live session; all methods run on the event loop."""
 
-    def __init__(self, session_id: str, request: SessionCreate, settings: Settings) -> None:
+    def __init__(
+        self, session_id: str, request: SessionCreate, settings: Settings, owner: str
+    ) -> None:
         self.id = session_id
+        self.owner = owner  # the tenant of the API key that created it
         self.request = request
         self.settings = settings
         self.preset = request.preset or "default"
@@ -368,6 +371,7 @@ class LiveSession:
         base = f"/v1/sessions/{self.id}"
         return {
             "id": self.id,
+            "owner": self.owner,
             "state": self.state,
             "preset": self.preset,
             "calibration": self.request.calibration.model_dump(),
@@ -419,13 +423,14 @@ class SessionManager:
     def all(self) -> list[LiveSession]:
         return sorted(self._sessions.values(), key=lambda s: s.created_at)
 
-    async def create(self, request: SessionCreate) -> LiveSession:
+    async def create(self, request: SessionCreate, owner: str) -> LiveSession:
+        """Start a session for tenant `owner`; TooManySessions beyond `max_sessions`."""
         if len(self._sessions) >= self.settings.max_sessions:
             raise TooManySessions(
                 f"{len(self._sessions)} live session(s) open; the limit is "
                 f"{self.settings.max_sessions}"
             )
-        session = LiveSession(uuid.uuid4().hex, request, self.settings)
+        session = LiveSession(uuid.uuid4().hex, request, self.settings, owner)
         self._sessions[session.id] = session
         try:
             await session.start()

@@ -41,7 +41,19 @@ class Settings(BaseSettings):
     )
     workers: int = Field(2, ge=1, le=64, description="Job worker processes (jobs run at once).")
     api_token: SecretStr | None = Field(
-        None, description="Bearer token required on every route but /healthz when set."
+        None,
+        description="A single shared bearer token: an admin key of tenant 'admin' (as before "
+        "several keys were supported).",
+    )
+    api_keys: SecretStr | None = Field(
+        None,
+        description="API keys as `NAME:SHA256[:ROLE]` entries (role user or admin), separated "
+        "by commas or whitespace.",
+    )
+    api_keys_file: Path | None = Field(
+        None,
+        description="JSON Lines keys file written by `vslam keys` (default: "
+        "<data_dir>/api_keys.jsonl, used when it exists).",
     )
     viewer_host: str = Field(
         "127.0.0.1",
@@ -88,23 +100,30 @@ class Settings(BaseSettings):
     max_frame_mb: float = Field(32.0, gt=0, description="Largest WebSocket message (one pair).")
     log_level: str = Field("info")
 
-    @field_validator("api_token", mode="before")
+    @field_validator("api_token", "api_keys", "api_keys_file", mode="before")
     @classmethod
-    def _empty_token_is_none(cls, value: object) -> object:
+    def _empty_is_none(cls, value: object) -> object:
         if value is None:
             return None
+        if isinstance(value, Path):
+            return value
         text = value.get_secret_value() if isinstance(value, SecretStr) else str(value)
         return text.strip() or None
 
-    @field_validator("data_dir", mode="after")
+    @field_validator("data_dir", "api_keys_file", mode="after")
     @classmethod
-    def _expand(cls, value: Path) -> Path:
-        return value.expanduser()
+    def _expand(cls, value: Path | None) -> Path | None:
+        return value.expanduser() if value is not None else None
 
     @property
     def token(self) -> str | None:
         """The API token in clear, or None when authentication is off."""
         return self.api_token.get_secret_value() if self.api_token else None
+
+    @property
+    def keys_path(self) -> Path:
+        """The keys file: `api_keys_file`, or `api_keys.jsonl` in the data folder."""
+        return self.api_keys_file or self.data_dir / "api_keys.jsonl"
 
     @property
     def max_upload_bytes(self) -> int:

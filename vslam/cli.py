@@ -306,6 +306,7 @@ def demo(
 # `register(app: typer.Typer) -> None`. A module that is not installed is skipped.
 COMMAND_MODULES = (
     "vslam.commands.serve",
+    "vslam.commands.keys",
     "vslam.commands.view",
     "vslam.commands.export",
     "vslam.commands.sfm",

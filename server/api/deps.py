@@ -1,5 +1,7 @@
 """FastAPI dependencies shared by the routers: the service context (settings, job store,
-managers), the settings, the API-token check and the job / session a path names."""
+managers), the settings, the caller (`Principal`, from its API key) and the job / session a
+path names. A job or session of another tenant is answered 404, like one that does not exist,
+so a key cannot learn that another tenant's resource exists; an admin key sees them all."""
 
 from __future__ import annotations
 
@@ -11,10 +13,11 @@ from typing import Annotated, Any
 from fastapi import Depends, HTTPException, Request
 
 from server.api.errors import ApiError
-from server.auth import token_ok
+from server.auth import UNAUTHORIZED, principal_of
 from server.db import JobStore
 from server.events import EventHub
 from server.jobs import JobManager
+from server.keys import Keyring, Principal
 from server.sessions import LiveSession, SessionManager
 from server.settings import Settings
 from server.uploads import Limits
@@ -34,6 +37,7 @@ class ServiceContext:
     sessions: SessionManager
     validation: asyncio.Semaphore  # uploads validated at once (each decodes every image)
     viewers: ViewerRegistry
+    keyring: Keyring
 
 
 def get_ctx(request: Request) -> ServiceContext:
@@ -50,14 +54,17 @@ def get_settings(ctx: Ctx) -> Settings:
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-def require_token(request: Request, settings: SettingsDep) -> None:
-    """401 unless the request carries the API token (when one is set)."""
-    if not token_ok(settings.token, request.headers, request.query_params.get("token")):
+def authenticate(request: Request, ctx: Ctx) -> Principal:
+    """The caller, from the API key the request carries; 401 when it carries no known key."""
+    principal = principal_of(ctx.keyring, request.headers, request.query_params.get("token"))
+    if principal is None:
         raise HTTPException(
-            status_code=401,
-            detail="missing or invalid API token (Authorization: Bearer <token>)",
-            headers={"WWW-Authenticate": "Bearer"},
+            status_code=401, detail=UNAUTHORIZED, headers={"WWW-Authenticate": "Bearer"}
         )
+    return principal
+
+
+Caller = Annotated[Principal, Depends(authenticate)]
 
 
 def upload_limits(settings: SettingsDep) -> Limits:
@@ -70,14 +77,16 @@ def upload_limits(settings: SettingsDep) -> Limits:
     )
 
 
-def find_job(ctx: ServiceContext, job_id: str) -> dict[str, Any] | None:
-    """The job record named `job_id` (None: no such job, or not a job id)."""
-    return ctx.store.get(job_id) if JOB_ID.match(job_id) else None
+def find_job(ctx: ServiceContext, job_id: str, caller: Principal) -> dict[str, Any] | None:
+    """The job record named `job_id` if `caller` may see it (None: no such job, not a job
+    id, or a job of another tenant)."""
+    job = ctx.store.get(job_id) if JOB_ID.match(job_id) else None
+    return job if job is not None and caller.owns(job["owner"]) else None
 
 
-def job_or_404(job_id: str, ctx: Ctx) -> dict[str, Any]:
-    """The job record of the path's `job_id`; 404 when there is none."""
-    job = find_job(ctx, job_id)
+def job_or_404(job_id: str, ctx: Ctx, caller: Caller) -> dict[str, Any]:
+    """The job record of the path's `job_id`; 404 when there is none (for this caller)."""
+    job = find_job(ctx, job_id, caller)
     if job is None:
         raise ApiError(404, "not_found", f"no job {job_id!r}")
     return job
@@ -86,9 +95,15 @@ def job_or_404(job_id: str, ctx: Ctx) -> dict[str, Any]:
 Job = Annotated[dict[str, Any], Depends(job_or_404)]
 
 
-async def session_or_404(session_id: str, ctx: Ctx) -> LiveSession:
-    """The live session of the path's `session_id`; 404 when there is none."""
+def find_session(ctx: ServiceContext, session_id: str, caller: Principal) -> LiveSession | None:
+    """The live session `session_id` if `caller` may see it (None: none, or another tenant's)."""
     session = ctx.sessions.get(session_id)
+    return session if session is not None and caller.owns(session.owner) else None
+
+
+async def session_or_404(session_id: str, ctx: Ctx, caller: Caller) -> LiveSession:
+    """The live session of the path's `session_id`; 404 when there is none (for this caller)."""
+    session = find_session(ctx, session_id, caller)
     if session is None:
         raise ApiError(404, "not_found", f"no session {session_id!r}")
     return session

@@ -39,9 +39,11 @@ def register(app: typer.Typer) -> None:
             str | None, typer.Option(help="debug | info | warning | error")
         ] = None,
     ) -> None:
-        """Serve the REST job API and live WebSocket sessions (token: env VSLAM_API_TOKEN)."""
+        """Serve the REST job API and live WebSocket sessions (API keys: `vslam keys`, env
+        VSLAM_API_KEYS or VSLAM_API_TOKEN)."""
         from pydantic import ValidationError
 
+        from server.keys import ApiKeyError, load_keyring
         from server.settings import Settings, is_loopback
 
         overrides = {
@@ -60,10 +62,16 @@ def register(app: typer.Typer) -> None:
         except ValidationError as exc:
             typer.echo(f"error: invalid settings: {exc}", err=True)
             raise typer.Exit(2) from None
-        if not is_loopback(settings.host) and settings.token is None and not insecure:
+        try:
+            secured = load_keyring(settings).enabled
+        except ApiKeyError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        if not is_loopback(settings.host) and not secured and not insecure:
             typer.echo(
-                f"error: refusing to listen on {settings.host} without an API token; set "
-                "VSLAM_API_TOKEN (or pass --insecure to serve without authentication)",
+                f"error: refusing to listen on {settings.host} without an API token or key; "
+                "add a key with `vslam keys add NAME` or set VSLAM_API_TOKEN (or pass "
+                "--insecure to serve without authentication)",
                 err=True,
             )
             raise typer.Exit(2)
@@ -72,7 +80,7 @@ def register(app: typer.Typer) -> None:
         level = settings.log_level.lower()
         logging_config = log_config(level)  # tokens in URLs masked on every handler
         logging.config.dictConfig(logging_config)
-        if not is_loopback(settings.host) and settings.token is None:
+        if not is_loopback(settings.host) and not secured:
             logging.getLogger("vslam.serve").warning(
                 "serving on %s WITHOUT authentication (--insecure)", settings.host
             )

@@ -13,7 +13,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import JSONResponse, Response
 
-from server.api.deps import require_token
+from server.api.deps import authenticate
 
 router = APIRouter()
 
@@ -31,12 +31,12 @@ async def healthz(request: Request) -> dict[str, Any]:
     }
 
 
-@router.get("/openapi.json", include_in_schema=False, dependencies=[Depends(require_token)])
+@router.get("/openapi.json", include_in_schema=False, dependencies=[Depends(authenticate)])
 async def openapi(request: Request) -> JSONResponse:
     return JSONResponse(request.app.openapi())
 
 
-@router.get("/docs", include_in_schema=False, dependencies=[Depends(require_token)])
+@router.get("/docs", include_in_schema=False, dependencies=[Depends(authenticate)])
 async def docs(request: Request) -> Response:
     token = request.query_params.get("token")
     url = "/openapi.json" + (f"?token={quote(token, safe='')}" if token else "")

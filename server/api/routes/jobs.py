@@ -28,12 +28,13 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from server import db
 from server.api.deps import (
+    Caller,
     Ctx,
     Job,
     ServiceContext,
+    authenticate,
     find_job,
     job_or_404,
-    require_token,
     upload_limits,
 )
 from server.api.errors import ERRORS, ApiError, errors_text
@@ -56,7 +57,7 @@ from server.workers.common import RESULTS_ZIP
 
 log = logging.getLogger(__name__)
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(authenticate)])
 #: WebSockets authenticate in their handler (a refused handshake is answered before `accept`).
 streams = APIRouter(tags=["jobs"])
 
@@ -159,7 +160,10 @@ _UPLOAD_BODY = {
     },
 )
 async def submit_job(
-    request: Request, ctx: Ctx, limits: Annotated[Limits, Depends(upload_limits)]
+    request: Request,
+    ctx: Ctx,
+    caller: Caller,
+    limits: Annotated[Limits, Depends(upload_limits)],
 ) -> JSONResponse:
     """Upload a zipped sequence (or, with `"mode": "sfm"`, a zipped set of monocular images);
     it is validated completely (every image decoded) before it is queued."""
@@ -201,6 +205,7 @@ async def submit_job(
                 input_files=extracted.files,
                 ignored_files=extracted.ignored,
                 mode=options.mode,
+                owner=caller.name,
             )
         )
     except UploadError as exc:
@@ -223,13 +228,17 @@ async def submit_job(
 @router.get("", response_model=JobList, responses=ERRORS)
 def list_jobs(
     ctx: Ctx,
+    caller: Caller,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0)] = 0,
     state: JobState | None = None,
     mode: JobMode | None = None,
 ) -> dict[str, Any]:
-    """Jobs, newest first (optionally only those in `state` / of `mode`)."""
-    items, total = ctx.store.list_jobs(limit=limit, offset=offset, state=state, mode=mode)
+    """The caller's jobs (an admin's: every tenant's), newest first (optionally only those in
+    `state` / of `mode`)."""
+    items, total = ctx.store.list_jobs(
+        limit=limit, offset=offset, state=state, mode=mode, owner=caller.scope
+    )
     next_offset = offset + len(items) if offset + len(items) < total else None
     return {
         "items": [job_out(j) for j in items],
@@ -252,7 +261,7 @@ def get_job(job: Job) -> dict[str, Any]:
     status_code=202,
     responses={**ERRORS, 409: {"model": ErrorBody, "description": "The job already ended."}},
 )
-def cancel_job(job: Job, ctx: Ctx) -> JSONResponse:
+def cancel_job(job: Job, ctx: Ctx, caller: Caller) -> JSONResponse:
     """Cancel a queued job (at once) or a running one (it stops after the current frame; an SfM
     job within about a second, or after feature matching when it is matching).
     202 while the cancellation is under way, 200 if the job is already canceled."""
@@ -262,7 +271,7 @@ def cancel_job(job: Job, ctx: Ctx) -> JSONResponse:
     if job["state"] in db.TERMINAL:
         raise ApiError(409, "already_finished", f"job {job_id} already {job['state']}")
     outcome = ctx.jobs.cancel(job_id)
-    job = job_or_404(job_id, ctx)  # read again
+    job = job_or_404(job_id, ctx, caller)  # read again
     if outcome == "not_active" and job["state"] in (db.SUCCEEDED, db.FAILED):
         raise ApiError(409, "already_finished", f"job {job_id} already {job['state']}")
     return JSONResponse(job_out(job), status_code=200 if job["state"] == db.CANCELED else 202)
@@ -367,10 +376,11 @@ async def job_events(websocket: WebSocket, job_id: str) -> None:
     """Job events: first `{"type": "state", "job": ...}` (the current record), then `progress`,
     `pose`, `keyframe`, `map`, `lost` and `state` events; closed after the terminal state.
     SfM jobs send `progress` (`stage`, `fraction`, `frames_total`) and `state` events only."""
-    if not await authorize_websocket(websocket):
+    caller = await authorize_websocket(websocket)
+    if caller is None:
         return
     ctx: ServiceContext = websocket.app.state.ctx
-    if await asyncio.to_thread(find_job, ctx, job_id) is None:
+    if await asyncio.to_thread(find_job, ctx, job_id, caller) is None:
         await deny(websocket, 404, f"no job {job_id!r}", "not_found")
         return
     sub = ctx.hub.subscribe(job_id)  # before reading the state: no event falls in between

@@ -18,7 +18,7 @@ from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse, Response
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
-from server.api.deps import Ctx, ServiceContext, Session, require_token
+from server.api.deps import Caller, Ctx, ServiceContext, Session, authenticate, find_session
 from server.api.errors import ERRORS, ApiError
 from server.auth import authorize_websocket, deny
 from server.models import ErrorBody, SessionOut
@@ -32,7 +32,7 @@ from server.sessions import (
     parse_frame,
 )
 
-router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Depends(require_token)])
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Depends(authenticate)])
 #: WebSockets authenticate in their handler (a refused handshake is answered before `accept`).
 streams = APIRouter(tags=["sessions"])
 
@@ -47,7 +47,7 @@ streams = APIRouter(tags=["sessions"])
         429: {"model": ErrorBody, "description": "Too many live sessions."},
     },
 )
-async def create_session(body: SessionCreate, ctx: Ctx) -> JSONResponse:
+async def create_session(body: SessionCreate, ctx: Ctx, caller: Caller) -> JSONResponse:
     """Start a live session for a stereo calibration; then stream frames to its WebSocket."""
     from vslam.io import SequenceError
 
@@ -57,7 +57,7 @@ async def create_session(body: SessionCreate, ctx: Ctx) -> JSONResponse:
     except (SequenceError, ValueError, KeyError) as exc:
         raise ApiError(422, "bad_calibration", str(exc)) from None
     try:
-        session = await ctx.sessions.create(body)
+        session = await ctx.sessions.create(body, owner=caller.name)
     except TooManySessions as exc:
         raise ApiError(429, "too_many_sessions", str(exc)) from None
     except SessionError as exc:
@@ -68,8 +68,9 @@ async def create_session(body: SessionCreate, ctx: Ctx) -> JSONResponse:
 
 
 @router.get("", response_model=list[SessionOut], responses=ERRORS)
-async def list_sessions(ctx: Ctx) -> list[dict[str, Any]]:
-    return [s.info() for s in ctx.sessions.all()]
+async def list_sessions(ctx: Ctx, caller: Caller) -> list[dict[str, Any]]:
+    """The caller's live sessions (an admin's: every tenant's), oldest first."""
+    return [s.info() for s in ctx.sessions.all() if caller.owns(s.owner)]
 
 
 @router.get("/{session_id}", response_model=SessionOut, responses=ERRORS)
@@ -109,10 +110,10 @@ async def session_map(session: Session) -> Response:
 
 
 @router.delete("/{session_id}", status_code=204, responses=ERRORS)
-async def delete_session(session_id: str, ctx: Ctx) -> Response:
+async def delete_session(session: Session, ctx: Ctx) -> Response:
     """End the session (its stream is closed, its pipeline stopped)."""
-    if not await ctx.sessions.close(session_id):
-        raise ApiError(404, "not_found", f"no session {session_id!r}")
+    if not await ctx.sessions.close(session.id):
+        raise ApiError(404, "not_found", f"no session {session.id!r}")
     return Response(status_code=204)
 
 
@@ -143,10 +144,11 @@ def _control(session: LiveSession, text: str | None) -> None:
 @streams.websocket("/v1/sessions/{session_id}/stream")
 async def session_stream(websocket: WebSocket, session_id: str) -> None:
     """Live stream: binary stereo pairs in, `pose` / `dropped` / `error` / `map` JSON out."""
-    if not await authorize_websocket(websocket):
+    caller = await authorize_websocket(websocket)
+    if caller is None:
         return
     ctx: ServiceContext = websocket.app.state.ctx
-    session = ctx.sessions.get(session_id)
+    session = find_session(ctx, session_id, caller)
     if session is None:
         await deny(websocket, 404, f"no session {session_id!r}", "not_found")
         return

@@ -12,14 +12,14 @@ from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse
 
 from server import db
-from server.api.deps import Ctx, Job, ServiceContext, job_or_404, require_token
+from server.api.deps import Caller, Ctx, Job, ServiceContext, authenticate, job_or_404
 from server.api.errors import ERRORS, ApiError
 from server.api.routes.jobs import result_file
 from server.jobs import LiveViewer
 from server.models import ErrorBody
 from server.uploads import relative_message
 
-router = APIRouter(prefix="/v1/jobs", tags=["viewers"], dependencies=[Depends(require_token)])
+router = APIRouter(prefix="/v1/jobs", tags=["viewers"], dependencies=[Depends(authenticate)])
 
 LIVE_VIEWER_WAIT_S = 10.0
 _VIEWER_ERRORS = {
@@ -64,7 +64,7 @@ def _live_answer(job_id: str, live: LiveViewer) -> JSONResponse:
 
 
 @router.get("/{job_id}/viewer", responses=_VIEWER_ERRORS)
-async def job_viewer(job: Job, ctx: Ctx) -> JSONResponse:
+async def job_viewer(job: Job, ctx: Ctx, caller: Caller) -> JSONResponse:
     """A browser viewer (viser) of the job: `{"job_id", "url", "live"}`.
 
     A running SLAM job: its live viewer (`live: true`), served by the worker running the job
@@ -89,7 +89,7 @@ async def job_viewer(job: Job, ctx: Ctx) -> JSONResponse:
         live = await _live_viewer(ctx, job_id)
         if live is not None:
             return _live_answer(job_id, live)
-        job = await asyncio.to_thread(job_or_404, job_id, ctx)  # it ended meanwhile
+        job = await asyncio.to_thread(job_or_404, job_id, ctx, caller)  # it ended meanwhile
     result_file(ctx, job, "trajectory_tum.txt")
     results = ctx.jobs.results_dir(job_id)
     try:
