@@ -103,19 +103,23 @@ def bearer(key: str) -> dict[str, str]:
 # ----------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def seq_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_sequence(RENDER, tmp_path_factory.mktemp("tenancy") / "seq")
+    """30 rendered frames (a short job) and, in `long/`, 240 of them back and forth (a job of
+    a few seconds); `seq.zip` and `long.zip` are their zips."""
+    root = tmp_path_factory.mktemp("tenancy")
+    seq = write_sequence(RENDER, root / "seq")
+    (root / "seq.zip").write_bytes(zip_folder(seq))
+    (root / "long.zip").write_bytes(zip_folder(ping_pong_sequence(seq, root / "long", 240)))
+    return seq
 
 
 @pytest.fixture(scope="module")
 def seq_zip(seq_dir: Path) -> bytes:
-    return zip_folder(seq_dir)
+    return (seq_dir.parent / "seq.zip").read_bytes()
 
 
 @pytest.fixture(scope="module")
-def long_zip(seq_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> bytes:
-    """240 frames (the 30 rendered ones back and forth): a job that runs a few seconds."""
-    seq = ping_pong_sequence(seq_dir, tmp_path_factory.mktemp("tenancy") / "long", 240)
-    return zip_folder(seq, top="long")
+def long_zip(seq_dir: Path) -> bytes:
+    return (seq_dir.parent / "long.zip").read_bytes()
 
 
 class Tenants:
