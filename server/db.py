@@ -95,6 +95,14 @@ _PROGRESS_FIELDS = frozenset(
 _FINISH_FIELDS = _PROGRESS_FIELDS | {"partial_results"}
 
 
+class QueueFull(Exception):
+    """A job was not inserted: `queued` jobs are already waiting (the limit)."""
+
+    def __init__(self, queued: int) -> None:
+        super().__init__(f"{queued} jobs are queued")
+        self.queued = queued
+
+
 def _row(row: sqlite3.Row | None) -> dict[str, Any] | None:
     if row is None:
         return None
@@ -226,9 +234,19 @@ class JobStore:
         ignored_files: int,
         mode: str = "slam",
         owner: str = "admin",
+        max_queued: int | None = None,
     ) -> dict[str, Any]:
+        """Insert a queued job. With `max_queued`, the count of queued jobs and the insert are
+        one transaction (concurrent submissions cannot overshoot): `QueueFull` when that many
+        are queued already."""
         now = time.time()
         with self._tx() as conn:
+            if max_queued is not None:
+                queued = conn.execute(
+                    "SELECT COUNT(*) FROM jobs WHERE state = ?", (QUEUED,)
+                ).fetchone()[0]
+                if queued >= max_queued:
+                    raise QueueFull(int(queued))
             conn.execute(
                 "INSERT INTO jobs (id, state, created_at, updated_at, name, layout, preset, "
                 "options, sequence_path, frames_total, input_bytes, input_files, ignored_files, "

@@ -919,6 +919,7 @@ def test_live_session_backpressure_drops_frames_with_a_counter(
     other = _open_session(client, synthetic_dir)
     r = client.post("/v1/sessions", json={"calibration": calibration(synthetic_dir)})
     assert r.status_code == 429 and r.json()["code"] == "too_many_sessions"  # limit: 2
+    assert int(r.headers["retry-after"]) > 0
     assert client.delete(f"/v1/sessions/{other['id']}").status_code == 204
 
     pairs = stereo_pairs(synthetic_dir)

@@ -5,14 +5,27 @@ the errors a session stream answers. Each runs a real `vslam serve` on 127.0.0.1
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
 import pytest
-from service_helpers import ServiceProcess, ws_connect
+from service_helpers import (
+    ServiceProcess,
+    get_job,
+    ping_pong_sequence,
+    submit,
+    wait_running,
+    ws_connect,
+    zip_folder,
+)
 from websockets.exceptions import InvalidStatus
 
+from vslam.synthetic.render import RenderConfig, write_sequence
+
 TOKEN = "faults-token-91c2e"
+RENDER = RenderConfig(num_frames=30, turns=0.25).resized(320, 240)
+LONG_FRAMES = 240
 #: A plausible rectified stereo calibration (pixels and metres) for sessions.
 CALIBRATION = {
     "fx": 300.0,
@@ -50,3 +63,58 @@ def test_the_api_token_never_reaches_the_log(tmp_path: Path) -> None:
     text = svc.log_path.read_text(errors="replace")
     assert "WebSocket" in text and "token=***" in text, text[-3000:]
     assert TOKEN not in text, [line for line in text.splitlines() if TOKEN in line]
+
+
+# ----------------------------------------------------------------------------- queue limit
+@pytest.fixture(scope="module")
+def synthetic_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """30 rendered stereo frames, 320x240 (vslam folder format)."""
+    return write_sequence(RENDER, tmp_path_factory.mktemp("faults") / "synthetic")
+
+
+@pytest.fixture(scope="module")
+def short_zip(synthetic_dir: Path) -> bytes:
+    return zip_folder(synthetic_dir)
+
+
+@pytest.fixture(scope="module")
+def long_zip(synthetic_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """LONG_FRAMES frames (the rendered ones back and forth): a job of several seconds."""
+    dest = tmp_path_factory.mktemp("faults") / "long"
+    return zip_folder(ping_pong_sequence(synthetic_dir, dest, LONG_FRAMES), top="long")
+
+
+def test_the_queue_limit_holds_under_concurrent_uploads(
+    tmp_path: Path, short_zip: bytes, long_zip: bytes
+) -> None:
+    """With VSLAM_MAX_QUEUED_JOBS=2 and the only worker busy, 8 parallel uploads queue 2 jobs;
+    the others get 429 `queue_full` with a Retry-After."""
+    env = {"VSLAM_MAX_QUEUED_JOBS": "2", "VSLAM_LIVE_VIEWER": "false"}
+    svc = ServiceProcess(tmp_path / "data", token=TOKEN, workers=1, env=env).start()
+    try:
+        with svc.client(trust_env=False) as client:
+            busy = submit(client, long_zip)
+            assert busy.status_code == 202, busy.text
+            wait_running(client, busy.json()["id"])
+
+            def upload(k: int) -> httpx.Response:
+                with svc.client(trust_env=False) as c:
+                    return submit(c, short_zip, name=f"s{k}.zip")
+
+            with ThreadPoolExecutor(max_workers=8) as pool:
+                answers = list(pool.map(upload, range(8)))
+            accepted = [r for r in answers if r.status_code == 202]
+            refused = [r for r in answers if r.status_code != 202]
+            assert all(r.status_code == 429 for r in refused), [r.text for r in refused]
+            assert all(r.json()["code"] == "queue_full" for r in refused)
+            assert all(int(r.headers["retry-after"]) > 0 for r in refused)
+            queued = client.get("/v1/jobs", params={"state": "queued"}).json()["total"]
+            assert queued <= 2
+            # Two fit in the queue, and one more only if the busy job ended meanwhile.
+            ended = get_job(client, busy.json()["id"])["state"] != "running"
+            assert 2 <= len(accepted) <= 2 + int(ended), [r.status_code for r in answers]
+            listed = {j["id"] for j in client.get("/v1/jobs").json()["items"]}
+            assert {r.json()["id"] for r in accepted} <= listed
+    finally:
+        svc.stop()
+    assert not list((svc.data_dir / "uploads").iterdir())  # refused uploads leave nothing

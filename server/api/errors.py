@@ -32,12 +32,35 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
-class ApiError(Exception):
-    """An error answered as `{"detail": message, "code": code}` with `status`."""
+#: Seconds a client refused for a full queue or too many sessions is told to wait.
+RETRY_AFTER_S = 30
 
-    def __init__(self, status: int, code: str, message: str) -> None:
+
+def too_many(description: str) -> dict[str, Any]:
+    """The OpenAPI response of a 429 (it carries `Retry-After`)."""
+    return {
+        "model": ErrorBody,
+        "description": description,
+        "headers": {
+            "Retry-After": {"description": "Seconds to wait.", "schema": {"type": "integer"}}
+        },
+    }
+
+
+class ApiError(Exception):
+    """An error answered as `{"detail": message, "code": code}` with `status` (and `headers`)."""
+
+    def __init__(
+        self, status: int, code: str, message: str, headers: dict[str, str] | None = None
+    ) -> None:
         super().__init__(message)
         self.status, self.code, self.message = status, code, message
+        self.headers = headers
+
+
+def busy(code: str, message: str) -> ApiError:
+    """A 429 with `Retry-After`."""
+    return ApiError(429, code, message, headers={"Retry-After": str(RETRY_AFTER_S)})
 
 
 def errors_text(exc: ValidationError | RequestValidationError) -> str:
@@ -50,7 +73,9 @@ def errors_text(exc: ValidationError | RequestValidationError) -> str:
 
 
 async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
-    return JSONResponse({"detail": exc.message, "code": exc.code}, status_code=exc.status)
+    return JSONResponse(
+        {"detail": exc.message, "code": exc.code}, status_code=exc.status, headers=exc.headers
+    )
 
 
 async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:

@@ -18,6 +18,7 @@ import logging
 import os
 import uuid
 from contextlib import suppress
+from functools import partial
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -37,7 +38,7 @@ from server.api.deps import (
     job_or_404,
     upload_limits,
 )
-from server.api.errors import ERRORS, ApiError, errors_text
+from server.api.errors import ERRORS, ApiError, busy, errors_text, too_many
 from server.auth import authorize_websocket, deny
 from server.models import ErrorBody, JobList, JobMode, JobOut, JobState, job_out, results_kind
 from server.options import LAYOUT_PRESETS, JobOptions, pipeline_config
@@ -141,6 +142,10 @@ _UPLOAD_BODY = {
 }
 
 
+def _queue_full(queued: int) -> ApiError:
+    return busy("queue_full", f"{queued} jobs are queued; try again later")
+
+
 @router.post(
     "",
     status_code=202,
@@ -156,7 +161,7 @@ _UPLOAD_BODY = {
             "description": "Unknown layout, bad sequence, too few or corrupt images (sfm) or "
             "bad options.",
         },
-        429: {"model": ErrorBody, "description": "Too many queued jobs."},
+        429: too_many("Too many queued jobs (`VSLAM_MAX_QUEUED_JOBS`)."),
     },
 )
 async def submit_job(
@@ -168,9 +173,11 @@ async def submit_job(
     """Upload a zipped sequence (or, with `"mode": "sfm"`, a zipped set of monocular images);
     it is validated completely (every image decoded) before it is queued."""
     settings = ctx.settings
+    # Refused before the upload is read when the queue is full already; the limit itself is
+    # enforced when the job is inserted (concurrent uploads pass this check together).
     queued = await asyncio.to_thread(ctx.store.count, db.QUEUED)
     if queued >= settings.max_queued_jobs:
-        raise ApiError(429, "queue_full", f"{queued} jobs are queued; try again later")
+        raise _queue_full(queued)
     job_id = uuid.uuid4().hex
     staging = settings.uploads_dir / job_id
     staging.mkdir(parents=True)
@@ -192,22 +199,27 @@ async def submit_job(
         job_dir.parent.mkdir(parents=True, exist_ok=True)
         os.replace(staging, job_dir)
         extracted = prepared["extracted"]
-        job = await asyncio.to_thread(
-            lambda: ctx.store.create(
-                job_id,
-                name=upload.filename,
-                layout=prepared["layout"],
-                preset=prepared["preset"],
-                options=options.model_dump(exclude_defaults=True),
-                sequence_path=prepared["sequence_path"],
-                frames_total=prepared["frames"],
-                input_bytes=upload.size,
-                input_files=extracted.files,
-                ignored_files=extracted.ignored,
-                mode=options.mode,
-                owner=caller.name,
-            )
+        create = partial(
+            ctx.store.create,
+            job_id,
+            name=upload.filename,
+            layout=prepared["layout"],
+            preset=prepared["preset"],
+            options=options.model_dump(exclude_defaults=True),
+            sequence_path=prepared["sequence_path"],
+            frames_total=prepared["frames"],
+            input_bytes=upload.size,
+            input_files=extracted.files,
+            ignored_files=extracted.ignored,
+            mode=options.mode,
+            owner=caller.name,
+            max_queued=settings.max_queued_jobs,
         )
+        try:
+            job = await asyncio.to_thread(create)
+        except db.QueueFull as exc:
+            remove_tree(job_dir)
+            raise _queue_full(exc.queued) from None
     except UploadError as exc:
         raise ApiError(exc.status, exc.code, exc.message) from None
     finally:

@@ -19,7 +19,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from server.api.deps import Caller, Ctx, ServiceContext, Session, authenticate, find_session
-from server.api.errors import ERRORS, ApiError
+from server.api.errors import ERRORS, ApiError, busy, too_many
 from server.auth import authorize_websocket, deny
 from server.models import ErrorBody, SessionOut
 from server.options import SessionCreate, pipeline_config
@@ -44,7 +44,7 @@ streams = APIRouter(tags=["sessions"])
     responses={
         **ERRORS,
         422: {"model": ErrorBody, "description": "Bad calibration or options."},
-        429: {"model": ErrorBody, "description": "Too many live sessions."},
+        429: too_many("Too many live sessions (`VSLAM_MAX_SESSIONS`)."),
     },
 )
 async def create_session(body: SessionCreate, ctx: Ctx, caller: Caller) -> JSONResponse:
@@ -59,7 +59,7 @@ async def create_session(body: SessionCreate, ctx: Ctx, caller: Caller) -> JSONR
     try:
         session = await ctx.sessions.create(body, owner=caller.name)
     except TooManySessions as exc:
-        raise ApiError(429, "too_many_sessions", str(exc)) from None
+        raise busy("too_many_sessions", str(exc)) from None
     except SessionError as exc:
         raise ApiError(503, "session_failed", str(exc)) from None
     return JSONResponse(
