@@ -1,4 +1,4 @@
-"""SQLite job store (stdlib sqlite3, WAL): the durable record of every job.
+"""SQLite job store (stdlib sqlite3, WAL, synchronous=FULL): the durable record of every job.
 
 One connection per thread (API handlers run in a thread pool, the job dispatcher in its own
 thread); writes are single statements or short `BEGIN IMMEDIATE` transactions, so WAL readers
@@ -158,7 +158,7 @@ class JobStore:
             )
             conn.row_factory = sqlite3.Row
             conn.execute("PRAGMA journal_mode=WAL")
-            conn.execute("PRAGMA synchronous=NORMAL")
+            conn.execute("PRAGMA synchronous=FULL")  # a commit (a 202) survives a power cut
             conn.execute("PRAGMA busy_timeout=30000")
             self._local.conn = conn
             with self._all_lock:
@@ -339,7 +339,9 @@ class JobStore:
         return cur.rowcount == 1
 
     def interrupt(self, job_id: str, attempt: int, reason: str, requeue: bool, max_attempts: int):
-        """A running job lost its worker to a server stop: re-queue it or fail it with `reason`.
+        """A running job lost its worker to a server stop: re-queue it (`requeue`, while it
+        has had fewer than `max_attempts`) or fail it with `reason` (and, when it was re-queued
+        before, the attempt count).
 
         Returns the new state, or None when the job was no longer running at `attempt`.
         """
@@ -358,6 +360,8 @@ class JobStore:
                     (QUEUED, now, f"re-queued: {reason}", job_id),
                 )
                 return QUEUED
+            if requeue:
+                reason = f"{reason} (attempt {row['attempt']} of {max_attempts})"
             conn.execute(
                 "UPDATE jobs SET state = ?, finished_at = ?, updated_at = ?, error = ? "
                 "WHERE id = ?",

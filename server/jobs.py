@@ -11,9 +11,14 @@ a worker whose canceled job does not stop within `cancel_grace_s`, and respawns 
 recycled workers.
 
 Restart policy (documented in the README): a job that was running when the server stopped --
-cleanly or not -- is marked failed with the reason "server stopped while the job was running"
-(clean stop) or "server restarted while the job was running" (found at start-up), or re-queued
-when `requeue_interrupted` is set. Queued jobs stay queued and run after the restart.
+cleanly or not -- is re-queued, keeping its inputs, until it has had `max_attempts` attempts;
+then (or always, when `requeue_interrupted` is off) it is failed with the reason "server
+stopped while the job was running" (clean stop) or "server restarted while the job was
+running" (found at start-up). Queued jobs stay queued and run after the restart.
+
+Disk: a job keeps its inputs until it has ended for good (succeeded, failed, canceled; at once
+for a job canceled while queued), unless `keep_inputs`. A failed or canceled job keeps nothing
+(a failed SfM job its partial results), so its folder goes too.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import multiprocessing as mp
 import socket
 import threading
 import time
+from contextlib import suppress
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
@@ -135,10 +141,9 @@ class JobManager:
             if job is None:
                 remove_tree(folder)
             elif job["state"] in db.TERMINAL:
-                if not self.settings.keep_inputs:
-                    remove_tree(folder / "sequence")
                 if job["state"] != db.SUCCEEDED and not job["partial_results"]:
                     remove_tree(folder / "results")  # results of a run that was written off
+                self._tidy(folder.name)
         for job_id in self.store.ids(db.QUEUED):
             job = self.store.get(job_id)
             if job and not (self.job_dir(job_id) / (job["sequence_path"] or "-")).is_dir():
@@ -154,6 +159,7 @@ class JobManager:
             self._thread.join(timeout=10)
         with self._lock:
             busy = [s.process for s in self._slots if s.job_id is not None and s.process]
+            failed = []
             for slot in self._slots:
                 if slot.job_id is not None:
                     state = self.store.interrupt(
@@ -164,6 +170,8 @@ class JobManager:
                         self.settings.max_attempts,
                     )
                     log.warning("job %s interrupted by shutdown: now %s", slot.job_id, state)
+                    if state == db.FAILED:
+                        failed.append(slot.job_id)
                     slot.job_id = None
                 if slot.conn is not None:
                     try:
@@ -181,6 +189,8 @@ class JobManager:
             if slot.conn is not None:
                 slot.conn.close()
                 slot.conn = None
+        for job_id in failed:  # its worker is gone now
+            self._tidy(job_id)
         self._wake_r.close()
         self._wake_w.close()
         log.info("job manager stopped")
@@ -201,6 +211,7 @@ class JobManager:
         """Cancel a job: 'canceled' (it was queued), 'requested' (running), or 'not_active'."""
         with self._lock:
             if self.store.cancel_queued(job_id):
+                self._tidy(job_id)  # no worker has it: its inputs go at once
                 self._publish_state(job_id)
                 return "canceled"
             slot = self._slot_of(job_id)
@@ -400,9 +411,20 @@ class JobManager:
         slot.last_write, slot.pending = now, {}
 
     def _after_finish(self, job_id: str) -> None:
-        if not self.settings.keep_inputs:
-            remove_tree(self.job_dir(job_id) / "sequence")
+        self._tidy(job_id)
         self._publish_state(job_id)
+
+    def _tidy(self, job_id: str) -> None:
+        """Remove what a job that has ended for good no longer needs: its inputs (unless
+        `keep_inputs`), work folders a killed worker left, and its folder when nothing else is
+        in it (a failed or canceled job without partial results)."""
+        folder = self.job_dir(job_id)
+        if not self.settings.keep_inputs:
+            remove_tree(folder / "sequence")
+        for work in folder.glob(".work-*"):
+            remove_tree(work)
+        with suppress(OSError):
+            folder.rmdir()  # only when empty
 
     def _publish_state(self, job_id: str) -> None:
         job = self.store.get(job_id)

@@ -78,10 +78,12 @@ class Settings(BaseSettings):
     )
     keep_inputs: bool = Field(False, description="Keep a job's extracted images after it ends.")
     requeue_interrupted: bool = Field(
-        False,
+        True,
         description="Re-queue (instead of failing) jobs that were running when the server stopped.",
     )
-    max_attempts: int = Field(3, ge=1, description="Attempts of a job when re-queueing.")
+    max_attempts: int = Field(
+        3, ge=1, description="Attempts of an interrupted job before it is failed."
+    )
     max_jobs_per_worker: int = Field(
         50, ge=1, description="A worker process is recycled after this many jobs."
     )

@@ -459,8 +459,10 @@ def test_the_live_viewer_can_be_turned_off(tmp_path: Path, long_zip: bytes) -> N
 # ----------------------------------------------------------------------------- restart
 @pytest.mark.slow
 def test_restart_mid_job(tmp_path: Path, long_zip: bytes, synthetic_zip: bytes) -> None:
-    """Kill -9 the server while a job runs: after the restart the running job is failed with
-    a reason, the queued one runs, and no orphan worker is left. Also: auth off, clean stop."""
+    """Kill -9 the server while a job runs: after the restart the interrupted job runs again
+    (attempt 2), the queued one runs too, and no orphan worker is left; a clean stop re-queues
+    as well. With VSLAM_REQUEUE_INTERRUPTED=0 either fails the job with its reason. Also: auth
+    off, clean stop."""
     svc = ServiceProcess(tmp_path / "data", token=None, workers=1).start()
     try:
         with svc.client(trust_env=False) as client:
@@ -476,36 +478,43 @@ def test_restart_mid_job(tmp_path: Path, long_zip: bytes, synthetic_zip: bytes) 
 
         svc.start()
         with svc.client(trust_env=False) as client:
-            job = get_job(client, running)
-            assert job["state"] == "failed"
-            assert job["error"] == "server restarted while the job was running"
+            job = wait_state(client, running, TERMINAL)
+            assert job["state"] == "succeeded" and job["attempt"] == 2, job
+            assert job["error"] is None
             done = wait_state(client, queued, TERMINAL)
-            assert done["state"] == "succeeded", done
-            assert get_job(client, running)["state"] == "failed"  # no late overwrite
-            assert client.get(f"/v1/jobs/{queued}/trajectory").status_code == 200
+            assert done["state"] == "succeeded" and done["attempt"] == 1, done
+            assert client.get(f"/v1/jobs/{running}/trajectory").status_code == 200
 
-            # A clean stop (SIGTERM) writes running jobs off at once, with its own reason.
+            # A clean stop (SIGTERM) re-queues the running job too.
             again = submit(client, long_zip, name="again.zip").json()["id"]
             wait_running(client, again)
         assert svc.stop() in CLEAN_EXIT
         svc.start()
         with svc.client(trust_env=False) as client:
-            job = get_job(client, again)
-            assert job["state"] == "failed"
-            assert job["error"] == "server stopped while the job was running"
+            job = wait_state(client, again, TERMINAL)
+            assert job["state"] == "succeeded" and job["attempt"] == 2, job
             assert not list((svc.data_dir / "jobs" / again).glob(".work-*"))
 
-            # With VSLAM_REQUEUE_INTERRUPTED=1 an interrupted job runs again instead.
-            retry = submit(client, synthetic_zip, name="retry.zip").json()["id"]
-            blocker = submit(client, long_zip, name="blocker.zip").json()["id"]
-            wait_running(client, blocker)
-            assert wait_state(client, retry, TERMINAL)["attempt"] == 1
+            # Without re-queueing, an interrupted job fails with the reason of the stop.
+            crashed = submit(client, long_zip, name="crashed.zip").json()["id"]
+            wait_running(client, crashed)
+        svc.extra_env["VSLAM_REQUEUE_INTERRUPTED"] = "0"
         svc.kill()
-        svc.extra_env["VSLAM_REQUEUE_INTERRUPTED"] = "1"
         svc.start()
         with svc.client(trust_env=False) as client:
-            job = wait_state(client, blocker, TERMINAL)
-            assert job["state"] == "succeeded" and job["attempt"] == 2, job
+            job = get_job(client, crashed)
+            assert job["state"] == "failed"
+            assert job["error"] == "server restarted while the job was running"
+            stopped = submit(client, long_zip, name="stopped.zip").json()["id"]
+            wait_running(client, stopped)
+        assert svc.stop() in CLEAN_EXIT
+        svc.start()
+        with svc.client(trust_env=False) as client:
+            job = get_job(client, stopped)
+            assert job["state"] == "failed"
+            assert job["error"] == "server stopped while the job was running"
+        assert not (svc.data_dir / "jobs" / crashed).exists()
+        assert not (svc.data_dir / "jobs" / stopped).exists()
     finally:
         svc.stop()
 

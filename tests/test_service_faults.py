@@ -5,6 +5,9 @@ the errors a session stream answers. Each runs a real `vslam serve` on 127.0.0.1
 from __future__ import annotations
 
 import json
+import os
+import signal
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -12,20 +15,25 @@ import httpx
 import pytest
 from service_helpers import (
     ServiceProcess,
+    child_pids,
     get_job,
     ping_pong_sequence,
     submit,
+    wait_for,
     wait_running,
+    wait_state,
     ws_connect,
     zip_folder,
 )
 from websockets.exceptions import InvalidStatus
 
+from server.db import JobStore
 from vslam.synthetic.render import RenderConfig, write_sequence
 
 TOKEN = "faults-token-91c2e"
 RENDER = RenderConfig(num_frames=30, turns=0.25).resized(320, 240)
 LONG_FRAMES = 240
+TERMINAL = {"succeeded", "failed", "canceled"}
 #: A plausible rectified stereo calibration (pixels and metres) for sessions.
 CALIBRATION = {
     "fx": 300.0,
@@ -118,3 +126,81 @@ def test_the_queue_limit_holds_under_concurrent_uploads(
     finally:
         svc.stop()
     assert not list((svc.data_dir / "uploads").iterdir())  # refused uploads leave nothing
+
+
+# ----------------------------------------------------------------------------- what is kept
+def _job_folder(svc: ServiceProcess, job_id: str) -> Path:
+    return svc.data_dir / "jobs" / job_id
+
+
+def test_a_job_out_of_attempts_fails_and_leaves_no_folder(tmp_path: Path, long_zip: bytes) -> None:
+    """Interrupted jobs are re-queued until VSLAM_MAX_ATTEMPTS; then failed, with the reason
+    and the count, and nothing of them stays on disk."""
+    env = {"VSLAM_MAX_ATTEMPTS": "2", "VSLAM_LIVE_VIEWER": "false"}
+    svc = ServiceProcess(tmp_path / "data", token=None, workers=1, env=env).start()
+    try:
+        with svc.client(trust_env=False) as client:
+            job_id = submit(client, long_zip).json()["id"]
+            wait_running(client, job_id)
+        svc.kill()
+        svc.start()
+        with svc.client(trust_env=False) as client:
+            job = wait_running(client, job_id)  # re-queued, running again
+            assert job["attempt"] == 2
+            assert (_job_folder(svc, job_id) / "sequence").is_dir()  # its inputs are kept
+        svc.kill()
+        svc.start()
+        with svc.client(trust_env=False) as client:
+            job = get_job(client, job_id)
+            assert job["state"] == "failed" and job["attempt"] == 2, job
+            assert job["error"] == "server restarted while the job was running (attempt 2 of 2)"
+        assert not _job_folder(svc, job_id).exists()
+    finally:
+        svc.stop()
+
+
+def test_canceled_and_failed_jobs_leave_no_folder(tmp_path: Path, long_zip: bytes) -> None:
+    """A job canceled while queued loses its inputs at once; a canceled running job and one
+    whose worker died leave nothing on disk either."""
+    env = {"VSLAM_LIVE_VIEWER": "false", "VSLAM_KEEP_INPUTS": "false"}
+    svc = ServiceProcess(tmp_path / "data", token=None, workers=1, env=env).start()
+    try:
+        with svc.client(trust_env=False) as client:
+            running = submit(client, long_zip).json()["id"]
+            queued = submit(client, long_zip).json()["id"]
+            wait_running(client, running)
+            assert client.post(f"/v1/jobs/{queued}/cancel").status_code == 200
+            assert not _job_folder(svc, queued).exists()
+
+            assert client.post(f"/v1/jobs/{running}/cancel").status_code == 202
+            assert wait_state(client, running, {"canceled"}, timeout=60)
+            wait_for(lambda: not _job_folder(svc, running).exists(), 10, "the folder to go")
+
+            crashed = submit(client, long_zip).json()["id"]
+            wait_running(client, crashed)
+            for pid in child_pids(svc.proc.pid):
+                os.kill(pid, signal.SIGKILL)
+            job = wait_state(client, crashed, TERMINAL)
+            assert job["state"] == "failed", job
+            wait_for(lambda: not _job_folder(svc, crashed).exists(), 10, "the folder to go")
+    finally:
+        svc.stop()
+    assert sorted(p.name for p in (svc.data_dir / "jobs").iterdir()) == []
+
+
+def test_the_job_store_syncs_every_commit(tmp_path: Path) -> None:
+    """synchronous=FULL on every connection: a job answered with 202 survives a power cut."""
+    store = JobStore(tmp_path / "vslam.db")
+    try:
+        values = []
+        for _ in range(2):  # one connection per thread
+            thread = threading.Thread(
+                target=lambda: values.append(
+                    store._conn().execute("PRAGMA synchronous").fetchone()[0]
+                )
+            )
+            thread.start()
+            thread.join()
+        assert values == [2, 2]  # 2 = FULL
+    finally:
+        store.close()

@@ -142,6 +142,18 @@ _UPLOAD_BODY = {
 }
 
 
+def _fsync_tree(folder: Path) -> None:
+    """Flush every file and folder under `folder`, and the entry of `folder` in its parent, to
+    disk (the job's inputs are as durable as its record)."""
+    paths = [*folder.rglob("*"), folder, folder.parent]
+    for path in paths:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
 def _queue_full(queued: int) -> ApiError:
     return busy("queue_full", f"{queued} jobs are queued; try again later")
 
@@ -198,6 +210,7 @@ async def submit_job(
         job_dir = ctx.jobs.job_dir(job_id)
         job_dir.parent.mkdir(parents=True, exist_ok=True)
         os.replace(staging, job_dir)
+        await asyncio.to_thread(_fsync_tree, job_dir)  # a 202 survives a power cut
         extracted = prepared["extracted"]
         create = partial(
             ctx.store.create,
