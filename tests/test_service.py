@@ -250,6 +250,11 @@ def test_kitti_job_events_results_and_accuracy(client: httpx.Client, server, tmp
         assert err <= KITTI_ATE_TOL_M, f"{fmt}: ATE {err:.3f} m"
     kf = client.get(f"{base}/trajectory", params={"keyframes": "true"})
     assert kf.status_code == 200 and len(kf.text.strip().splitlines()) - 1 == job["keyframes"]
+    for fmt, media in (("kitti", "text/plain"), ("euroc", "text/csv")):
+        r = client.get(f"{base}/trajectory", params={"keyframes": "true", "format": fmt})
+        assert r.status_code == 200 and r.headers["content-type"].startswith(media), r.text
+        rows = [line for line in r.text.splitlines() if line and not line.startswith("#")]
+        assert len(rows) == job["keyframes"], fmt
 
     summary = client.get(f"{base}/summary").json()
     assert summary["frames"] == 51 and summary["complete"] is True
@@ -1036,7 +1041,7 @@ def test_sfm_job_registers_every_image(client: httpx.Client, server, tmp_path: P
         assert r.status_code == 200, (fmt, r.text)
         assert len(_lines(r.text)) == SFM_IMAGES, fmt  # (EuRoC's header is a # comment)
     r = client.get(f"{base}/trajectory", params={"keyframes": "true"})
-    assert r.status_code == 422 and "SLAM jobs only" in r.json()["detail"]
+    assert r.status_code == 404 and "has no keyframes" in r.json()["detail"]
 
     ply = client.get(f"{base}/map.ply")
     assert ply.status_code == 200

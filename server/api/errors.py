@@ -9,8 +9,9 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import ValidationError
+from pydantic import Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from server.models import ErrorBody
 
@@ -25,11 +26,29 @@ STATUS_CODES = {
     429: "too_many",
 }
 
-#: Responses every authenticated route can give (OpenAPI `responses=`).
+
+class InvalidRequestBody(ErrorBody):
+    """The body of a 422: request validation adds pydantic's `errors`."""
+
+    errors: list[dict[str, Any]] | None = Field(
+        None,
+        description="Request validation: one entry per problem (`type`, `loc`, `msg`, "
+        "`input`), as pydantic reports it. Absent when the content was refused.",
+    )
+
+
+#: Responses every authenticated route can give (OpenAPI `responses=`); FastAPI then leaves
+#: out its own 422 (`HTTPValidationError`), which is not what the server sends.
 ERRORS: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorBody, "description": "Missing or invalid API token."},
     404: {"model": ErrorBody, "description": "No such job or session."},
+    422: {"model": InvalidRequestBody, "description": "Invalid parameters."},
 }
+
+
+def invalid(description: str) -> dict[str, Any]:
+    """The OpenAPI response of a 422 with its own `description`."""
+    return {"model": InvalidRequestBody, "description": description}
 
 
 #: Seconds a client refused for a full queue or too many sessions is told to wait.
@@ -78,12 +97,25 @@ async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
     )
 
 
+def allowed_methods(request: Request) -> list[str]:
+    """The methods some route of the app serves at the request's path (one route is
+    registered per method, so the one that answered 405 knows only its own)."""
+    routes = request.app.router.routes
+    allowed = []
+    for method in ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE"):
+        probe = {**request.scope, "method": method}
+        if any(route.matches(probe)[0] == Match.FULL for route in routes):
+            allowed.append(method)
+    return allowed
+
+
 async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
     code = STATUS_CODES.get(exc.status_code, "error")
+    headers = dict(getattr(exc, "headers", None) or {})
+    if exc.status_code == 405:
+        headers["Allow"] = ", ".join(allowed_methods(request))
     return JSONResponse(
-        {"detail": exc.detail, "code": code},
-        status_code=exc.status_code,
-        headers=getattr(exc, "headers", None),
+        {"detail": exc.detail, "code": code}, status_code=exc.status_code, headers=headers
     )
 
 

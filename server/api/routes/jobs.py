@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import tempfile
 import uuid
 from contextlib import suppress
 from functools import partial
@@ -38,7 +39,7 @@ from server.api.deps import (
     job_or_404,
     upload_limits,
 )
-from server.api.errors import ERRORS, ApiError, busy, errors_text, too_many
+from server.api.errors import ERRORS, ApiError, busy, errors_text, invalid, too_many
 from server.auth import authorize_websocket, deny
 from server.models import ErrorBody, JobList, JobMode, JobOut, JobState, job_out, results_kind
 from server.options import LAYOUT_PRESETS, JobOptions, pipeline_config
@@ -62,6 +63,16 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(authe
 #: WebSockets authenticate in their handler (a refused handshake is answered before `accept`).
 streams = APIRouter(tags=["jobs"])
 
+#: Largest `offset` of a job listing (SQLite integers are 64-bit; no store holds this many).
+MAX_OFFSET = 10**9
+#: The 200 of a trajectory download: TUM and KITTI are text, EuRoC is CSV.
+TRAJECTORY_CONTENT = {
+    "description": "The trajectory file.",
+    "content": {
+        "text/plain": {"schema": {"type": "string"}},
+        "text/csv": {"schema": {"type": "string"}},
+    },
+}
 _TRAJECTORY_FILES = {
     "tum": ("trajectory_tum.txt", "text/plain"),
     "kitti": ("trajectory_kitti.txt", "text/plain"),
@@ -168,11 +179,9 @@ def _queue_full(queued: int) -> ApiError:
         400: {"model": ErrorBody, "description": "Not a zip, empty, unsafe member names."},
         413: {"model": ErrorBody, "description": "Upload, uncompressed size or file count limit."},
         415: {"model": ErrorBody, "description": "Not a multipart/form-data body."},
-        422: {
-            "model": ErrorBody,
-            "description": "Unknown layout, bad sequence, too few or corrupt images (sfm) or "
-            "bad options.",
-        },
+        422: invalid(
+            "Unknown layout, bad sequence, too few or corrupt images (sfm) or bad options."
+        ),
         429: too_many("Too many queued jobs (`VSLAM_MAX_QUEUED_JOBS`)."),
     },
 )
@@ -255,7 +264,7 @@ def list_jobs(
     ctx: Ctx,
     caller: Caller,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
     state: JobState | None = None,
     mode: JobMode | None = None,
 ) -> dict[str, Any]:
@@ -340,28 +349,48 @@ _RESULT_ERRORS = {
 @router.get(
     "/{job_id}/trajectory",
     response_class=FileResponse,
-    responses={**_RESULT_ERRORS, 200: {"content": {"text/plain": {}}}},
+    responses={**_RESULT_ERRORS, 200: TRAJECTORY_CONTENT},
 )
 def job_trajectory(
     job: Job,
     ctx: Ctx,
     format: Literal["tum", "kitti", "euroc"] = "tum",  # noqa: A002
     keyframes: bool = False,
-) -> FileResponse:
-    """The estimated trajectory (every frame, or only the keyframes in TUM format).
+) -> Response:
+    """The estimated trajectory: every frame, or (`keyframes=true`, SLAM jobs) the keyframes.
 
     SfM jobs: one row per registered image, in image-name order; the TUM timestamp (and the
-    EuRoC one, in ns) is the image's index in that order, the scale arbitrary."""
+    EuRoC one, in ns) is the image's index in that order, the scale arbitrary. They have no
+    keyframes (404)."""
+    if keyframes and job["mode"] == "sfm":
+        raise ApiError(404, "not_found", f"job {job['id']} is an SfM job: it has no keyframes")
+    name, media = _TRAJECTORY_FILES[format]
     if keyframes:
+        path = result_file(ctx, job, "keyframes_tum.txt")
+        name = name.replace("trajectory", "keyframes")
         if format != "tum":
-            raise ApiError(422, "invalid_request", "keyframes=true is only available as tum")
-        if job["mode"] == "sfm":
-            raise ApiError(422, "invalid_request", "keyframes=true applies to SLAM jobs only")
-        name, media = "keyframes_tum.txt", "text/plain"
+            return Response(
+                _keyframes_as(path, format),
+                media_type=media,
+                headers={"Content-Disposition": f'attachment; filename="{job["id"]}_{name}"'},
+            )
     else:
-        name, media = _TRAJECTORY_FILES[format]
-    path = result_file(ctx, job, name)
+        path = result_file(ctx, job, name)
     return FileResponse(path, media_type=media, filename=f"{job['id']}_{name}")
+
+
+def _keyframes_as(path: Path, format: str) -> bytes:  # noqa: A002
+    """The keyframe trajectory of `path` (TUM) written as `format` ("kitti" or "euroc")."""
+    from vslam.io import read_tum, write_euroc, write_kitti
+
+    trajectory = read_tum(path)
+    with tempfile.TemporaryDirectory(prefix="vslam-keyframes-") as tmp:
+        out = Path(tmp) / "keyframes"
+        if format == "kitti":
+            write_kitti(out, trajectory.poses)
+        else:
+            write_euroc(out, trajectory.poses, trajectory.timestamps)
+        return out.read_bytes()
 
 
 @router.get("/{job_id}/map.ply", response_class=FileResponse, responses=_RESULT_ERRORS)

@@ -19,7 +19,8 @@ from fastapi.responses import JSONResponse, Response
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from server.api.deps import Caller, Ctx, ServiceContext, Session, authenticate, find_session
-from server.api.errors import ERRORS, ApiError, busy, too_many
+from server.api.errors import ERRORS, ApiError, busy, invalid, too_many
+from server.api.routes.jobs import TRAJECTORY_CONTENT
 from server.auth import authorize_websocket, deny
 from server.models import ErrorBody, SessionOut
 from server.options import SessionCreate, pipeline_config
@@ -43,7 +44,8 @@ streams = APIRouter(tags=["sessions"])
     response_model=SessionOut,
     responses={
         **ERRORS,
-        422: {"model": ErrorBody, "description": "Bad calibration or options."},
+        400: {"model": ErrorBody, "description": "The body is not JSON."},
+        422: invalid("Bad calibration or options."),
         429: too_many("Too many live sessions (`VSLAM_MAX_SESSIONS`)."),
     },
 )
@@ -79,6 +81,9 @@ async def get_session(session: Session) -> dict[str, Any]:
     return session.info()
 
 
+_ENDED = {"model": ErrorBody, "description": "The session has ended or failed."}
+
+
 async def _snapshot(session: LiveSession, what: str) -> bytes:
     if session.state not in ("ready", "streaming"):
         raise ApiError(409, "session_ended", f"session {session.id} is {session.state}")
@@ -90,7 +95,7 @@ async def _snapshot(session: LiveSession, what: str) -> bytes:
 
 @router.get(
     "/{session_id}/trajectory",
-    responses={**ERRORS, 200: {"content": {"text/plain": {}}}},
+    responses={**ERRORS, 409: _ENDED, 200: TRAJECTORY_CONTENT},
     response_class=Response,
 )
 async def session_trajectory(
@@ -102,7 +107,7 @@ async def session_trajectory(
     return Response(data, media_type="text/csv" if format == "euroc" else "text/plain")
 
 
-@router.get("/{session_id}/map.ply", response_class=Response, responses=ERRORS)
+@router.get("/{session_id}/map.ply", response_class=Response, responses={**ERRORS, 409: _ENDED})
 async def session_map(session: Session) -> Response:
     """The session's landmark map so far, as a binary PLY."""
     data = await _snapshot(session, "map")
