@@ -11,7 +11,9 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import cv2
 import httpx
+import numpy as np
 import pytest
 from service_helpers import (
     ServiceProcess,
@@ -28,6 +30,7 @@ from service_helpers import (
 from websockets.exceptions import InvalidStatus
 
 from server.db import JobStore
+from server.sessions import encode_frame
 from vslam.synthetic.render import RenderConfig, write_sequence
 
 TOKEN = "faults-token-91c2e"
@@ -204,3 +207,31 @@ def test_the_job_store_syncs_every_commit(tmp_path: Path) -> None:
         assert values == [2, 2]  # 2 = FULL
     finally:
         store.close()
+
+
+# ----------------------------------------------------------------------------- sessions
+def _png(width: int, height: int, seed: int) -> bytes:
+    img = np.random.default_rng(seed).integers(0, 256, (height, width), dtype=np.uint8)
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return buf.tobytes()
+
+
+def test_a_wrong_image_size_is_reported_with_the_clients_frame_id(tmp_path: Path) -> None:
+    """The error for a pair of the wrong size names the client's `frame` id and both sizes."""
+    svc = ServiceProcess(tmp_path / "data", token=TOKEN, workers=1).start()
+    try:
+        with svc.client(trust_env=False) as client:
+            r = client.post("/v1/sessions", json={"calibration": CALIBRATION})
+            assert r.status_code == 201, r.text
+            sid = r.json()["id"]
+        with ws_connect(f"{svc.ws_url}/v1/sessions/{sid}/stream", token=TOKEN) as ws:
+            assert json.loads(ws.recv(timeout=60))["type"] == "hello"
+            small = _png(64, 48, seed=1)
+            ws.send(encode_frame(0.0, small, small, frame=1234))
+            reply = json.loads(ws.recv(timeout=60))
+    finally:
+        svc.stop()
+    assert reply["type"] == "error" and reply["frame"] == 1234, reply
+    assert reply["error"].startswith("frame 1234: "), reply
+    assert "64x48" in reply["error"] and "320x240" in reply["error"], reply

@@ -33,6 +33,17 @@ def _decode(data: bytes, what: str) -> np.ndarray:
     return img
 
 
+def _check_size(frame: int, left: np.ndarray, right: np.ndarray, width: int, height: int) -> None:
+    """ValueError naming the client's `frame` id unless both grey images are `width` x
+    `height` pixels (the pipeline's own check knows only its internal frame index)."""
+    for side, img in (("left", left), ("right", right)):
+        if img.shape != (height, width):
+            raise ValueError(
+                f"frame {frame}: {side} image size {img.shape[1]}x{img.shape[0]} differs from "
+                f"the session's calibration, {width}x{height}"
+            )
+
+
 def _snapshot(pipeline: Any, what: str, processed: int) -> bytes:
     from vslam.io import write_euroc, write_kitti, write_ply, write_tum
 
@@ -104,6 +115,7 @@ def session_worker_main(
                 try:
                     left = _decode(left_bytes, "left")
                     right = _decode(right_bytes, "right")
+                    _check_size(seq, left, right, camera.width, camera.height)
                     if last_t is not None and timestamp <= last_t:
                         raise ValueError(
                             f"timestamp {timestamp} is not after the previous frame's {last_t}"
