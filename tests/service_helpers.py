@@ -19,7 +19,25 @@ from typing import Any
 
 import cv2
 import httpx
+import pytest
 from websockets.sync.client import connect
+
+from vslam.synthetic.render import RenderConfig, write_sequence
+
+#: The rendered sequence the service tests upload: 30 stereo frames, 320x240.
+RENDER = RenderConfig(num_frames=30, turns=0.25).resized(320, 240)
+#: Frames of a long job (RENDER's frames back and forth, `ping_pong_sequence`): a few seconds.
+LONG_FRAMES = 240
+#: A plausible rectified stereo calibration (pixels and metres) for sessions, RENDER's size.
+CALIBRATION = {
+    "fx": 300.0,
+    "fy": 300.0,
+    "cx": 160.0,
+    "cy": 120.0,
+    "baseline": 0.1,
+    "width": 320,
+    "height": 240,
+}
 
 
 def free_port() -> int:
@@ -280,3 +298,25 @@ def ping_pong_sequence(src: Path, dest: Path, frames: int, quality: int = 85) ->
         i += step
     (dest / "times.txt").write_text("".join(f"{0.1 * k:.6f}\n" for k in range(frames)))
     return dest
+
+
+# ---------------------------------------------------------------------------- fixtures
+# Imported by the service test modules (each gets its own module-scoped copy).
+@pytest.fixture(scope="module", name="synthetic_dir")
+def synthetic_dir_fixture(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """RENDER's 30 rendered stereo frames, 320x240, exact ground truth (vslam folder format)."""
+    return write_sequence(RENDER, tmp_path_factory.mktemp("service") / "synthetic")
+
+
+@pytest.fixture(scope="module", name="synthetic_zip")
+def synthetic_zip_fixture(synthetic_dir: Path) -> bytes:
+    return zip_folder(synthetic_dir)
+
+
+@pytest.fixture(scope="module", name="long_zip")
+def long_zip_fixture(synthetic_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """LONG_FRAMES frames (the 30 rendered ones back and forth, JPEG): a job of a few seconds."""
+    seq = ping_pong_sequence(
+        synthetic_dir, tmp_path_factory.mktemp("service") / "long", LONG_FRAMES
+    )
+    return zip_folder(seq, top="long_sequence")

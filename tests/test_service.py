@@ -28,12 +28,16 @@ import pytest
 import yaml
 from conftest import require_data
 from service_helpers import (
+    LONG_FRAMES,
+    RENDER,
     ServiceProcess,
     child_pids,
     get_job,
+    long_zip_fixture,  # noqa: F401 (fixtures)
     pid_alive,
-    ping_pong_sequence,
     submit,
+    synthetic_dir_fixture,  # noqa: F401
+    synthetic_zip_fixture,  # noqa: F401
     wait_for,
     wait_running,
     wait_state,
@@ -50,11 +54,8 @@ from server.settings import is_loopback
 from vslam.eval import ate
 from vslam.io import read_euroc, read_kitti, read_ply, read_tum
 from vslam.outputs import OUTPUT_FILES
-from vslam.synthetic.render import RenderConfig, write_sequence
 
 TOKEN = "test-token-7f3a"
-RENDER = RenderConfig(num_frames=30, turns=0.25).resized(320, 240)
-LONG_FRAMES = 240
 KITTI_ATE_TOL_M = 0.30
 TERMINAL = {"succeeded", "failed", "canceled"}
 # uvicorn re-raises SIGTERM after its graceful shutdown, so the exit status is -SIGTERM.
@@ -70,26 +71,6 @@ LIMITS = {
 
 
 # ----------------------------------------------------------------------------- fixtures
-@pytest.fixture(scope="module")
-def synthetic_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """30 rendered stereo frames, 320x240, exact ground truth (vslam folder format)."""
-    return write_sequence(RENDER, tmp_path_factory.mktemp("service") / "synthetic")
-
-
-@pytest.fixture(scope="module")
-def synthetic_zip(synthetic_dir: Path) -> bytes:
-    return zip_folder(synthetic_dir)
-
-
-@pytest.fixture(scope="module")
-def long_zip(synthetic_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> bytes:
-    """LONG_FRAMES frames (the 30 rendered ones back and forth, JPEG): a job of a few seconds."""
-    seq = ping_pong_sequence(
-        synthetic_dir, tmp_path_factory.mktemp("service") / "long", LONG_FRAMES
-    )
-    return zip_folder(seq, top="long_sequence")
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]:
     """The shared server: token required, two workers, small hostile-input limits."""

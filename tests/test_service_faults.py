@@ -16,37 +16,26 @@ import httpx
 import numpy as np
 import pytest
 from service_helpers import (
+    CALIBRATION,
     ServiceProcess,
     child_pids,
     get_job,
-    ping_pong_sequence,
+    long_zip_fixture,  # noqa: F401 (fixtures)
     submit,
+    synthetic_dir_fixture,  # noqa: F401
+    synthetic_zip_fixture,  # noqa: F401
     wait_for,
     wait_running,
     wait_state,
     ws_connect,
-    zip_folder,
 )
 from websockets.exceptions import InvalidStatus
 
 from server.db import JobStore
 from server.sessions import encode_frame
-from vslam.synthetic.render import RenderConfig, write_sequence
 
 TOKEN = "faults-token-91c2e"
-RENDER = RenderConfig(num_frames=30, turns=0.25).resized(320, 240)
-LONG_FRAMES = 240
 TERMINAL = {"succeeded", "failed", "canceled"}
-#: A plausible rectified stereo calibration (pixels and metres) for sessions.
-CALIBRATION = {
-    "fx": 300.0,
-    "fy": 300.0,
-    "cx": 160.0,
-    "cy": 120.0,
-    "baseline": 0.1,
-    "width": 320,
-    "height": 240,
-}
 
 
 # ----------------------------------------------------------------------------- the log
@@ -77,26 +66,8 @@ def test_the_api_token_never_reaches_the_log(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- queue limit
-@pytest.fixture(scope="module")
-def synthetic_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """30 rendered stereo frames, 320x240 (vslam folder format)."""
-    return write_sequence(RENDER, tmp_path_factory.mktemp("faults") / "synthetic")
-
-
-@pytest.fixture(scope="module")
-def short_zip(synthetic_dir: Path) -> bytes:
-    return zip_folder(synthetic_dir)
-
-
-@pytest.fixture(scope="module")
-def long_zip(synthetic_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> bytes:
-    """LONG_FRAMES frames (the rendered ones back and forth): a job of several seconds."""
-    dest = tmp_path_factory.mktemp("faults") / "long"
-    return zip_folder(ping_pong_sequence(synthetic_dir, dest, LONG_FRAMES), top="long")
-
-
 def test_the_queue_limit_holds_under_concurrent_uploads(
-    tmp_path: Path, short_zip: bytes, long_zip: bytes
+    tmp_path: Path, synthetic_zip: bytes, long_zip: bytes
 ) -> None:
     """With VSLAM_MAX_QUEUED_JOBS=2 and the only worker busy, 8 parallel uploads queue 2 jobs;
     the others get 429 `queue_full` with a Retry-After."""
@@ -110,7 +81,7 @@ def test_the_queue_limit_holds_under_concurrent_uploads(
 
             def upload(k: int) -> httpx.Response:
                 with svc.client(trust_env=False) as c:
-                    return submit(c, short_zip, name=f"s{k}.zip")
+                    return submit(c, synthetic_zip, name=f"s{k}.zip")
 
             with ThreadPoolExecutor(max_workers=8) as pool:
                 answers = list(pool.map(upload, range(8)))

@@ -11,22 +11,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from service_helpers import ServiceProcess, submit, wait_state, zip_folder
+from service_helpers import CALIBRATION, ServiceProcess, submit, wait_state, zip_folder
 
 from vslam.synthetic.render import RenderConfig, write_sequence
 
 TOKEN = "openapi-token-5d0b"
 SEED = 20261216
 MAX_EXAMPLES = 12
-CALIBRATION = {
-    "fx": 300.0,
-    "fy": 300.0,
-    "cx": 160.0,
-    "cy": 120.0,
-    "baseline": 0.1,
-    "width": 320,
-    "height": 240,
-}
 #: Uploads and calibrations are checked beyond what a JSON schema can say (the bytes must be
 #: a zip of a sequence; the principal point must lie inside the image): a schema-valid request
 #: may get these 4xx, each documented, for bad content.

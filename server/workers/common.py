@@ -10,6 +10,7 @@ import signal
 import tempfile
 import traceback
 import zipfile
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,19 @@ def init_process(log_level: str) -> None:
         format="%(levelname)s %(name)s[%(process)d]: %(message)s",
     )
     redact_root_handlers()
+
+
+def next_message(conn: Connection, parent: int) -> tuple | None:
+    """The next message from the server (the pipe is polled every second); None once the pipe
+    is closed or the server (`parent`, a pid) is gone."""
+    while True:
+        try:
+            if conn.poll(1.0):
+                return conn.recv()
+        except (EOFError, OSError):
+            return None
+        if os.getppid() != parent:
+            return None
 
 
 def pose_payload(world_from_cam: np.ndarray | None, timestamp: float) -> dict[str, Any]:

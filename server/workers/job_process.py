@@ -7,9 +7,10 @@ import logging
 import os
 import time
 from multiprocessing.connection import Connection
+from pathlib import Path
 from typing import Any
 
-from server.workers.common import ParentGone, init_process
+from server.workers.common import ParentGone, init_process, internal_failure, next_message
 from server.workers.sfm_job import run_sfm_job
 from server.workers.slam_job import ViewerNotice, run_slam_job
 
@@ -19,10 +20,16 @@ log = logging.getLogger(__name__)
 def run_job(
     task: dict[str, Any], send: Any, should_stop: Any, on_viewer: ViewerNotice | None = None
 ) -> tuple[str, str | None, dict]:
-    """Run one job of either mode; returns (state, error, fields) (see `run_slam_job`)."""
-    if task.get("mode") == "sfm":
-        return run_sfm_job(task, send, should_stop)
-    return run_slam_job(task, send, should_stop, on_viewer)
+    """Run one job of either mode; returns (state, error, fields) (see `run_slam_job`).
+    An unexpected error fails the job with its message (logged with its trace)."""
+    try:
+        if task.get("mode") == "sfm":
+            return run_sfm_job(task, send, should_stop)
+        return run_slam_job(task, send, should_stop, on_viewer)
+    except ParentGone:
+        raise
+    except Exception as exc:
+        return internal_failure(task["job_id"], exc, Path(task["results_dir"]).parent)
 
 
 def job_worker_main(
@@ -63,15 +70,8 @@ def job_worker_main(
     try:
         send(("ready", os.getpid()))
         while done < max_jobs:
-            try:
-                if not conn.poll(1.0):
-                    if os.getppid() != parent:
-                        return
-                    continue
-                message = conn.recv()
-            except (EOFError, OSError):
-                return
-            if message[0] == "stop":
+            message = next_message(conn, parent)
+            if message is None or message[0] == "stop":
                 return
             if message[0] != "run":
                 continue

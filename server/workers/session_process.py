@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from server.workers.common import event_payload, init_process
+from server.workers.common import event_payload, init_process, next_message
 
 log = logging.getLogger(__name__)
 
@@ -97,17 +97,10 @@ def session_worker_main(
     landmarks = 0
     last_t: float | None = None
     while True:
-        try:
-            if not conn.poll(1.0):
-                if os.getppid() != parent:
-                    return
-                continue
-            message = conn.recv()
-        except (EOFError, OSError):
+        message = next_message(conn, parent)
+        if message is None or message[0] == "stop":
             return
         kind = message[0]
-        if kind == "stop":
-            return
         try:
             if kind == "frame":
                 _, seq, timestamp, left_bytes, right_bytes = message

@@ -12,7 +12,6 @@ from typing import Any
 from server.workers.common import (
     EUROC_FILE,
     ParentGone,
-    internal_failure,
     publish_results,
 )
 
@@ -47,7 +46,6 @@ def run_sfm_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str,
 
     images = Path(task["sequence"])
     extract_root = Path(task["extract_root"])
-    job_root = Path(task["results_dir"]).parent
     work = Path(task["work_dir"])
     results = Path(task["results_dir"])
     total = int(task.get("frames_total") or 0)
@@ -118,9 +116,5 @@ def run_sfm_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str,
         return "failed", _sfm_error(summary), fields
     except SfmError as exc:
         return "failed", relative_message(str(exc), extract_root), {}
-    except ParentGone:
-        raise
-    except Exception as exc:
-        return internal_failure(task["job_id"], exc, job_root)
     finally:
         shutil.rmtree(work, ignore_errors=True)

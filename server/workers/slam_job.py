@@ -14,7 +14,6 @@ from server.workers.common import (
     EUROC_FILE,
     ParentGone,
     event_payload,
-    internal_failure,
     publish_results,
 )
 
@@ -100,7 +99,6 @@ def run_slam_job(
 
     seq_dir = Path(task["sequence"])
     extract_root = Path(task["extract_root"])
-    job_root = Path(task["results_dir"]).parent
     work = Path(task["work_dir"])
     results = Path(task["results_dir"])
     options = task["options"]
@@ -190,10 +188,6 @@ def run_slam_job(
         return "succeeded", None, fields
     except SequenceError as exc:
         return "failed", relative_message(str(exc), extract_root), {}
-    except ParentGone:
-        raise
-    except Exception as exc:
-        return internal_failure(task["job_id"], exc, job_root)
     finally:
         if viewer is not None:  # the worker runs other jobs next: never leave it open
             _close_live_viewer(viewer, shown, notify)
