@@ -2,8 +2,9 @@
 
 The pipeline runs on a freshly rendered 30-frame arc with a SlamViewer attached (port 0); the
 scene is checked through the viewer's handle registry and viser's own node registry. A headless
-Debian chromium (installed by the session fixture when missing) loads the viewer over the
-DevTools protocol and takes a screenshot, kept in test-artifacts/.
+Debian chromium (installed by `make system-deps`; the browser tests skip without it, and fail
+under VSLAM_REQUIRE_DATA=1) loads the viewer over the DevTools protocol and takes a screenshot,
+kept in test-artifacts/.
 """
 
 from __future__ import annotations
@@ -487,40 +488,15 @@ def _find_chromium() -> str | None:
     return None
 
 
-def _install_chromium() -> str:
-    """Try `apt-get install chromium`; returns why it failed ('' on success)."""
-    if shutil.which("apt-get") is None:
-        return "apt-get is not available"
-    prefix: list[str] = []
-    if os.geteuid() != 0:
-        if shutil.which("sudo") is None:
-            return "not root and no sudo"
-        prefix = ["sudo", "-n"]
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    for cmd in (["apt-get", "update"], ["apt-get", "install", "-y", "chromium"]):
-        try:
-            proc = subprocess.run(
-                prefix + cmd, capture_output=True, text=True, timeout=600, env=env, check=False
-            )
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            return f"{' '.join(cmd)}: {exc}"
-        if proc.returncode != 0:
-            return f"{' '.join(cmd)} failed: {proc.stderr.strip()[-300:]}"
-    return ""
-
-
 @pytest.fixture(scope="session")
 def chromium() -> str:
-    """Path of a chromium binary, installed with apt-get when missing."""
+    """Path of the chromium binary; `make system-deps` installs it (Debian's `chromium`)."""
     path = _find_chromium()
     if path is None:
-        reason = _install_chromium()
-        path = _find_chromium()
-        if path is None:
-            message = f"chromium is not installed and could not be installed ({reason})"
-            if REQUIRE:
-                pytest.fail(f"{message} and VSLAM_REQUIRE_DATA=1")
-            pytest.skip(message)
+        message = "chromium is not installed (run `make system-deps`)"
+        if REQUIRE:
+            pytest.fail(f"{message} and VSLAM_REQUIRE_DATA=1")
+        pytest.skip(message)
     return path
 
 
