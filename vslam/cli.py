@@ -10,6 +10,8 @@ from typing import Annotated
 
 import typer
 
+from vslam.commands.common import fail, setup_logging
+
 app = typer.Typer(
     name="vslam",
     help="Stereo visual SLAM: run sequences, evaluate trajectories, render synthetic data.",
@@ -22,18 +24,6 @@ log = logging.getLogger("vslam")
 
 LAYOUT_PRESETS = {"kitti": "kitti", "euroc": "euroc", "folder": "synthetic"}
 DEFAULT_SAMPLE = Path(__file__).resolve().parents[1] / "sample_sequences" / "synthetic_circle"
-
-
-def _setup_logging(verbose: bool) -> None:
-    logging.basicConfig(
-        level=logging.INFO if verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
-
-
-def _fail(message: str, code: int = 2) -> typer.Exit:
-    typer.echo(f"error: {message}", err=True)
-    return typer.Exit(code)
 
 
 def _format_metrics(summary: dict) -> str:
@@ -95,7 +85,7 @@ def run(
     ] = 8080,
 ) -> None:
     """Run stereo SLAM on SEQUENCE and write trajectories, map.ply and summary.json to OUT."""
-    _setup_logging(verbose)
+    setup_logging(verbose)
     from vslam.io import SequenceError, detect_layout, open_sequence
     from vslam.outputs import OUTPUT_FILES, write_outputs
     from vslam.pipeline import PipelineConfig, run_sequence
@@ -104,16 +94,16 @@ def run(
         layout = detect_layout(sequence)
         seq = open_sequence(sequence, max_frames=max_frames)
     except (SequenceError, FileNotFoundError, NotADirectoryError) as exc:
-        raise _fail(str(exc)) from None
+        raise fail(str(exc)) from None
     name = preset or LAYOUT_PRESETS.get(layout, "default")
     try:
         config = PipelineConfig.preset(name)
     except (ValueError, KeyError) as exc:
-        raise _fail(str(exc)) from None
+        raise fail(str(exc)) from None
     if no_backend:
         config = config.with_(use_backend=False)
     if out.exists() and not out.is_dir():
-        raise _fail(f"--out {out} exists and is not a folder")
+        raise fail(f"--out {out} exists and is not a folder")
     # Results of an earlier run in OUT are removed first, so a failed run never leaves an old
     # summary.json claiming to be complete.
     for stale in OUTPUT_FILES:
@@ -132,7 +122,7 @@ def run(
         try:
             result = run_sequence(frames, config, progress=progress, subscribers=subscribers)
         except SequenceError as exc:
-            raise _fail(f"{exc} (no results written)") from None
+            raise fail(f"{exc} (no results written)") from None
         extra = {
             "sequence": str(sequence.resolve()),
             "layout": layout,
@@ -158,7 +148,7 @@ def run(
                 image_names=image_names,
             )
         except OSError as exc:
-            raise _fail(f"cannot write results to {out}: {exc}") from None
+            raise fail(f"cannot write results to {out}: {exc}") from None
         typer.echo(_format_metrics(summary))
         typer.echo(f"wrote {out}/")
         if viewer is not None:
@@ -189,17 +179,17 @@ def eval_(
     from vslam.io import SequenceError
 
     if align not in ("se3", "sim3", "none"):
-        raise _fail(f"--align must be se3, sim3 or none, got {align!r}")
+        raise fail(f"--align must be se3, sim3 or none, got {align!r}")
     try:
         est, est_t = _read_trajectory(estimate)
         gt, gt_t = _read_trajectory(ground_truth)
     except (SequenceError, OSError, ValueError) as exc:
-        raise _fail(str(exc)) from None
+        raise fail(str(exc)) from None
     est, gt = _associate(est, est_t, gt, gt_t)
     try:
         metrics = evaluate(est, gt, mode=align)  # type: ignore[arg-type]
     except ValueError as exc:
-        raise _fail(str(exc)) from None
+        raise fail(str(exc)) from None
     if json_out:
         typer.echo(json.dumps(metrics, indent=2))
         return
@@ -265,18 +255,18 @@ def synth(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing sequence.")] = False,
 ) -> None:
     """Render a synthetic stereo sequence (textured room, exact ground truth)."""
-    _setup_logging(False)
+    setup_logging(False)
     import shutil
 
     from vslam.synthetic.render import RenderConfig, write_sequence
 
     if trajectory not in ("circle", "line"):
-        raise _fail(f"--trajectory must be circle or line, got {trajectory!r}")
+        raise fail(f"--trajectory must be circle or line, got {trajectory!r}")
     if out.exists() and not out.is_dir():
-        raise _fail(f"{out} exists and is not a folder")
+        raise fail(f"{out} exists and is not a folder")
     if out.exists() and any(out.iterdir()):
         if not overwrite:
-            raise _fail(f"{out} exists and is not empty; pass --overwrite to replace it")
+            raise fail(f"{out} exists and is not empty; pass --overwrite to replace it")
         shutil.rmtree(out)
     config = RenderConfig(
         num_frames=frames, turns=turns, trajectory=trajectory, noise_sigma=noise, seed=seed

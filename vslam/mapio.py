@@ -50,7 +50,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from vslam import __version__
 from vslam.geometry.camera import PinholeCamera, StereoCamera
+from vslam.io.atomic import atomic_write
 from vslam.pipeline import PipelineConfig, PipelineResult
 
 log = logging.getLogger(__name__)
@@ -251,8 +253,6 @@ def save_map(
     Raises:
         ValueError: inconsistent shapes (nothing is written).
     """
-    from vslam.outputs import atomic_write  # local import: outputs imports this module
-
     arrays = _result_arrays(result)
     k = len(arrays["keyframe_indices"])
     if keyframe_frame_ids is not None:
@@ -280,7 +280,7 @@ def save_map(
     meta = {
         "format": MAP_MAGIC,
         "format_version": MAP_FORMAT_VERSION,
-        "vslam_version": _vslam_version(),
+        "vslam_version": __version__,
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "camera": _camera_to_dict(result.camera),
         "config": None if config is None else config_to_dict(config),
@@ -368,12 +368,6 @@ def _result_arrays(result: PipelineResult) -> dict[str, np.ndarray]:
         "obs_landmark_ids": np.concatenate(ids) if ids else np.zeros(0, dtype=np.int64),
         "obs_measurements": np.concatenate(meas) if meas else np.zeros((0, 3)),
     }
-
-
-def _vslam_version() -> str:
-    from vslam import __version__
-
-    return __version__
 
 
 # ---------------------------------------------------------------------------- load

@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +16,8 @@ import numpy as np
 
 from vslam.eval import evaluate
 from vslam.io import write_kitti, write_ply, write_tum
+from vslam.io.atomic import atomic_write
+from vslam.mapio import MAP_FILENAME, save_map
 from vslam.pipeline import PipelineConfig, PipelineResult
 
 log = logging.getLogger(__name__)
@@ -30,20 +30,6 @@ OUTPUT_FILES = (
     "map.npz",
     "summary.json",
 )
-
-
-def atomic_write(path: Path, writer: Callable[[Path], None]) -> None:
-    """Call `writer(tmp_path)` then rename tmp_path to `path` (same folder, atomic on POSIX)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        writer(tmp_path)
-        os.replace(tmp_path, path)
-    finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
 
 
 def build_summary(
@@ -124,8 +110,6 @@ def _save_map(
     config: PipelineConfig | None,
     image_names: Sequence[str] | None,
 ) -> None:
-    from vslam.mapio import MAP_FILENAME, save_map
-
     source = "explicit" if config is not None else None
     if config is None and extra and isinstance(extra.get("preset"), str):
         try:

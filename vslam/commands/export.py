@@ -8,6 +8,8 @@ from typing import Annotated
 
 import typer
 
+from vslam.commands.common import fail, setup_logging
+
 
 def export(
     output_dir: Annotated[
@@ -40,19 +42,18 @@ def export(
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
     """Export a run's map as a COLMAP model (sparse/0), PLY point cloud or TUM/KITTI trajectory."""
-    from vslam.cli import _fail, _setup_logging
     from vslam.export.formats import EXPORT_FORMATS, ExportError, export_run
     from vslam.mapio import MapFormatError
 
-    _setup_logging(verbose)
+    setup_logging(verbose)
     if fmt not in EXPORT_FORMATS:
-        raise _fail(f"--format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+        raise fail(f"--format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
     if colmap_format not in ("binary", "text", "both"):
-        raise _fail(f"--colmap-format must be binary, text or both, got {colmap_format!r}")
+        raise fail(f"--colmap-format must be binary, text or both, got {colmap_format!r}")
     if not output_dir.exists():
-        raise _fail(f"{output_dir}: no such run output folder")
+        raise fail(f"{output_dir}: no such run output folder")
     if out.exists() and not out.is_dir():
-        raise _fail(f"--out {out} exists and is not a folder")
+        raise fail(f"--out {out} exists and is not a folder")
     try:
         report = export_run(
             output_dir,
@@ -65,9 +66,9 @@ def export(
             progress=True,
         )
     except (ExportError, MapFormatError) as exc:
-        raise _fail(str(exc)) from None
+        raise fail(str(exc)) from None
     except OSError as exc:
-        raise _fail(f"cannot write to {out}: {exc}") from None
+        raise fail(f"cannot write to {out}: {exc}") from None
     if json_out:
         typer.echo(json.dumps(report, indent=2))
         return

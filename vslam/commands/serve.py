@@ -9,6 +9,8 @@ from typing import Annotated
 
 import typer
 
+from vslam.commands.common import fail
+
 
 def register(app: typer.Typer) -> None:
     """Add the `serve` command to the `vslam` CLI."""
@@ -60,21 +62,17 @@ def register(app: typer.Typer) -> None:
         try:
             settings = Settings(**overrides)
         except ValidationError as exc:
-            typer.echo(f"error: invalid settings: {exc}", err=True)
-            raise typer.Exit(2) from None
+            raise fail(f"invalid settings: {exc}") from None
         try:
             secured = load_keyring(settings).enabled
         except ApiKeyError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
+            raise fail(str(exc)) from None
         if not is_loopback(settings.host) and not secured and not insecure:
-            typer.echo(
-                f"error: refusing to listen on {settings.host} without an API token or key; "
+            raise fail(
+                f"refusing to listen on {settings.host} without an API token or key; "
                 "add a key with `vslam keys add NAME` or set VSLAM_API_TOKEN (or pass "
-                "--insecure to serve without authentication)",
-                err=True,
+                "--insecure to serve without authentication)"
             )
-            raise typer.Exit(2)
         from server.logs import log_config
 
         level = settings.log_level.lower()

@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from vslam.commands.common import fail, setup_logging
+
 
 def sfm(
     images_dir: Annotated[Path, typer.Argument(help="Folder of images (searched recursively).")],
@@ -40,16 +42,15 @@ def sfm(
     Writes trajectory_tum.txt, trajectory_kitti.txt, map.ply, the COLMAP model (OUT/sparse/0)
     and summary.json to OUT. Exits with status 3 when not every image registered.
     """
-    from vslam.cli import _fail, _setup_logging
     from vslam.sfm import CAMERA_MODELS, CAMERA_MODES, MATCHING_MODES, SfmError, run_sfm
 
-    _setup_logging(verbose)
+    setup_logging(verbose)
     if matching not in MATCHING_MODES:
-        raise _fail(f"--matching must be sequential or exhaustive, got {matching!r}")
+        raise fail(f"--matching must be sequential or exhaustive, got {matching!r}")
     if camera_model not in CAMERA_MODELS:
-        raise _fail(f"--camera-model must be one of {', '.join(CAMERA_MODELS)}")
+        raise fail(f"--camera-model must be one of {', '.join(CAMERA_MODELS)}")
     if camera_mode not in CAMERA_MODES:
-        raise _fail(f"--camera-mode must be one of {', '.join(CAMERA_MODES)}")
+        raise fail(f"--camera-mode must be one of {', '.join(CAMERA_MODES)}")
     bar = None
     callback = None
     if progress:
@@ -75,9 +76,9 @@ def sfm(
             seed=seed,
         )
     except SfmError as exc:
-        raise _fail(str(exc)) from None
+        raise fail(str(exc)) from None
     except OSError as exc:
-        raise _fail(f"cannot write results to {out}: {exc}") from None
+        raise fail(f"cannot write results to {out}: {exc}") from None
     finally:
         if bar is not None:
             bar.close()

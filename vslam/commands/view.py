@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from vslam.commands.common import fail, setup_logging
 
 
 def view(
@@ -32,22 +33,17 @@ def view(
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
     """Serve a finished run (keyframes, trajectory, map, ground truth) in a browser viewer."""
-    logging.basicConfig(
-        level=logging.INFO if verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    setup_logging(verbose)
     from vslam.viewer import ViewerConfig, replay_viewer
 
     try:
         config = ViewerConfig(max_points=max_points, color_by=color_by)  # type: ignore[arg-type]
     except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        raise fail(str(exc)) from None
     try:
         viewer = replay_viewer(output_dir, host=host, port=port, config=config, sequence=sequence)
     except (FileNotFoundError, ValueError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        raise fail(str(exc)) from None
     try:
         s = viewer.status()
         typer.echo(

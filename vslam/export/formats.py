@@ -15,6 +15,7 @@ import numpy as np
 from vslam.export.colmap import DEFAULT_MAX_REPROJECTION_ERROR, ColmapFormat, export_colmap
 from vslam.frames import StereoSequence
 from vslam.io import write_kitti, write_ply, write_tum
+from vslam.io.atomic import atomic_write
 from vslam.mapio import MAP_FILENAME, MapFormatError, SavedMap, load_map
 
 log = logging.getLogger(__name__)
@@ -29,8 +30,6 @@ class ExportError(ValueError):
 
 def export_ply(saved: SavedMap, path: str | Path) -> Path:
     """Landmarks (finite ones) as a binary PLY with grey RGB colours; returns the path."""
-    from vslam.outputs import atomic_write
-
     r = saved.result
     finite = np.isfinite(r.landmarks).all(axis=1)
     grey = np.asarray(r.landmark_colors, dtype=np.uint8)[finite]
@@ -42,8 +41,6 @@ def export_ply(saved: SavedMap, path: str | Path) -> Path:
 
 def export_tum(saved: SavedMap, path: str | Path, keyframes_only: bool = False) -> Path:
     """Trajectory (every frame, or the keyframes) in TUM format; returns the path."""
-    from vslam.outputs import atomic_write
-
     r = saved.result
     rows = np.asarray(r.keyframe_indices) if keyframes_only else slice(None)
     out = Path(path)
@@ -53,8 +50,6 @@ def export_tum(saved: SavedMap, path: str | Path, keyframes_only: bool = False) 
 
 def export_kitti(saved: SavedMap, path: str | Path) -> Path:
     """Trajectory of every frame in KITTI format (12 numbers a line); returns the path."""
-    from vslam.outputs import atomic_write
-
     out = Path(path)
     atomic_write(out, lambda p: write_kitti(p, saved.result.world_from_cam))
     return out

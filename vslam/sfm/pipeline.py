@@ -41,6 +41,7 @@ from vslam.export.colmap_adapter import (
     write_model,
 )
 from vslam.io import write_kitti, write_ply, write_tum
+from vslam.io.atomic import atomic_write
 from vslam.io.base import find_images
 
 log = logging.getLogger(__name__)
@@ -477,8 +478,6 @@ def _write_results(
     out: Path,
     model_format: str,
 ) -> dict[str, Any]:
-    from vslam.outputs import atomic_write
-
     sizes = sorted((int(r.num_reg_images()) for r in recs.values()), reverse=True)
     base: dict[str, Any] = {"cancelled": False, "num_models": len(recs), "model_sizes": sizes}
     reasons: dict[str, str] = dict(unread)
@@ -576,7 +575,5 @@ def _write_results(
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    from vslam.outputs import atomic_write
-
     text = json.dumps(data, indent=2, allow_nan=False) + "\n"
     atomic_write(path, lambda p: p.write_text(text))
