@@ -38,11 +38,11 @@ from service_helpers import ServiceProcess, zip_folder  # noqa: E402
 from websockets.sync.client import connect  # noqa: E402
 
 from server.sessions import encode_frame  # noqa: E402
+from vslam.config import layout_preset  # noqa: E402
 from vslam.io import detect_layout, open_sequence  # noqa: E402
 
 KITTI_SEQ = ROOT.parent / "shared" / "data" / "kitti_seqA"
 SAMPLE = ROOT / "sample_sequences" / "synthetic_circle"
-PRESETS = {"kitti": "kitti", "euroc": "euroc", "folder": "synthetic"}
 
 
 def report(name: str, value: float | int | str, unit: str = "") -> None:
@@ -206,7 +206,7 @@ def main() -> None:
     args = parser.parse_args()
     seq_dir = args.sequence or (KITTI_SEQ if KITTI_SEQ.exists() else SAMPLE)
     layout = detect_layout(seq_dir)
-    preset = PRESETS.get(layout, "default")
+    preset = layout_preset(layout)
     n_frames = len(open_sequence(seq_dir))
     print(f"# sequence {seq_dir} ({layout}, {n_frames} frames, preset {preset})", flush=True)
     report("sequence", seq_dir.name)

@@ -10,6 +10,9 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+# The preset used for a layout when the job does not name one, as `vslam run` chooses it.
+from vslam.config import LAYOUT_PRESETS as LAYOUT_PRESETS
+
 if TYPE_CHECKING:
     from vslam.geometry import StereoCamera
     from vslam.pipeline import PipelineConfig
@@ -48,9 +51,6 @@ SFM_DEFAULTS: dict[str, Any] = {
     "camera_model": "SIMPLE_RADIAL",
     "max_image_size": 1600,
 }
-
-#: Preset used for a layout when the job does not name one (same choice as `vslam run`).
-LAYOUT_PRESETS: dict[str, str] = {"kitti": "kitti", "euroc": "euroc", "folder": "synthetic"}
 
 
 class KeyframeOptions(BaseModel):
@@ -173,7 +173,7 @@ def pipeline_config(options: dict[str, Any], preset: str) -> PipelineConfig:
     """The PipelineConfig for validated options (a RunOptions dict) and the preset name.
 
     Raises:
-        ValueError: an override the front end rejects (e.g. inconsistent keyframe values).
+        ConfigError: an override the front end rejects (e.g. inconsistent keyframe values).
     """
     from vslam.pipeline import PipelineConfig
 
@@ -186,5 +186,5 @@ def pipeline_config(options: dict[str, Any], preset: str) -> PipelineConfig:
         if v is not None and k in _KEYFRAME_FIELDS
     }
     if overrides:
-        config = config.with_(frontend=config.frontend.replace(**overrides))
+        config = config.with_(frontend=config.frontend.with_(**overrides))
     return config

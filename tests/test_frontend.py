@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from vslam.config import ConfigError
 from vslam.frames import StereoFrame
 from vslam.frontend import (
     FrontendConfig,
@@ -17,7 +18,6 @@ from vslam.frontend import (
     detect_features,
     estimate_pose,
     match_stereo,
-    preset,
     refine_pose,
     track_features,
 )
@@ -92,7 +92,7 @@ class TwoPlaneScene:
 
 
 def synthetic_config() -> FrontendConfig:
-    return FrontendConfig.synthetic().replace(kf_min_tracked=30)
+    return FrontendConfig.synthetic().with_(kf_min_tracked=30)
 
 
 def kitti_frames(n: int) -> tuple[StereoCamera, list[StereoFrame], np.ndarray]:
@@ -120,7 +120,7 @@ def kitti_frames(n: int) -> tuple[StereoCamera, list[StereoFrame], np.ndarray]:
 # ----------------------------------------------------------------------------- config
 def test_presets_and_validation() -> None:
     for name in ("default", "kitti", "kitti_fast", "euroc", "synthetic"):
-        cfg = preset(name)
+        cfg = FrontendConfig.preset(name)
         assert isinstance(cfg, FrontendConfig)
     assert FrontendConfig().grid_shape(1226, 370) == (9, 31)
     assert FrontendConfig(grid_rows=4, grid_cols=5).grid_shape(1226, 370) == (4, 5)
@@ -128,8 +128,8 @@ def test_presets_and_validation() -> None:
         FrontendConfig(klt_win=8)
     with pytest.raises(ValueError):
         FrontendConfig(min_disparity=5.0, max_disparity=2.0)
-    with pytest.raises(KeyError):
-        preset("nope")
+    with pytest.raises(ConfigError, match="unknown front-end preset 'nope'"):
+        FrontendConfig.preset("nope")
     assert FrontendConfig().max_depth(0.5) == pytest.approx(75.0)
 
 
@@ -374,7 +374,7 @@ def test_tracker_dropped_frames_use_timestamps() -> None:
     step = 0.15
     indices = [0, 1, 2, 4, 5, 8, 9]
     frames = [scene.frame(i, step * i) for i in indices]
-    _, res = _run_scene(frames, synthetic_config().replace(wide_retry=False))
+    _, res = _run_scene(frames, synthetic_config().with_(wide_retry=False))
     assert all(r.status == "tracking" for r in res[1:])
     for i, r in zip(indices, res, strict=True):
         np.testing.assert_allclose(r.world_from_cam[:3, 3], [step * i, 0, 0], atol=0.02)

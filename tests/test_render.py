@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 
 import cv2
@@ -99,7 +98,7 @@ def test_config_validation_and_camera() -> None:
 
 @pytest.mark.parametrize("kind", ["circle", "line"])
 def test_trajectory_is_smooth_and_stays_in_the_room(kind: str) -> None:
-    cfg = dataclasses.replace(RenderConfig(), trajectory=kind)
+    cfg = RenderConfig().with_(trajectory=kind)
     t, poses = trajectory(cfg)
     assert t.shape == (cfg.num_frames,) and poses.shape == (cfg.num_frames, 4, 4)
     assert np.allclose(np.diff(t), 1.0 / cfg.rate_hz)
@@ -122,7 +121,7 @@ def test_trajectory_is_smooth_and_stays_in_the_room(kind: str) -> None:
         angles = np.unwrap(np.arctan2(xyz[:, 1], xyz[:, 0]))
         assert np.all(np.diff(angles) > 0)
         assert angles[-1] - angles[0] == pytest.approx(2 * np.pi * (1 - 1 / cfg.num_frames))
-        quarter = trajectory(dataclasses.replace(cfg, turns=0.25, num_frames=30))[1]
+        quarter = trajectory(cfg.with_(turns=0.25, num_frames=30))[1]
         angles = np.unwrap(np.arctan2(quarter[:, 1, 3], quarter[:, 0, 3]))
         assert np.allclose(np.diff(angles), 0.5 * np.pi / 30)
 
@@ -132,10 +131,10 @@ def test_deterministic_and_seeded() -> None:
     b = render_frame(SMALL, 2)
     assert a[0].dtype == np.uint8 and a[0].shape == (120, 160)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
-    c = render_frame(dataclasses.replace(SMALL, seed=1), 2)
+    c = render_frame(SMALL.with_(seed=1), 2)
     assert np.mean(np.abs(a[0].astype(int) - c[0].astype(int))) > 10
     # noise is seeded per frame and per camera: noise-free renders differ only by the noise
-    quiet = dataclasses.replace(SMALL, noise_sigma=0.0)
+    quiet = SMALL.with_(noise_sigma=0.0)
     _, poses = trajectory(SMALL)
     clean = render_image(quiet, poses[2])
     diff = a[0].astype(float) - clean
@@ -146,7 +145,7 @@ def test_deterministic_and_seeded() -> None:
 
 def test_depth_matches_analytic_ray_casting() -> None:
     _, poses = trajectory(SMALL)
-    for cfg in (dataclasses.replace(SMALL, num_pillars=0), SMALL):
+    for cfg in (SMALL.with_(num_pillars=0), SMALL):
         for i in (0, 30, 60, 90):
             for T in (poses[i], right_camera_pose(poses[i], cfg.baseline)):
                 depth = render_depth(cfg, T)
@@ -161,8 +160,8 @@ def test_depth_matches_analytic_ray_casting() -> None:
 def test_pillars_are_visible_and_occlude() -> None:
     # somewhere along the path a pillar must come into view in front of a wall
     cfg = SMALL
-    _, poses = trajectory(dataclasses.replace(cfg, num_frames=24))  # every 15 degrees
-    no_pillars = dataclasses.replace(cfg, num_pillars=0)
+    _, poses = trajectory(cfg.with_(num_frames=24))  # every 15 degrees
+    no_pillars = cfg.with_(num_pillars=0)
     occluded = [np.mean(render_depth(cfg, T) < render_depth(no_pillars, T) - 0.05) for T in poses]
     assert max(occluded) > 0.05
 
@@ -196,7 +195,7 @@ def test_stereo_disparity_matches_depth() -> None:
 
 def test_texture_is_consistent_across_frames() -> None:
     """A 3D point keeps its appearance: patches of frame 0 are found where frame 2 projects them."""
-    cfg = dataclasses.replace(MEDIUM, noise_sigma=0.0)
+    cfg = MEDIUM.with_(noise_sigma=0.0)
     cam = stereo_camera(cfg).left
     _, poses = trajectory(cfg)
     img0, img1 = render_image(cfg, poses[0]), render_image(cfg, poses[2])
@@ -229,7 +228,7 @@ def test_texture_is_consistent_across_frames() -> None:
 
 @pytest.mark.parametrize("kind", ["circle", "line"])
 def test_images_are_well_textured(kind: str) -> None:
-    cfg = dataclasses.replace(RenderConfig(), trajectory=kind)
+    cfg = RenderConfig().with_(trajectory=kind)
     for i in (0, cfg.num_frames // 2):
         left, right = render_frame(cfg, i)
         for img in (left, right):
@@ -242,7 +241,7 @@ def test_images_are_well_textured(kind: str) -> None:
 
 
 def test_write_sequence_round_trip(tmp_path) -> None:
-    cfg = dataclasses.replace(SMALL, num_frames=3)
+    cfg = SMALL.with_(num_frames=3)
     out = write_sequence(cfg, tmp_path / "seq")
     assert out == tmp_path / "seq"
     calib = yaml.safe_load((out / "calib.yaml").read_text())

@@ -11,6 +11,7 @@ from typing import Annotated
 import typer
 
 from vslam.commands.common import fail, setup_logging
+from vslam.config import layout_preset
 
 app = typer.Typer(
     name="vslam",
@@ -22,7 +23,6 @@ app = typer.Typer(
 
 log = logging.getLogger("vslam")
 
-LAYOUT_PRESETS = {"kitti": "kitti", "euroc": "euroc", "folder": "synthetic"}
 DEFAULT_SAMPLE = Path(__file__).resolve().parents[1] / "sample_sequences" / "synthetic_circle"
 
 
@@ -95,10 +95,10 @@ def run(
         seq = open_sequence(sequence, max_frames=max_frames)
     except (SequenceError, FileNotFoundError, NotADirectoryError) as exc:
         raise fail(str(exc)) from None
-    name = preset or LAYOUT_PRESETS.get(layout, "default")
+    name = preset or layout_preset(layout)
     try:
         config = PipelineConfig.preset(name)
-    except (ValueError, KeyError) as exc:
+    except ValueError as exc:  # ConfigError, or PipelineConfig.preset's own ValueError
         raise fail(str(exc)) from None
     if no_backend:
         config = config.with_(use_backend=False)

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from vslam.commands.common import fail, setup_logging
+from vslam.config import ConfigError
 
 
 def view(
@@ -38,7 +39,7 @@ def view(
 
     try:
         config = ViewerConfig(max_points=max_points, color_by=color_by)  # type: ignore[arg-type]
-    except ValueError as exc:
+    except ConfigError as exc:
         raise fail(str(exc)) from None
     try:
         viewer = replay_viewer(output_dir, host=host, port=port, config=config, sequence=sequence)

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+
+from vslam.config import Config, ConfigError, lookup_preset
 
 
 @dataclass(frozen=True)
-class FrontendConfig:
+class FrontendConfig(Config):
     """All parameters of the stereo visual-odometry front end.
 
     Pixels are in the (rectified) image; metres and degrees where stated.
@@ -56,8 +56,8 @@ class FrontendConfig:
         huber_delta: Huber kernel width for the refinement, px.
         ransac_seed: seed for ``cv2.setRNGSeed`` before every RANSAC (repeatable runs).
         stereo_every_frame: also stereo-match tracked landmarks in non-keyframes and use (uL, uR, v)
-            in their refinement (costs ~1.5 ms/frame; no accuracy gain measured on KITTI). Keyframes
-            are always refined on (uL, uR, v).
+            in their refinement (off by default: it costs time per frame and was not more accurate
+            on KITTI). Keyframes are always refined on (uL, uR, v).
 
     Map / landmarks:
         min_landmark_depth, max_landmark_depth: accepted triangulated depth, m (``max`` of ``None``
@@ -138,30 +138,30 @@ class FrontendConfig:
         for name in ("stereo_win", "klt_win"):
             w = getattr(self, name)
             if w < 3 or w % 2 == 0:
-                raise ValueError(f"{name} must be an odd window size >= 3, got {w}")
+                raise ConfigError(f"{name} must be an odd window size >= 3, got {w}")
         if self.per_cell < 1:
-            raise ValueError(f"per_cell must be >= 1, got {self.per_cell}")
+            raise ConfigError(f"per_cell must be >= 1, got {self.per_cell}")
         if self.cell_size < 8:
-            raise ValueError(f"cell_size must be >= 8 px, got {self.cell_size}")
+            raise ConfigError(f"cell_size must be >= 8 px, got {self.cell_size}")
         for name in ("grid_rows", "grid_cols"):
             v = getattr(self, name)
             if v is not None and v < 1:
-                raise ValueError(f"{name} must be >= 1 or None, got {v}")
+                raise ConfigError(f"{name} must be >= 1 or None, got {v}")
         if not 0 <= self.min_disparity < self.max_disparity:
-            raise ValueError(
+            raise ConfigError(
                 f"need 0 <= min_disparity < max_disparity, got {self.min_disparity}, "
                 f"{self.max_disparity}"
             )
         if not 0 < self.ransac_confidence < 1:
-            raise ValueError(f"ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
+            raise ConfigError(f"ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
         if self.min_inliers < 4:
-            raise ValueError(f"min_inliers must be >= 4 (P3P + check), got {self.min_inliers}")
+            raise ConfigError(f"min_inliers must be >= 4 (P3P + check), got {self.min_inliers}")
         if not 0 <= self.kf_min_tracked_ratio <= 1:
-            raise ValueError(
+            raise ConfigError(
                 f"kf_min_tracked_ratio must be in [0, 1], got {self.kf_min_tracked_ratio}"
             )
         if self.kf_max_gap < 1:
-            raise ValueError(f"kf_max_gap must be >= 1, got {self.kf_max_gap}")
+            raise ConfigError(f"kf_max_gap must be >= 1, got {self.kf_max_gap}")
 
     def grid_shape(self, width: int, height: int) -> tuple[int, int]:
         """(rows, cols) of the bucketing grid for an image of ``width`` x ``height`` px."""
@@ -175,9 +175,10 @@ class FrontendConfig:
             return float(self.max_landmark_depth)
         return float(self.max_depth_baselines * baseline)
 
-    def replace(self, **changes: Any) -> FrontendConfig:
-        """A copy with some fields changed (validated again)."""
-        return dataclasses.replace(self, **changes)
+    @classmethod
+    def preset(cls, name: str) -> FrontendConfig:
+        """The named preset: a key of :data:`PRESETS` (``"kitti"``, ``"kitti_fast"``, ...)."""
+        return lookup_preset(PRESETS, name, "front-end")
 
     @classmethod
     def kitti(cls) -> FrontendConfig:
@@ -230,9 +231,5 @@ PRESETS: dict[str, Callable[[], FrontendConfig]] = {
 """Preset name -> factory returning the :class:`FrontendConfig`."""
 
 
-def preset(name: str) -> FrontendConfig:
-    """The named preset: a key of :data:`PRESETS` (``"kitti"``, ``"kitti_fast"``, ...)."""
-    key = name.lower()
-    if key not in PRESETS:
-        raise KeyError(f"unknown front-end preset {name!r}; choose from {sorted(PRESETS)}")
-    return PRESETS[key]()
+#: `vslam.frontend.preset(name)`, the same as `FrontendConfig.preset(name)`.
+preset = FrontendConfig.preset

@@ -32,6 +32,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from vslam.config import Config, ConfigError
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.se3 import FloatArray, look_at, make_se3, quat_xyzw_from_matrix
 
@@ -55,7 +56,7 @@ _LOD_STEP = 8  # pixels: grid step of the level-of-detail map
 
 
 @dataclass(frozen=True)
-class RenderConfig:
+class RenderConfig(Config):
     """Parameters of a rendered stereo sequence.
 
     Attributes:
@@ -112,22 +113,22 @@ class RenderConfig:
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
+            raise ConfigError(f"image size must be positive, got {self.width}x{self.height}")
         if self.fx <= 0 or self.fy <= 0 or self.baseline <= 0:
-            raise ValueError("fx, fy and baseline must be positive")
+            raise ConfigError("fx, fy and baseline must be positive")
         if self.num_frames <= 0 or self.rate_hz <= 0:
-            raise ValueError("num_frames and rate_hz must be positive")
+            raise ConfigError("num_frames and rate_hz must be positive")
         if self.trajectory not in ("circle", "line"):
-            raise ValueError(f"trajectory must be 'circle' or 'line', got {self.trajectory!r}")
+            raise ConfigError(f"trajectory must be 'circle' or 'line', got {self.trajectory!r}")
         sx, sy, sz = self.room_size
         if min(sx, sy, sz) <= 0 or not 0 < self.camera_height < sz:
-            raise ValueError("room_size must be positive and camera_height inside the room")
+            raise ConfigError("room_size must be positive and camera_height inside the room")
         if self.trajectory == "circle" and self.radius >= min(sx, sy) / 2 - 0.3:
-            raise ValueError("the circle trajectory must stay inside the room")
+            raise ConfigError("the circle trajectory must stay inside the room")
         if self.turns <= 0:
-            raise ValueError(f"turns must be positive, got {self.turns}")
+            raise ConfigError(f"turns must be positive, got {self.turns}")
         if self.texel_size <= 0 or self.noise_sigma < 0 or self.blur_sigma < 0:
-            raise ValueError("texel_size must be positive, noise_sigma and blur_sigma >= 0")
+            raise ConfigError("texel_size must be positive, noise_sigma and blur_sigma >= 0")
 
     @property
     def principal_point(self) -> tuple[float, float]:
@@ -139,8 +140,8 @@ class RenderConfig:
     def resized(self, width: int, height: int) -> RenderConfig:
         """Same field of view at another image size (focal lengths scaled with the width)."""
         f = width / self.width
-        return dataclasses.replace(
-            self, width=width, height=height, fx=self.fx * f, fy=self.fy * f, cx=None, cy=None
+        return self.with_(
+            width=width, height=height, fx=self.fx * f, fy=self.fy * f, cx=None, cy=None
         )
 
 
@@ -370,8 +371,7 @@ def _place_pillars(config: RenderConfig, rng: np.random.Generator) -> FloatArray
 
 def _scene_key(config: RenderConfig) -> RenderConfig:
     """The config with the fields that do not affect the scene normalised (for caching)."""
-    return dataclasses.replace(
-        config,
+    return config.with_(
         width=1,
         height=1,
         fx=1.0,

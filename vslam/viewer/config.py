@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal
+
+from vslam.config import Config, ConfigError
 
 ColorBy = Literal["height", "intensity"]
 COLOR_MODES: tuple[str, ...] = ("height", "intensity")
 
 
 @dataclass(frozen=True)
-class ViewerConfig:
+class ViewerConfig(Config):
     """How the viewer serves and draws a run.
 
     Attributes:
@@ -53,20 +55,16 @@ class ViewerConfig:
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
-            raise ValueError(f"port must be in 0..65535, got {self.port}")
+            raise ConfigError(f"port must be in 0..65535, got {self.port}")
         if self.max_points < 1:
-            raise ValueError(f"max_points must be >= 1, got {self.max_points}")
+            raise ConfigError(f"max_points must be >= 1, got {self.max_points}")
         if self.rate_hz <= 0 or self.points_rate_hz <= 0:
-            raise ValueError("rate_hz and points_rate_hz must be positive")
+            raise ConfigError("rate_hz and points_rate_hz must be positive")
         if self.color_by not in COLOR_MODES:
-            raise ValueError(f"color_by must be one of {COLOR_MODES}, got {self.color_by!r}")
+            raise ConfigError(f"color_by must be one of {COLOR_MODES}, got {self.color_by!r}")
         for name in ("frustum_scale", "point_size"):
             value = getattr(self, name)
             if value is not None and value <= 0:
-                raise ValueError(f"{name} must be positive, got {value}")
+                raise ConfigError(f"{name} must be positive, got {value}")
         if self.thumbnail_width < 0 or self.age_span < 1 or self.max_trajectory_points < 2:
-            raise ValueError("thumbnail_width >= 0, age_span >= 1, max_trajectory_points >= 2")
-
-    def with_(self, **changes: object) -> ViewerConfig:
-        """A copy with some fields changed."""
-        return replace(self, **changes)  # type: ignore[arg-type]
+            raise ConfigError("thumbnail_width >= 0, age_span >= 1, max_trajectory_points >= 2")
