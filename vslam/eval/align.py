@@ -9,11 +9,10 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
 from vslam.geometry.se3 import make_se3
+from vslam.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 AlignMode = Literal["se3", "sim3", "none"]
 
 ALIGN_MODES: tuple[str, ...] = ("se3", "sim3", "none")

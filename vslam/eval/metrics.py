@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
 from vslam.eval.align import (
     AlignMode,
@@ -21,8 +20,8 @@ from vslam.eval.align import (
     check_trajectory_pair,
 )
 from vslam.geometry.se3 import invert_se3, rotation_angle
+from vslam.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 RpeUnit = Literal["frames", "metres"]
 
 KITTI_LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)

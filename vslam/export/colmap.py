@@ -35,10 +35,10 @@ from vslam.frames import StereoSequence
 from vslam.geometry.se3 import invert_se3, transform_points
 from vslam.mapio import SavedMap, keyframe_frame_ids
 from vslam.pipeline import PipelineResult
+from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 ColmapFormat = Literal["binary", "text", "both"]
 
 #: COLMAP's own observation filter default (IncrementalMapperOptions.filter_max_reproj_error)

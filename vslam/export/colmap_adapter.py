@@ -20,10 +20,10 @@ import pycolmap
 from numpy.typing import NDArray
 
 from vslam.geometry.se3 import invert_se3
+from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 ModelFormat = Literal["binary", "text"]
 
 #: COLMAP pixel coordinates minus vslam pixel coordinates.

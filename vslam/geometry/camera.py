@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from vslam.types import FloatArray
 
 #: Focal length bounds, as multiples of the larger image side. 0.1x is a 157 degree field of
 #: view across that side (2 atan(5)); a rectified pinhole image cannot show much more (a fisheye

@@ -9,7 +9,7 @@ import gtsam
 import numpy as np
 
 from vslam.geometry.camera import PinholeCamera, StereoCamera
-from vslam.geometry.se3 import FloatArray
+from vslam.types import FloatArray
 
 
 def pose3_from_matrix(world_from_cam: np.ndarray) -> gtsam.Pose3:

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-FloatArray = NDArray[np.float64]
+from vslam.types import FloatArray
 
 
 def check_se3(T: np.ndarray, name: str = "pose", atol: float = 1e-6) -> FloatArray:

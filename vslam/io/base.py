@@ -23,10 +23,10 @@ from vslam.geometry.camera import (
     check_stereo_calibration,
 )
 from vslam.io.errors import SequenceError
+from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 GrayImage = NDArray[np.uint8]
 #: Maps a raw (H, W) uint8 image to its rectified (H, W) uint8 image.
 Rectifier = Callable[[GrayImage], GrayImage]

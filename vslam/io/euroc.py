@@ -24,7 +24,6 @@ from typing import Any
 import cv2
 import numpy as np
 import yaml
-from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
 from vslam.geometry.camera import StereoCamera
@@ -32,10 +31,10 @@ from vslam.geometry.se3 import invert_se3
 from vslam.io.base import GrayImage, ImageStereoSequence, make_stereo_camera, parse_float
 from vslam.io.errors import SequenceError
 from vslam.io.trajectory import read_euroc
+from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 
 #: Image timestamps this far outside the ground-truth span (s) still get a (clamped) pose.
 GT_EDGE_TOLERANCE_S = 1e-3

@@ -33,10 +33,10 @@ from vslam.io.base import (
 )
 from vslam.io.errors import SequenceError
 from vslam.io.trajectory import nearest_timestamps, read_tum, write_tum
+from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 
 DEFAULT_RATE_HZ = 10.0
 GT_MATCH_TOLERANCE_S = 1e-3

@@ -13,7 +13,6 @@ import logging
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
 
 from vslam.geometry.camera import StereoCamera
 from vslam.io.base import (
@@ -25,10 +24,10 @@ from vslam.io.base import (
 )
 from vslam.io.errors import SequenceError
 from vslam.io.trajectory import read_kitti
+from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 
 #: (left folder, right folder) pairs tried in order.
 KITTI_IMAGE_DIRS: tuple[tuple[str, str], ...] = (("image_0", "image_1"), ("image_l", "image_r"))

@@ -15,10 +15,10 @@ from numpy.typing import NDArray
 
 from vslam.geometry.se3 import matrix_from_quat_xyzw, quat_xyzw_from_matrix
 from vslam.io.errors import TrajectoryFormatError
+from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 
 EUROC_HEADER = (
     "#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []"

@@ -25,10 +25,9 @@ from vslam.pipeline.events import (
     Subscriber,
     TrackingLost,
 )
+from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
-
-FloatArray = NDArray[np.float64]
 
 
 class NoMapError(SequenceError):

@@ -34,7 +34,8 @@ from numpy.typing import NDArray
 
 from vslam.config import Config, ConfigError
 from vslam.geometry.camera import PinholeCamera, StereoCamera
-from vslam.geometry.se3 import FloatArray, look_at, make_se3, quat_xyzw_from_matrix
+from vslam.geometry.se3 import look_at, make_se3, quat_xyzw_from_matrix
+from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 

@@ -13,7 +13,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.geometry.camera import PinholeCamera, StereoCamera
-from vslam.geometry.se3 import FloatArray, invert_se3, look_at, transform_points
+from vslam.geometry.se3 import invert_se3, look_at, transform_points
+from vslam.types import FloatArray
 
 
 @dataclass(frozen=True)

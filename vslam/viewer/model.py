@@ -19,11 +19,11 @@ from numpy.typing import NDArray
 from vslam.geometry.camera import PinholeCamera
 from vslam.geometry.se3 import invert_se3
 from vslam.pipeline.events import Event, FrameTracked, KeyframeAdded, MapUpdated, TrackingLost
+from vslam.types import FloatArray
 from vslam.viewer.viser_adapter import camera_up
 
 log = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 UNKNOWN_GREY = 128
 
 

@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from vslam.types import FloatArray
+
 Rgb = tuple[int, int, int]
 
 TRAJECTORY_RGB: Rgb = (255, 140, 0)  # estimated trajectory: orange

@@ -13,12 +13,12 @@ from numpy.typing import NDArray
 
 from vslam.geometry.camera import StereoCamera
 from vslam.io import SequenceError, nearest_timestamps, open_sequence, read_ply, read_tum
+from vslam.types import FloatArray
 from vslam.viewer.config import ViewerConfig
 from vslam.viewer.viewer import SlamViewer
 
 log = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 TIMESTAMP_TOL_S = 1e-4
 
 

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.pipeline.events import Event, KeyframeAdded
+from vslam.types import FloatArray
 from vslam.viewer.config import COLOR_MODES, ViewerConfig
 from vslam.viewer.model import MapModel, RunStatus
 from vslam.viewer.points import (
@@ -50,7 +51,6 @@ from vslam.viewer.viser_adapter import (
 
 log = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 
 KEYFRAMES_NODE = "/keyframes"
 TRAJECTORY_NODE = "/trajectory"

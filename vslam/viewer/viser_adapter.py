@@ -20,10 +20,10 @@ from numpy.typing import NDArray
 from viser import transforms as vtf
 
 from vslam.geometry.camera import PinholeCamera, StereoCamera
+from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 
 DEFAULT_FOV_RAD = math.radians(60.0)
 DEFAULT_ASPECT = 4.0 / 3.0
