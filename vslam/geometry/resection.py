@@ -11,21 +11,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.geometry.camera import StereoCamera
-from vslam.geometry.se3 import invert_se3, make_se3
+from vslam.geometry.se3 import exp_se3, invert_se3
 
-__all__ = ["measurement_errors", "refine_pose", "so3_exp", "stereo_residuals"]
-
-
-def so3_exp(omega: np.ndarray) -> NDArray[np.float64]:
-    """(3, 3) rotation from a rotation vector (3,) rad (Rodrigues)."""
-    w = np.asarray(omega, dtype=np.float64).reshape(3)
-    theta = float(np.linalg.norm(w))
-    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-10:
-        return np.eye(3) + W
-    a = np.sin(theta) / theta
-    b = (1.0 - np.cos(theta)) / (theta * theta)
-    return np.eye(3) + a * W + b * (W @ W)
+__all__ = ["measurement_errors", "refine_pose", "stereo_residuals"]
 
 
 def stereo_residuals(
@@ -147,7 +135,7 @@ def refine_pose(
             break
         if not np.isfinite(delta).all():
             break
-        T = make_se3(so3_exp(delta[:3]), delta[3:]) @ T
+        T = exp_se3(delta) @ T
         if np.linalg.norm(delta[:3]) < 1e-7 and np.linalg.norm(delta[3:]) < 1e-6:
             break
     return invert_se3(T)

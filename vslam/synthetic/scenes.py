@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.geometry.camera import PinholeCamera, StereoCamera
-from vslam.geometry.se3 import invert_se3, look_at, transform_points
+from vslam.geometry.se3 import exp_se3, invert_se3, look_at, transform_points
 from vslam.types import FloatArray
 
 
@@ -287,8 +287,6 @@ def perturb_poses(
 
     The first `keep_first` poses are kept exact (1 fixes the gauge; 2 also fixes monocular scale).
     """
-    from vslam.geometry.se3 import exp_se3
-
     rng = np.random.default_rng(seed)
     out = np.array(world_from_cam, dtype=np.float64, copy=True)
     for i in range(len(out)):
