@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vslam.export.colmap_adapter import estimate_sim3, read_model
+from vslam.eval import umeyama
+from vslam.export.colmap_adapter import read_model
 from vslam.sfm import run_sfm
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "lund_door"
@@ -30,8 +31,8 @@ def centre_errors(est_dir: Path, ref_dir: Path) -> tuple[np.ndarray, float, floa
     names = [n for n in est.image_names if n in ref.image_names]
     ref_c = np.array([ref.camera_centers[ref.image_names.index(n)] for n in names])
     est_c = np.array([est.camera_centers[est.image_names.index(n)] for n in names])
-    T = estimate_sim3(est_c, ref_c)
-    errors = np.linalg.norm(est_c @ T[:3, :3].T + T[:3, 3] - ref_c, axis=1)
+    R, t, s = umeyama(est_c, ref_c, with_scale=True)
+    errors = np.linalg.norm(s * est_c @ R.T + t - ref_c, axis=1)
     lo, hi = np.percentile(ref.points, [1, 99], axis=0)
     return errors, float(np.linalg.norm(hi - lo)), float(np.linalg.norm(np.ptp(ref_c, axis=0)))
 

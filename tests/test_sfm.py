@@ -21,7 +21,8 @@ from conftest import require_data
 from typer.testing import CliRunner
 
 from vslam.cli import app
-from vslam.export.colmap_adapter import estimate_sim3, read_model
+from vslam.eval import umeyama
+from vslam.export.colmap_adapter import read_model
 from vslam.io import read_ply, read_tum
 from vslam.sfm import STAGES, SfmError, list_images, run_sfm
 from vslam.synthetic.render import RenderConfig, write_sequence
@@ -98,8 +99,8 @@ def test_lund_door_matches_the_reference(lund_run: dict, lund_door: Path) -> Non
     est = read_model(lund_run["out"] / "sparse" / "0")
     assert sorted(est.image_names) == sorted(ref.image_names)
     ref_c = np.array([ref.camera_centers[ref.image_names.index(n)] for n in est.image_names])
-    tgt_from_src = estimate_sim3(est.camera_centers, ref_c)
-    aligned = est.camera_centers @ tgt_from_src[:3, :3].T + tgt_from_src[:3, 3]
+    R, t, s = umeyama(est.camera_centers, ref_c, with_scale=True)
+    aligned = s * est.camera_centers @ R.T + t
     errors = np.linalg.norm(aligned - ref_c, axis=1)
     lo, hi = np.percentile(ref.points, [1, 99], axis=0)
     extent = float(np.linalg.norm(hi - lo))  # the scene: robust bounding-box diagonal of points

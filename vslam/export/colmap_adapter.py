@@ -280,29 +280,3 @@ def observation_errors(rec: pycolmap.Reconstruction) -> dict[tuple[int, int], fl
             err = np.inf if proj is None else float(np.linalg.norm(np.asarray(proj) - p2d.xy))
             errors[(int(image_id), idx)] = err
     return errors
-
-
-# ---------------------------------------------------------------------------- alignment
-def estimate_sim3(src: np.ndarray, tgt: np.ndarray, robust: bool = False) -> FloatArray:
-    """Similarity `tgt_from_src` (4x4, [[s R, t], [0, 1]]) mapping points src -> tgt.
-
-    Args:
-        src, tgt: (N, 3) corresponding points (N >= 3, not collinear).
-        robust: LO-RANSAC (`estimate_sim3d_robust`) instead of least squares (`estimate_sim3d`).
-    Raises:
-        ValueError: too few or degenerate points.
-    """
-    a = np.asarray(src, dtype=np.float64).reshape(-1, 3)
-    b = np.asarray(tgt, dtype=np.float64).reshape(-1, 3)
-    if len(a) != len(b) or len(a) < 3:
-        raise ValueError(f"need >= 3 corresponding points, got {len(a)} and {len(b)}")
-    if robust:
-        res = pycolmap.estimate_sim3d_robust(a, b)
-        sim = res.get("tgt_from_src") if isinstance(res, dict) else res
-    else:
-        sim = pycolmap.estimate_sim3d(a, b)
-    if sim is None:
-        raise ValueError("Sim(3) estimation failed (degenerate points)")
-    T = np.eye(4)
-    T[:3, :4] = sim.matrix()
-    return T
