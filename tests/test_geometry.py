@@ -12,6 +12,8 @@ from hypothesis.extra.numpy import arrays
 from vslam.geometry import (
     PinholeCamera,
     StereoCamera,
+    check_poses,
+    check_se3,
     exp_se3,
     invert_se3,
     look_at,
@@ -114,3 +116,38 @@ def test_look_at_points_the_optical_axis() -> None:
     np.testing.assert_allclose(world_from_cam[:3, 1], [0.0, 0.0, -1.0], atol=1e-12)
     uv = CAM.project(transform_points(invert_se3(world_from_cam), np.zeros((1, 3))))
     np.testing.assert_allclose(uv[0], [CAM.cx, CAM.cy], atol=1e-9)
+
+
+def test_check_poses_names_what_is_wrong_and_where() -> None:
+    rng = np.random.default_rng(3)
+    poses = np.stack([exp_se3(rng.normal(size=6)) for _ in range(5)])
+    assert check_poses(poses).shape == (5, 4, 4)
+    with pytest.raises(ValueError, match=r"must be an \(N, 4, 4\) array"):
+        check_poses(poses[0])
+    bad = poses.copy()
+    bad[3, 0, 1] = np.nan
+    with pytest.raises(ValueError, match=r"track has non-finite entries at pose indices \[3\]"):
+        check_poses(bad, "track")
+    bad = poses.copy()
+    bad[[1, 4], :3, :3] *= -1.0  # reflections: orthogonal, det -1
+    with pytest.raises(ValueError, match=r"not orthonormal at pose indices \[1, 4\]"):
+        check_poses(bad)
+    bad = poses.copy()
+    bad[2, 3] = [0.0, 0.0, 0.1, 1.0]
+    with pytest.raises(ValueError, match=r"last row must be \[0, 0, 0, 1\] at pose indices \[2\]"):
+        check_poses(bad)
+    slightly = poses.copy()
+    slightly[0, :3, :3] *= 1.0 + 5e-5  # within a loose file tolerance, not the default one
+    assert check_poses(slightly, atol=1e-3) is not None
+    with pytest.raises(ValueError, match="not orthonormal"):
+        check_poses(slightly)
+
+
+def test_check_se3_is_the_single_pose_form() -> None:
+    T = exp_se3([0.1, -0.2, 0.3, 1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(check_se3(T), T)
+    with pytest.raises(ValueError, match=r"must be a \(4, 4\) matrix"):
+        check_se3(T[None])
+    T[1, 1] = np.inf
+    with pytest.raises(ValueError, match="^guess has non-finite entries$"):
+        check_se3(T, "guess")

@@ -3,7 +3,6 @@
 from vslam.eval.align import (
     ALIGN_MODES,
     align_trajectory,
-    check_trajectory,
     check_trajectory_pair,
     umeyama,
 )
@@ -32,7 +31,6 @@ __all__ = [
     "RpeResult",
     "align_trajectory",
     "ate",
-    "check_trajectory",
     "check_trajectory_pair",
     "endpoint_drift",
     "evaluate",

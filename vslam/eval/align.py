@@ -10,39 +10,16 @@ from typing import Literal
 
 import numpy as np
 
-from vslam.geometry.se3 import make_se3
+from vslam.geometry.se3 import check_poses, make_se3
 from vslam.types import FloatArray
 
 AlignMode = Literal["se3", "sim3", "none"]
 
 ALIGN_MODES: tuple[str, ...] = ("se3", "sim3", "none")
 MIN_POSES = 3
-
-
-def check_trajectory(poses: np.ndarray, name: str = "trajectory", atol: float = 1e-4) -> FloatArray:
-    """Return `poses` as a float64 (N, 4, 4) array after checking it holds finite rigid poses.
-
-    Raises ValueError on a wrong shape, non-finite entries, a bad last row or non-orthonormal
-    rotations (tolerance `atol` on R^T R - I, loose enough for poses written with 6 decimals).
-    """
-    T = np.asarray(poses, dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise ValueError(f"{name} must be an (N, 4, 4) array of poses, got shape {T.shape}")
-    if not np.isfinite(T).all():
-        bad = np.flatnonzero(~np.isfinite(T).reshape(len(T), -1).all(axis=1))
-        raise ValueError(f"{name} has non-finite entries at pose indices {bad[:10].tolist()}")
-    if not np.allclose(T[:, 3, :], [0.0, 0.0, 0.0, 1.0]):
-        raise ValueError(f"{name}: every pose's last row must be [0, 0, 0, 1]")
-    R = T[:, :3, :3]
-    ortho_err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(R)
-    bad = np.flatnonzero((ortho_err > atol) | (det < 0))
-    if bad.size:
-        raise ValueError(
-            f"{name} has non-orthonormal or reflecting rotations at pose indices "
-            f"{bad[:10].tolist()}"
-        )
-    return T
+#: Rotation tolerance (on R^T R - I) of the evaluated trajectories: loose enough for poses
+#: written with 6 decimals.
+TRAJECTORY_ATOL = 1e-4
 
 
 def check_trajectory_pair(
@@ -52,8 +29,8 @@ def check_trajectory_pair(
 
     Raises ValueError when either is malformed, their lengths differ, or N < `min_poses`.
     """
-    est_arr = check_trajectory(est, "estimate")
-    gt_arr = check_trajectory(gt, "ground truth")
+    est_arr = check_poses(est, "estimate", atol=TRAJECTORY_ATOL)
+    gt_arr = check_poses(gt, "ground truth", atol=TRAJECTORY_ATOL)
     if len(est_arr) != len(gt_arr):
         raise ValueError(
             f"estimate and ground truth must be associated frame by frame: got {len(est_arr)} "

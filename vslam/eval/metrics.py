@@ -14,12 +14,12 @@ from typing import Any, Literal
 import numpy as np
 
 from vslam.eval.align import (
+    TRAJECTORY_ATOL,
     AlignMode,
     align_trajectory,
-    check_trajectory,
     check_trajectory_pair,
 )
-from vslam.geometry.se3 import invert_se3, rotation_angle
+from vslam.geometry.se3 import check_poses, invert_se3, rotation_angle
 from vslam.types import FloatArray
 
 RpeUnit = Literal["frames", "metres"]
@@ -124,7 +124,7 @@ def _cumulative_distance(poses: FloatArray) -> FloatArray:
 
 def path_length(poses: np.ndarray) -> float:
     """Total path length in metres of an (N, 4, 4) trajectory (sum of position steps)."""
-    T = check_trajectory(poses, "poses")
+    T = check_poses(poses, "poses", atol=TRAJECTORY_ATOL)
     if len(T) < 2:
         return 0.0
     return float(_cumulative_distance(T)[-1])

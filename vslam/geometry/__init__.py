@@ -3,6 +3,7 @@
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.resection import refine_pose, stereo_residuals
 from vslam.geometry.se3 import (
+    check_poses,
     check_se3,
     exp_se3,
     invert_se3,
@@ -18,6 +19,7 @@ from vslam.geometry.se3 import (
 __all__ = [
     "PinholeCamera",
     "StereoCamera",
+    "check_poses",
     "check_se3",
     "exp_se3",
     "invert_se3",

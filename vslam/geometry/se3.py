@@ -2,25 +2,57 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
+from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from vslam.types import FloatArray
 
 
+def check_poses(poses: np.ndarray, name: str = "poses", atol: float = 1e-6) -> FloatArray:
+    """Return `poses` as a float64 (N, 4, 4) array after checking it holds finite rigid poses.
+
+    The one pose validator of vslam (`check_se3` is its single-pose form). A pose is rigid when
+    its entries are finite, its rotation is proper and orthonormal (R^T R = I within `atol`, as
+    `np.isclose`; loosen it for poses read from files written with few digits; det R > 0) and
+    its last row is [0, 0, 0, 1].
+
+    Raises:
+        ValueError: a wrong shape, or what is wrong and the first offending pose indices.
+    """
+    T = np.asarray(poses, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"{name} must be an (N, 4, 4) array of poses, got shape {T.shape}")
+    _check_rigid(T, name, atol, lambda bad: f" at pose indices {bad[:10].tolist()}")
+    return T
+
+
 def check_se3(T: np.ndarray, name: str = "pose", atol: float = 1e-6) -> FloatArray:
-    """Return `T` as float64 (4, 4) after checking it is a finite rigid transform."""
+    """Return `T` as float64 (4, 4) after checking it is a finite rigid pose (`check_poses`)."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"{name} must be a (4, 4) matrix, got shape {T.shape}")
-    if not np.isfinite(T).all():
-        raise ValueError(f"{name} has non-finite entries")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=atol) or np.linalg.det(R) < 0:
-        raise ValueError(f"{name} rotation is not orthonormal")
-    if not np.allclose(T[3], [0, 0, 0, 1]):
-        raise ValueError(f"{name} last row must be [0, 0, 0, 1]")
+    _check_rigid(T[None], name, atol, lambda bad: "")
     return T
+
+
+def _check_rigid(
+    T: FloatArray, name: str, atol: float, where: Callable[[NDArray[np.intp]], str]
+) -> None:
+    """Raise ValueError(`name` ... `where(bad indices)`) unless every (4, 4) pose of T is rigid."""
+    bad = np.flatnonzero(~np.isfinite(T).all(axis=(1, 2)))
+    if bad.size:
+        raise ValueError(f"{name} has non-finite entries{where(bad)}")
+    R = T[:, :3, :3]
+    ortho = np.isclose(np.swapaxes(R, 1, 2) @ R, np.eye(3), atol=atol).all(axis=(1, 2))
+    bad = np.flatnonzero(~ortho | (np.linalg.det(R) < 0))
+    if bad.size:
+        raise ValueError(f"{name} rotation is not orthonormal{where(bad)}")
+    bad = np.flatnonzero(~np.isclose(T[:, 3, :], [0.0, 0.0, 0.0, 1.0]).all(axis=1))
+    if bad.size:
+        raise ValueError(f"{name} last row must be [0, 0, 0, 1]{where(bad)}")
 
 
 def make_se3(R: np.ndarray, t: np.ndarray) -> FloatArray:

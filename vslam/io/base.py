@@ -22,6 +22,7 @@ from vslam.geometry.camera import (
     StereoCamera,
     check_stereo_calibration,
 )
+from vslam.geometry.se3 import check_poses
 from vslam.io.errors import SequenceError
 from vslam.types import FloatArray
 
@@ -188,20 +189,13 @@ def make_stereo_camera(
 def check_groundtruth(poses: np.ndarray, source: Path | str, atol: float = 1e-3) -> FloatArray:
     """Return (N, 4, 4) float64 poses after checking they are finite rigid transforms.
 
-    The rotation tolerance is loose because ground-truth files store few digits.
+    `check_poses` with a loose rotation tolerance, because ground-truth files store few digits;
+    raises SequenceError naming `source`.
     """
-    T = np.asarray(poses, dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise SequenceError(f"{source}: ground truth must have shape (N, 4, 4), got {T.shape}")
-    for i, pose in enumerate(T):
-        if not np.isfinite(pose).all():
-            raise SequenceError(f"{source}: ground-truth pose {i} has non-finite entries")
-        R = pose[:3, :3]
-        if not np.allclose(R.T @ R, np.eye(3), atol=atol) or np.linalg.det(R) < 0:
-            raise SequenceError(f"{source}: ground-truth pose {i} rotation is not orthonormal")
-        if not np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0]):
-            raise SequenceError(f"{source}: ground-truth pose {i} last row is not [0, 0, 0, 1]")
-    return T
+    try:
+        return check_poses(poses, f"{source}: ground truth", atol=atol)
+    except ValueError as exc:
+        raise SequenceError(str(exc)) from None
 
 
 def check_max_frames(max_frames: int | None) -> int | None:
