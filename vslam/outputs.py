@@ -62,6 +62,17 @@ def build_summary(
     return summary
 
 
+def write_map_ply(result: PipelineResult, path: Path) -> None:
+    """The finite landmarks of `result` as a binary PLY point cloud, grey level as RGB.
+
+    The `map.ply` of `vslam run` and of `vslam export --format ply`; written atomically.
+    """
+    finite = np.isfinite(result.landmarks).all(axis=1)
+    grey = np.asarray(result.landmark_colors, dtype=np.uint8)[finite]
+    colors = np.repeat(grey[:, None], 3, axis=1)
+    atomic_write(path, lambda p: write_ply(p, result.landmarks[finite], colors))
+
+
 def write_outputs(
     result: PipelineResult,
     out_dir: str | Path,
@@ -90,10 +101,7 @@ def write_outputs(
     atomic_write(out / "trajectory_kitti.txt", lambda p: write_kitti(p, poses))
     kf = result.keyframe_indices
     atomic_write(out / "keyframes_tum.txt", lambda p: write_tum(p, poses[kf], stamps[kf]))
-    finite = np.isfinite(result.landmarks).all(axis=1)
-    grey = result.landmark_colors[finite]
-    colors = np.repeat(grey[:, None], 3, axis=1).astype(np.uint8)
-    atomic_write(out / "map.ply", lambda p: write_ply(p, result.landmarks[finite], colors))
+    write_map_ply(result, out / "map.ply")
     _save_map(result, out, extra, config, image_names)
     summary = build_summary(result, groundtruth, extra)
     atomic_write(

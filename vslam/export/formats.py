@@ -14,9 +14,10 @@ import numpy as np
 
 from vslam.export.colmap import DEFAULT_MAX_REPROJECTION_ERROR, ColmapFormat, export_colmap
 from vslam.frames import StereoSequence
-from vslam.io import write_kitti, write_ply, write_tum
+from vslam.io import write_kitti, write_tum
 from vslam.io.atomic import atomic_write
 from vslam.mapio import MAP_FILENAME, MapFormatError, SavedMap, load_map
+from vslam.outputs import write_map_ply
 
 log = logging.getLogger(__name__)
 
@@ -30,12 +31,8 @@ class ExportError(ValueError):
 
 def export_ply(saved: SavedMap, path: str | Path) -> Path:
     """Landmarks (finite ones) as a binary PLY with grey RGB colours; returns the path."""
-    r = saved.result
-    finite = np.isfinite(r.landmarks).all(axis=1)
-    grey = np.asarray(r.landmark_colors, dtype=np.uint8)[finite]
-    colors = np.repeat(grey[:, None], 3, axis=1)
     out = Path(path)
-    atomic_write(out, lambda p: write_ply(p, r.landmarks[finite], colors))
+    write_map_ply(saved.result, out)
     return out
 
 
