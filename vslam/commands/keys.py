@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from vslam.commands.common import fail
+
 FileOption = Annotated[
     Path | None,
     typer.Option(
@@ -17,11 +19,6 @@ FileOption = Annotated[
 DataDirOption = Annotated[
     Path | None, typer.Option(help="The service's data folder (default: as `vslam serve`).")
 ]
-
-
-def _fail(message: str) -> typer.Exit:
-    typer.echo(f"error: {message}", err=True)
-    return typer.Exit(2)
 
 
 def _keys_path(file: Path | None, data_dir: Path | None) -> Path:
@@ -35,7 +32,7 @@ def _keys_path(file: Path | None, data_dir: Path | None) -> Path:
     try:
         settings = Settings(**({"data_dir": data_dir} if data_dir is not None else {}))
     except ValidationError as exc:
-        raise _fail(f"invalid settings: {exc}") from None
+        raise fail(f"invalid settings: {exc}") from None
     return settings.keys_path
 
 
@@ -54,7 +51,7 @@ def register(app: typer.Typer) -> None:
         try:
             return read_file(path)
         except ApiKeyError as exc:
-            raise _fail(str(exc)) from None
+            raise fail(str(exc)) from None
 
     @keys.command("add")
     def add(
@@ -78,7 +75,7 @@ def register(app: typer.Typer) -> None:
         try:
             check_name(name)
         except ApiKeyError as exc:
-            raise _fail(str(exc)) from None
+            raise fail(str(exc)) from None
         key = new_key()
         entry = ApiKey(name, hash_key(key), "admin" if admin else "user")
         if env:
@@ -92,7 +89,7 @@ def register(app: typer.Typer) -> None:
             try:
                 write_keys(path, [*load(path), entry])
             except OSError as exc:
-                raise _fail(f"cannot write {path}: {exc}") from None
+                raise fail(f"cannot write {path}: {exc}") from None
             typer.echo(f"added a key of {name!r} (role {entry.role}) to {path}", err=True)
         typer.echo("the key is shown only this once; only its SHA-256 is stored:", err=True)
         typer.echo(key)
@@ -125,9 +122,9 @@ def register(app: typer.Typer) -> None:
         gone = [e for e in entries if e.name == name and e.sha256.startswith(prefix)]
         if not gone:
             which = f" with a hash starting {prefix!r}" if prefix else ""
-            raise _fail(f"no key of {name!r}{which} in {path}")
+            raise fail(f"no key of {name!r}{which} in {path}")
         try:
             write_keys(path, [e for e in entries if e not in gone])
         except OSError as exc:
-            raise _fail(f"cannot write {path}: {exc}") from None
+            raise fail(f"cannot write {path}: {exc}") from None
         typer.echo(f"removed {len(gone)} key(s) of {name!r} from {path}", err=True)
