@@ -381,7 +381,7 @@ def real_ba_variants(folder: Path) -> None:
         rmse = reprojection_rmse(camera, backend.poses(), points, sub_frames)
         summary(f"real_ba_rmse_px@{name}", rmse, "px")
         summary(f"real_ba_time_s@{name}", elapsed, "s")
-        summary(f"real_ba_recoveries@{name}", sum(r.recovered for r in backend.reports))
+        summary(f"real_ba_recoveries@{name}", backend.stats.recoveries)
 
 
 def real_ba(folder: Path) -> None:

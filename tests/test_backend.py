@@ -145,7 +145,7 @@ def test_monocular_landmark_starts_where_the_map_puts_it(clean_scene: Scene) -> 
     ids, _ = backend.landmarks()
     assert len(ids) > 100
     lin = backend.linearization_point()
-    start = np.array([lin.atPoint3(backend._lkey(int(i))) for i in ids])
+    start = np.array([lin.atPoint3(backend.landmark_key(int(i))) for i in ids])
     np.testing.assert_allclose(start, clean_scene.landmarks[ids], atol=1e-6)
 
 
@@ -548,21 +548,29 @@ def test_relinearisation_thresholds_are_per_variable_type(noisy_scene: Scene) ->
     never = dict(relinearize_rotation=1e9, relinearize_translation=1e9, relinearize_landmark=1e9)
     never["refine_pose_guess"] = False  # new poses start at exactly the guess
 
+    def linearised_points(backend: Isam2Backend) -> dict[int, np.ndarray]:
+        """Landmark id -> its position at the linearisation point, for the landmarks still on
+        their first variable (a re-created one starts from another triangulation)."""
+        lin = backend.linearization_point()
+        ids, _ = backend.landmarks()
+        first = [lid for lid in ids.tolist() if backend.lm_book.keys.generation(lid) == 0]
+        keys = {lid: backend.landmark_key(lid) for lid in first}
+        return {lid: np.asarray(lin.atPoint3(key)) for lid, key in keys.items() if lin.exists(key)}
+
     def moved(config: BackendConfig) -> tuple[int, int]:
-        lin = run(noisy_scene, config, guess).linearization_point()
+        backend = run(noisy_scene, config, guess)
+        lin = backend.linearization_point()
         poses = sum(
             not np.allclose(matrix_from_pose3(lin.atPose3(X(k))), guess[k], atol=1e-12)
             for k in range(len(guess))
         )
-        points = {key: np.asarray(lin.atPoint3(key)) for key in lin.keys() if key not in poses_keys}
+        points = linearised_points(backend)
         # (The outlier test may drop a different lone landmark in each run: compare the rest.)
         return poses, sum(
-            not np.allclose(p, start[key], atol=1e-12) for key, p in points.items() if key in start
+            not np.allclose(p, start[lid], atol=1e-12) for lid, p in points.items() if lid in start
         )
 
-    poses_keys = {X(k) for k in range(len(guess))}
-    lin0 = run(noisy_scene, BackendConfig(**never), guess).linearization_point()
-    start = {key: np.asarray(lin0.atPoint3(key)) for key in lin0.keys() if key not in poses_keys}
+    start = linearised_points(run(noisy_scene, BackendConfig(**never), guess))
     assert moved(BackendConfig(**never)) == (0, 0)
     poses, points = moved(BackendConfig(**{**never, "relinearize_landmark": 1e-6}))
     assert poses == 0 and points > len(start) // 2
@@ -717,7 +725,7 @@ def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
 
 
 def test_loose_keyframe_groups_are_tied_to_the_last_anchored_keyframe() -> None:
-    from vslam.backend.isam2 import _loose_keyframes
+    from vslam.backend.graph import loose_keyframes as _loose_keyframes
 
     noise = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
     K = gtsam.Cal3_S2Stereo(500.0, 500.0, 0.0, 320.0, 240.0, 0.5)

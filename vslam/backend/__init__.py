@@ -1,12 +1,23 @@
-"""iSAM2 bundle-adjustment back end."""
+"""iSAM2 bundle-adjustment back end.
 
-from vslam.backend.batch import batch_optimize
+The parts, in the order data flows through them:
+- `graph`: variable keys, noise models, factors, iSAM2 parameters (the GTSAM building blocks);
+- `keyframes`, `landmarks`: keyframe and landmark book-keeping, gating and creation;
+- `solver`: iSAM2 / fixed-lag / batch LM behind one interface, GTSAM failures as SolverError;
+- `culling`: chi-square outlier removal that keeps every variable determined;
+- `recovery`: the one rebuild fallback when GTSAM meets an indeterminate system;
+- `isam2`: `Isam2Backend`, the facade the pipeline uses.
+"""
+
 from vslam.backend.config import BackendConfig
-from vslam.backend.isam2 import Isam2Backend, UndeterminedPoseError, UpdateReport
+from vslam.backend.isam2 import BackendStats, Isam2Backend, UndeterminedPoseError, UpdateReport
+from vslam.backend.solver import SolverError, batch_optimize
 
 __all__ = [
     "BackendConfig",
+    "BackendStats",
     "Isam2Backend",
+    "SolverError",
     "UndeterminedPoseError",
     "UpdateReport",
     "batch_optimize",

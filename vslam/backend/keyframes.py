@@ -1,0 +1,147 @@
+"""Keyframes: their order and clock, the estimates of those that left the window, and the
+refinement of a new keyframe's pose guess against the solved map."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vslam.backend.config import BackendConfig
+from vslam.geometry.camera import PinholeCamera, StereoCamera
+from vslam.geometry.resection import refine_pose, stereo_residuals
+from vslam.geometry.se3 import FloatArray, invert_se3
+
+
+class KeyframeBook:
+    """Keyframe ids and what the back end knows of each.
+
+    Attributes:
+        order: every keyframe id added, in order (ids increase).
+        clock: id -> fixed-lag clock (the keyframe's ordinal: the window counts keyframes).
+        in_graph: ids that reached the solver (as of the last update).
+        frozen: world_from_cam (4, 4) of keyframes marginalised out of the fixed-lag window.
+        links: measurements of already known landmarks each keyframe had when it was added.
+        removed: measurements of each that the outlier test has removed since.
+        last_timestamp: the newest caller timestamp (s), to refuse one that goes back.
+    """
+
+    def __init__(self) -> None:
+        self.order: list[int] = []
+        self.clock: dict[int, float] = {}
+        self.in_graph: set[int] = set()
+        self.frozen: dict[int, FloatArray] = {}
+        self.links: dict[int, int] = {}
+        self.removed: dict[int, int] = {}
+        self.last_timestamp = -math.inf
+
+    def check_id(self, kf_id: int) -> None:
+        """Refuse (ValueError) an id that was added already or does not increase."""
+        if kf_id in self.clock:
+            raise ValueError(f"keyframe {kf_id} was already added")
+        if self.order and kf_id <= self.order[-1]:
+            raise ValueError(f"keyframe ids must increase: {kf_id} after {self.order[-1]}")
+
+    def check_timestamp(self, kf_id: int, timestamp: float | None) -> None:
+        """Refuse (ValueError) a timestamp (s) that is not finite or goes back; record it."""
+        if timestamp is None:
+            return
+        stamp = float(timestamp)
+        if not math.isfinite(stamp) or stamp < self.last_timestamp:
+            raise ValueError(
+                f"keyframe {kf_id} timestamp {timestamp} must be finite and not before the "
+                f"previous keyframe's ({self.last_timestamp})"
+            )
+        self.last_timestamp = stamp
+
+    def append(self, kf_id: int) -> None:
+        self.order.append(kf_id)
+        self.clock[kf_id] = float(len(self.order) - 1)
+
+    def previous_of(
+        self, kf_id: int, present: set[int], key_of: Callable[[int], int]
+    ) -> int | None:
+        """The last keyframe before `kf_id` whose key (`key_of(id)`) is in `present`."""
+        earlier = [k for k in self.order if k < kf_id and key_of(k) in present]
+        return earlier[-1] if earlier else None
+
+    @property
+    def ids(self) -> list[int]:
+        """Ids of every keyframe that reached the graph, in order."""
+        return [k for k in self.order if k in self.in_graph or k in self.frozen]
+
+
+def refine_pose_guess(
+    config: BackendConfig,
+    camera: StereoCamera | PinholeCamera,
+    world_from_cam: FloatArray,
+    points: list[FloatArray],
+    rows: list[tuple[float, float, float]],
+) -> FloatArray:
+    """The pose guess refined against solved landmarks (pose only, robust), or the guess itself
+    when too few are seen or the refinement does not fit them better.
+
+    Args:
+        config: the back end's configuration (pixel sigma, kernel, minimum observations).
+        camera: the stereo rig, or a pinhole (monocular rows then have uR = NaN).
+        world_from_cam: (4, 4) the guess.
+        points: (N,) world positions (3,) of solved landmarks seen by the keyframe.
+        rows: (N,) their measurements (uL, uR, v) px, uR NaN for a monocular sighting.
+    """
+    if len(points) < max(10, config.min_pose_observations):
+        return world_from_cam
+    pts, meas3 = np.asarray(points), np.asarray(rows)
+    rig = camera if isinstance(camera, StereoCamera) else StereoCamera(camera, 1.0)
+    delta = config.robust_k * config.pixel_sigma
+
+    def score(pose: FloatArray) -> tuple[float, int]:
+        """Huber cost and inlier count (every residual within 3 deltas) of `pose`."""
+        res, _ = stereo_residuals(invert_se3(pose), pts, meas3, rig)
+        a = np.abs(res)
+        inliers = int(np.sum(a.max(axis=1) <= 3 * delta))
+        a = np.where(np.isfinite(a), a, 1e6)
+        cost = np.sum(np.where(a <= delta, 0.5 * a * a, delta * (a - 0.5 * delta)))
+        return float(cost), inliers
+
+    refined = refine_pose(world_from_cam, pts, meas3, rig, iterations=10, huber_delta=delta)
+    if not np.isfinite(refined).all():
+        return world_from_cam
+    (cost_refined, inliers_refined), (cost_guess, inliers_guess) = (
+        score(refined),
+        score(world_from_cam),
+    )
+    # A lower cost alone is not enough: from a guess that puts the map behind the camera, the
+    # cheapest pose can be one far away that sees every point at the image centre, which fits
+    # none of them.
+    if cost_refined >= cost_guess or inliers_refined < max(
+        config.min_pose_observations, inliers_guess
+    ):
+        return world_from_cam
+    return refined
+
+
+def sightings_of_solved(
+    ids: NDArray[np.int64] | None,
+    meas: FloatArray | None,
+    stereo_rows: bool,
+    position: Callable[[int], FloatArray | None],
+) -> tuple[list[FloatArray], list[tuple[float, float, float]]]:
+    """The (3,) positions and (uL, uR, v) rows of the finite sightings of solved landmarks.
+
+    `position(lid)` gives a solved landmark's position or None; monocular (u, v) sightings get
+    uR = NaN."""
+    points: list[FloatArray] = []
+    rows: list[tuple[float, float, float]] = []
+    if ids is None or meas is None:
+        return points, rows
+    for lid, z in zip(ids.tolist(), meas, strict=True):
+        if not np.isfinite(z).all():
+            continue
+        pos = position(lid)
+        if pos is None:
+            continue
+        points.append(pos)
+        rows.append((z[0], z[1], z[2]) if stereo_rows else (z[0], np.nan, z[1]))
+    return points, rows
