@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -12,6 +13,7 @@ from gtsam.symbol_shorthand import X
 
 from vslam.backend import BackendConfig, Isam2Backend, UndeterminedPoseError, batch_optimize
 from vslam.eval import ate
+from vslam.eval.align import umeyama
 from vslam.geometry import exp_se3, pose_error
 from vslam.geometry.gtsam_adapter import matrix_from_pose3
 from vslam.synthetic import Scene, circle_scene, load_kitti_poses, perturb_poses, trajectory_scene
@@ -630,12 +632,26 @@ def _fuzz_start(
     return scene, config, guess, Isam2Backend(camera, config)
 
 
-def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
+@dataclass
+class FuzzRun:
+    """A fuzzed run: the back end, its configuration, the scene, each keyframe's frame in it,
+    and the keyframes that got neither corrupted measurements nor a corrupted guess."""
+
+    backend: Isam2Backend
+    config: BackendConfig
+    scene: Scene
+    frame_of: dict[int, int]
+    clean: set[int]
+
+
+def _hostile_run(seed: int) -> FuzzRun:
     """Feed a 16-camera scene with seeded hostile input: garbage, NaN, infinite and duplicated
     measurements, foreign ids, NaN, flipped, far-off and repeated pose guesses, empty
     keyframes, skipped updates and extra iterations, in a seeded configuration."""
     rng = np.random.default_rng(seed)
     scene, config, guess, backend = _fuzz_start(rng, seed)
+    frame_of: dict[int, int] = {}
+    clean: set[int] = set()
     mode = config.mode
     order = list(range(len(scene.frames)))
     if rng.random() < 0.3:
@@ -644,7 +660,8 @@ def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
         obs = scene.frames[k]
         meas = (obs.stereo if mode == "stereo" else obs.mono).copy()
         ids = obs.landmark_ids.copy()
-        if rng.random() < 0.5 and step > 0:
+        corrupt = rng.random() < 0.5 and step > 0
+        if corrupt:
             for kind in rng.choice(8, size=rng.integers(1, 4), replace=False):
                 sel = rng.random(len(ids)) < rng.uniform(0.0, 0.6)
                 shape = (int(sel.sum()), meas.shape[1])
@@ -676,12 +693,16 @@ def _hostile_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
             g[:3, 3] += rng.normal(0, 50, 3)
         if rng.random() < 0.05:
             ids, meas = ids[:0], meas[:0]
+            corrupt = True
         backend.add_keyframe(step, g, ids, meas)
+        frame_of[step] = k
+        if not corrupt and r >= 0.2:
+            clean.add(step)
         if rng.random() < 0.8 or step == len(order) - 1:
             backend.update()
         if rng.random() < 0.05:
             backend.optimize_more(2)
-    return backend, config
+    return FuzzRun(backend, config, scene, frame_of, clean)
 
 
 # Seeds 2 and 3 are controls. The others broke the back end before its fixes: keyframes cut loose
@@ -702,14 +723,39 @@ def _with_fuzz_seeds(seeds: list[int]) -> list[int]:
     return seeds + [s for s in more if s not in seeds]
 
 
-def _assert_sound(backend: Isam2Backend, config: BackendConfig) -> None:
-    """What a fuzzed back end must still give: finite poses, a map that did not diverge, and
-    (full smoothing) a determined last keyframe."""
+def _aligned_errors(run: FuzzRun, kfs: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Position errors (m) of the keyframes `kfs` and of the surviving landmarks of the scene,
+    after aligning those keyframes' centres to the truth (SE(3); Sim(3) in monocular mode,
+    whose scale comes from the guesses)."""
+    poses = run.backend.poses()
+    est = np.array([poses[k][:3, 3] for k in kfs])
+    true = np.array([run.scene.world_from_cam[run.frame_of[k]][:3, 3] for k in kfs])
+    R, t, s = umeyama(est, true, with_scale=run.config.mode == "mono")
+    ids, points = run.backend.landmarks()
+    real = ids < len(run.scene.landmarks)  # not the fuzzer's foreign ids
+    lm_err = np.linalg.norm(s * points[real] @ R.T + t - run.scene.landmarks[ids[real]], axis=1)
+    return np.linalg.norm(s * est @ R.T + t - true, axis=1), lm_err
+
+
+def _accuracy_checked(config: BackendConfig) -> bool:
+    """Whether a configuration is held to an accuracy bound. Not: no robust kernel (least
+    squares is not robust to the fuzzers' outliers by definition); Tukey at the default k = 2
+    (a redescending kernel that gives no weight to about 40 % of correct 3-dof stereo residuals
+    at 1 px noise, so poses off by a guess's error stay there), and refine_pose_guess=False
+    (the caller vouches for its guesses, which the fuzzers perturb by up to 0.2 rad and 1 m)."""
+    return config.robust not in ("tukey", "none") and config.refine_pose_guess is not False
+
+
+def _assert_sound(run: FuzzRun) -> None:
+    """What a fuzzed back end must still give: finite poses, a map that did not diverge,
+    (full smoothing) a determined last keyframe, and where the configuration is held to it
+    (`_accuracy_checked`), an accuracy bound on the keyframes the fuzzer left clean and on the
+    surviving landmarks: corrupted keyframes may be lost, but must not drag the rest away."""
+    backend, config = run.backend, run.config
     poses = backend.poses()
     assert poses and all(np.isfinite(p).all() for p in poses.values())
-    _, points = backend.landmarks()
-    # Nothing diverges: the scene spans 20 m and no landmark is accepted beyond max_depth. (Under
-    # Tukey, landmarks whose every measurement weighs nothing are dropped: the map may be empty.)
+    ids, points = backend.landmarks()
+    # Nothing diverges: the scene spans 20 m and no landmark is accepted beyond max_depth.
     assert np.isfinite(points).all() and np.all(np.abs(points) < 10 * config.max_depth)
     if config.fixed_lag is None:
         try:
@@ -717,11 +763,51 @@ def _assert_sound(backend: Isam2Backend, config: BackendConfig) -> None:
         except UndeterminedPoseError:
             pytest.fail("the last keyframe is not determined by the factors in the solver")
         assert np.isfinite(cov).all()
+    clean = sorted(k for k in run.clean if k in poses)
+    if not _accuracy_checked(config) or len(clean) < 3:
+        return
+    kf_err, lm_err = _aligned_errors(run, clean)
+    # Bounds as fractions of the 20 m scene: 15 % stereo, 50 % monocular (see the README's
+    # back-end robustness figures for the measured spread).
+    bound = 3.0 if config.mode == "stereo" else 10.0
+    assert np.median(kf_err) < bound, f"clean keyframes {np.median(kf_err):.2f} m off"
+    if config.mode == "stereo":
+        assert len(lm_err) >= 0.25 * len(run.scene.landmarks), "most of the map was lost"
+    if len(lm_err):
+        assert np.median(lm_err) < 1.2 * bound, f"landmarks {np.median(lm_err):.2f} m off"
+
+
+def _clean_stereo_seeds(count: int) -> list[int]:
+    """The first seeds in 0..count-1 whose drawn configuration is stereo and held to accuracy."""
+    out = []
+    for seed in range(count):
+        _, config, _, _ = _fuzz_start(np.random.default_rng(seed), seed)
+        if config.mode == "stereo" and _accuracy_checked(config):
+            out.append(seed)
+    return out
+
+
+@pytest.mark.parametrize("seed", _clean_stereo_seeds(24))
+def test_fuzzed_stereo_configurations_are_accurate_on_clean_input(seed: int) -> None:
+    # The fuzzers' start (a configuration, guesses up to 0.2 rad and 1 m off) with clean
+    # measurements: the back end must correct the guesses, not keep them (it kept them, and
+    # made them worse, 0.3-1.2 m, before poor stereo guesses were refined).
+    rng = np.random.default_rng(seed)
+    scene, config, guess, backend = _fuzz_start(rng, seed)
+    for k, obs in enumerate(scene.frames):
+        backend.add_keyframe(k, guess[k], obs.landmark_ids, obs.stereo)
+        if k % 3 != 1:  # two keyframes staged in one update now and then
+            backend.update()
+    backend.update()
+    run = FuzzRun(backend, config, scene, {k: k for k in range(16)}, set(range(16)))
+    kf_err, lm_err = _aligned_errors(run, list(range(16)))
+    assert np.median(kf_err) < 0.05 and kf_err.max() < 0.15
+    assert np.median(lm_err) < 0.1
 
 
 @pytest.mark.parametrize("seed", _with_fuzz_seeds(_FUZZ_SEEDS))
 def test_hostile_input_never_breaks_the_back_end(seed: int) -> None:
-    _assert_sound(*_hostile_run(seed))
+    _assert_sound(_hostile_run(seed))
 
 
 def test_loose_keyframe_groups_are_tied_to_the_last_anchored_keyframe() -> None:
@@ -744,7 +830,7 @@ def test_loose_keyframe_groups_are_tied_to_the_last_anchored_keyframe() -> None:
     assert _loose_keyframes(factors[1:], [0, 1, 2, 3, 4, 5], min_shared=6) == []  # no gauge
 
 
-def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
+def _hostile_keywords_run(seed: int) -> FuzzRun:
     """Like `_hostile_run`, through add_keyframe's keyword arguments: monocular extras with
     gross errors, landmark guesses that are close, NaN, 1e6 m off or mirrored, odometry that is
     right, 100 m off or NaN (refused, then the keyframe is added without it), repeated and jumping
@@ -758,10 +844,13 @@ def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
     )
     mode = config.mode
     kf, stamp = -1, 0.0
+    frame_of: dict[int, int] = {}
+    clean: set[int] = set()
     for k, obs in enumerate(scene.frames):
         meas = (obs.stereo if mode == "stereo" else obs.mono).copy()
         ids = obs.landmark_ids.copy()
-        if rng.random() < 0.4 and k:
+        corrupt = rng.random() < 0.4 and k > 0
+        if corrupt:
             sel = rng.random(len(ids)) < rng.uniform(0, 0.5)
             sigma = float(rng.choice([5, 300, 1e6]))
             meas[sel] += rng.normal(0, sigma, size=(int(sel.sum()), meas.shape[1]))
@@ -773,6 +862,7 @@ def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
             sigma = float(rng.choice([1, 100]))
             kw["mono_ids"] = ids[sel]
             kw["mono_uv"] = obs.mono[sel] + rng.normal(0, sigma, size=(int(sel.sum()), 2))
+            corrupt |= sigma > 1
         if rng.random() < 0.3:
             guesses = {}
             for lid in ids[rng.random(len(ids)) < 0.3].tolist():
@@ -784,8 +874,10 @@ def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
                     guesses[lid] = np.full(3, np.nan)
                 elif r < 0.9:
                     guesses[lid] = true + rng.normal(0, 1e6, 3)
+                    corrupt = True
                 else:
                     guesses[lid] = -true
+                    corrupt = True
             kw["landmark_guesses"] = guesses
         if rng.random() < 0.2 and k:
             r = rng.random()
@@ -794,6 +886,7 @@ def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
                 rel = np.full((4, 4), np.nan)
             elif r < 0.6:
                 rel[:3, 3] += rng.normal(0, 100, 3)
+                corrupt = True
             kw["odometry"] = rel
         if rng.random() < 0.3:
             stamp += float(rng.choice([0.0, 0.1, 5.0]))
@@ -812,11 +905,14 @@ def _hostile_keywords_run(seed: int) -> tuple[Isam2Backend, BackendConfig]:
                 backend.add_keyframe(kf, g, ids, meas, **kw)
             del kw["odometry"]
         backend.add_keyframe(kf, g, ids, meas, **kw)
+        frame_of[kf] = k
+        if not corrupt and r >= 0.2:
+            clean.add(kf)
         if rng.random() < 0.8 or k == len(scene.frames) - 1:
             backend.update()
         if rng.random() < 0.05:
             backend.optimize_more(2)
-    return backend, config
+    return FuzzRun(backend, config, scene, frame_of, clean)
 
 
 # Each of these broke the back end before its fixes: a NaN odometry crashed in an SVD (12, 25,
@@ -832,6 +928,25 @@ _KEYWORD_FUZZ_SEEDS = [3, 5, 12, 21, 25, 28, 29, 39, 52, 58, 75, 102, 152, 158, 
 _KEYWORD_FUZZ_SEEDS += [285, 521, 543, 556, 610, 625, 689, 740, 771]
 
 
-@pytest.mark.parametrize("seed", _with_fuzz_seeds(_KEYWORD_FUZZ_SEEDS))
+# Known defect: one keyframe placed 50-170 m off drags a stretch of clean keyframes with it (the
+# group cut loose is tied to it at its wrong relative estimate). strict: they fail today, and
+# must be taken off this list when they pass.
+_DRAGGED_BY_A_FAR_KEYFRAME = {610, 740}
+
+
+@pytest.mark.parametrize(
+    "seed",
+    [
+        pytest.param(
+            s,
+            marks=pytest.mark.xfail(
+                strict=True, reason="a far-off keyframe drags clean ones (known defect)"
+            ),
+        )
+        if s in _DRAGGED_BY_A_FAR_KEYFRAME
+        else s
+        for s in _with_fuzz_seeds(_KEYWORD_FUZZ_SEEDS)
+    ],
+)
 def test_hostile_keyword_arguments_never_break_the_back_end(seed: int) -> None:
-    _assert_sound(*_hostile_keywords_run(seed))
+    _assert_sound(_hostile_keywords_run(seed))

@@ -10,7 +10,8 @@ The parts, in the order data flows through them:
 """
 
 from vslam.backend.config import BackendConfig
-from vslam.backend.isam2 import BackendStats, Isam2Backend, UndeterminedPoseError, UpdateReport
+from vslam.backend.isam2 import Isam2Backend
+from vslam.backend.reports import BackendStats, UndeterminedPoseError, UpdateReport
 from vslam.backend.solver import SolverError, batch_optimize
 
 __all__ = [

@@ -134,9 +134,18 @@ class Factors:
             X(kf_id), pose3_from_matrix(world_from_cam), gtsam.noiseModel.Diagonal.Sigmas(sigmas)
         )
 
-    def odometry(self, prev_key: int, key: int, prev_from_cam: gtsam.Pose3, scale: float = 1.0):
-        """BetweenFactorPose3 tying pose `key` to `prev_key` at `prev_from_cam`."""
-        return gtsam.BetweenFactorPose3(prev_key, key, prev_from_cam, self.odometry_noise(scale))
+    def odometry(
+        self, prev_key: int, key: int, prev_from_cam: gtsam.Pose3, robust: bool = False
+    ) -> gtsam.BetweenFactorPose3:
+        """BetweenFactorPose3 tying pose `key` to `prev_key` at `prev_from_cam`.
+
+        `robust` wraps it in the measurements' kernel: a caller's odometry can be wrong, and a
+        Gaussian one 100 m off would outweigh every (kernel-bounded) measurement of the pose.
+        The back end's own ties (at the current estimate) stay Gaussian."""
+        noise = self.odometry_noise()
+        return gtsam.BetweenFactorPose3(
+            prev_key, key, prev_from_cam, self.robust(noise) if robust else noise
+        )
 
     def scale_range(self, first_kf: int, kf_id: int, distance: float) -> gtsam.RangeFactorPose3:
         """Monocular scale: the distance (m, or map units) between two keyframe centres."""
@@ -258,3 +267,35 @@ def loose_keyframes(
         ties.append((k, keyframes[before[-1] if before else after[0]]))
         good.add(group)
     return ties
+
+
+def pose_groups(
+    in_graph: set[int],
+    kfs: tuple[int, ...],
+    covisible: set[int],
+    present: set[int] | None = None,
+) -> gtsam.KeyGroupMap:
+    """Order the active poses last in iSAM2's elimination: the new keyframes and the
+    keyframes covisible with them (they share a landmark).
+
+    iSAM2's default ordering puts every key touched by the new factors last; with a thousand
+    landmarks observed per keyframe that makes one dense root clique of all of them.
+    Constraining the active poses after everything else (group 1) is the Schur-complement
+    order bundle adjustment wants: the landmarks they observe are eliminated first, and the
+    poses sit at the root of the Bayes tree, where the next keyframe's factors land. Older
+    poses stay in group 0 with the landmarks, where COLAMD orders them by degree. Only groups
+    0 and 1 are used: CCOLAMD needs every group number below the number of variables it
+    orders, and an update can involve just two.
+
+    Args:
+        in_graph: keyframes already in the solver.
+        kfs: keyframes added in this update.
+        covisible: keyframes sharing a landmark with them.
+        present: if given, only keys in this set are constrained (a rebuilt graph).
+    """
+    groups = gtsam.KeyGroupMap()
+    for k in covisible.union(kfs):
+        key = X(k)
+        if (k in in_graph or k in kfs) and (present is None or key in present):
+            groups.insert2(key, 1)
+    return groups

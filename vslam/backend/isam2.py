@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -23,9 +22,21 @@ from numpy.typing import NDArray
 from vslam.backend import recovery
 from vslam.backend.config import BackendConfig
 from vslam.backend.culling import OutlierCuller
-from vslam.backend.graph import Factors, is_pose_key, isam2_params, keyframe_of
-from vslam.backend.keyframes import KeyframeBook, refine_pose_guess, sightings_of_solved
-from vslam.backend.landmarks import CachedPose, LandmarkBook, LandmarkStager, Staged
+from vslam.backend.graph import Factors, is_pose_key, isam2_params, keyframe_of, pose_groups
+from vslam.backend.keyframes import (
+    KeyframeBook,
+    freeze_leaving_window,
+    refine_pose_guess,
+    sightings_of_solved,
+)
+from vslam.backend.landmarks import (
+    CachedPose,
+    LandmarkBook,
+    LandmarkStager,
+    Staged,
+    checked_guesses,
+)
+from vslam.backend.reports import BackendStats, UndeterminedPoseError, UpdateReport
 from vslam.backend.solver import Solver, SolverError
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.gtsam_adapter import matrix_from_pose3, pose3_from_matrix
@@ -39,53 +50,6 @@ _FAR_RETEST_ROUNDS = 3
 _FAR_SWEEP_LANDMARKS = 500
 # Update reports kept (`Isam2Backend.reports`); `Isam2Backend.stats` counts over the whole run.
 _REPORTS_KEPT = 1000
-
-
-@dataclass(frozen=True)
-class UpdateReport:
-    """What one `update()` did.
-
-    Attributes:
-        keyframe_ids: keyframes added in this update.
-        new_factors: factors added.
-        new_landmarks: landmark variables created.
-        gated: observations rejected before reaching the graph (bad disparity, behind the camera,
-            non-finite, too far from the current estimate).
-        variables_reeliminated: iSAM2 variables re-eliminated (the part of the Bayes tree redone).
-        variables_relinearized: iSAM2 variables relinearised.
-        cliques: cliques in the Bayes tree after the update.
-        error_before, error_after: nonlinear error of the affected part (None unless
-            `config.evaluate_error`).
-        marginalized: variables marginalised out by the fixed-lag window.
-        recovered: GTSAM met an indeterminate system and the solver was rebuilt.
-        duration_ms: wall time of the update, milliseconds.
-    """
-
-    keyframe_ids: tuple[int, ...]
-    new_factors: int
-    new_landmarks: int
-    gated: int
-    variables_reeliminated: int
-    variables_relinearized: int
-    cliques: int
-    error_before: float | None
-    error_after: float | None
-    marginalized: int
-    recovered: bool
-    duration_ms: float
-
-
-@dataclass
-class BackendStats:
-    """Counts over the whole run (the reports themselves are kept for the last updates only)."""
-
-    updates: int = 0
-    recoveries: int = 0
-    total_ms: float = 0.0
-
-
-class UndeterminedPoseError(RuntimeError):
-    """A keyframe pose that the factors in the solver do not determine."""
 
 
 class Isam2Backend:
@@ -274,11 +238,14 @@ class Isam2Backend:
                 raise ValueError(f"mono_uv must be (J, 2), got {extra_uv.shape}")
         if odometry is not None:
             odometry = check_se3(odometry, f"keyframe {kf_id} odometry", 1e-4)
-        guesses = _checked_guesses(landmark_guesses)
+        guesses = checked_guesses(landmark_guesses)
         kfs.check_timestamp(kf_id, timestamp)  # last: it records the timestamp
-        refine = cfg.refine_pose_guess
-        if refine or (refine is None and cfg.mode == "mono"):
-            world_from_cam = self._refined_guess(world_from_cam, ids, meas, extra_ids, extra_uv)
+        if cfg.refine_pose_guess is not False:
+            # Default (None): monocular guesses always, stereo ones only when they fit poorly.
+            poor_only = cfg.refine_pose_guess is None and cfg.mode == "stereo"
+            world_from_cam = self._refined_guess(
+                world_from_cam, ids, meas, extra_ids, extra_uv, poor_only
+            )
         return self._stage(kf_id, world_from_cam, ids, meas, extra_ids, extra_uv, guesses, odometry)
 
     def _refined_guess(
@@ -288,17 +255,21 @@ class Isam2Backend:
         meas: FloatArray | None,
         mono_ids: NDArray[np.int64] | None,
         mono_uv: FloatArray | None,
+        only_if_poor: bool,
     ) -> FloatArray:
-        """The (4, 4) guess refined against the solved landmarks among the sightings."""
-
-        def solved(lid: int) -> FloatArray | None:
-            return self._landmark_guess(lid) if lid in self.lm_book.in_graph else None
-
-        points, rows = sightings_of_solved(ids, meas, self.config.mode == "stereo", solved)
-        more_points, more_rows = sightings_of_solved(mono_ids, mono_uv, False, solved)
+        """The (4, 4) guess refined against the landmarks among the sightings that are solved
+        or staged (those staged with an earlier keyframe of this update count too)."""
+        known = self._landmark_guess
+        points, rows = sightings_of_solved(ids, meas, self.config.mode == "stereo", known)
+        more_points, more_rows = sightings_of_solved(mono_ids, mono_uv, False, known)
         camera = self.stereo if self.stereo is not None else self.pinhole
         return refine_pose_guess(
-            self.config, camera, world_from_cam, points + more_points, rows + more_rows
+            self.config,
+            camera,
+            world_from_cam,
+            points + more_points,
+            rows + more_rows,
+            only_if_poor,
         )
 
     def _stage(
@@ -345,9 +316,10 @@ class Isam2Backend:
                     )
             linked = prev_id in kfs.in_graph or prev_id in staged.keyframes
             if rel is not None and linked and self._in_window(prev_id):
-                staged.graph.add(
-                    self.factors.odometry(X(prev_id), X(kf_id), pose3_from_matrix(rel))
+                tie = self.factors.odometry(
+                    X(prev_id), X(kf_id), pose3_from_matrix(rel), robust=odometry is not None
                 )
+                staged.graph.add(tie)
         if not self._scale_fixed and prev_id is not None:
             p0 = self._pose_guess(kfs.order[0])
             dist = float(np.linalg.norm(world_from_cam[:3, 3] - p0[:3, 3])) if p0 is not None else 0
@@ -366,7 +338,8 @@ class Isam2Backend:
         kfs = tuple(staged.keyframes)
         new_landmarks = dict(staged.landmarks)
         recovered = False
-        marginalized = self._freeze_leaving_window(kfs) if self.fixed_lag else 0
+        lag = self.config.fixed_lag
+        marginalized = freeze_leaving_window(self.solver, self.kf_book, self.lm_book, kfs, lag)
         try:
             result = self._solve(graph, values, kfs, staged.covisible)
             for _ in range(self.config.extra_iterations):
@@ -515,53 +488,8 @@ class Isam2Backend:
     def pose_groups(
         self, kfs: tuple[int, ...], covisible: set[int], present: set[int] | None = None
     ) -> gtsam.KeyGroupMap:
-        """Order the active poses last in iSAM2's elimination: the new keyframes and the
-        keyframes covisible with them (they share a landmark).
-
-        iSAM2's default ordering puts every key touched by the new factors last; with a thousand
-        landmarks observed per keyframe that makes one dense root clique of all of them.
-        Constraining the active poses after everything else (group 1) is the Schur-complement
-        order bundle adjustment wants: the landmarks they observe are eliminated first, and the
-        poses sit at the root of the Bayes tree, where the next keyframe's factors land. Older
-        poses stay in group 0 with the landmarks, where COLAMD orders them by degree. Only groups
-        0 and 1 are used: CCOLAMD needs every group number below the number of variables it
-        orders, and an update can involve just two.
-
-        Args:
-            kfs: keyframes added in this update.
-            covisible: keyframes sharing a landmark with them.
-            present: if given, only keys in this set are constrained (a rebuilt graph).
-        """
-        groups = gtsam.KeyGroupMap()
-        for k in covisible.union(kfs):
-            key = X(k)
-            if (k in self.kf_book.in_graph or k in kfs) and (present is None or key in present):
-                groups.insert2(key, 1)
-        return groups
-
-    def _freeze_leaving_window(self, kfs: tuple[int, ...]) -> int:
-        """Record the estimates of variables the fixed-lag smoother is about to marginalise."""
-        if not kfs:
-            return 0
-        newest = max(self.kf_book.clock[k] for k in kfs)
-        cutoff = newest - float(self.config.fixed_lag or 0)
-        leaving = {int(k) for k, stamp in self.solver.timestamps().items() if stamp < cutoff}
-        if not leaving:
-            return 0
-        book = self.lm_book
-        for kf in list(self.kf_book.in_graph):
-            if X(kf) in leaving:
-                self.kf_book.frozen[kf] = matrix_from_pose3(self.solver.pose(X(kf)))
-                self.kf_book.in_graph.discard(kf)
-        for lid in list(book.in_graph):
-            key = book.key(lid)
-            if key in leaving and lid not in book.stamp:
-                book.frozen[lid] = self.solver.point(key)
-                book.in_graph.discard(lid)
-                # A later sighting starts a new variable: its counts start from zero.
-                book.stereo_count.pop(lid, None)
-                book.mono_count.pop(lid, None)
-        return len(leaving)
+        """iSAM2's constrained ordering for an update adding `kfs` (see `graph.pose_groups`)."""
+        return pose_groups(self.kf_book.in_graph, kfs, covisible, present)
 
     def optimize_more(self, iterations: int = 3) -> None:
         """Run extra iSAM2 iterations with no new factors, relinearising whatever moved more than
@@ -677,22 +605,3 @@ class Isam2Backend:
     @property
     def num_keyframes(self) -> int:
         return len(self.kf_book.in_graph) + len(self.kf_book.frozen)
-
-
-def _checked_guesses(landmark_guesses: dict[int, np.ndarray] | None) -> dict[int, FloatArray]:
-    """The finite (3,) landmark guesses (a non-finite one counts as none).
-
-    Raises:
-        ValueError: a guess that is not a 3-vector.
-    """
-    guesses: dict[int, FloatArray] = {}
-    for lid, guess in (landmark_guesses or {}).items():
-        point = np.asarray(guess, dtype=np.float64)
-        if point.size != 3:
-            raise ValueError(
-                f"landmark_guesses[{lid}] must be a 3-vector (m, world frame), "
-                f"got shape {point.shape}"
-            )
-        if np.isfinite(point).all():
-            guesses[int(lid)] = point.reshape(3)
-    return guesses

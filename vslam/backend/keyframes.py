@@ -7,10 +7,14 @@ import math
 from collections.abc import Callable
 
 import numpy as np
+from gtsam.symbol_shorthand import X
 from numpy.typing import NDArray
 
 from vslam.backend.config import BackendConfig
+from vslam.backend.landmarks import LandmarkBook
+from vslam.backend.solver import Solver
 from vslam.geometry.camera import PinholeCamera, StereoCamera
+from vslam.geometry.gtsam_adapter import matrix_from_pose3
 from vslam.geometry.resection import refine_pose, stereo_residuals
 from vslam.geometry.se3 import FloatArray, invert_se3
 
@@ -79,9 +83,13 @@ def refine_pose_guess(
     world_from_cam: FloatArray,
     points: list[FloatArray],
     rows: list[tuple[float, float, float]],
+    only_if_poor: bool = False,
 ) -> FloatArray:
     """The pose guess refined against solved landmarks (pose only, robust), or the guess itself
     when too few are seen or the refinement does not fit them better.
+
+    With `only_if_poor`, a guess that fits at least half of the landmarks (every residual
+    within three kernel widths) is kept as it is: iSAM2's own step places such a pose well.
 
     Args:
         config: the back end's configuration (pixel sigma, kernel, minimum observations).
@@ -105,13 +113,13 @@ def refine_pose_guess(
         cost = np.sum(np.where(a <= delta, 0.5 * a * a, delta * (a - 0.5 * delta)))
         return float(cost), inliers
 
+    cost_guess, inliers_guess = score(world_from_cam)
+    if only_if_poor and 2 * inliers_guess >= len(pts):
+        return world_from_cam
     refined = refine_pose(world_from_cam, pts, meas3, rig, iterations=10, huber_delta=delta)
     if not np.isfinite(refined).all():
         return world_from_cam
-    (cost_refined, inliers_refined), (cost_guess, inliers_guess) = (
-        score(refined),
-        score(world_from_cam),
-    )
+    cost_refined, inliers_refined = score(refined)
     # A lower cost alone is not enough: from a guess that puts the map behind the camera, the
     # cheapest pose can be one far away that sees every point at the image centre, which fits
     # none of them.
@@ -145,3 +153,34 @@ def sightings_of_solved(
         points.append(pos)
         rows.append((z[0], z[1], z[2]) if stereo_rows else (z[0], np.nan, z[1]))
     return points, rows
+
+
+def freeze_leaving_window(
+    solver: Solver,
+    keyframes: KeyframeBook,
+    landmarks: LandmarkBook,
+    kfs: tuple[int, ...],
+    lag: int | None,
+) -> int:
+    """Record the estimates of the variables the fixed-lag smoother is about to marginalise
+    when keyframes `kfs` enter a window of `lag` keyframes (None: full smoothing, nothing
+    leaves); returns how many leave."""
+    if not kfs or lag is None:
+        return 0
+    cutoff = max(keyframes.clock[k] for k in kfs) - float(lag)
+    leaving = {int(k) for k, stamp in solver.timestamps().items() if stamp < cutoff}
+    if not leaving:
+        return 0
+    for kf in list(keyframes.in_graph):
+        if X(kf) in leaving:
+            keyframes.frozen[kf] = matrix_from_pose3(solver.pose(X(kf)))
+            keyframes.in_graph.discard(kf)
+    for lid in list(landmarks.in_graph):
+        key = landmarks.key(lid)
+        if key in leaving and lid not in landmarks.stamp:
+            landmarks.frozen[lid] = solver.point(key)
+            landmarks.in_graph.discard(lid)
+            # A later sighting starts a new variable: its counts start from zero.
+            landmarks.stereo_count.pop(lid, None)
+            landmarks.mono_count.pop(lid, None)
+    return len(leaving)

@@ -384,3 +384,22 @@ class LandmarkStager:
             return np.asarray(gtsam.triangulatePoint3(poses, self.factors.K_mono, pixels, 1e-9))
         except RuntimeError:  # GTSAM's TriangulationUnderconstrained/CheiralityException
             return None
+
+
+def checked_guesses(landmark_guesses: dict[int, np.ndarray] | None) -> dict[int, FloatArray]:
+    """The finite (3,) landmark guesses (a non-finite one counts as none).
+
+    Raises:
+        ValueError: a guess that is not a 3-vector.
+    """
+    guesses: dict[int, FloatArray] = {}
+    for lid, guess in (landmark_guesses or {}).items():
+        point = np.asarray(guess, dtype=np.float64)
+        if point.size != 3:
+            raise ValueError(
+                f"landmark_guesses[{lid}] must be a 3-vector (m, world frame), "
+                f"got shape {point.shape}"
+            )
+        if np.isfinite(point).all():
+            guesses[int(lid)] = point.reshape(3)
+    return guesses
