@@ -12,8 +12,7 @@ import pytest
 from gtsam.symbol_shorthand import X
 
 from vslam.backend import BackendConfig, Isam2Backend, UndeterminedPoseError, batch_optimize
-from vslam.eval import ate
-from vslam.eval.align import umeyama
+from vslam.eval import ate, umeyama
 from vslam.geometry import exp_se3, pose_error
 from vslam.geometry.gtsam_adapter import matrix_from_pose3
 from vslam.synthetic import Scene, circle_scene, load_kitti_poses, perturb_poses, trajectory_scene

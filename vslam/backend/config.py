@@ -70,12 +70,13 @@ class BackendConfig(Config):
             guess, so testing it at once would remove measurements that fit at the final
             estimate; it waits 5 solves.
         refine_pose_guess: before a keyframe enters iSAM2, refine its pose guess against the
-            landmarks already solved (pose only, robust Gauss-Newton; kept only if it lowers the
-            robust cost; needs 10 such observations). iSAM2 linearises a new pose once at its
-            guess and takes one step, so a guess from another map (a front end's VO state,
-            another scale) can leave it diverging. None (the default) refines in monocular mode
-            only: stereo keyframes are placed well by their first step, and a pose that starts
-            close to the map is relinearised less.
+            landmarks already solved or staged (pose only, robust Gauss-Newton; kept only if it
+            lowers the robust cost; needs 10 such observations). iSAM2 linearises a new pose
+            once at its guess and takes one step, and sightings are gated at the guess, so a
+            poor guess (a front end's VO state, another scale) can leave it diverging. None (the
+            default) refines every monocular guess, and a stereo one only when it fits fewer
+            than half of those landmarks: a stereo keyframe that starts close to the map is
+            placed well by its first step, and relinearised less when left as it is.
         extra_iterations: extra iSAM2 update() calls after each keyframe (0 = one update).
         evaluate_error: ask iSAM2 for the error before and after each update (costs time).
     """

@@ -20,7 +20,7 @@ from scipy.sparse.csgraph import connected_components
 from vslam.backend.config import BackendConfig
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.gtsam_adapter import cal3_s2, cal3_s2_stereo, pose3_from_matrix
-from vslam.geometry.se3 import FloatArray
+from vslam.types import FloatArray
 
 MEASUREMENT_FACTORS = (gtsam.GenericStereoFactor3D, gtsam.GenericProjectionFactorCal3_S2)
 _POSE_CHR = ord("x")

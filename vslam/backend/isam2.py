@@ -40,7 +40,8 @@ from vslam.backend.reports import BackendStats, UndeterminedPoseError, UpdateRep
 from vslam.backend.solver import Solver, SolverError
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.gtsam_adapter import matrix_from_pose3, pose3_from_matrix
-from vslam.geometry.se3 import FloatArray, check_se3, invert_se3
+from vslam.geometry.se3 import check_se3, invert_se3
+from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,8 @@ from vslam.backend.solver import Solver
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.gtsam_adapter import matrix_from_pose3
 from vslam.geometry.resection import refine_pose, stereo_residuals
-from vslam.geometry.se3 import FloatArray, invert_se3
+from vslam.geometry.se3 import invert_se3
+from vslam.types import FloatArray
 
 
 class KeyframeBook:

@@ -19,7 +19,8 @@ from vslam.backend.config import BackendConfig
 from vslam.backend.graph import MEASUREMENT_FACTORS, Factors, LandmarkKeys, keyframe_of, spread_deg
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.gtsam_adapter import pose3_from_matrix
-from vslam.geometry.se3 import FloatArray, invert_se3
+from vslam.geometry.se3 import invert_se3
+from vslam.types import FloatArray
 
 # A point must be this far in front of a camera (m) for its factor to be informative.
 MIN_DEPTH = 0.05

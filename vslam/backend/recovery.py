@@ -39,7 +39,7 @@ from vslam.backend.graph import (
 )
 from vslam.backend.landmarks import MIN_DEPTH
 from vslam.backend.solver import SolverError
-from vslam.geometry.se3 import FloatArray
+from vslam.types import FloatArray
 
 if TYPE_CHECKING:
     from vslam.backend.isam2 import Isam2Backend
