@@ -7,6 +7,7 @@ import pytest
 from vslam.backend import BackendConfig
 from vslam.config import Config, ConfigError, layout_preset, lookup_preset
 from vslam.frontend import FrontendConfig
+from vslam.pipeline import PipelineConfig
 from vslam.synthetic.render import RenderConfig
 from vslam.viewer import ViewerConfig
 
@@ -15,6 +16,7 @@ CONFIGS: list[tuple[type[Config], dict[str, object]]] = [
     (BackendConfig, {"fixed_lag": 1}),
     (ViewerConfig, {"port": 70000}),
     (RenderConfig, {"width": 0}),
+    (PipelineConfig, {"revise_window": 0}),
 ]
 
 
@@ -31,16 +33,16 @@ def test_with_copies_and_leaves_the_original(cls: type[Config], bad: dict[str, o
     base = cls()
     name = next(iter(bad))
     default = getattr(base, name)
-    changed = {"klt_win": 11, "fixed_lag": 5, "port": 9000, "width": 320}[name]
+    changed = {"klt_win": 11, "fixed_lag": 5, "port": 9000, "width": 320, "revise_window": 4}[name]
     copy = base.with_(**{name: changed})
     assert type(copy) is cls
     assert getattr(copy, name) == changed
     assert getattr(base, name) == default
 
 
-@pytest.mark.parametrize("cls", [FrontendConfig, BackendConfig])
+@pytest.mark.parametrize("cls", [FrontendConfig, BackendConfig, PipelineConfig])
 def test_presets_are_case_insensitive_and_unknown_ones_list_the_names(
-    cls: type[FrontendConfig] | type[BackendConfig],
+    cls: type[FrontendConfig] | type[BackendConfig] | type[PipelineConfig],
 ) -> None:
     assert cls.preset("KITTI") == cls.preset("kitti")
     with pytest.raises(ConfigError, match=r"unknown .* preset 'nope'; choose one of \[.*'kitti'"):

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from vslam.config import ConfigError
 from vslam.eval import ate, endpoint_drift
 from vslam.frames import StereoFrame, StereoSequence
 from vslam.io import open_sequence
@@ -321,7 +322,7 @@ def test_timestamp_going_backwards_raises(synthetic_frames, synthetic_seq) -> No
 
 
 def test_unknown_preset_raises() -> None:
-    with pytest.raises(ValueError, match="unknown preset"):
+    with pytest.raises(ConfigError, match="unknown pipeline preset 'no_such_preset'"):
         PipelineConfig.preset("no_such_preset")
 
 

@@ -11,7 +11,7 @@ from typing import Annotated
 import typer
 
 from vslam.commands.common import fail, setup_logging
-from vslam.config import layout_preset
+from vslam.config import ConfigError, layout_preset
 
 app = typer.Typer(
     name="vslam",
@@ -98,7 +98,7 @@ def run(
     name = preset or layout_preset(layout)
     try:
         config = PipelineConfig.preset(name)
-    except ValueError as exc:  # ConfigError, or PipelineConfig.preset's own ValueError
+    except ConfigError as exc:
         raise fail(str(exc)) from None
     if no_backend:
         config = config.with_(use_backend=False)

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from vslam.config import ConfigError
 from vslam.eval import evaluate
 from vslam.io import write_kitti, write_ply, write_tum
 from vslam.io.atomic import atomic_write
@@ -122,7 +123,7 @@ def _save_map(
     if config is None and extra and isinstance(extra.get("preset"), str):
         try:
             config = PipelineConfig.preset(extra["preset"])
-        except ValueError:
+        except ConfigError:
             config = None
         else:
             if extra.get("backend") is False:

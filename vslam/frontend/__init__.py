@@ -7,7 +7,7 @@ Public API::
     tracker.update_map(poses, landmarks)     # back-end corrections
 """
 
-from vslam.frontend.config import PRESETS, FrontendConfig, preset
+from vslam.frontend.config import PRESETS, FrontendConfig
 from vslam.frontend.features import Features, detect_features
 from vslam.frontend.keyframes import KeyframeDecision, KeyframePolicy
 from vslam.frontend.pose import PoseEstimate, estimate_pose, pnp_ransac
@@ -32,7 +32,6 @@ __all__ = [
     "match_stereo",
     "pnp_ransac",
     "predict_pixels",
-    "preset",
     "refine_pose",
     "track_features",
 ]

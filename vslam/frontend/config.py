@@ -56,8 +56,8 @@ class FrontendConfig(Config):
         huber_delta: Huber kernel width for the refinement, px.
         ransac_seed: seed for ``cv2.setRNGSeed`` before every RANSAC (repeatable runs).
         stereo_every_frame: also stereo-match tracked landmarks in non-keyframes and use (uL, uR, v)
-            in their refinement (off by default: it costs time per frame and was not more accurate
-            on KITTI). Keyframes are always refined on (uL, uR, v).
+            in their refinement (off by default: README's benchmarks say why). Keyframes are always
+            refined on (uL, uR, v).
 
     Map / landmarks:
         min_landmark_depth, max_landmark_depth: accepted triangulated depth, m (``max`` of ``None``
@@ -229,7 +229,3 @@ PRESETS: dict[str, Callable[[], FrontendConfig]] = {
     "synthetic": FrontendConfig.synthetic,
 }
 """Preset name -> factory returning the :class:`FrontendConfig`."""
-
-
-#: `vslam.frontend.preset(name)`, the same as `FrontendConfig.preset(name)`.
-preset = FrontendConfig.preset

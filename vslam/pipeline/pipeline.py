@@ -5,15 +5,15 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from vslam.backend import BackendConfig, Isam2Backend
+from vslam.config import Config, ConfigError, lookup_preset
 from vslam.frames import StereoFrame, StereoSequence
 from vslam.frontend import FrameResult, FrontendConfig, StereoTracker
-from vslam.frontend import preset as frontend_preset
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import invert_se3
 from vslam.io.errors import SequenceError
@@ -36,7 +36,7 @@ class NoMapError(SequenceError):
 
 
 @dataclass(frozen=True)
-class PipelineConfig:
+class PipelineConfig(Config):
     """Front end, back end and how they are glued.
 
     Attributes:
@@ -54,28 +54,40 @@ class PipelineConfig:
     revise_window: int = 10
     final_iterations: int = 3
 
-    def with_(self, **changes: object) -> PipelineConfig:
-        return replace(self, **changes)  # type: ignore[arg-type]
+    def __post_init__(self) -> None:
+        if self.revise_window < 1:
+            raise ConfigError(f"revise_window must be >= 1 keyframe, got {self.revise_window}")
+        if self.final_iterations < 0:
+            raise ConfigError(f"final_iterations must be >= 0, got {self.final_iterations}")
 
     @classmethod
     def preset(cls, name: str) -> PipelineConfig:
-        """Named presets: 'kitti', 'kitti_accurate', 'euroc', 'synthetic', 'default'.
+        """The named preset: a key of :data:`PRESETS` ('kitti', 'kitti_accurate', 'euroc', ...).
 
-        'kitti' is tuned for real time on KITTI (>= 20 fps on 2 cores); 'kitti_accurate' detects
-        more features and keyframes (same accuracy on kitti_seqA, about a third of the speed).
+        'kitti' is tuned for real time on KITTI; 'kitti_accurate' detects more features and
+        keyframes at a higher cost per frame (README's benchmarks compare the two).
+
+        Raises:
+            ConfigError: `name` is not a preset.
         """
-        name = name.lower()
-        frontends = {"kitti": "kitti_fast", "kitti_accurate": "kitti"}
-        backends = {
-            "kitti": BackendConfig.preset("kitti"),
-            "kitti_accurate": BackendConfig.preset("default"),
-            "euroc": BackendConfig.preset("euroc"),
-            "synthetic": BackendConfig.preset("default"),
-            "default": BackendConfig.preset("default"),
-        }
-        if name not in backends:
-            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(backends)}")
-        return cls(frontend=frontend_preset(frontends.get(name, name)), backend=backends[name])
+        return lookup_preset(PRESETS, name, "pipeline")
+
+
+def _preset(frontend: str, backend: str) -> Callable[[], PipelineConfig]:
+    """A factory for the pipeline preset made of those front-end and back-end presets."""
+    return lambda: PipelineConfig(
+        frontend=FrontendConfig.preset(frontend), backend=BackendConfig.preset(backend)
+    )
+
+
+PRESETS: dict[str, Callable[[], PipelineConfig]] = {
+    "kitti": _preset("kitti_fast", "kitti"),
+    "kitti_accurate": _preset("kitti", "default"),
+    "euroc": _preset("euroc", "euroc"),
+    "synthetic": _preset("synthetic", "default"),
+    "default": _preset("default", "default"),
+}
+"""Preset name -> factory returning the :class:`PipelineConfig`."""
 
 
 @dataclass
