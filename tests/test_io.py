@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -653,6 +654,31 @@ def test_euroc_bad_inputs(tmp_path: Path) -> None:
         open_sequence(root)
     yaml_path.unlink()
     with pytest.raises(SequenceError, match="unrecognised|sensor.yaml"):
+        open_sequence(root)
+
+
+def _last_row_off(T: np.ndarray) -> np.ndarray:
+    T = T.copy()
+    T[3, 3] = 2.0
+    return T
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (lambda T: T @ np.diag([1.01, 1.0, 1.0, 1.0]), "rotation is not orthonormal"),
+        (lambda T: T @ np.diag([-1.0, 1.0, 1.0, 1.0]), "rotation is not orthonormal"),
+        (_last_row_off, r"last row must be \[0, 0, 0, 1\]"),
+    ],
+    ids=["scaled", "mirrored", "last_row"],
+)
+def test_euroc_rejects_a_non_rigid_t_bs(
+    tmp_path: Path, change: Callable[[np.ndarray], np.ndarray], needle: str
+) -> None:
+    root = make_euroc(tmp_path / "ds", with_gt=False)
+    yaml_path = root / "mav0" / "cam1" / "sensor.yaml"
+    yaml_path.write_text(sensor_yaml(change(BODY_FROM_CAM1), K1, D1))
+    with pytest.raises(SequenceError, match=f"cam1/sensor.yaml: T_BS {needle}"):
         open_sequence(root)
 
 

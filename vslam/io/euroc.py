@@ -27,7 +27,7 @@ import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
 from vslam.geometry.camera import StereoCamera
-from vslam.geometry.se3 import invert_se3
+from vslam.geometry.se3 import check_se3, invert_se3
 from vslam.io.base import GrayImage, ImageStereoSequence, make_stereo_camera, parse_float
 from vslam.io.errors import SequenceError
 from vslam.io.trajectory import read_euroc
@@ -113,11 +113,10 @@ def parse_camera_calib(path: Path) -> EurocCameraCalib:
         raise SequenceError(
             f"{path}: unsupported distortion_model {dist_model!r} (only radial-tangential)"
         )
-    T = _numbers(data, "T_BS", (16,), path).reshape(4, 4)
-    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(
-        T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-4
-    ):
-        raise SequenceError(f"{path}: T_BS is not a rigid transform")
+    try:  # a loose tolerance: sensor.yaml files carry rotations with few digits
+        T = check_se3(_numbers(data, "T_BS", (16,), path).reshape(4, 4), "T_BS", atol=1e-4)
+    except ValueError as exc:
+        raise SequenceError(f"{path}: {exc}") from None
     fu, fv, cu, cv = _numbers(data, "intrinsics", (4,), path)
     if fu <= 0 or fv <= 0:
         raise SequenceError(f"{path}: focal lengths must be positive, got fu={fu}, fv={fv}")
