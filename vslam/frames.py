@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.geometry.camera import StereoCamera
+from vslam.types import FloatArray
 
 
 @dataclass(frozen=True)
@@ -55,8 +56,8 @@ class StereoSequence(Protocol):
 
     name: str
     camera: StereoCamera
-    timestamps: NDArray[np.float64]
-    groundtruth: NDArray[np.float64] | None
+    timestamps: FloatArray
+    groundtruth: FloatArray | None
 
     def __len__(self) -> int: ...
 

@@ -54,6 +54,7 @@ from vslam import __version__
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.io.atomic import atomic_write
 from vslam.pipeline import PipelineConfig, PipelineResult
+from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
 
@@ -462,7 +463,7 @@ def _saved_map_from_arrays(data: dict[str, np.ndarray], p: Path) -> SavedMap:
         raise MapFormatError(
             f"{p}: observation counts sum to {int(obs_counts.sum())} for {len(obs_ids)} entries"
         )
-    observations: dict[int, tuple[NDArray[np.int64], NDArray[np.float64]]] = {}
+    observations: dict[int, tuple[NDArray[np.int64], FloatArray]] = {}
     start = 0
     for key, count in zip(obs_keys.tolist(), obs_counts.tolist(), strict=True):
         observations[int(key)] = (obs_ids[start : start + count], obs_meas[start : start + count])

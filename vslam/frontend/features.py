@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.frontend.config import FrontendConfig
+from vslam.types import FloatArray
 
 _NEIGHBOURS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
 
@@ -79,7 +80,7 @@ def _radius_nms(
     radius: float,
     width: int,
     height: int,
-    existing: NDArray[np.float64] | None,
+    existing: FloatArray | None,
 ) -> NDArray[np.bool_]:
     """(N,) keep-mask: strongest corner per fine cell, no stronger kept neighbour within radius,
     and no existing feature within about ``radius``."""

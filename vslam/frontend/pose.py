@@ -19,6 +19,7 @@ from vslam.frontend.config import FrontendConfig
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.resection import measurement_errors, refine_pose
 from vslam.geometry.se3 import invert_se3, make_se3
+from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
@@ -34,7 +35,7 @@ class PoseEstimate:
         success: enough inliers were found.
     """
 
-    world_from_cam: NDArray[np.float64]
+    world_from_cam: FloatArray
     inliers: NDArray[np.bool_]
     num_inliers: int
     success: bool
@@ -45,7 +46,7 @@ def pnp_ransac(
     pixels: np.ndarray,
     stereo: StereoCamera,
     config: FrontendConfig,
-) -> tuple[NDArray[np.float64] | None, NDArray[np.bool_]]:
+) -> tuple[FloatArray | None, NDArray[np.bool_]]:
     """P3P RANSAC on left-image observations.
 
     Args:

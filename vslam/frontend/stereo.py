@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.frontend.config import FrontendConfig
+from vslam.types import FloatArray
 
 
 @dataclass(frozen=True)
@@ -28,11 +29,11 @@ class StereoMatches:
         valid: (N,) bool, the match passed every check.
     """
 
-    measurements: NDArray[np.float64]
+    measurements: FloatArray
     valid: NDArray[np.bool_]
 
     @property
-    def disparity(self) -> NDArray[np.float64]:
+    def disparity(self) -> FloatArray:
         """(N,) float64 uL - uR px (NaN where invalid)."""
         return self.measurements[:, 0] - self.measurements[:, 1]
 

@@ -39,6 +39,7 @@ from vslam.frontend.tracking import predict_pixels, track_features
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.resection import refine_pose, stereo_residuals
 from vslam.geometry.se3 import invert_se3, make_se3, transform_points
+from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
@@ -97,26 +98,26 @@ class FrameResult:
 
     index: int
     timestamp: float
-    world_from_cam: NDArray[np.float64] | None
+    world_from_cam: FloatArray | None
     status: Status
     is_keyframe: bool
     num_tracked: int
     num_inliers: int
     timings_ms: dict[str, float]
     observation_ids: NDArray[np.int64] = field(default_factory=_ids)
-    observations: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
+    observations: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     mono_ids: NDArray[np.int64] = field(default_factory=_ids)
-    mono_uv: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
+    mono_uv: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
     new_landmark_ids: NDArray[np.int64] = field(default_factory=_ids)
-    new_landmark_positions: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
+    new_landmark_positions: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     keyframe_reason: str = ""
     previous_keyframe_index: int = -1
-    previous_keyframe_from_cam: NDArray[np.float64] | None = None
+    previous_keyframe_from_cam: FloatArray | None = None
     segment: int = 0
     num_landmarks: int = 0
 
     @property
-    def cam_from_world(self) -> NDArray[np.float64] | None:
+    def cam_from_world(self) -> FloatArray | None:
         """(4, 4) inverse of ``world_from_cam`` (None without a pose)."""
         return None if self.world_from_cam is None else invert_se3(self.world_from_cam)
 
@@ -130,10 +131,10 @@ class _Landmarks:
     """
 
     ids: NDArray[np.int64]
-    pos: NDArray[np.float64]
+    pos: FloatArray
     px: NDArray[np.float32]
     born: NDArray[np.int64]
-    weight: NDArray[np.float64]
+    weight: FloatArray
 
     @classmethod
     def empty(cls) -> _Landmarks:
@@ -188,12 +189,12 @@ class StereoTracker:
         self._lost_count = 0
         self._landmarks = _Landmarks.empty()
         self._prev_img: NDArray[np.uint8] | None = None
-        self._T_prev: NDArray[np.float64] | None = None
-        self._T_prev2: NDArray[np.float64] | None = None
+        self._T_prev: FloatArray | None = None
+        self._T_prev2: FloatArray | None = None
         self._kf_index = -1
         self._kf_pose = np.eye(4)
         self._kf_num = 0
-        self._kf_poses: OrderedDict[int, NDArray[np.float64]] = OrderedDict()
+        self._kf_poses: OrderedDict[int, FloatArray] = OrderedDict()
         self._t_prev = np.nan
         self._t_prev2 = np.nan
         self._fail_counts = (0, 0)
@@ -205,7 +206,7 @@ class StereoTracker:
         return self._initialized
 
     @property
-    def world_from_cam(self) -> NDArray[np.float64] | None:
+    def world_from_cam(self) -> FloatArray | None:
         """(4, 4) pose of the last processed frame (None before the map started)."""
         return None if self._T_prev is None else self._T_prev.copy()
 
@@ -215,7 +216,7 @@ class StereoTracker:
         return self._landmarks.ids.copy()
 
     @property
-    def landmark_positions(self) -> NDArray[np.float64]:
+    def landmark_positions(self) -> FloatArray:
         """(N, 3) float64 world positions of the active landmarks, metres."""
         return self._landmarks.pos.copy()
 
@@ -264,7 +265,7 @@ class StereoTracker:
         return result
 
     def _unusable(
-        self, frame: StereoFrame, predicted: NDArray[np.float64], timings: dict[str, float]
+        self, frame: StereoFrame, predicted: FloatArray, timings: dict[str, float]
     ) -> FrameResult:
         """A frame nothing could be measured in: lost, or not initialised before the map."""
         if not self._initialized:
@@ -272,7 +273,7 @@ class StereoTracker:
         return self._mark_lost(frame, predicted, 0, 0, timings)
 
     def _process(
-        self, frame: StereoFrame, predicted: NDArray[np.float64], timings: dict[str, float]
+        self, frame: StereoFrame, predicted: FloatArray, timings: dict[str, float]
     ) -> FrameResult:
         if not self._initialized:
             return self._initialize(frame, predicted, "initialized", timings)
@@ -288,7 +289,7 @@ class StereoTracker:
         return self._mark_lost(frame, predicted, *self._fail_counts, timings)
 
     # ------------------------------------------------------------------ helpers
-    def _predict(self, timestamp: float) -> NDArray[np.float64]:
+    def _predict(self, timestamp: float) -> FloatArray:
         """Constant-velocity prediction of world_from_cam at ``timestamp`` (s).
 
         The last inter-frame motion is repeated, scaled by the ratio of the time steps when the
@@ -308,7 +309,7 @@ class StereoTracker:
                 step = make_se3(Rotation.from_rotvec(rotvec).as_matrix(), step[:3, 3] * ratio)
         return self._T_prev @ step
 
-    def _push_pose(self, pose: NDArray[np.float64], timestamp: float) -> None:
+    def _push_pose(self, pose: FloatArray, timestamp: float) -> None:
         self._T_prev2, self._t_prev2 = self._T_prev, self._t_prev
         self._T_prev, self._t_prev = pose.copy(), float(timestamp)
 
@@ -317,9 +318,7 @@ class StereoTracker:
         self._next_id += n
         return ids
 
-    def _set_keyframe(
-        self, index: int, pose: NDArray[np.float64]
-    ) -> tuple[int, NDArray[np.float64] | None]:
+    def _set_keyframe(self, index: int, pose: FloatArray) -> tuple[int, FloatArray | None]:
         """Make ``index`` the last keyframe; returns (previous index, previous_from_cam)."""
         prev = self._kf_index
         odom = invert_se3(self._kf_pose) @ pose if prev >= 0 else None
@@ -348,7 +347,7 @@ class StereoTracker:
     def _mark_lost(
         self,
         frame: StereoFrame,
-        predicted: NDArray[np.float64],
+        predicted: FloatArray,
         num_tracked: int,
         num_inliers: int,
         timings: dict[str, float],
@@ -378,10 +377,10 @@ class StereoTracker:
     def _triangulate_new(
         self,
         frame: StereoFrame,
-        world_from_cam: NDArray[np.float64],
+        world_from_cam: FloatArray,
         existing_px: np.ndarray | None,
         timings: dict[str, float],
-    ) -> tuple[_Landmarks, NDArray[np.float64]]:
+    ) -> tuple[_Landmarks, FloatArray]:
         """Detect corners away from ``existing_px``, stereo-match, triangulate into the world.
 
         Returns the new landmarks (ids assigned) and their (M, 3) (uL, uR, v) measurements.
@@ -419,7 +418,7 @@ class StereoTracker:
         )
         return lm, meas
 
-    def _stereo_weight(self, meas: np.ndarray) -> NDArray[np.float64]:
+    def _stereo_weight(self, meas: np.ndarray) -> FloatArray:
         """Fusion weight of a stereo triangulation: inverse depth variance (~ disparity^4)."""
         d = np.maximum(meas[:, 0] - meas[:, 1], 1e-3) / self.camera.fx
         return d**4
@@ -427,7 +426,7 @@ class StereoTracker:
     def _initialize(
         self,
         frame: StereoFrame,
-        world_from_cam: NDArray[np.float64],
+        world_from_cam: FloatArray,
         status: Status,
         timings: dict[str, float],
     ) -> FrameResult:
@@ -470,7 +469,7 @@ class StereoTracker:
     def _track_with_retry(
         self,
         frame: StereoFrame,
-        predicted: NDArray[np.float64],
+        predicted: FloatArray,
         timings: dict[str, float],
         recovering: bool,
     ) -> FrameResult | None:
@@ -486,7 +485,7 @@ class StereoTracker:
     def _track(
         self,
         frame: StereoFrame,
-        predicted: NDArray[np.float64],
+        predicted: FloatArray,
         timings: dict[str, float],
         recovering: bool,
         wide: bool = False,
@@ -604,10 +603,10 @@ class StereoTracker:
     def _stereo_tracked(
         self,
         frame: StereoFrame,
-        world_from_cam: NDArray[np.float64],
-        pos: NDArray[np.float64],
+        world_from_cam: FloatArray,
+        pos: FloatArray,
         px: np.ndarray,
-    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    ) -> tuple[FloatArray, NDArray[np.bool_]]:
         """(N, 3) stereo measurements of tracked points (NaN uR when unmatched) and validity."""
         pc = transform_points(invert_se3(world_from_cam), pos)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -627,9 +626,9 @@ class StereoTracker:
     def _fuse(
         self,
         lm: _Landmarks,
-        meas: NDArray[np.float64],
+        meas: FloatArray,
         has_r: NDArray[np.bool_],
-        world_from_cam: NDArray[np.float64],
+        world_from_cam: FloatArray,
     ) -> None:
         """Information-weighted average of the stored position and the new triangulation."""
         idx = np.flatnonzero(has_r)

@@ -8,10 +8,10 @@ before it enters iSAM2.
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import exp_se3, invert_se3
+from vslam.types import FloatArray
 
 __all__ = ["measurement_errors", "refine_pose", "stereo_residuals"]
 
@@ -21,7 +21,7 @@ def stereo_residuals(
     points_world: np.ndarray,
     measurements: np.ndarray,
     stereo: StereoCamera,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+) -> tuple[FloatArray, FloatArray]:
     """Stereo reprojection residuals (predicted - measured).
 
     Args:
@@ -52,7 +52,7 @@ def measurement_errors(
     points_world: np.ndarray,
     measurements: np.ndarray,
     stereo: StereoCamera,
-) -> NDArray[np.float64]:
+) -> FloatArray:
     """(N,) float64 largest absolute stereo reprojection residual per observation, px."""
     res, _ = stereo_residuals(invert_se3(world_from_cam), points_world, measurements, stereo)
     return np.abs(res).max(axis=1)
@@ -65,7 +65,7 @@ def refine_pose(
     stereo: StereoCamera,
     iterations: int = 6,
     huber_delta: float = 1.0,
-) -> NDArray[np.float64]:
+) -> FloatArray:
     """Gauss-Newton refinement of the stereo reprojection error with a Huber kernel.
 
     The update is a left perturbation of ``cam_from_world``: ``exp(xi) @ cam_from_world`` with

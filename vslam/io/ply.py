@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.io.errors import SequenceError
+from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
@@ -93,7 +94,7 @@ def write_ply(
     logger.debug("wrote %d points to %s", pts.shape[0], p)
 
 
-def read_ply(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.uint8] | None]:
+def read_ply(path: str | Path) -> tuple[FloatArray, NDArray[np.uint8] | None]:
     """Read the vertex element of a PLY file (binary little/big endian or ascii).
 
     Returns:

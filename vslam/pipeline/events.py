@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from vslam.types import FloatArray
+
 log = logging.getLogger(__name__)
 
 
@@ -28,7 +30,7 @@ class FrameTracked:
 
     index: int
     timestamp: float
-    world_from_cam: NDArray[np.float64] | None
+    world_from_cam: FloatArray | None
     status: str
     is_keyframe: bool
     num_inliers: int
@@ -47,10 +49,10 @@ class KeyframeAdded:
     """
 
     index: int
-    world_from_cam: NDArray[np.float64]
+    world_from_cam: FloatArray
     num_observations: int
     new_landmark_ids: NDArray[np.int64]
-    new_landmark_positions: NDArray[np.float64]
+    new_landmark_positions: FloatArray
 
 
 @dataclass(frozen=True)
@@ -63,9 +65,9 @@ class MapUpdated:
         update_ms: back-end update time, milliseconds.
     """
 
-    keyframe_poses: dict[int, NDArray[np.float64]]
+    keyframe_poses: dict[int, FloatArray]
     landmark_ids: NDArray[np.int64]
-    landmark_positions: NDArray[np.float64]
+    landmark_positions: FloatArray
     update_ms: float
 
 

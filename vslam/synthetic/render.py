@@ -170,7 +170,7 @@ def _rot_z_cam(angle: float) -> FloatArray:
     return make_se3(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
 
 
-def _poses_at(config: RenderConfig, phase: NDArray[np.float64]) -> FloatArray:
+def _poses_at(config: RenderConfig, phase: FloatArray) -> FloatArray:
     """world_from_cam0 (N, 4, 4) at path phases in [0, 1] (fraction of the whole path)."""
     out = np.empty((phase.shape[0], 4, 4))
     offset = math.radians(config.heading_offset_deg)
@@ -628,7 +628,7 @@ def render_image(
     return _finish(image, config, rng)
 
 
-def render_depth(config: RenderConfig, world_from_cam: np.ndarray) -> NDArray[np.float64]:
+def render_depth(config: RenderConfig, world_from_cam: np.ndarray) -> FloatArray:
     """Exact z-depth (H, W) float64, metres, at every pixel centre (inf where nothing is hit)."""
     _, inv = _render(
         _build_scene(config), stereo_camera(config).left, world_from_cam, with_image=False
