@@ -261,7 +261,8 @@ def test_degenerate_stereo_input_does_not_raise(clean_scene: Scene) -> None:
     )
     ids = np.array([90_001, 90_002, 90_003, 90_004, 90_005])
     obs1 = clean_scene.frames[1]
-    # Existing landmarks seen from a camera turned around: they are behind it.
+    # A guess turned around puts the known landmarks behind the camera; refined from the
+    # previous keyframe's pose, where they fit, it is recovered, and only the bad ones go.
     turned = clean_scene.world_from_cam[1].copy()
     turned[:3, :3] = turned[:3, :3] @ np.diag([-1.0, 1.0, -1.0])
     backend.add_keyframe(
@@ -271,7 +272,9 @@ def test_degenerate_stereo_input_does_not_raise(clean_scene: Scene) -> None:
         np.concatenate([bad, obs1.stereo]),
     )
     report = backend.update()
-    assert report.gated >= len(ids) + 0.9 * len(obs1.landmark_ids)
+    assert len(ids) <= report.gated < len(ids) + 0.1 * len(obs1.landmark_ids)
+    t_err, r_err = pose_error(backend.pose(1), clean_scene.world_from_cam[1])
+    assert t_err < 0.05 and r_err < 0.01
     # A keyframe with no measurements at all, a duplicate id and a NaN pose guess.
     backend.add_keyframe(2, np.full((4, 4), np.nan), np.array([5, 5]), np.zeros((2, 3)))
     backend.update()
@@ -927,9 +930,10 @@ _KEYWORD_FUZZ_SEEDS = [3, 5, 12, 21, 25, 28, 29, 39, 52, 58, 75, 102, 152, 158, 
 _KEYWORD_FUZZ_SEEDS += [285, 521, 543, 556, 610, 625, 689, 740, 771]
 
 
-# Known defect: one keyframe placed 50-170 m off drags a stretch of clean keyframes with it (the
-# group cut loose is tied to it at its wrong relative estimate). strict: they fail today, and
-# must be taken off this list when they pass.
+# Known defect: a corrupted keyframe placed 50-130 m off drags the clean keyframes after it (its
+# guess is beyond the refinement's reach, and a fallback start from the previous keyframe is
+# only taken when it explains most sightings). strict: they fail today, and must leave this
+# list when they pass. VSLAM_FUZZ_SEEDS=150 finds 7 more of 300 (see the README).
 _DRAGGED_BY_A_FAR_KEYFRAME = {610, 740}
 
 

@@ -264,6 +264,8 @@ class Isam2Backend:
         points, rows = sightings_of_solved(ids, meas, self.config.mode == "stereo", known)
         more_points, more_rows = sightings_of_solved(mono_ids, mono_uv, False, known)
         camera = self.stereo if self.stereo is not None else self.pinhole
+        order = self.kf_book.order
+        previous = self._pose_guess(order[-1]) if order else None
         return refine_pose_guess(
             self.config,
             camera,
@@ -271,6 +273,7 @@ class Isam2Backend:
             points + more_points,
             rows + more_rows,
             only_if_poor,
+            previous,
         )
 
     def _stage(

@@ -85,19 +85,25 @@ def refine_pose_guess(
     points: list[FloatArray],
     rows: list[tuple[float, float, float]],
     only_if_poor: bool = False,
+    fallback: FloatArray | None = None,
 ) -> FloatArray:
-    """The pose guess refined against solved landmarks (pose only, robust), or the guess itself
-    when too few are seen or the refinement does not fit them better.
+    """The pose guess refined against known landmarks (pose only, robust), or the guess itself
+    when too few are seen or no refinement fits them better.
 
     With `only_if_poor`, a guess that fits at least half of the landmarks (every residual
     within three kernel widths) is kept as it is: iSAM2's own step places such a pose well.
+    A guess that still fits fewer than half after its refinement is refined from `fallback`
+    too (the previous keyframe's pose): a guess metres off is out of the refinement's reach,
+    and left there it would drag what it is tied to.
 
     Args:
         config: the back end's configuration (pixel sigma, kernel, minimum observations).
         camera: the stereo rig, or a pinhole (monocular rows then have uR = NaN).
         world_from_cam: (4, 4) the guess.
-        points: (N,) world positions (3,) of solved landmarks seen by the keyframe.
+        points: (N,) world positions (3,) of known landmarks seen by the keyframe.
         rows: (N,) their measurements (uL, uR, v) px, uR NaN for a monocular sighting.
+        only_if_poor: refine only a guess that fits poorly.
+        fallback: (4, 4) another start for the refinement, or None.
     """
     if len(points) < max(10, config.min_pose_observations):
         return world_from_cam
@@ -114,21 +120,27 @@ def refine_pose_guess(
         cost = np.sum(np.where(a <= delta, 0.5 * a * a, delta * (a - 0.5 * delta)))
         return float(cost), inliers
 
-    cost_guess, inliers_guess = score(world_from_cam)
-    if only_if_poor and 2 * inliers_guess >= len(pts):
+    best = world_from_cam
+    best_cost, best_inliers = score(world_from_cam)
+    if only_if_poor and 2 * best_inliers >= len(pts):
         return world_from_cam
-    refined = refine_pose(world_from_cam, pts, meas3, rig, iterations=10, huber_delta=delta)
-    if not np.isfinite(refined).all():
-        return world_from_cam
-    cost_refined, inliers_refined = score(refined)
-    # A lower cost alone is not enough: from a guess that puts the map behind the camera, the
-    # cheapest pose can be one far away that sees every point at the image centre, which fits
-    # none of them.
-    if cost_refined >= cost_guess or inliers_refined < max(
-        config.min_pose_observations, inliers_guess
-    ):
-        return world_from_cam
-    return refined
+    for start in (world_from_cam, fallback):
+        if start is None or (start is fallback and 2 * best_inliers >= len(pts)):
+            continue
+        refined = refine_pose(start, pts, meas3, rig, iterations=10, huber_delta=delta)
+        if not np.isfinite(refined).all():
+            continue
+        cost, inliers = score(refined)
+        # A lower cost alone is not enough: from a guess that puts the map behind the camera,
+        # the cheapest pose can be one far away that sees every point at the image centre,
+        # which fits none of them. A pose from the fallback must explain most sightings: on
+        # a keyframe whose sightings are mostly wrong it could otherwise fit the wrong ones.
+        enough = max(config.min_pose_observations, best_inliers)
+        if start is fallback:
+            enough = max(enough, (len(pts) + 1) // 2)
+        if cost < best_cost and inliers >= enough:
+            best, best_cost, best_inliers = refined, cost, inliers
+    return best
 
 
 def sightings_of_solved(
