@@ -583,12 +583,7 @@ class Isam2Backend:
 
     def factor_graph(self) -> gtsam.NonlinearFactorGraph:
         """A copy of the factor graph held by the solver (null slots dropped)."""
-        src = self.solver.factors()
-        out = gtsam.NonlinearFactorGraph()
-        for i in range(src.size()):
-            if src.exists(i):
-                out.push_back(src.at(i))
-        return out
+        return self.solver.factors_copy()
 
     def estimate(self) -> gtsam.Values:
         """The full current iSAM2 estimate as gtsam.Values."""

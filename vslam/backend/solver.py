@@ -157,6 +157,15 @@ class Solver:
         s = self._smoother
         return s.getFactors() if self.fixed_lag is not None else s.getFactorsUnsafe()
 
+    def factors_copy(self) -> gtsam.NonlinearFactorGraph:
+        """A copy of the solver's factors, null slots dropped."""
+        src = self.factors()
+        out = gtsam.NonlinearFactorGraph()
+        for i in range(src.size()):
+            if src.exists(i):
+                out.push_back(src.at(i))
+        return out
+
     def factor_slots(self) -> gtsam.NonlinearFactorGraph:
         """The ISAM2 factor slots that removals and variable indices refer to."""
         return self.isam2.getFactorsUnsafe()
