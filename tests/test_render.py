@@ -10,7 +10,6 @@ import pytest
 import yaml
 
 from vslam.geometry.se3 import check_se3, invert_se3, matrix_from_quat_xyzw, rotation_angle
-from vslam.synthetic import render as rd
 from vslam.synthetic.render import (
     RenderConfig,
     render_depth,
@@ -22,6 +21,7 @@ from vslam.synthetic.render import (
     trajectory,
     write_sequence,
 )
+from vslam.synthetic.room import build_scene
 
 # Same scene (seed, room, pillars, texel size) as the default config: the texture cache is shared.
 SMALL = RenderConfig().resized(160, 120)
@@ -70,7 +70,7 @@ def _ray_cast_reference(config: RenderConfig, world_from_cam: np.ndarray) -> np.
     with np.errstate(divide="ignore", invalid="ignore"):
         t_exit = np.where(d > 0, (hi - o) / d, np.where(d < 0, (lo - o) / d, np.inf)).min(axis=-1)
         best = t_exit
-        for cx, cy, hx, hy in rd._build_scene(config).pillars:
+        for cx, cy, hx, hy in build_scene(config).pillars:
             blo = np.array([cx - hx, cy - hy])
             bhi = np.array([cx + hx, cy + hy])
             t1 = (blo - o[:2]) / d[..., :2]
@@ -112,7 +112,7 @@ def test_trajectory_is_smooth_and_stays_in_the_room(kind: str) -> None:
     xyz = poses[:, :3, 3]
     assert (np.abs(xyz[:, 0]) < sx / 2 - 1).all() and (np.abs(xyz[:, 1]) < sy / 2 - 1).all()
     assert ((xyz[:, 2] > 0.5) & (xyz[:, 2] < sz - 0.5)).all()
-    pillars = rd._build_scene(cfg).pillars
+    pillars = build_scene(cfg).pillars
     assert pillars.shape == (cfg.num_pillars, 4)
     for cx, cy, _, _ in pillars:
         assert np.hypot(xyz[:, 0] - cx, xyz[:, 1] - cy).min() > 1.5
