@@ -4,8 +4,8 @@ Threads: the pipeline calls `on_event` / `on_frame_image`, which only append to 
 replace the latest image) under a lock and return. A background publisher wakes `rate_hz`
 times a second, folds everything received into a `MapModel` and pushes one batched scene
 update (`server.atomic()`) describing the latest state; states in between are never sent.
-Scene nodes are created once and then updated in place: a revised keyframe moves its existing
-frustum (position / wxyz), the point cloud and polylines get new arrays.
+What is drawn and how is `vslam.viewer.scene.SceneDrawer`; this module holds the threads, the
+public API and the panel.
 """
 
 from __future__ import annotations
@@ -27,42 +27,18 @@ from vslam.pipeline.events import Event, KeyframeAdded
 from vslam.types import FloatArray
 from vslam.viewer.config import COLOR_MODES, ViewerConfig
 from vslam.viewer.model import MapModel, RunStatus
-from vslam.viewer.points import (
-    CURRENT_RGB,
-    GROUND_TRUTH_RGB,
-    LOST_RGB,
-    TRAJECTORY_RGB,
-    age_color,
-    height_colors,
-    intensity_colors,
-    voxel_downsample,
-)
+from vslam.viewer.scene import SceneDrawer, keyframe_node_name
 from vslam.viewer.viser_adapter import (
-    chase_view,
     frustum_fov_aspect,
     overview_view,
-    polyline_segments,
     server_url,
     start_server,
     stop_server,
-    thumbnail_rgb,
-    viser_pose,
 )
 
 log = logging.getLogger(__name__)
 
-
-KEYFRAMES_NODE = "/keyframes"
-TRAJECTORY_NODE = "/trajectory"
-GROUND_TRUTH_NODE = "/ground_truth"
-CURRENT_NODE = "/current_camera"
-POINTS_NODE = "/landmarks"
-DEFAULT_SCALE_M = 0.15
-
-
-def keyframe_node_name(index: int) -> str:
-    """Scene-node name of keyframe `index`'s frustum."""
-    return f"{KEYFRAMES_NODE}/kf_{index:06d}"
+__all__ = ["SlamViewer", "ViewerStats", "keyframe_node_name"]
 
 
 @dataclass(frozen=True)
@@ -120,10 +96,10 @@ class SlamViewer:
         cfg = self.config
         intrinsics = camera.left if isinstance(camera, StereoCamera) else camera
         self._model = MapModel(intrinsics)
-        self._fov, self._aspect = frustum_fov_aspect(camera)
-        self._scale: float | None = cfg.frustum_scale
-        if self._scale is None and isinstance(camera, StereoCamera):
-            self._scale = 1.5 * camera.baseline
+        fov, aspect = frustum_fov_aspect(camera)
+        scale: float | None = cfg.frustum_scale
+        if scale is None and isinstance(camera, StereoCamera):
+            scale = 1.5 * camera.baseline
         # Inputs from the pipeline thread (guarded by _inbox_lock).
         self._inbox_lock = threading.Lock()
         # Events (with the left image of a new keyframe) and model operations, in arrival order.
@@ -135,28 +111,12 @@ class SlamViewer:
         self._max_call_s = 0.0
         # Scene state (guarded by _publish_lock).
         self._publish_lock = threading.RLock()
-        self._kf_handles: dict[int, viser.CameraFrustumHandle] = {}
-        self._traj: viser.LineSegmentsHandle | None = None
-        self._gt: viser.LineSegmentsHandle | None = None
-        self._current: viser.CameraFrustumHandle | None = None
-        self._points: viser.PointCloudHandle | None = None
-        self._seen: dict[str, object] = {}
-        self._shown_image_seq = 0
-        self._points_shown = 0
-        self._voxel = 0.0
-        self._last_points_t = 0.0
         self._publishes = 0
         self._last_publish_ms = 0.0
-        self._up_set = False
-        self._overview_radius = 0.0
-        self._follow = cfg.follow_camera
-        self._color_by = cfg.color_by
         self._closed = False
 
         self.server = start_server(cfg.host, cfg.port, cfg.label)
-        self._keyframes_root = self.server.scene.add_frame(
-            KEYFRAMES_NODE, show_axes=False, visible=cfg.show_frustums
-        )
+        self._scene = SceneDrawer(self.server, cfg, self._model, fov, aspect, scale)
         self._build_gui()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -303,10 +263,10 @@ class SlamViewer:
                 events=events,
                 images=images,
                 publishes=self._publishes,
-                frustums=len(self._kf_handles),
-                points_shown=self._points_shown,
+                frustums=len(self._scene.kf_handles),
+                points_shown=self._scene.points_shown,
                 landmarks=self._model.num_landmarks,
-                voxel_size=self._voxel,
+                voxel_size=self._scene.voxel,
                 last_publish_ms=self._last_publish_ms,
                 max_on_event_us=max_us,
                 clients=self.num_clients,
@@ -328,35 +288,35 @@ class SlamViewer:
     def keyframe_handles(self) -> Mapping[int, viser.CameraFrustumHandle]:
         """Read-only {frame index: frustum handle} of the keyframes in the scene."""
         with self._publish_lock:
-            return MappingProxyType(dict(self._kf_handles))
+            return MappingProxyType(dict(self._scene.kf_handles))
 
     @property
     def points_handle(self) -> viser.PointCloudHandle | None:
-        return self._points
+        return self._scene.points
 
     @property
     def trajectory_handle(self) -> viser.LineSegmentsHandle | None:
-        return self._traj
+        return self._scene.traj
 
     @property
     def ground_truth_handle(self) -> viser.LineSegmentsHandle | None:
-        return self._gt
+        return self._scene.gt
 
     @property
     def current_camera_handle(self) -> viser.CameraFrustumHandle | None:
-        return self._current
+        return self._scene.current
 
     @property
     def follow_camera(self) -> bool:
         """Browser cameras follow the current camera (the panel's toggle)."""
-        return self._follow
+        return self._scene.follow
 
     @follow_camera.setter
     def follow_camera(self, enabled: bool) -> None:
         with self._publish_lock:
-            self._follow = bool(enabled)
+            self._scene.follow = bool(enabled)
             self._follow_checkbox.value = bool(enabled)
-            self._update_follow()
+            self._scene.update_follow()
 
     def wait(self, timeout: float | None = None) -> None:
         """Block until Ctrl+C (or `timeout` seconds), keeping the viewer served."""
@@ -408,252 +368,33 @@ class SlamViewer:
                 item(self._model)
         return bool(items), image, image_seq
 
-    def _changed(self, key: str, version: object) -> bool:
-        if self._seen.get(key) == version:
-            return False
-        self._seen[key] = version
-        return True
-
     def _publish(self, force: bool) -> None:
         with self._publish_lock:
             if self._closed:
                 return
             t0 = time.perf_counter()
             folded, image, image_seq = self._drain()
-            idle = not folded and image_seq == self._shown_image_seq and not self._points_stale()
+            scene = self._scene
+            idle = not folded and image_seq == scene.shown_image_seq and not scene.points_stale()
             if idle and not force:
                 return
             m = self._model
             with self.server.atomic():
-                self._ensure_scale()
-                self._update_up_and_overview()
-                self._update_keyframes()
-                self._update_trajectory()
-                self._update_ground_truth()
-                self._update_current(image, image_seq)
-                self._update_points(force)
+                scene.draw(image, image_seq, force)
                 self._update_panel(m.status())
-                self._update_follow()
+                scene.update_follow()
             self.server.flush()
             self._publishes += 1
             self._last_publish_ms = 1e3 * (time.perf_counter() - t0)
-
-    def _ensure_scale(self) -> None:
-        if self._scale is not None:
-            return
-        kfs = self._model.keyframe_indices
-        if len(kfs) < 3:
-            return  # decided once enough keyframes exist; DEFAULT_SCALE_M until then
-        centres = np.array([self._model.keyframe_pose(k)[:3, 3] for k in kfs])
-        spacing = float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1)))
-        self._scale = float(np.clip(0.5 * spacing, 0.02, 5.0))
-        for handle in self._kf_handles.values():  # drawn at DEFAULT_SCALE_M so far
-            handle.scale = self._scale
-        if self._current is not None:
-            self._current.scale = 1.6 * self._scale
-
-    @property
-    def _frustum_scale(self) -> float:
-        return self._scale if self._scale is not None else DEFAULT_SCALE_M
-
-    def _update_up_and_overview(self) -> None:
-        m = self._model
-        if m.num_frames == 0:
-            return
-        if not self._up_set:
-            self.server.scene.set_up_direction(tuple(m.up.tolist()))
-            self.server.initial_camera.up = tuple(m.up.tolist())
-            self._up_set = True
-        if not self._changed("overview", m.frames_version):
-            return
-        poses = m.frame_poses()
-        centres = poses[:, :3, 3]
-        radius = float(np.linalg.norm(centres - centres.mean(axis=0), axis=1).max())
-        if radius > 1.5 * self._overview_radius or self._overview_radius == 0.0:
-            # Browsers that connect from now on start with the whole run in view.
-            eye, target = overview_view(centres, poses[:, :3, 2], m.up, 8 * self._frustum_scale)
-            self.server.initial_camera.position = tuple(eye.tolist())
-            self.server.initial_camera.look_at = tuple(target.tolist())
-            self._overview_radius = max(radius, 1e-3)
-
-    def _update_keyframes(self) -> None:
-        m = self._model
-        for index in m.take_removed_keyframes():
-            handle = self._kf_handles.pop(index, None)
-            if handle is not None:
-                handle.remove()
-        for index in m.take_dirty_keyframes():
-            wxyz, position = viser_pose(m.keyframe_pose(index))
-            handle = self._kf_handles.get(index)
-            if handle is None:
-                self._kf_handles[index] = self.server.scene.add_camera_frustum(
-                    keyframe_node_name(index),
-                    fov=self._fov,
-                    aspect=self._aspect,
-                    scale=self._frustum_scale,
-                    thickness=1.5,
-                    thickness_units="screen",
-                    color=age_color(m.keyframe_age(index), self._age_span()),
-                    wxyz=wxyz,
-                    position=position,
-                    cast_shadow=False,
-                    receive_shadow=False,
-                )
-            else:  # a revised pose moves the existing node
-                handle.wxyz = wxyz
-                handle.position = position
-        if self._changed("kf_colors", m.keyframes_version):
-            # Colours run from new to old over min(age_span, K - 1) keyframes, so once there are
-            # more than age_span keyframes only the newest age_span + 2 change colour.
-            order = m.keyframe_indices
-            span = self._age_span()
-            recolor = order if len(order) <= span + 2 else order[-(span + 2) :]
-            for index in recolor:
-                handle = self._kf_handles.get(index)
-                if handle is not None:
-                    handle.color = age_color(m.keyframe_age(index), span)
-
-    def _age_span(self) -> int:
-        return max(1, min(self.config.age_span, len(self._model.keyframe_indices) - 1))
-
-    def _update_trajectory(self) -> None:
-        m = self._model
-        if m.num_frames < 2 or not self._changed("trajectory", m.frames_version):
-            return
-        segments = polyline_segments(m.frame_poses()[:, :3, 3], self.config.max_trajectory_points)
-        if self._traj is None:
-            self._traj = self.server.scene.add_line_segments(
-                TRAJECTORY_NODE,
-                segments,
-                colors=TRAJECTORY_RGB,
-                thickness=4.0,
-                thickness_units="screen",
-            )
-        else:
-            self._traj.points = segments
-
-    def _update_ground_truth(self) -> None:
-        m = self._model
-        key = m.ground_truth_version * 1_000_003 + m.num_frames
-        if not self._changed("ground_truth", key):
-            return
-        positions = m.ground_truth_positions()
-        if positions is None or len(positions) < 2:
-            if self._gt is not None:
-                self._gt.visible = False
-            return
-        segments = polyline_segments(positions, self.config.max_trajectory_points)
-        if self._gt is None:
-            self._gt = self.server.scene.add_line_segments(
-                GROUND_TRUTH_NODE,
-                segments,
-                colors=GROUND_TRUTH_RGB,
-                thickness=1.5,
-                thickness_units="screen",
-                visible=self._gt_checkbox.value,
-            )
-        else:
-            self._gt.points = segments
-            self._gt.visible = self._gt_checkbox.value
-
-    def _update_current(self, image: tuple[int, NDArray[np.uint8]] | None, seq: int) -> None:
-        pose = self._model.current_pose()
-        lost = self._model.status().status == "lost"
-        if pose is not None:
-            wxyz, position = viser_pose(pose)
-            color = LOST_RGB if lost else CURRENT_RGB
-            if self._current is None:
-                self._current = self.server.scene.add_camera_frustum(
-                    CURRENT_NODE,
-                    fov=self._fov,
-                    aspect=self._aspect,
-                    scale=1.6 * self._frustum_scale,
-                    thickness=3.5,
-                    thickness_units="screen",
-                    color=color,
-                    wxyz=wxyz,
-                    position=position,
-                    jpeg_quality=80,
-                    cast_shadow=False,
-                    receive_shadow=False,
-                )
-            else:
-                self._current.wxyz = wxyz
-                self._current.position = position
-                self._current.color = color
-        if image is None or seq == self._shown_image_seq or self._current is None:
-            return
-        self._shown_image_seq = seq
-        if self.config.thumbnail_width == 0:
-            return
-        thumb = thumbnail_rgb(image[1], self.config.thumbnail_width)
-        self._current.image = thumb
-        if self._image_widget is not None:
-            self._image_widget.image = thumb
-            self._image_widget.label = f"frame {image[0]}"
-
-    def _points_key(self) -> str:
-        return f"{self._model.landmarks_version}/{self._color_by}"
-
-    def _points_stale(self) -> bool:
-        return self._seen.get("points") != self._points_key()
-
-    def _update_points(self, force: bool) -> None:
-        m = self._model
-        key = self._points_key()
-        if self._seen.get("points") == key:
-            return
-        now = time.monotonic()
-        if not force and now - self._last_points_t < 1.0 / self.config.points_rate_hz:
-            return  # a big cloud is re-sent at most points_rate_hz times a second
-        self._seen["points"] = key
-        self._last_points_t = now
-        pts, grey = m.landmarks()
-        pts, grey_f, self._voxel = voxel_downsample(pts, grey, self.config.max_points)
-        if self._color_by == "intensity":
-            colors = intensity_colors(grey_f)
-        else:
-            colors = height_colors(pts, m.up)
-        self._points_shown = len(pts)
-        if not len(pts):
-            if self._points is not None:
-                self._points.visible = False
-            return
-        points32 = pts.astype(np.float32)
-        if self._points is None:
-            self._points = self.server.scene.add_point_cloud(
-                POINTS_NODE,
-                points32,
-                colors,
-                point_size=self.config.point_size or self._frustum_scale / 10.0,
-                point_shape="circle",
-                precision="float32",
-                point_shading="flat",
-                visible=self._points_checkbox.value,
-            )
-        else:
-            self._points.points = points32
-            self._points.colors = colors
-            self._points.visible = self._points_checkbox.value
 
     def _update_panel(self, s: RunStatus) -> None:
         self._g_frame.value = max(s.frame, 0)
         self._g_fps.value = round(s.fps, 1)
         self._g_keyframes.value = s.keyframes
         self._g_landmarks.value = s.landmarks
-        self._g_points.value = self._points_shown
+        self._g_points.value = self._scene.points_shown
         lost = f", lost {s.lost}" if s.lost else ""
         self._g_status.value = f"{s.status}{lost}"
-
-    def _update_follow(self) -> None:
-        pose = self._model.current_pose()
-        if not self._follow or pose is None:
-            return
-        eye, target = chase_view(pose, self._model.up, 10 * self._frustum_scale)
-        for client in self.server.get_clients().values():
-            with client.atomic():
-                client.camera.position = eye
-                client.camera.look_at = target
 
     # ------------------------------------------------------------------ GUI
     def _build_gui(self) -> None:
@@ -677,40 +418,42 @@ class SlamViewer:
                 "Colour points by", COLOR_MODES, initial_value=cfg.color_by
             )
             reset = gui.add_button("Reset view")
-        self._image_widget = None
+        scene = self._scene
         if cfg.thumbnail_width > 0:
             with gui.add_folder("Current left image"):
                 blank = np.full((cfg.thumbnail_width * 3 // 4, cfg.thumbnail_width, 3), 235)
-                self._image_widget = gui.add_image(blank.astype(np.uint8), label="waiting")
+                scene.image_widget = gui.add_image(blank.astype(np.uint8), label="waiting")
 
         @self._points_checkbox.on_update
         def _(_: object) -> None:
             with self._publish_lock:
-                if self._points is not None:
-                    self._points.visible = self._points_checkbox.value
+                scene.show_points = self._points_checkbox.value
+                if scene.points is not None:
+                    scene.points.visible = scene.show_points
 
         @self._frustums_checkbox.on_update
         def _(_: object) -> None:
             with self._publish_lock:
-                self._keyframes_root.visible = self._frustums_checkbox.value
+                scene.keyframes_root.visible = self._frustums_checkbox.value
 
         @self._gt_checkbox.on_update
         def _(_: object) -> None:
             with self._publish_lock:
-                if self._gt is not None:
-                    self._gt.visible = self._gt_checkbox.value
+                scene.show_ground_truth = self._gt_checkbox.value
+                if scene.gt is not None:
+                    scene.gt.visible = scene.show_ground_truth
 
         @self._follow_checkbox.on_update
         def _(_: object) -> None:
             with self._publish_lock:
-                self._follow = self._follow_checkbox.value
-                self._update_follow()
+                scene.follow = self._follow_checkbox.value
+                scene.update_follow()
 
         @self._color_dropdown.on_update
         def _(_: object) -> None:
             with self._publish_lock:
-                self._color_by = self._color_dropdown.value
-                self._update_points(force=True)
+                scene.color_by = self._color_dropdown.value
+                scene.update_points(force=True)
 
         @reset.on_click
         def _(event: viser.GuiEvent) -> None:
@@ -719,7 +462,7 @@ class SlamViewer:
                     return
                 poses = self._model.frame_poses()
                 eye, target = overview_view(
-                    poses[:, :3, 3], poses[:, :3, 2], self._model.up, 8 * self._frustum_scale
+                    poses[:, :3, 3], poses[:, :3, 2], self._model.up, 8 * scene.frustum_scale
                 )
                 with event.client.atomic():
                     event.client.camera.position = eye
