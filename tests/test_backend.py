@@ -953,3 +953,30 @@ _DRAGGED_BY_A_FAR_KEYFRAME = {610, 740}
 )
 def test_hostile_keyword_arguments_never_break_the_back_end(seed: int) -> None:
     _assert_sound(_hostile_keywords_run(seed))
+
+
+def test_landmark_keys_never_collide() -> None:
+    from vslam.backend.graph import LandmarkKeys
+
+    keys = LandmarkKeys()
+    first = keys.key(0)
+    # The old scheme, L(id * 64 + generation), gave landmark 0's 65th variable landmark 1's key.
+    retired = {first} | {keys.renew(0) for _ in range(100)}
+    assert len(retired) == 101 and keys.key(1) not in retired
+    assert keys.landmark_id(first) is None and keys.landmark_id(keys.key(0)) == 0
+    assert keys.generation(0) == 100 and keys.generation(1) == 0
+
+
+def test_reports_are_bounded_and_stats_count_the_whole_run() -> None:
+    scene = circle_scene(3, 20)
+    backend = Isam2Backend(scene.camera, BackendConfig())
+    backend.add_keyframe(0, scene.world_from_cam[0])
+    maxlen = backend.reports.maxlen
+    assert maxlen is not None
+    for k in range(maxlen + 10):
+        if k:
+            backend.add_keyframe(k, scene.world_from_cam[0])  # no sightings: an odometry tie
+        backend.update()
+    assert len(backend.reports) == maxlen
+    assert backend.stats.updates == maxlen + 10 and backend.stats.recoveries == 0
+    assert backend.reports[-1].keyframe_ids == (maxlen + 9,)
