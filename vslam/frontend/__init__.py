@@ -11,8 +11,9 @@ from vslam.frontend.config import PRESETS, FrontendConfig
 from vslam.frontend.features import Features, detect_features
 from vslam.frontend.keyframes import KeyframeDecision, KeyframePolicy
 from vslam.frontend.pose import PoseEstimate, estimate_pose, pnp_ransac
+from vslam.frontend.result import FrameResult, Status
 from vslam.frontend.stereo import StereoMatches, match_stereo
-from vslam.frontend.tracker import FrameResult, Status, StereoTracker
+from vslam.frontend.tracker import StereoTracker
 from vslam.frontend.tracking import predict_pixels, track_features
 from vslam.geometry.resection import refine_pose
 

@@ -19,31 +19,31 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections import OrderedDict
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from typing import Literal
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from vslam.frames import StereoFrame
 from vslam.frontend.config import FrontendConfig
 from vslam.frontend.features import detect_features
 from vslam.frontend.keyframes import KeyframePolicy
+from vslam.frontend.landmark_table import LandmarkTable, stereo_weight
 from vslam.frontend.pose import estimate_pose
+from vslam.frontend.pose_history import PoseHistory
+from vslam.frontend.result import FrameResult, Status
 from vslam.frontend.stereo import match_stereo
 from vslam.frontend.tracking import predict_pixels, track_features
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.resection import refine_pose, stereo_residuals
-from vslam.geometry.se3 import invert_se3, make_se3, transform_points
+from vslam.geometry.se3 import invert_se3, transform_points
 from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
-Status = Literal["not_initialized", "initialized", "tracking", "lost", "reinitialized"]
+__all__ = ["NUMERIC_ERRORS", "FrameResult", "Status", "StereoTracker"]
+
 
 #: What OpenCV and NumPy raise when an image or the geometry is degenerate (a frame where
 #: they do is "lost"): cv2.error for OpenCV's failed checks, LinAlgError for a singular or
@@ -56,109 +56,6 @@ NUMERIC_ERRORS: tuple[type[Exception], ...] = (
 )
 
 _MAX_KF_HISTORY = 500
-
-
-def _ids(n: int = 0) -> NDArray[np.int64]:
-    return np.zeros(n, np.int64)
-
-
-@dataclass(frozen=True)
-class FrameResult:
-    """Front-end output for one frame.
-
-    Attributes:
-        index: frame index. timestamp: seconds.
-        world_from_cam: (4, 4) float64 front-end pose estimate of the left camera; None while
-            ``status`` is ``"not_initialized"``.
-        status: ``"not_initialized"`` (no map yet: the frame could not start one, no pose),
-            ``"initialized"`` (first map), ``"tracking"``, ``"lost"`` (pose = motion prior) or
-            ``"reinitialized"`` (new map segment placed at the predicted pose).
-        is_keyframe: the frame is a keyframe (observations and new landmarks are filled).
-        num_tracked: landmarks KLT-tracked into this frame (before RANSAC).
-        num_inliers: pose inliers (landmarks kept).
-        timings_ms: per-stage wall time, ms: ``detect``, ``stereo``, ``track``, ``ransac``,
-            ``total``.
-        observation_ids: (K,) int64 landmark ids with a stereo measurement in this keyframe
-            (tracked inliers with a valid right match, then the new landmarks).
-        observations: (K, 3) float64 (uL, uR, v) px, rows matching ``observation_ids``.
-        mono_ids: (J,) int64 tracked inliers of this keyframe without a valid right match.
-        mono_uv: (J, 2) float64 their left-image (u, v) px.
-        new_landmark_ids: (M,) int64 landmarks created at this keyframe (unique, increasing,
-            never reused; a subset of ``observation_ids``).
-        new_landmark_positions: (M, 3) float64 their world positions, metres.
-        keyframe_reason: trigger of the keyframe decision (``""`` for non-keyframes).
-        previous_keyframe_index: for keyframes, the frame index of the previous keyframe (-1 for
-            the first keyframe and for non-keyframes).
-        previous_keyframe_from_cam: for keyframes after the first, the (4, 4) front-end relative
-            pose from the previous keyframe (odometry; across a tracking loss it is the motion
-            prior that joins the new map segment); None otherwise.
-        segment: map segment counter, incremented at every re-initialisation.
-        num_landmarks: active landmarks after this frame.
-    """
-
-    index: int
-    timestamp: float
-    world_from_cam: FloatArray | None
-    status: Status
-    is_keyframe: bool
-    num_tracked: int
-    num_inliers: int
-    timings_ms: dict[str, float]
-    observation_ids: NDArray[np.int64] = field(default_factory=_ids)
-    observations: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
-    mono_ids: NDArray[np.int64] = field(default_factory=_ids)
-    mono_uv: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
-    new_landmark_ids: NDArray[np.int64] = field(default_factory=_ids)
-    new_landmark_positions: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
-    keyframe_reason: str = ""
-    previous_keyframe_index: int = -1
-    previous_keyframe_from_cam: FloatArray | None = None
-    segment: int = 0
-    num_landmarks: int = 0
-
-    @property
-    def cam_from_world(self) -> FloatArray | None:
-        """(4, 4) inverse of ``world_from_cam`` (None without a pose)."""
-        return None if self.world_from_cam is None else invert_se3(self.world_from_cam)
-
-
-@dataclass
-class _Landmarks:
-    """Active landmarks (ids sorted increasing).
-
-    ids (N,) int64; pos (N, 3) world metres; px (N, 2) float32 left pixel in the last tracked
-    image; born (N,) int64 frame index of creation; weight (N,) fusion weight.
-    """
-
-    ids: NDArray[np.int64]
-    pos: FloatArray
-    px: NDArray[np.float32]
-    born: NDArray[np.int64]
-    weight: FloatArray
-
-    @classmethod
-    def empty(cls) -> _Landmarks:
-        return cls(_ids(), np.zeros((0, 3)), np.zeros((0, 2), np.float32), _ids(), np.zeros(0))
-
-    def __len__(self) -> int:
-        return int(self.ids.shape[0])
-
-    def subset(self, sel: np.ndarray) -> _Landmarks:
-        return _Landmarks(
-            self.ids[sel], self.pos[sel], self.px[sel], self.born[sel], self.weight[sel]
-        )
-
-    def extend(self, other: _Landmarks) -> _Landmarks:
-        return _Landmarks(
-            np.concatenate([self.ids, other.ids]),
-            np.concatenate([self.pos, other.pos]),
-            np.concatenate([self.px, other.px]),
-            np.concatenate([self.born, other.born]),
-            np.concatenate([self.weight, other.weight]),
-        )
-
-    def copy(self) -> _Landmarks:
-        return self.subset(slice(None))
 
 
 class StereoTracker:
@@ -187,16 +84,10 @@ class StereoTracker:
         self._segment = 0
         self._initialized = False
         self._lost_count = 0
-        self._landmarks = _Landmarks.empty()
+        self._landmarks = LandmarkTable.empty()
         self._prev_img: NDArray[np.uint8] | None = None
-        self._T_prev: FloatArray | None = None
-        self._T_prev2: FloatArray | None = None
-        self._kf_index = -1
-        self._kf_pose = np.eye(4)
-        self._kf_num = 0
-        self._kf_poses: OrderedDict[int, FloatArray] = OrderedDict()
-        self._t_prev = np.nan
-        self._t_prev2 = np.nan
+        self._poses = PoseHistory(_MAX_KF_HISTORY)
+        self._kf_num = 0  # active landmarks at the last keyframe
         self._fail_counts = (0, 0)
 
     # ------------------------------------------------------------------ properties
@@ -208,7 +99,8 @@ class StereoTracker:
     @property
     def world_from_cam(self) -> FloatArray | None:
         """(4, 4) pose of the last processed frame (None before the map started)."""
-        return None if self._T_prev is None else self._T_prev.copy()
+        last = self._poses.last
+        return None if last is None else last.copy()
 
     @property
     def landmark_ids(self) -> NDArray[np.int64]:
@@ -223,7 +115,7 @@ class StereoTracker:
     @property
     def last_keyframe_index(self) -> int:
         """Frame index of the last keyframe (-1 before the first)."""
-        return self._kf_index
+        return self._poses.keyframe_index
 
     # ------------------------------------------------------------------ main entry
     def process(self, frame: StereoFrame) -> FrameResult:
@@ -240,7 +132,7 @@ class StereoTracker:
         """
         t0 = time.perf_counter()
         timings = {"detect": 0.0, "stereo": 0.0, "track": 0.0, "ransac": 0.0}
-        predicted = self._predict(frame.timestamp)
+        predicted = self._poses.predict(frame.timestamp)
         h, w = frame.left.shape
         if self.camera.width <= 0 or self.camera.height <= 0:
             left = dataclasses.replace(self.camera.left, width=w, height=h)
@@ -289,30 +181,6 @@ class StereoTracker:
         return self._mark_lost(frame, predicted, *self._fail_counts, timings)
 
     # ------------------------------------------------------------------ helpers
-    def _predict(self, timestamp: float) -> FloatArray:
-        """Constant-velocity prediction of world_from_cam at ``timestamp`` (s).
-
-        The last inter-frame motion is repeated, scaled by the ratio of the time steps when the
-        frame rate is not constant (e.g. dropped frames).
-        """
-        if self._T_prev is None:
-            return np.eye(4)
-        if self._T_prev2 is None:
-            return self._T_prev.copy()
-        step = invert_se3(self._T_prev2) @ self._T_prev
-        dt_prev = self._t_prev - self._t_prev2
-        dt_now = timestamp - self._t_prev
-        if np.isfinite(dt_prev) and np.isfinite(dt_now) and dt_prev > 0 and dt_now > 0:
-            ratio = min(dt_now / dt_prev, 4.0)
-            if abs(ratio - 1.0) > 1e-3:
-                rotvec = Rotation.from_matrix(step[:3, :3]).as_rotvec() * ratio
-                step = make_se3(Rotation.from_rotvec(rotvec).as_matrix(), step[:3, 3] * ratio)
-        return self._T_prev @ step
-
-    def _push_pose(self, pose: FloatArray, timestamp: float) -> None:
-        self._T_prev2, self._t_prev2 = self._T_prev, self._t_prev
-        self._T_prev, self._t_prev = pose.copy(), float(timestamp)
-
     def _new_ids(self, n: int) -> NDArray[np.int64]:
         ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
         self._next_id += n
@@ -320,15 +188,8 @@ class StereoTracker:
 
     def _set_keyframe(self, index: int, pose: FloatArray) -> tuple[int, FloatArray | None]:
         """Make ``index`` the last keyframe; returns (previous index, previous_from_cam)."""
-        prev = self._kf_index
-        odom = invert_se3(self._kf_pose) @ pose if prev >= 0 else None
-        self._kf_index = index
-        self._kf_pose = pose.copy()
         self._kf_num = len(self._landmarks)
-        self._kf_poses[index] = pose.copy()
-        while len(self._kf_poses) > _MAX_KF_HISTORY:
-            self._kf_poses.popitem(last=False)
-        return prev, odom
+        return self._poses.set_keyframe(index, pose)
 
     def _not_initialized(self, frame: StereoFrame, timings: dict[str, float]) -> FrameResult:
         """A frame before the map: no pose, nothing kept (the next frame tries to start it)."""
@@ -354,7 +215,7 @@ class StereoTracker:
     ) -> FrameResult:
         """Lost frame: pose = motion prior; keep the last good image and landmarks for retrack."""
         self._lost_count += 1
-        self._push_pose(predicted, frame.timestamp)
+        self._poses.push(predicted, frame.timestamp)
         logger.info(
             "frame %d: tracking lost (%d tracked, %d inliers)",
             frame.index,
@@ -380,7 +241,7 @@ class StereoTracker:
         world_from_cam: FloatArray,
         existing_px: np.ndarray | None,
         timings: dict[str, float],
-    ) -> tuple[_Landmarks, FloatArray]:
+    ) -> tuple[LandmarkTable, FloatArray]:
         """Detect corners away from ``existing_px``, stereo-match, triangulate into the world.
 
         Returns the new landmarks (ids assigned) and their (M, 3) (uL, uR, v) measurements.
@@ -390,7 +251,7 @@ class StereoTracker:
         feats = detect_features(frame.left, cfg, existing=existing_px)
         timings["detect"] += (time.perf_counter() - t) * 1e3
         if len(feats) == 0:
-            return _Landmarks.empty(), np.zeros((0, 3))
+            return LandmarkTable.empty(), np.zeros((0, 3))
         t = time.perf_counter()
         sm = match_stereo(frame.left, frame.right, feats.keypoints, cfg)
         timings["stereo"] += (time.perf_counter() - t) * 1e3
@@ -409,19 +270,14 @@ class StereoTracker:
             int(sm.valid.sum()),
             n,
         )
-        lm = _Landmarks(
+        lm = LandmarkTable(
             self._new_ids(n),
             transform_points(world_from_cam, pc),
             px.astype(np.float32),
             np.full(n, frame.index, np.int64),
-            self._stereo_weight(meas),
+            stereo_weight(meas, self.camera),
         )
         return lm, meas
-
-    def _stereo_weight(self, meas: np.ndarray) -> FloatArray:
-        """Fusion weight of a stereo triangulation: inverse depth variance (~ disparity^4)."""
-        d = np.maximum(meas[:, 0] - meas[:, 1], 1e-3) / self.camera.fx
-        return d**4
 
     def _initialize(
         self,
@@ -443,7 +299,7 @@ class StereoTracker:
         self._lost_count = 0
         self._landmarks = lm
         self._prev_img = frame.left.copy()
-        self._push_pose(world_from_cam, frame.timestamp)
+        self._poses.push(world_from_cam, frame.timestamp)
         prev_kf, odom = self._set_keyframe(frame.index, world_from_cam)
         logger.info("frame %d: %s with %d landmarks", frame.index, status, len(lm))
         return FrameResult(
@@ -544,9 +400,9 @@ class StereoTracker:
         meas = meas[inl]
         num_inliers = int(inl.sum())
         # 4. Keyframe decision.
-        kf_from_cam = invert_se3(self._kf_pose) @ pose
+        kf_from_cam = invert_se3(self._poses.keyframe_pose) @ pose
         decision = self.policy.decide(
-            num_inliers, self._kf_num, kf_from_cam, frame.index - self._kf_index
+            num_inliers, self._kf_num, kf_from_cam, frame.index - self._poses.keyframe_index
         )
         is_kf = decision.is_keyframe or recovering
         reason = decision.reason if decision.is_keyframe else ("recovered" if recovering else "")
@@ -566,7 +422,7 @@ class StereoTracker:
                 timings["ransac"] += (time.perf_counter() - t) * 1e3
             has_r = np.isfinite(meas[:, 1])
             if cfg.landmark_fusion:
-                self._fuse(kept, meas, has_r, pose)
+                kept.fuse(meas, has_r, pose, cam, cfg.min_landmark_depth)
             new_lm, new_meas = self._triangulate_new(frame, pose, kept.px, timings)
             result_kwargs = dict(
                 observation_ids=np.concatenate([kept.ids[has_r], new_lm.ids]),
@@ -580,7 +436,7 @@ class StereoTracker:
         self._landmarks = kept
         self._prev_img = frame.left.copy()
         self._lost_count = 0
-        self._push_pose(pose, frame.timestamp)
+        self._poses.push(pose, frame.timestamp)
         if is_kf:
             prev_kf, odom = self._set_keyframe(frame.index, pose)
             result_kwargs["previous_keyframe_index"] = prev_kf
@@ -623,27 +479,6 @@ class StereoTracker:
         )
         return sm.measurements, sm.valid
 
-    def _fuse(
-        self,
-        lm: _Landmarks,
-        meas: FloatArray,
-        has_r: NDArray[np.bool_],
-        world_from_cam: FloatArray,
-    ) -> None:
-        """Information-weighted average of the stored position and the new triangulation."""
-        idx = np.flatnonzero(has_r)
-        if idx.size == 0:
-            return
-        pc = self.camera.triangulate(meas[idx])
-        ok = np.isfinite(pc).all(axis=1) & (pc[:, 2] > self.config.min_landmark_depth)
-        idx, pc = idx[ok], pc[ok]
-        pw = transform_points(world_from_cam, pc)
-        w_new = self._stereo_weight(meas[idx])
-        w_old = lm.weight[idx]
-        tot = w_old + w_new
-        lm.pos[idx] = (lm.pos[idx] * w_old[:, None] + pw * w_new[:, None]) / tot[:, None]
-        lm.weight[idx] = tot
-
     # ------------------------------------------------------------------ back-end interface
     def update_map(
         self,
@@ -663,48 +498,10 @@ class StereoTracker:
             landmark_positions: {landmark id: (3,) world position} or (ids (L,), positions
                 (L, 3)); ids that are not active are ignored.
         """
-        delta = None
-        ref = None
+        delta, ref = None, None
         if world_from_cam_by_frame is not None:
-            if isinstance(world_from_cam_by_frame, np.ndarray):
-                poses = {self._kf_index: world_from_cam_by_frame}
-            else:
-                poses = dict(world_from_cam_by_frame)
-            known = [int(f) for f in poses if int(f) in self._kf_poses]
-            if known:
-                ref = max(known)
-                new = np.asarray(poses[ref], dtype=np.float64).reshape(4, 4)
-                delta = new @ invert_se3(self._kf_poses[ref])
-                for f in list(self._kf_poses):
-                    if f in poses:
-                        self._kf_poses[f] = np.asarray(poses[f], dtype=np.float64).reshape(4, 4)
-                    elif f > ref:
-                        self._kf_poses[f] = delta @ self._kf_poses[f]
-                if self._kf_index in self._kf_poses:
-                    self._kf_pose = self._kf_poses[self._kf_index].copy()
-                if self._T_prev is not None:
-                    self._T_prev = delta @ self._T_prev
-                if self._T_prev2 is not None:
-                    self._T_prev2 = delta @ self._T_prev2
-        lm = self._landmarks
-        given = np.zeros(len(lm), bool)
-        if landmark_positions is not None and len(lm):
-            if isinstance(landmark_positions, tuple):
-                ids = np.asarray(landmark_positions[0], dtype=np.int64).reshape(-1)
-                P = np.asarray(landmark_positions[1], dtype=np.float64).reshape(-1, 3)
-            else:
-                ids = np.fromiter((int(k) for k in landmark_positions), np.int64)
-                P = np.array([np.asarray(v, float).reshape(3) for v in landmark_positions.values()])
-                P = P.reshape(-1, 3)
-            pos_idx = np.searchsorted(lm.ids, ids)
-            pos_idx = np.clip(pos_idx, 0, len(lm) - 1)
-            hit = (lm.ids[pos_idx] == ids) & np.isfinite(P).all(axis=1)
-            lm.pos[pos_idx[hit]] = P[hit]
-            given[pos_idx[hit]] = True
-        if delta is not None and ref is not None and len(lm):
-            move = ~given & (lm.born > ref)
-            if move.any():
-                lm.pos[move] = transform_points(delta, lm.pos[move])
+            delta, ref = self._poses.correct(world_from_cam_by_frame)
+        self._landmarks.correct(landmark_positions, delta, ref)
 
     def remove_landmarks(self, ids: np.ndarray) -> None:
         """Drop landmarks (e.g. rejected by the back end) from the active set.
