@@ -15,6 +15,7 @@ import numpy as np
 import viser
 from numpy.typing import NDArray
 
+from vslam.types import FloatArray
 from vslam.viewer.config import ViewerConfig
 from vslam.viewer.model import MapModel
 from vslam.viewer.points import (
@@ -22,6 +23,7 @@ from vslam.viewer.points import (
     GROUND_TRUTH_RGB,
     LOST_RGB,
     TRAJECTORY_RGB,
+    Rgb,
     age_color,
     height_colors,
     intensity_colors,
@@ -207,17 +209,8 @@ class SceneDrawer:
         m = self._model
         if m.num_frames < 2 or not self._changed("trajectory", m.frames_version):
             return
-        segments = polyline_segments(m.frame_poses()[:, :3, 3], self.config.max_trajectory_points)
-        if self.traj is None:
-            self.traj = self.server.scene.add_line_segments(
-                TRAJECTORY_NODE,
-                segments,
-                colors=TRAJECTORY_RGB,
-                thickness=4.0,
-                thickness_units="screen",
-            )
-        else:
-            self.traj.points = segments
+        positions = m.frame_poses()[:, :3, 3]
+        self.traj = self._polyline(self.traj, TRAJECTORY_NODE, positions, TRAJECTORY_RGB, 4.0)
 
     def _update_ground_truth(self) -> None:
         m = self._model
@@ -229,19 +222,38 @@ class SceneDrawer:
             if self.gt is not None:
                 self.gt.visible = False
             return
+        self.gt = self._polyline(
+            self.gt, GROUND_TRUTH_NODE, positions, GROUND_TRUTH_RGB, 1.5, self.show_ground_truth
+        )
+
+    def _polyline(
+        self,
+        handle: viser.LineSegmentsHandle | None,
+        node: str,
+        positions: FloatArray,
+        color: Rgb,
+        thickness: float,
+        visible: bool | None = None,
+    ) -> viser.LineSegmentsHandle:
+        """Create the polyline node through (N, 3) positions, or give `handle` the new ones.
+
+        Args:
+            thickness: screen pixels. visible: also set the visibility (None: leave it).
+        """
         segments = polyline_segments(positions, self.config.max_trajectory_points)
-        if self.gt is None:
-            self.gt = self.server.scene.add_line_segments(
-                GROUND_TRUTH_NODE,
+        if handle is None:
+            return self.server.scene.add_line_segments(
+                node,
                 segments,
-                colors=GROUND_TRUTH_RGB,
-                thickness=1.5,
+                colors=color,
+                thickness=thickness,
                 thickness_units="screen",
-                visible=self.show_ground_truth,
+                visible=True if visible is None else visible,
             )
-        else:
-            self.gt.points = segments
-            self.gt.visible = self.show_ground_truth
+        handle.points = segments
+        if visible is not None:
+            handle.visible = visible
+        return handle
 
     def _update_current(self, image: tuple[int, NDArray[np.uint8]] | None, seq: int) -> None:
         pose = self._model.current_pose()
