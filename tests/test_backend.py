@@ -962,6 +962,7 @@ def test_landmark_keys_never_collide() -> None:
     first = keys.key(0)
     # The old scheme, L(id * 64 + generation), gave landmark 0's 65th variable landmark 1's key.
     retired = {first} | {keys.renew(0) for _ in range(100)}
+    assert keys.landmark_id(gtsam.symbol("l", 1)) == 1  # first variables are L(id)
     assert len(retired) == 101 and keys.key(1) not in retired
     assert keys.landmark_id(first) is None and keys.landmark_id(keys.key(0)) == 0
     assert keys.generation(0) == 100 and keys.generation(1) == 0
@@ -980,3 +981,17 @@ def test_reports_are_bounded_and_stats_count_the_whole_run() -> None:
     assert len(backend.reports) == maxlen
     assert backend.stats.updates == maxlen + 10 and backend.stats.recoveries == 0
     assert backend.reports[-1].keyframe_ids == (maxlen + 9,)
+
+
+def test_negative_landmark_ids_are_refused_at_the_door() -> None:
+    scene = circle_scene(3, 20)
+    backend = Isam2Backend(scene.camera, BackendConfig())
+    obs = scene.frames[0]
+    ids = obs.landmark_ids.copy()
+    ids[0] = -1
+    with pytest.raises(ValueError, match=r"landmark_ids must be in \[0, 2\*\*56\)"):
+        backend.add_keyframe(0, scene.world_from_cam[0], ids, obs.stereo)
+    with pytest.raises(ValueError, match="landmark_guesses has id -3"):
+        backend.add_keyframe(0, scene.world_from_cam[0], landmark_guesses={-3: np.zeros(3)})
+    backend.add_keyframe(0, scene.world_from_cam[0], obs.landmark_ids, obs.stereo)  # unchanged
+    assert backend.update().new_landmarks > 0

@@ -160,7 +160,7 @@ class OutlierCuller:
             return [], []
         est = self.solver.estimate()
         keys = np.asarray(est.keys(), dtype=np.uint64)
-        point_keys = keys[(keys >> np.uint64(56)) == ord("l")]
+        point_keys = keys[(keys >> np.uint64(56)) != ord("x")]
         points = gtsam.utilities.extractPoint3(est).reshape(-1, 3)
         # The solver's keyframes only (the window, in fixed-lag mode), so the cost does not grow
         # with the trajectory.

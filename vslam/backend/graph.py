@@ -1,9 +1,9 @@
 """Factor-graph building blocks: variable keys, noise models and factors, iSAM2 parameters.
 
 Keyframe poses are `world_from_cam` Pose3 variables X(k), with k the caller's keyframe id.
-Landmarks are Point3 variables L(n) in the world frame, where n is a variable number that is
-never reused: a landmark that leaves the graph (dropped by the outlier test, or marginalised
-out of a fixed-lag window) and is seen again gets a new variable (see `LandmarkKeys`).
+Landmarks are Point3 variables in the world frame: L(id) first, then M(n) with n never reused
+when a landmark that left the graph (dropped by the outlier test, or marginalised out of a
+fixed-lag window) is seen again (see `LandmarkKeys`).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import re
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import L, X
+from gtsam.symbol_shorthand import L, M, X
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -24,6 +24,7 @@ from vslam.types import FloatArray
 
 MEASUREMENT_FACTORS = (gtsam.GenericStereoFactor3D, gtsam.GenericProjectionFactorCal3_S2)
 _POSE_CHR = ord("x")
+_FIRST_CHR = ord("l")  # a landmark's first variable; "m" for the later ones
 
 
 def is_pose_key(key: int) -> bool:
@@ -39,31 +40,33 @@ def keyframe_of(key: int) -> int:
 class LandmarkKeys:
     """Collision-free landmark variable keys.
 
-    Each landmark id maps to its current variable L(n); `renew` gives it a fresh n that no
-    landmark has had, so a stale variable (removed from the solver, or marginalised) can never
-    be mistaken for a live one.
+    A landmark's first variable is L(id); `renew` gives it a new one, M(n), from a counter that
+    is never reused. The two symbols cannot collide, so a stale variable (removed from the
+    solver, or marginalised) is never mistaken for a live one. First variables keep the ids'
+    order, which is the order iSAM2's ordering breaks ties in.
     """
 
     def __init__(self) -> None:
-        self._key_of: dict[int, int] = {}
-        self._id_of: dict[int, int] = {}
+        self._renewed: dict[int, int] = {}  # landmark id -> current M key
+        self._id_of_renewed: dict[int, int] = {}
         self._generation: dict[int, int] = {}
         self._next = 0
 
     def key(self, landmark_id: int) -> int:
-        """The current variable key of `landmark_id` (allocated on first use)."""
-        key = self._key_of.get(landmark_id)
-        if key is None:
-            key = self._allocate(landmark_id)
-        return key
+        """The current variable key of `landmark_id` (ids are >= 0)."""
+        return self._renewed.get(landmark_id, L(landmark_id))
 
     def renew(self, landmark_id: int) -> int:
         """Retire the landmark's current variable and return a new key for it."""
-        old = self._key_of.pop(landmark_id, None)
+        old = self._renewed.get(landmark_id)
         if old is not None:
-            del self._id_of[old]
+            del self._id_of_renewed[old]
+        key = M(self._next)
+        self._next += 1
+        self._renewed[landmark_id] = key
+        self._id_of_renewed[key] = landmark_id
         self._generation[landmark_id] = self._generation.get(landmark_id, 0) + 1
-        return self._allocate(landmark_id)
+        return key
 
     def generation(self, landmark_id: int) -> int:
         """How many variables the landmark had before its current one."""
@@ -71,14 +74,11 @@ class LandmarkKeys:
 
     def landmark_id(self, key: int) -> int | None:
         """The landmark whose current variable is `key`; None for a retired or unknown key."""
-        return self._id_of.get(key)
-
-    def _allocate(self, landmark_id: int) -> int:
-        key = L(self._next)
-        self._next += 1
-        self._key_of[landmark_id] = key
-        self._id_of[key] = landmark_id
-        return key
+        symbol = gtsam.Symbol(key)
+        if symbol.chr() == _FIRST_CHR:
+            lid = int(symbol.index())
+            return None if lid in self._renewed else lid
+        return self._id_of_renewed.get(key)
 
 
 class Factors:
@@ -163,7 +163,8 @@ def isam2_params(config: BackendConfig, relinearize_skip: int, qr: bool) -> gtsa
         thresholds = gtsam.ISAM2ThresholdMap()
         pose = [config.relinearize_rotation] * 3 + [config.relinearize_translation] * 3
         thresholds.insert(("x", np.array(pose)))
-        thresholds.insert(("l", np.full(3, config.relinearize_landmark)))
+        for landmark_chr in ("l", "m"):  # first and later landmark variables
+            thresholds.insert((landmark_chr, np.full(3, config.relinearize_landmark)))
         params.setRelinearizeThreshold(thresholds)
     params.relinearizeSkip = relinearize_skip
     params.setFactorization("QR" if qr else "CHOLESKY")

@@ -49,6 +49,7 @@ log = logging.getLogger(__name__)
 # finds them covers this many landmarks per update on average (see _remove_far_landmarks).
 _FAR_RETEST_ROUNDS = 3
 _FAR_SWEEP_LANDMARKS = 500
+_MAX_ID = 1 << 56  # landmark ids are GTSAM symbol indices
 # Update reports kept (`Isam2Backend.reports`); `Isam2Backend.stats` counts over the whole run.
 _REPORTS_KEPT = 1000
 
@@ -210,7 +211,8 @@ class Isam2Backend:
         Returns:
             The number of observations accepted.
         Raises:
-            ValueError: an id already added or not increasing, wrongly shaped measurements or
+            ValueError: an id already added or not increasing, a negative landmark id, wrongly
+                shaped measurements or
                 landmark guesses, a non-rigid or non-finite odometry, a timestamp that is not
                 finite or goes back, or a first pose guess that is not a finite rigid transform
                 (later ones fall back to the previous pose). Nothing is staged then.
@@ -237,6 +239,9 @@ class Isam2Backend:
             extra_uv = np.asarray(mono_uv, dtype=np.float64)
             if extra_uv.shape != (len(extra_ids), 2):
                 raise ValueError(f"mono_uv must be (J, 2), got {extra_uv.shape}")
+        for name, arr in (("landmark_ids", ids), ("mono_ids", extra_ids)):
+            if arr is not None and len(arr) and not (0 <= arr.min() and arr.max() < _MAX_ID):
+                raise ValueError(f"{name} must be in [0, 2**56), got {arr.min()}..{arr.max()}")
         if odometry is not None:
             odometry = check_se3(odometry, f"keyframe {kf_id} odometry", 1e-4)
         guesses = checked_guesses(landmark_guesses)

@@ -395,6 +395,8 @@ def checked_guesses(landmark_guesses: dict[int, np.ndarray] | None) -> dict[int,
     """
     guesses: dict[int, FloatArray] = {}
     for lid, guess in (landmark_guesses or {}).items():
+        if not 0 <= int(lid) < 1 << 56:
+            raise ValueError(f"landmark_guesses has id {lid}; ids must be in [0, 2**56)")
         point = np.asarray(guess, dtype=np.float64)
         if point.size != 3:
             raise ValueError(

@@ -136,7 +136,8 @@ def _first_line(exc: SolverError) -> str:
     """The failure's first line, and the variable it names."""
     text = str(exc).strip()
     line = text.splitlines()[0] if text else type(exc).__name__
-    return line if exc.key is None else f"{line} {gtsam.DefaultKeyFormatter(exc.key)}"
+    name = "" if exc.key is None else gtsam.DefaultKeyFormatter(exc.key)
+    return line if name in line else f"{line} {name}"
 
 
 class _Rebuild:
