@@ -208,6 +208,15 @@ def rss_mb(pid: int) -> float:
     return 0.0
 
 
+def cpu_ticks(pid: int) -> int:
+    """User + system CPU time of `pid` so far, in clock ticks (0 when it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0
+    return int(fields[11]) + int(fields[12])
+
+
 def sample_rss(svc: ServiceProcess, t0: float, stop: threading.Event, out: list) -> None:
     """(seconds since t0, server pid, server RSS MiB, sum of its children's RSS MiB: job
     workers and session processes) every 5 s."""
@@ -222,14 +231,17 @@ def sample_rss(svc: ServiceProcess, t0: float, stop: threading.Event, out: list)
 def faults(svc: ServiceProcess, t0: float, duration: float, notes: list[str]) -> None:
     """SIGKILL one job worker at duration/3, restart the server (SIGTERM, start) at /2."""
     time.sleep(duration / 3)
-    workers = child_pids(svc.proc.pid) if svc.proc else []
-    if workers:
-        os.kill(workers[0], signal.SIGKILL)
-        notes.append(f"t={time.monotonic() - t0:.0f} s: SIGKILL job worker {workers[0]}")
+    # The server's children are its job workers and its sessions' processes; a job worker
+    # lives all along, so it has used far more CPU than any session.
+    children = child_pids(svc.proc.pid) if svc.proc else []
+    if children:
+        worker = max(children, key=cpu_ticks)
+        os.kill(worker, signal.SIGKILL)
+        notes.append(f"t={time.monotonic() - t0:.0f} s: SIGKILL job worker {worker}")
     time.sleep(max(0.0, t0 + duration / 2 - time.monotonic()))
     code = svc.stop(timeout=60)
     t_down = time.monotonic()
-    svc.start(timeout=120)
+    svc.start(timeout=120, same_port=True)
     notes.append(
         f"t={t_down - t0:.0f} s: server restarted (exit {code}, down "
         f"{time.monotonic() - t_down:.1f} s)"
@@ -255,6 +267,7 @@ def audit(svc: ServiceProcess, ledger: Ledger) -> tuple[dict[str, int], Counter[
     """Counts of the final state of every accepted job, `lost` included, and what survived;
     the errors of the failed jobs."""
     counts = {s: 0 for s in (*TERMINAL, "deleted", "lost", "results_ok", "results_missing")}
+    counts["run_again"] = 0
     reasons: Counter[str] = Counter()
     with svc.client(trust_env=False) as client:
         for job_id in ledger.accepted:
@@ -270,6 +283,7 @@ def audit(svc: ServiceProcess, ledger: Ledger) -> tuple[dict[str, int], Counter[
                 continue
             job = r.json()
             counts[job["state"]] += 1
+            counts["run_again"] += job["attempt"] > 1  # interrupted by the restart, re-queued
             if job["state"] == "failed":
                 reasons[job["error"]] += 1
             if job["state"] == "succeeded":
@@ -350,6 +364,7 @@ def main() -> None:
     report("jobs_submitted", len(ledger.accepted))
     for key in ("succeeded", "failed", "canceled", "deleted", "lost"):
         report(f"jobs_{key}", counts[key])
+    report("jobs_run_again_after_the_restart", counts["run_again"])
     for reason, n in reasons.items():
         report("failed_because", f"{n} x {reason}")
     report("uploads_refused", json.dumps(ledger.refused))

@@ -130,14 +130,17 @@ class ServiceProcess:
         kwargs.setdefault("timeout", 120.0)
         return httpx.Client(base_url=self.url, headers=self.headers, **kwargs)
 
-    def start(self, timeout: float = 90.0) -> ServiceProcess:
+    def start(self, timeout: float = 90.0, same_port: bool = False) -> ServiceProcess:
+        """Start the server (again) on a free port, or on the previous one (`same_port`, as a
+        restart keeps the clients' URL)."""
         env = {k: v for k, v in os.environ.items() if not k.startswith("VSLAM_")}
         env.update(self.extra_env)
         if self.token:
             env["VSLAM_API_TOKEN"] = self.token
         if os.environ.get("VSLAM_REQUIRE_DATA"):
             env["VSLAM_REQUIRE_DATA"] = os.environ["VSLAM_REQUIRE_DATA"]
-        self.port = free_port()
+        if not (same_port and self.port):
+            self.port = free_port()
         cmd = [
             sys.executable,
             "-m",
