@@ -41,7 +41,7 @@ def run_sfm_job(task: dict[str, Any], send: Any, should_stop: Any) -> tuple[str,
     from server.options import sfm_options
     from server.uploads import relative_message
     from vslam.io import read_tum, write_euroc
-    from vslam.outputs import atomic_write
+    from vslam.io.atomic import atomic_write
     from vslam.sfm import SfmError, run_sfm
 
     images = Path(task["sequence"])

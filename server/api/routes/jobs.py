@@ -42,7 +42,7 @@ from server.api.deps import (
 from server.api.errors import ERRORS, ApiError, busy, errors_text, invalid, too_many
 from server.auth import authorize_websocket, deny
 from server.models import ErrorBody, JobList, JobMode, JobOut, JobState, job_out, results_kind
-from server.options import LAYOUT_PRESETS, JobOptions, pipeline_config
+from server.options import JobOptions, pipeline_config
 from server.uploads import (
     Limits,
     UploadError,
@@ -56,6 +56,7 @@ from server.uploads import (
     validate_images,
 )
 from server.workers.common import RESULTS_ZIP
+from vslam.config import layout_preset
 
 log = logging.getLogger(__name__)
 
@@ -108,10 +109,10 @@ def _prepare_upload(staging: Path, options: JobOptions, limits: Limits) -> dict[
         frames, _ = open_and_validate(root, options.max_frames)
     except (SequenceError, ValueError) as exc:
         raise ApiError(422, "invalid_sequence", relative_message(str(exc), dest)) from None
-    preset = options.preset or LAYOUT_PRESETS.get(layout, "default")
+    preset = options.preset or layout_preset(layout)
     try:
         pipeline_config(options.model_dump(), preset)
-    except (ValueError, KeyError) as exc:
+    except ValueError as exc:  # ConfigError included
         raise ApiError(422, "bad_options", f"invalid options: {exc}") from None
     return {
         "layout": layout,

@@ -56,7 +56,7 @@ async def create_session(body: SessionCreate, ctx: Ctx, caller: Caller) -> JSONR
     try:
         body.calibration.camera()
         await asyncio.to_thread(pipeline_config, body.model_dump(), body.preset or "default")
-    except (SequenceError, ValueError, KeyError) as exc:
+    except (SequenceError, ValueError) as exc:  # ConfigError is a ValueError
         raise ApiError(422, "bad_calibration", str(exc)) from None
     try:
         session = await ctx.sessions.create(body, owner=caller.name)
