@@ -74,8 +74,9 @@ class BackendConfig(Config):
             lowers the robust cost; needs 10 such observations). iSAM2 linearises a new pose
             once at its guess and takes one step, and sightings are gated at the guess, so a
             poor guess (a front end's VO state, another scale) can leave it diverging. None (the
-            default) refines every monocular guess, and a stereo one only when it fits fewer
-            than half of those landmarks: a stereo keyframe that starts close to the map is
+            default) refines every monocular guess, and a stereo one only when fewer than half
+            of those landmarks reproject within `max_init_reprojection` of their sightings (the
+            gate would refuse most of them): a stereo keyframe that starts close to the map is
             placed well by its first step, and relinearised less when left as it is.
         extra_iterations: extra iSAM2 update() calls after each keyframe (0 = one update).
         evaluate_error: ask iSAM2 for the error before and after each update (costs time).

@@ -90,8 +90,9 @@ def refine_pose_guess(
     """The pose guess refined against known landmarks (pose only, robust), or the guess itself
     when too few are seen or no refinement fits them better.
 
-    With `only_if_poor`, a guess that fits at least half of the landmarks (every residual
-    within three kernel widths) is kept as it is: iSAM2's own step places such a pose well.
+    With `only_if_poor`, a guess whose residuals are within `max_init_reprojection` (the gate
+    sightings pass at staging) for at least half of the landmarks is kept as it is: iSAM2's
+    own step places such a pose well, and the gate would refuse a poorer one's sightings.
     A guess that still fits fewer than half after its refinement is refined from `fallback`
     too (the previous keyframe's pose): a guess metres off is out of the refinement's reach,
     and left there it would drag what it is tied to.
@@ -111,6 +112,11 @@ def refine_pose_guess(
     rig = camera if isinstance(camera, StereoCamera) else StereoCamera(camera, 1.0)
     delta = config.robust_k * config.pixel_sigma
 
+    def residuals(pose: FloatArray) -> FloatArray:
+        """(N,) largest absolute residual (px) of each sighting at `pose` (inf where none)."""
+        res, _ = stereo_residuals(invert_se3(pose), pts, meas3, rig)
+        return np.nan_to_num(np.abs(res), nan=np.inf).max(axis=1)
+
     def score(pose: FloatArray) -> tuple[float, int]:
         """Huber cost and inlier count (every residual within 3 deltas) of `pose`."""
         res, _ = stereo_residuals(invert_se3(pose), pts, meas3, rig)
@@ -120,10 +126,11 @@ def refine_pose_guess(
         cost = np.sum(np.where(a <= delta, 0.5 * a * a, delta * (a - 0.5 * delta)))
         return float(cost), inliers
 
+    gated_in = int(np.sum(residuals(world_from_cam) <= config.max_init_reprojection))
+    if only_if_poor and 2 * gated_in >= len(pts):
+        return world_from_cam  # the gate keeps most sightings: iSAM2's step places it
     best = world_from_cam
     best_cost, best_inliers = score(world_from_cam)
-    if only_if_poor and 2 * best_inliers >= len(pts):
-        return world_from_cam
     for start in (world_from_cam, fallback):
         if start is None or (start is fallback and 2 * best_inliers >= len(pts)):
             continue
