@@ -33,5 +33,5 @@ EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
     CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"]
 
-# Listening on every interface: `vslam serve` refuses to start unless VSLAM_API_TOKEN is set.
+# Listening on every interface: `vslam serve` refuses to start without an API token or key.
 CMD ["vslam", "serve", "--host", "0.0.0.0"]
