@@ -24,6 +24,8 @@ from vslam.types import FloatArray
 
 MEASUREMENT_FACTORS = (gtsam.GenericStereoFactor3D, gtsam.GenericProjectionFactorCal3_S2)
 _POSE_CHR = ord("x")
+# Landmark ids are GTSAM symbol indices: 56 bits.
+MAX_LANDMARK_ID = 1 << 56
 _FIRST_CHR = ord("l")  # a landmark's first variable; "m" for the later ones
 
 

@@ -22,7 +22,14 @@ from numpy.typing import NDArray
 from vslam.backend import recovery
 from vslam.backend.config import BackendConfig
 from vslam.backend.culling import OutlierCuller
-from vslam.backend.graph import Factors, is_pose_key, isam2_params, keyframe_of, pose_groups
+from vslam.backend.graph import (
+    MAX_LANDMARK_ID,
+    Factors,
+    is_pose_key,
+    isam2_params,
+    keyframe_of,
+    pose_groups,
+)
 from vslam.backend.keyframes import (
     KeyframeBook,
     freeze_leaving_window,
@@ -49,7 +56,6 @@ log = logging.getLogger(__name__)
 # finds them covers this many landmarks per update on average (see _remove_far_landmarks).
 _FAR_RETEST_ROUNDS = 3
 _FAR_SWEEP_LANDMARKS = 500
-_MAX_ID = 1 << 56  # landmark ids are GTSAM symbol indices
 # Update reports kept (`Isam2Backend.reports`); `Isam2Backend.stats` counts over the whole run.
 _REPORTS_KEPT = 1000
 
@@ -240,7 +246,11 @@ class Isam2Backend:
             if extra_uv.shape != (len(extra_ids), 2):
                 raise ValueError(f"mono_uv must be (J, 2), got {extra_uv.shape}")
         for name, arr in (("landmark_ids", ids), ("mono_ids", extra_ids)):
-            if arr is not None and len(arr) and not (0 <= arr.min() and arr.max() < _MAX_ID):
+            if (
+                arr is not None
+                and len(arr)
+                and not (0 <= arr.min() and arr.max() < MAX_LANDMARK_ID)
+            ):
                 raise ValueError(f"{name} must be in [0, 2**56), got {arr.min()}..{arr.max()}")
         if odometry is not None:
             odometry = check_se3(odometry, f"keyframe {kf_id} odometry", 1e-4)

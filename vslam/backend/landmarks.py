@@ -16,7 +16,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.backend.config import BackendConfig
-from vslam.backend.graph import MEASUREMENT_FACTORS, Factors, LandmarkKeys, keyframe_of, spread_deg
+from vslam.backend.graph import (
+    MAX_LANDMARK_ID,
+    MEASUREMENT_FACTORS,
+    Factors,
+    LandmarkKeys,
+    keyframe_of,
+    spread_deg,
+)
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.gtsam_adapter import pose3_from_matrix
 from vslam.geometry.se3 import invert_se3
@@ -395,7 +402,7 @@ def checked_guesses(landmark_guesses: dict[int, np.ndarray] | None) -> dict[int,
     """
     guesses: dict[int, FloatArray] = {}
     for lid, guess in (landmark_guesses or {}).items():
-        if not 0 <= int(lid) < 1 << 56:
+        if not 0 <= int(lid) < MAX_LANDMARK_ID:
             raise ValueError(f"landmark_guesses has id {lid}; ids must be in [0, 2**56)")
         point = np.asarray(guess, dtype=np.float64)
         if point.size != 3:
