@@ -33,8 +33,8 @@ from vslam.backend.graph import (
 from vslam.backend.keyframes import (
     KeyframeBook,
     freeze_leaving_window,
+    known_sightings,
     refine_pose_guess,
-    sightings_of_solved,
 )
 from vslam.backend.landmarks import (
     CachedPose,
@@ -217,11 +217,11 @@ class Isam2Backend:
         Returns:
             The number of observations accepted.
         Raises:
-            ValueError: an id already added or not increasing, a negative landmark id, wrongly
-                shaped measurements or
-                landmark guesses, a non-rigid or non-finite odometry, a timestamp that is not
-                finite or goes back, or a first pose guess that is not a finite rigid transform
-                (later ones fall back to the previous pose). Nothing is staged then.
+            ValueError: an id already added or not increasing, a landmark id outside
+                [0, 2**56), wrongly shaped measurements or landmark guesses, a non-rigid or
+                non-finite odometry, a timestamp that is not finite or goes back, or a first pose
+                guess that is not a finite rigid transform (later ones fall back to the previous
+                pose). Nothing is staged then.
         """
         cfg, kfs = self.config, self.kf_book
         kfs.check_id(kf_id)
@@ -276,8 +276,8 @@ class Isam2Backend:
         """The (4, 4) guess refined against the landmarks among the sightings that are solved
         or staged (those staged with an earlier keyframe of this update count too)."""
         known = self._landmark_guess
-        points, rows = sightings_of_solved(ids, meas, self.config.mode == "stereo", known)
-        more_points, more_rows = sightings_of_solved(mono_ids, mono_uv, False, known)
+        points, rows = known_sightings(ids, meas, self.config.mode == "stereo", known)
+        more_points, more_rows = known_sightings(mono_ids, mono_uv, False, known)
         camera = self.stereo if self.stereo is not None else self.pinhole
         order = self.kf_book.order
         previous = self._pose_guess(order[-1]) if order else None

@@ -65,11 +65,9 @@ class KeyframeBook:
         self.order.append(kf_id)
         self.clock[kf_id] = float(len(self.order) - 1)
 
-    def previous_of(
-        self, kf_id: int, present: set[int], key_of: Callable[[int], int]
-    ) -> int | None:
-        """The last keyframe before `kf_id` whose key (`key_of(id)`) is in `present`."""
-        earlier = [k for k in self.order if k < kf_id and key_of(k) in present]
+    def previous_of(self, kf_id: int, present: set[int]) -> int | None:
+        """The last keyframe before `kf_id` whose pose key X(k) is in `present`."""
+        earlier = [k for k in self.order if k < kf_id and X(k) in present]
         return earlier[-1] if earlier else None
 
     @property
@@ -150,16 +148,16 @@ def refine_pose_guess(
     return best
 
 
-def sightings_of_solved(
+def known_sightings(
     ids: NDArray[np.int64] | None,
     meas: FloatArray | None,
     stereo_rows: bool,
     position: Callable[[int], FloatArray | None],
 ) -> tuple[list[FloatArray], list[tuple[float, float, float]]]:
-    """The (3,) positions and (uL, uR, v) rows of the finite sightings of solved landmarks.
+    """The (3,) positions and (uL, uR, v) rows of the finite sightings of known landmarks.
 
-    `position(lid)` gives a solved landmark's position or None; monocular (u, v) sightings get
-    uR = NaN."""
+    `position(lid)` gives a known (solved or staged) landmark's position or None; monocular
+    (u, v) sightings get uR = NaN."""
     points: list[FloatArray] = []
     rows: list[tuple[float, float, float]] = []
     if ids is None or meas is None:

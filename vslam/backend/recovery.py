@@ -203,7 +203,7 @@ class _Rebuild:
         init = values_of(used, self.theta, self.values)
         kf_book = backend.kf_book
         for key in sorted(orphaned - self.new_pose_keys, key=keyframe_of):
-            prev = kf_book.previous_of(keyframe_of(key), used, X)
+            prev = kf_book.previous_of(keyframe_of(key), used)
             if prev is None or not self.theta.exists(key):
                 continue
             if not init.exists(key):
@@ -214,7 +214,7 @@ class _Rebuild:
             )
         for k in self.kfs:
             pose = self.values.atPose3(X(k))
-            prev = kf_book.previous_of(k, used, X)
+            prev = kf_book.previous_of(k, used)
             if prev is not None:
                 keep.add(factors.odometry(X(prev), X(k), init.atPose3(X(prev)).between(pose)))
             else:

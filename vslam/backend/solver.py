@@ -38,7 +38,10 @@ class Solver:
     Args:
         make_params: builds the ISAM2Params (called again for every rebuild).
         fixed_lag: window length in keyframe clock units, or None for full smoothing.
-        qr: whether the parameters factorise with QR (solutions are then checked for blow-ups).
+
+    Attributes:
+        qr: whether the current parameters factorise with QR (solutions are then checked for
+            blow-ups).
     """
 
     def __init__(self, make_params: Callable[[], gtsam.ISAM2Params], fixed_lag: int | None):
