@@ -92,8 +92,6 @@ def rebuild(
     attempts = 0
     tries_left = _ATTEMPTS[stage]
     while True:
-        if stage >= Stage.LANDMARKS and not rebuild_.degenerate_found:
-            culprits |= rebuild_.undetermined_landmarks()
         attempts += 1
         tries_left -= 1
         try:
@@ -115,6 +113,8 @@ def rebuild(
                 ) from last
             stage = Stage(stage + 1)
             tries_left = _ATTEMPTS[stage]
+            if stage == Stage.LANDMARKS:
+                culprits |= rebuild_.undetermined_landmarks()
     kept = set(keep.keyVector())
     for lid in list(new_landmarks):
         if book.key(lid) not in kept:
@@ -161,11 +161,9 @@ class _Rebuild:
         self.kfs = kfs
         self.new_lm_keys = {backend.lm_book.key(lid) for lid in new_landmarks}
         self.new_pose_keys = {X(k) for k in kfs}
-        self.degenerate_found = False
 
     def undetermined_landmarks(self) -> set[int]:
         """Landmarks that their measurements leave undetermined, found all at once."""
-        self.degenerate_found = True
         found = _degenerate_mono_landmarks(
             self.old + self.new, self.theta, self.values, self.backend.config.mono_min_parallax_deg
         )
