@@ -19,23 +19,19 @@ def redact(text: str) -> str:
 
 
 class RedactTokens(logging.Filter):
-    """Masks `token=` query values in a record's message and string arguments (uvicorn's access
-    formatter reads the arguments one by one, so they stay a tuple)."""
+    """Masks `token=` query values in a record's message.
+
+    The message is formatted once, masked, and stored formatted (so handlers do not format it
+    again). uvicorn's access formatter reads the arguments one by one, so there the string
+    arguments are masked in place instead. Masking the format string before formatting would
+    break a call such as `log.info("GET ?token=%s", value)`."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if isinstance(record.msg, str):
-            record.msg = redact(record.msg)
-        if isinstance(record.args, tuple):
-            record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
-        elif isinstance(record.args, dict):
-            record.args = {
-                k: redact(v) if isinstance(v, str) else v for k, v in record.args.items()
-            }
-        if record.args:
-            message = record.getMessage()
-            masked = redact(message)
-            if masked != message and record.name != "uvicorn.access":  # an argument's str()
-                record.msg, record.args = masked, None
+        if record.name == "uvicorn.access":
+            if isinstance(record.args, tuple):
+                record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
+            return True
+        record.msg, record.args = redact(record.getMessage()), None
         return True
 
 
