@@ -232,8 +232,8 @@ class Keyring:
 
         The presented key's hash is compared with every stored hash in constant time (no
         early exit), so neither the timing nor the order reveals which key matched."""
-        keys = self.keys
-        if not self.enabled:
+        keys = self.keys  # reads the file once, and updates _secured
+        if not self._secured:
             return Principal(ADMIN_TENANT, admin=True)
         if not presented:
             return None
