@@ -49,6 +49,7 @@ from service_helpers import (
 from typer.testing import CliRunner
 from websockets.exceptions import InvalidStatus
 
+from server.db import TERMINAL
 from server.sessions import encode_frame
 from server.settings import is_loopback
 from vslam.eval import ate
@@ -57,7 +58,6 @@ from vslam.outputs import OUTPUT_FILES
 
 TOKEN = "test-token-7f3a"
 KITTI_ATE_TOL_M = 0.30
-TERMINAL = {"succeeded", "failed", "canceled"}
 # uvicorn re-raises SIGTERM after its graceful shutdown, so the exit status is -SIGTERM.
 CLEAN_EXIT = (0, -signal.SIGTERM)
 # Limits of the secured test server: small enough to test cheaply, big enough for kitti_seqA.

@@ -31,11 +31,10 @@ from service_helpers import (
 )
 from websockets.exceptions import InvalidStatus
 
-from server.db import JobStore
+from server.db import TERMINAL, JobStore
 from server.sessions import encode_frame
 
 TOKEN = "faults-token-91c2e"
-TERMINAL = {"succeeded", "failed", "canceled"}
 
 
 # ----------------------------------------------------------------------------- the log

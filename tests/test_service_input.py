@@ -15,13 +15,12 @@ import httpx
 import numpy as np
 import pytest
 from sequence_helpers import write_kitti_with_bad_start, write_kitti_with_fx
-from service_helpers import ServiceProcess, wait_for, zip_folder
-from websockets.sync.client import connect
+from service_helpers import ServiceProcess, submit, wait_state, ws_connect, zip_folder
 
+from server.db import TERMINAL
 from server.sessions import encode_frame
 
 TOKEN = "input-token-51c2"
-TERMINAL = {"succeeded", "failed", "canceled"}
 KITTI_CALIBRATION = {
     "fx": 707.0912,
     "fy": 707.0912,
@@ -49,27 +48,8 @@ def client(server: ServiceProcess) -> Iterator[httpx.Client]:
         yield c
 
 
-def submit(client: httpx.Client, data: bytes, options: dict | None = None) -> httpx.Response:
-    form = {"options": json.dumps(options)} if options is not None else None
-    return client.post("/v1/jobs", files={"file": ("s.zip", data, "application/zip")}, data=form)
-
-
 def wait_done(client: httpx.Client, job_id: str) -> dict:
-    return wait_for(
-        lambda: (j := client.get(f"/v1/jobs/{job_id}").json())["state"] in TERMINAL and j,
-        300,
-        f"job {job_id} to end",
-    )
-
-
-def ws_connect(url: str):
-    return connect(
-        url,
-        additional_headers={"Authorization": f"Bearer {TOKEN}"},
-        proxy=None,
-        max_size=None,
-        compression=None,
-    )
+    return wait_state(client, job_id, TERMINAL, timeout=300)
 
 
 def next_reply(ws) -> dict:
@@ -137,7 +117,7 @@ def test_session_frames_before_the_map_are_not_initialised(
         for i in range(6)
     ]
     replies = []
-    with ws_connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
+    with ws_connect(f"{server.ws_url}/v1/sessions/{sid}/stream", TOKEN) as ws:
         assert json.loads(ws.recv(timeout=30))["type"] == "hello"
         for i, (left, right) in enumerate(pairs):
             ws.send(encode_frame(0.1 * i, left, right.read_bytes(), frame=i))
@@ -259,7 +239,7 @@ def test_session_frame_of_100_megapixels_is_a_clean_error(
     r = client.post("/v1/sessions", json={"calibration": KITTI_CALIBRATION})
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
-    with ws_connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
+    with ws_connect(f"{server.ws_url}/v1/sessions/{sid}/stream", TOKEN) as ws:
         json.loads(ws.recv(timeout=30))
         ws.send(encode_frame(0.0, huge_png, huge_png, frame=7))
         msg = next_reply(ws)

@@ -34,6 +34,7 @@ from service_helpers import (
 from typer.testing import CliRunner
 from websockets.exceptions import InvalidStatus
 
+from server.db import TERMINAL
 from server.keys import ApiKeyError, Keyring, hash_key, load_keyring, parse_env, parse_lines
 from server.settings import Settings
 from vslam.cli import app
@@ -45,7 +46,6 @@ CAROL_KEY = "carol-env-key-0b7d"
 OLD_JOB = "00000000000000000000000000000001"
 UNKNOWN_JOB = "0123456789abcdef0123456789abcdef"
 UNKNOWN_SESSION = "fedcba9876543210fedcba9876543210"
-TERMINAL = {"succeeded", "failed", "canceled"}
 
 runner = CliRunner()
 
