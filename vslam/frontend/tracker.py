@@ -290,9 +290,7 @@ class StereoTracker:
         lm, meas = self._triangulate_new(frame, world_from_cam, None, timings)
         if len(lm) < self.config.min_init_landmarks:
             logger.info("frame %d: initialisation failed (%d landmarks)", frame.index, len(lm))
-            if not self._initialized:
-                return self._not_initialized(frame, timings)
-            return self._mark_lost(frame, world_from_cam, 0, 0, timings)
+            return self._unusable(frame, world_from_cam, timings)
         if self._initialized:
             self._segment += 1
         self._initialized = True
