@@ -13,7 +13,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from PIL import Image
 
 from vslam.frames import StereoFrame
 from vslam.geometry.camera import (
@@ -98,6 +97,8 @@ def _max_image_pixels() -> int:
 
 def _header_size(image: Path | bytes) -> tuple[int, int] | None:
     """(width, height) from the image file's header (Pillow reads no pixels), None if unknown."""
+    from PIL import Image  # only on the rare path of an image that failed to decode
+
     source = io.BytesIO(image) if isinstance(image, bytes) else image
     try:
         with warnings.catch_warnings():
