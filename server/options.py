@@ -10,8 +10,6 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-# The preset used for a layout when the job does not name one, as `vslam run` chooses it.
-
 if TYPE_CHECKING:
     from vslam.geometry import StereoCamera
     from vslam.pipeline import PipelineConfig

@@ -38,7 +38,7 @@ def _keys_path(file: Path | None, data_dir: Path | None) -> Path:
 
 def register(app: typer.Typer) -> None:
     """Add the `keys` command group to the `vslam` CLI."""
-    from server.keys import ApiKey, ApiKeyError, check_name, hash_key, new_key, read_file
+    from server.keys import ApiKey, ApiKeyError, hash_key, new_key, read_file
     from server.keys import write_file as write_keys
 
     keys = typer.Typer(
@@ -72,12 +72,11 @@ def register(app: typer.Typer) -> None:
 
         The key alone is printed on stdout (`KEY=$(vslam keys add alice)`); a running server
         picks the new key up from the file without a restart."""
+        key = new_key()
         try:
-            check_name(name)
+            entry = ApiKey(name, hash_key(key), "admin" if admin else "user")  # checks the name
         except ApiKeyError as exc:
             raise fail(str(exc)) from None
-        key = new_key()
-        entry = ApiKey(name, hash_key(key), "admin" if admin else "user")
         if env:
             typer.echo(
                 f"VSLAM_API_KEYS entry of the {entry.role} key of {name!r} (append it, "
