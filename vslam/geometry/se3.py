@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
@@ -25,7 +23,7 @@ def check_poses(poses: np.ndarray, name: str = "poses", atol: float = 1e-6) -> F
     T = np.asarray(poses, dtype=np.float64)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise ValueError(f"{name} must be an (N, 4, 4) array of poses, got shape {T.shape}")
-    _check_rigid(T, name, atol, lambda bad: f" at pose indices {bad[:10].tolist()}")
+    _check_rigid(T, name, atol, indexed=True)
     return T
 
 
@@ -34,14 +32,17 @@ def check_se3(T: np.ndarray, name: str = "pose", atol: float = 1e-6) -> FloatArr
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"{name} must be a (4, 4) matrix, got shape {T.shape}")
-    _check_rigid(T[None], name, atol, lambda bad: "")
+    _check_rigid(T[None], name, atol, indexed=False)
     return T
 
 
-def _check_rigid(
-    T: FloatArray, name: str, atol: float, where: Callable[[NDArray[np.intp]], str]
-) -> None:
-    """Raise ValueError(`name` ... `where(bad indices)`) unless every (4, 4) pose of T is rigid."""
+def _check_rigid(T: FloatArray, name: str, atol: float, indexed: bool) -> None:
+    """Raise ValueError(`name` ...) unless every (4, 4) pose of (N, 4, 4) `T` is rigid; with
+    `indexed`, the message names the first offending pose indices."""
+
+    def where(bad: NDArray[np.intp]) -> str:
+        return f" at pose indices {bad[:10].tolist()}" if indexed else ""
+
     bad = np.flatnonzero(~np.isfinite(T).all(axis=(1, 2)))
     if bad.size:
         raise ValueError(f"{name} has non-finite entries{where(bad)}")
