@@ -87,6 +87,7 @@ def run(
     """Run stereo SLAM on SEQUENCE and write trajectories, map.ply and summary.json to OUT."""
     setup_logging(verbose)
     from vslam.io import SequenceError, detect_layout, open_sequence
+    from vslam.mapio import keyframe_frame_ids
     from vslam.outputs import OUTPUT_FILES, write_outputs
     from vslam.pipeline import PipelineConfig, run_sequence
 
@@ -134,7 +135,7 @@ def run(
             image_names = (
                 [
                     str(Path(left_paths[frame]).resolve().relative_to(sequence.resolve()))
-                    for frame in result.frame_indices[result.keyframe_indices].tolist()
+                    for frame in keyframe_frame_ids(result).tolist()
                 ]
                 if left_paths is not None
                 else None

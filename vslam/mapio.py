@@ -166,7 +166,7 @@ def keyframe_frame_ids(result: PipelineResult) -> NDArray[np.int64]:
     `PipelineResult.keyframe_observations` is keyed by frame index while `keyframe_indices` holds
     rows; the pipeline builds both from the same sorted keyframe list, so the sorted keys line up
     with the rows. A result without observations (or with a different count) falls back to the
-    rows, which equal frame indices for every sequence read from the start.
+    frame index of each row (`frame_indices`; rows themselves when it is absent).
     """
     rows = np.asarray(result.keyframe_indices, dtype=np.int64)
     explicit = getattr(result, "keyframe_frame_ids", None)
@@ -175,7 +175,8 @@ def keyframe_frame_ids(result: PipelineResult) -> NDArray[np.int64]:
     keys = sorted(int(k) for k in result.keyframe_observations)
     if len(keys) == len(rows):
         return np.asarray(keys, dtype=np.int64)
-    return rows.copy()
+    frames = getattr(result, "frame_indices", None)
+    return np.asarray(frames, dtype=np.int64)[rows] if frames is not None else rows.copy()
 
 
 def _camera_to_dict(camera: StereoCamera) -> dict[str, Any]:
