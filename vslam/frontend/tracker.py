@@ -42,7 +42,7 @@ from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["NUMERIC_ERRORS", "FrameResult", "Status", "StereoTracker"]
+__all__ = ["NUMERIC_ERRORS", "StereoTracker"]
 
 
 #: What OpenCV and NumPy raise when an image or the geometry is degenerate (a frame where
@@ -54,8 +54,6 @@ NUMERIC_ERRORS: tuple[type[Exception], ...] = (
     np.linalg.LinAlgError,
     FloatingPointError,
 )
-
-_MAX_KF_HISTORY = 500
 
 
 class StereoTracker:
@@ -86,7 +84,7 @@ class StereoTracker:
         self._lost_count = 0
         self._landmarks = LandmarkTable.empty()
         self._prev_img: NDArray[np.uint8] | None = None
-        self._poses = PoseHistory(_MAX_KF_HISTORY)
+        self._poses = PoseHistory()
         self._kf_num = 0  # active landmarks at the last keyframe
         self._fail_counts = (0, 0)
 

@@ -16,7 +16,8 @@ from vslam.viewer.config import ViewerConfig
 from vslam.viewer.hooks import live_viewer, tap_images
 from vslam.viewer.model import MapModel, RunStatus
 from vslam.viewer.replay import RunRecord, read_run, replay_viewer
-from vslam.viewer.viewer import SlamViewer, ViewerStats, keyframe_node_name
+from vslam.viewer.scene import keyframe_node_name
+from vslam.viewer.viewer import SlamViewer, ViewerStats
 
 __all__ = [
     "MapModel",

@@ -27,7 +27,7 @@ from vslam.pipeline.events import Event, KeyframeAdded
 from vslam.types import FloatArray
 from vslam.viewer.config import COLOR_MODES, ViewerConfig
 from vslam.viewer.model import MapModel, RunStatus
-from vslam.viewer.scene import SceneDrawer, keyframe_node_name
+from vslam.viewer.scene import SceneDrawer
 from vslam.viewer.viser_adapter import (
     frustum_fov_aspect,
     overview_view,
@@ -38,7 +38,7 @@ from vslam.viewer.viser_adapter import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SlamViewer", "ViewerStats", "keyframe_node_name"]
+__all__ = ["SlamViewer", "ViewerStats"]
 
 
 @dataclass(frozen=True)
