@@ -19,7 +19,7 @@ from server.api.routes import health, jobs, sessions, viewers
 from server.db import JobStore
 from server.events import EventHub
 from server.jobs import JobManager
-from server.keys import load_keyring
+from server.keys import Keyring, load_keyring
 from server.sessions import SessionManager
 from server.settings import Settings
 from server.uploads import remove_tree
@@ -28,14 +28,16 @@ from server.viewers import ViewerRegistry
 log = logging.getLogger(__name__)
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, keyring: Keyring | None = None) -> FastAPI:
     """The service as an ASGI app. Worker processes start with the app's lifespan.
+
+    `keyring` is the settings' keys, when the caller has loaded them already.
 
     Raises:
         server.keys.ApiKeyError: the API keys configured are malformed.
     """
     settings = settings or Settings()
-    keyring = load_keyring(settings)
+    keyring = keyring or load_keyring(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -64,7 +64,8 @@ def register(app: typer.Typer) -> None:
         except ValidationError as exc:
             raise fail(f"invalid settings: {exc}") from None
         try:
-            secured = load_keyring(settings).enabled
+            keyring = load_keyring(settings)
+            secured = keyring.enabled
         except ApiKeyError as exc:
             raise fail(str(exc)) from None
         if not is_loopback(settings.host) and not secured and not insecure:
@@ -87,7 +88,7 @@ def register(app: typer.Typer) -> None:
         from server.app import create_app
 
         uvicorn.run(
-            create_app(settings),
+            create_app(settings, keyring),
             log_config=logging_config,
             host=settings.host,
             port=settings.port,
