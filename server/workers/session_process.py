@@ -45,31 +45,23 @@ def _check_size(frame: int, left: np.ndarray, right: np.ndarray, width: int, hei
 
 
 def _snapshot(pipeline: Any, what: str, processed: int) -> bytes:
-    from vslam.io import write_euroc, write_kitti, write_ply, write_tum
+    from vslam.io import trajectory_bytes, write_ply
 
+    if processed == 0:
+        poses = np.zeros((0, 4, 4))
+        stamps = np.zeros(0)
+        points = np.zeros((0, 3))
+        grey = np.zeros(0, dtype=np.uint8)
+    else:
+        result = pipeline.finish(complete=False)
+        poses, stamps = result.world_from_cam, result.timestamps
+        finite = np.isfinite(result.landmarks).all(axis=1)
+        points, grey = result.landmarks[finite], result.landmark_colors[finite]
+    if what != "map":
+        return trajectory_bytes(what, poses, stamps)  # ValueError for an unknown one
     with tempfile.TemporaryDirectory(prefix="vslam-session-") as tmp:
-        path = Path(tmp) / "out"
-        if processed == 0:
-            poses = np.zeros((0, 4, 4))
-            stamps = np.zeros(0)
-            points = np.zeros((0, 3))
-            grey = np.zeros(0, dtype=np.uint8)
-        else:
-            result = pipeline.finish(complete=False)
-            poses, stamps = result.world_from_cam, result.timestamps
-            finite = np.isfinite(result.landmarks).all(axis=1)
-            points, grey = result.landmarks[finite], result.landmark_colors[finite]
-        if what == "tum":
-            write_tum(path, poses, stamps)
-        elif what == "kitti":
-            write_kitti(path, poses)
-        elif what == "euroc":
-            write_euroc(path, poses, stamps)
-        elif what == "map":
-            colors = np.repeat(grey[:, None], 3, axis=1).astype(np.uint8)
-            write_ply(path, points, colors)
-        else:
-            raise ValueError(f"unknown snapshot {what!r}")
+        path = Path(tmp) / "map.ply"
+        write_ply(path, points, np.repeat(grey[:, None], 3, axis=1).astype(np.uint8))
         return path.read_bytes()
 
 

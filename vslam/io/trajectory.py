@@ -7,6 +7,7 @@ timestamps in seconds. Malformed lines raise TrajectoryFormatError naming file a
 from __future__ import annotations
 
 import logging
+import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -226,6 +227,22 @@ def write_euroc(path: str | Path, poses: np.ndarray, timestamps: np.ndarray) -> 
         )
     p.write_text("\n".join(lines) + "\n", encoding="utf-8")
     logger.debug("wrote %d EuRoC poses to %s", T.shape[0], p)
+
+
+def trajectory_bytes(format: str, poses: np.ndarray, timestamps: np.ndarray) -> bytes:  # noqa: A002
+    """The file that `write_tum`, `write_kitti` or `write_euroc` writes, as bytes (`format`:
+    "tum", "kitti" or "euroc"; poses (N, 4, 4) world_from_cam, timestamps (N,) seconds)."""
+    writers = {
+        "tum": lambda p: write_tum(p, poses, timestamps),
+        "kitti": lambda p: write_kitti(p, poses),
+        "euroc": lambda p: write_euroc(p, poses, timestamps),
+    }
+    if format not in writers:
+        raise ValueError(f"unknown trajectory format {format!r}; choose one of {sorted(writers)}")
+    with tempfile.TemporaryDirectory(prefix="vslam-trajectory-") as tmp:
+        path = Path(tmp) / f"trajectory.{format}"
+        writers[format](path)
+        return path.read_bytes()
 
 
 def read_euroc(path: str | Path) -> Trajectory:

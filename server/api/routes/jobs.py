@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
-import tempfile
 import uuid
 from contextlib import suppress
 from functools import partial
@@ -382,16 +381,10 @@ def job_trajectory(
 
 def _keyframes_as(path: Path, format: str) -> bytes:  # noqa: A002
     """The keyframe trajectory of `path` (TUM) written as `format` ("kitti" or "euroc")."""
-    from vslam.io import read_tum, write_euroc, write_kitti
+    from vslam.io import read_tum, trajectory_bytes
 
     trajectory = read_tum(path)
-    with tempfile.TemporaryDirectory(prefix="vslam-keyframes-") as tmp:
-        out = Path(tmp) / "keyframes"
-        if format == "kitti":
-            write_kitti(out, trajectory.poses)
-        else:
-            write_euroc(out, trajectory.poses, trajectory.timestamps)
-        return out.read_bytes()
+    return trajectory_bytes(format, trajectory.poses, trajectory.timestamps)
 
 
 @router.get("/{job_id}/map.ply", response_class=FileResponse, responses=_RESULT_ERRORS)
