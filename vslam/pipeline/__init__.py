@@ -5,7 +5,10 @@ from vslam.pipeline.events import (
     EventBus,
     FrameTracked,
     KeyframeAdded,
+    LoopClosed,
     MapUpdated,
+    RelocalizationFailed,
+    Relocalized,
     TrackingLost,
 )
 from vslam.pipeline.pipeline import (
@@ -21,11 +24,14 @@ __all__ = [
     "EventBus",
     "FrameTracked",
     "KeyframeAdded",
+    "LoopClosed",
     "MapUpdated",
     "NoMapError",
     "Pipeline",
     "PipelineConfig",
     "PipelineResult",
+    "RelocalizationFailed",
+    "Relocalized",
     "TrackingLost",
     "run_sequence",
 ]

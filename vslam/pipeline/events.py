@@ -80,7 +80,82 @@ class TrackingLost:
     reason: str = ""
 
 
-Event = FrameTracked | KeyframeAdded | MapUpdated | TrackingLost
+@dataclass(frozen=True)
+class LoopClosed:
+    """A verified loop closure entered the back end.
+
+    The keyframe poses it moved are the back end's estimate right after the loop-closing
+    update; a `MapUpdated` with the moved landmarks may follow.
+
+    Attributes:
+        query_index: frame index of the current keyframe.
+        match_index: frame index of the earlier keyframe it was matched to.
+        num_inliers: PnP inliers of the geometric verification.
+        num_fused: landmarks fused with their earlier duplicates.
+        correction_m: how far the query keyframe moved, metres.
+        correction_deg: how much the query keyframe rotated, degrees.
+        keyframe_poses: {frame index: (4, 4) float64 world_from_cam} of every keyframe the
+            closure moved.
+        update_ms: duration of the loop-closing back-end update, milliseconds.
+        method: "isam2" (incremental update) or "pose_graph" (Pose3 graph optimisation).
+    """
+
+    query_index: int
+    match_index: int
+    num_inliers: int
+    num_fused: int
+    correction_m: float
+    correction_deg: float
+    keyframe_poses: dict[int, FloatArray]
+    update_ms: float
+    method: str
+
+
+@dataclass(frozen=True)
+class Relocalized:
+    """Tracking was lost and the frame was localised again in the existing map.
+
+    Attributes:
+        index: frame index. timestamp: seconds.
+        world_from_cam: (4, 4) float64 pose of the left camera found in the map.
+        match_index: frame index of the keyframe it was localised against.
+        num_inliers: PnP inliers of the localisation.
+        attempts: frames tried since the loss (1 = the first lost frame's successor).
+    """
+
+    index: int
+    timestamp: float
+    world_from_cam: FloatArray
+    match_index: int
+    num_inliers: int
+    attempts: int
+
+
+@dataclass(frozen=True)
+class RelocalizationFailed:
+    """A lost frame could not be localised in the map yet; the next frame tries again.
+
+    Attributes:
+        index: frame index. timestamp: seconds.
+        attempts: frames tried since the loss, this one included.
+        reason: why it failed (e.g. no place candidate, too few PnP inliers).
+    """
+
+    index: int
+    timestamp: float
+    attempts: int
+    reason: str
+
+
+Event = (
+    FrameTracked
+    | KeyframeAdded
+    | MapUpdated
+    | TrackingLost
+    | LoopClosed
+    | Relocalized
+    | RelocalizationFailed
+)
 Subscriber = Callable[[Event], None]
 
 
