@@ -17,6 +17,7 @@ from vslam.frontend import FrameResult, FrontendConfig, StereoTracker
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import invert_se3
 from vslam.io.errors import SequenceError
+from vslam.map import SlamMap
 from vslam.pipeline.events import (
     EventBus,
     FrameTracked,
@@ -123,6 +124,8 @@ class PipelineResult:
         frame_indices: (N,) int64 frame index (`StereoFrame.index`) of every row; empty when
             built without it, then filled with 0..N-1.
         uninitialized_frames: indices of the frames before the map started (no pose).
+        slam_map: the persistent map (keyframes with descriptors, landmarks, covisibility) with
+            the final poses and positions, for saving and reuse; None when not kept.
     """
 
     camera: StereoCamera
@@ -142,6 +145,7 @@ class PipelineResult:
     )
     frame_indices: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     uninitialized_frames: list[int] = field(default_factory=list)
+    slam_map: SlamMap | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         n = len(self.timestamps)
