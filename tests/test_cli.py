@@ -404,6 +404,47 @@ def test_demo_missing_sequence_fails_cleanly(tmp_path: Path) -> None:
     assert_failed(result, "does not exist")
 
 
+# ----------------------------------------------------------------------------- variant
+def test_variant_there_and_back_and_blackout(tmp_path: Path) -> None:
+    out = tmp_path / "tab"
+    result = invoke("variant", DEFAULT_SAMPLE, out, "--there-and-back", "--step", 4, "--seed", 1)
+    assert result.exit_code == 0, result.output
+    assert f"50 stereo frames to {out}/" in result.stdout  # step 4: 40 + 10 frames
+    seq = open_sequence(out)
+    meta = json.loads((out / "variant.json").read_text())
+    assert len(seq) == 50 and meta["source_index"][-1] == 0 and sum(meta["is_return"]) == 10
+    assert seq.groundtruth is not None
+    assert np.allclose(seq.groundtruth[-1], open_sequence(DEFAULT_SAMPLE).groundtruth[0], atol=1e-6)
+
+    result = invoke("variant", DEFAULT_SAMPLE, out, "--blackout", "12:3")
+    assert_failed(result, "--overwrite")
+    result = invoke("variant", DEFAULT_SAMPLE, out, "--blackout", "12:3", "--overwrite")
+    assert result.exit_code == 0, result.output
+    seq = open_sequence(out)
+    assert len(seq) == 40 and not seq.frame(14).left.any() and seq.frame(15).left.any()
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        ((), "exactly one of"),
+        (("--there-and-back", "--blackout", "3"), "exactly one of"),
+        (("--blackout", "x:2"), "START:COUNT"),
+        (("--blackout", "38:5"), "does not fit"),
+    ],
+)
+def test_variant_bad_arguments_fail_cleanly(tmp_path: Path, args: tuple, fragment: str) -> None:
+    result = invoke("variant", DEFAULT_SAMPLE, tmp_path / "v", *args)
+    assert_failed(result, fragment)
+    assert not (tmp_path / "v").exists()
+
+
+def test_variant_of_a_missing_sequence_fails_cleanly(tmp_path: Path) -> None:
+    result = invoke("variant", tmp_path / "nothing", tmp_path / "v", "--there-and-back")
+    assert_failed(result, "nothing")
+    assert not (tmp_path / "v").exists()
+
+
 # ----------------------------------------------------------------------------- real data
 @pytest.mark.data
 def test_run_kitti_seq_a(kitti_seq_a: Path, tmp_path: Path) -> None:

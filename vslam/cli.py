@@ -301,6 +301,7 @@ COMMAND_MODULES = (
     "vslam.commands.view",
     "vslam.commands.export",
     "vslam.commands.sfm",
+    "vslam.commands.variant",
 )
 
 
