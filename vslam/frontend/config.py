@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from vslam.config import Config, ConfigError, lookup_preset
+from vslam.frontend.local_map import LocalMapConfig
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,9 @@ class FrontendConfig(Config):
         num_threads: ``cv2.setNumThreads`` value applied by the tracker (``None`` leaves it).
         max_lost_retrack: after a lost frame, try re-tracking the last good frame's landmarks for
             this many frames before starting a new map segment.
+
+    Local map (``local_map.py``):
+        local_map: how keyframes search the covisible keyframes' landmarks KLT lost.
     """
 
     # features
@@ -133,6 +137,8 @@ class FrontendConfig(Config):
     # misc
     num_threads: int | None = None
     max_lost_retrack: int = 3
+    # local map
+    local_map: LocalMapConfig = field(default_factory=LocalMapConfig)
 
     def __post_init__(self) -> None:
         for name in ("stereo_win", "klt_win"):

@@ -62,6 +62,11 @@ class LandmarkTable:
     def copy(self) -> LandmarkTable:
         return self.subset(slice(None))
 
+    def sorted(self) -> LandmarkTable:
+        """The table in increasing id order (re-found landmarks have older ids)."""
+        order = np.argsort(self.ids, kind="stable")
+        return self.subset(order)
+
     def fuse(
         self,
         meas: FloatArray,

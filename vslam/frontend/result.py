@@ -20,6 +20,10 @@ def _ids(n: int = 0) -> NDArray[np.int64]:
     return np.zeros(n, np.int64)
 
 
+def _desc() -> NDArray[np.uint8]:
+    return np.zeros((0, 32), np.uint8)
+
+
 @dataclass(frozen=True)
 class FrameResult:
     """Front-end output for one frame.
@@ -39,8 +43,10 @@ class FrameResult:
         observation_ids: (K,) int64 landmark ids with a stereo measurement in this keyframe
             (tracked inliers with a valid right match, then the new landmarks).
         observations: (K, 3) float64 (uL, uR, v) px, rows matching ``observation_ids``.
+        observation_descriptors: (K, 32) uint8 upright ORB descriptors of those observations.
         mono_ids: (J,) int64 tracked inliers of this keyframe without a valid right match.
         mono_uv: (J, 2) float64 their left-image (u, v) px.
+        mono_descriptors: (J, 32) uint8 their descriptors.
         new_landmark_ids: (M,) int64 landmarks created at this keyframe (unique, increasing,
             never reused; a subset of ``observation_ids``).
         new_landmark_positions: (M, 3) float64 their world positions, metres.
@@ -52,6 +58,8 @@ class FrameResult:
             prior that joins the new map segment); None otherwise.
         segment: map segment counter, incremented at every re-initialisation.
         num_landmarks: active landmarks after this frame.
+        num_refound: landmarks of the local map found again at this keyframe (observed under
+            their old ids, not new).
     """
 
     index: int
@@ -66,6 +74,8 @@ class FrameResult:
     observations: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     mono_ids: NDArray[np.int64] = field(default_factory=_ids)
     mono_uv: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+    observation_descriptors: NDArray[np.uint8] = field(default_factory=lambda: _desc())
+    mono_descriptors: NDArray[np.uint8] = field(default_factory=lambda: _desc())
     new_landmark_ids: NDArray[np.int64] = field(default_factory=_ids)
     new_landmark_positions: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     keyframe_reason: str = ""
@@ -73,6 +83,7 @@ class FrameResult:
     previous_keyframe_from_cam: FloatArray | None = None
     segment: int = 0
     num_landmarks: int = 0
+    num_refound: int = 0
 
     @property
     def cam_from_world(self) -> FloatArray | None:

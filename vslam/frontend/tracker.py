@@ -27,9 +27,11 @@ from numpy.typing import NDArray
 
 from vslam.frames import StereoFrame
 from vslam.frontend.config import FrontendConfig
+from vslam.frontend.descriptors import OrbDescriber
 from vslam.frontend.features import detect_features
 from vslam.frontend.keyframes import KeyframePolicy
 from vslam.frontend.landmark_table import LandmarkTable, stereo_weight
+from vslam.frontend.local_map import match_local_map
 from vslam.frontend.pose import estimate_pose
 from vslam.frontend.pose_history import PoseHistory
 from vslam.frontend.result import FrameResult, Status
@@ -38,6 +40,7 @@ from vslam.frontend.tracking import predict_pixels, track_features
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.resection import refine_pose, stereo_residuals
 from vslam.geometry.se3 import invert_se3, transform_points
+from vslam.map.landmarks import MapPoints
 from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
@@ -87,6 +90,8 @@ class StereoTracker:
         self._poses = PoseHistory()
         self._kf_num = 0  # active landmarks at the last keyframe
         self._fail_counts = (0, 0)
+        self._describer = OrbDescriber()
+        self._local_map = MapPoints.empty()
 
     # ------------------------------------------------------------------ properties
     @property
@@ -277,6 +282,45 @@ class StereoTracker:
         )
         return lm, meas
 
+    def _refind(
+        self,
+        frame: StereoFrame,
+        world_from_cam: FloatArray,
+        new_lm: LandmarkTable,
+        new_meas: FloatArray,
+        active: NDArray[np.int64],
+        timings: dict[str, float],
+    ) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+        """Descriptors of a keyframe's new corners; relabel those that re-find local-map
+        landmarks (not in `active`) with the landmark's id and map position, in place.
+
+        Returns the (M, 32) descriptors and the (M,) mask of re-found rows.
+        """
+        t = time.perf_counter()
+        desc = self._describer.compute(frame.left, new_lm.px)
+        refound = np.zeros(len(new_lm), bool)
+        cfg = self.config.local_map
+        points = self._local_map
+        if cfg.enabled and len(points) and len(new_lm):
+            free = ~np.isin(points.ids, active)
+            c_rows, m_rows = match_local_map(
+                world_from_cam,
+                self.camera,
+                points.positions[free],
+                points.descriptors[free],
+                new_meas,
+                desc,
+                cfg,
+                self.config.max_depth(self.camera.baseline),
+            )
+            if c_rows.size:
+                new_lm.ids[c_rows] = points.ids[free][m_rows]
+                new_lm.pos[c_rows] = points.positions[free][m_rows]
+                new_lm.born[c_rows] = -1
+                refound[c_rows] = True
+        timings["local_map"] = timings.get("local_map", 0.0) + (time.perf_counter() - t) * 1e3
+        return desc, refound
+
     def _initialize(
         self,
         frame: StereoFrame,
@@ -289,11 +333,14 @@ class StereoTracker:
         if len(lm) < self.config.min_init_landmarks:
             logger.info("frame %d: initialisation failed (%d landmarks)", frame.index, len(lm))
             return self._unusable(frame, world_from_cam, timings)
-        if self._initialized:
+        desc, refound = self._refind(
+            frame, world_from_cam, lm, meas, np.zeros(0, np.int64), timings
+        )
+        if self._initialized and status == "reinitialized":
             self._segment += 1
         self._initialized = True
         self._lost_count = 0
-        self._landmarks = lm
+        self._landmarks = lm.sorted()
         self._prev_img = frame.left.copy()
         self._poses.push(world_from_cam, frame.timestamp)
         prev_kf, odom = self._set_keyframe(frame.index, world_from_cam)
@@ -309,8 +356,10 @@ class StereoTracker:
             timings_ms=timings,
             observation_ids=lm.ids.copy(),
             observations=meas,
-            new_landmark_ids=lm.ids.copy(),
-            new_landmark_positions=lm.pos.copy(),
+            observation_descriptors=desc,
+            new_landmark_ids=lm.ids[~refound].copy(),
+            new_landmark_positions=lm.pos[~refound].copy(),
+            num_refound=int(refound.sum()),
             keyframe_reason=status,
             previous_keyframe_index=prev_kf,
             previous_keyframe_from_cam=odom,
@@ -420,15 +469,20 @@ class StereoTracker:
             if cfg.landmark_fusion:
                 kept.fuse(meas, has_r, pose, cam, cfg.min_landmark_depth)
             new_lm, new_meas = self._triangulate_new(frame, pose, kept.px, timings)
+            new_desc, refound = self._refind(frame, pose, new_lm, new_meas, kept.ids, timings)
+            kept_desc = self._describer.compute(frame.left, kept.px)
             result_kwargs = dict(
                 observation_ids=np.concatenate([kept.ids[has_r], new_lm.ids]),
                 observations=np.concatenate([meas[has_r], new_meas]),
+                observation_descriptors=np.concatenate([kept_desc[has_r], new_desc]),
                 mono_ids=kept.ids[~has_r].copy(),
                 mono_uv=meas[~has_r][:, [0, 2]].copy(),
-                new_landmark_ids=new_lm.ids.copy(),
-                new_landmark_positions=new_lm.pos.copy(),
+                mono_descriptors=kept_desc[~has_r],
+                new_landmark_ids=new_lm.ids[~refound].copy(),
+                new_landmark_positions=new_lm.pos[~refound].copy(),
+                num_refound=int(refound.sum()),
             )
-            kept = kept.extend(new_lm)
+            kept = kept.extend(new_lm).sorted()
         self._landmarks = kept
         self._prev_img = frame.left.copy()
         self._lost_count = 0
@@ -475,7 +529,12 @@ class StereoTracker:
         )
         return sm.measurements, sm.valid
 
-    # ------------------------------------------------------------------ back-end interface
+    # ------------------------------------------------------------------ map interface
+    def set_local_map(self, points: MapPoints) -> None:
+        """The landmarks to search for at the next keyframe (those of the keyframes covisible
+        with the newest one): ids, world positions (metres) and descriptors."""
+        self._local_map = points
+
     def update_map(
         self,
         world_from_cam_by_frame: Mapping[int, np.ndarray] | np.ndarray | None = None,

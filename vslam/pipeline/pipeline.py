@@ -26,6 +26,7 @@ from vslam.pipeline.events import (
     Subscriber,
     TrackingLost,
 )
+from vslam.pipeline.mapping import Mapper, Revision
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
@@ -175,7 +176,7 @@ class Pipeline:
         self._kf_poses: dict[int, FloatArray] = {}  # latest pose of each keyframe
         self._kf_obs: dict[int, tuple[NDArray[np.int64], FloatArray]] = {}
         self._landmark_color: dict[int, int] = {}
-        self._vo_landmarks: dict[int, FloatArray] = {}
+        self.mapper = Mapper(self.backend, None, self.config.revise_window)
         self._timings: dict[str, float] = {}
         self._t_start: float | None = None
         self._processing_s = 0.0
@@ -214,19 +215,7 @@ class Pipeline:
             self._emit_tracked(result, None)
             return result
         if result.is_keyframe:
-            self._kf_poses[result.index] = result.world_from_cam.copy()
-            self._kf_obs[result.index] = (result.observation_ids, result.observations)
-            self._remember_colors(frame, result)
-            for lid, pos in zip(
-                result.new_landmark_ids.tolist(), result.new_landmark_positions, strict=True
-            ):
-                self._vo_landmarks[lid] = pos
-            if self.backend is not None:
-                t_be = time.perf_counter()
-                self._backend_step(result)
-                self._timings["backend"] = self._timings.get("backend", 0.0) + 1e3 * (
-                    time.perf_counter() - t_be
-                )
+            self._keyframe(frame, result)
         if result.is_keyframe:
             # A keyframe is its own reference: it follows every revision of its back-end pose.
             kf, kf_from_cam = result.index, np.eye(4)
@@ -270,37 +259,28 @@ class Pipeline:
         for lid, g in zip(ids.tolist(), grey.tolist(), strict=True):
             self._landmark_color.setdefault(lid, g)
 
-    def _backend_step(self, result: FrameResult) -> None:
-        assert self.backend is not None
-        backend = self.backend
-        guesses = dict(
-            zip(result.new_landmark_ids.tolist(), result.new_landmark_positions, strict=True)
-        )
-        odometry = None
-        if (
-            result.status in ("reinitialized", "lost")
-            and result.previous_keyframe_from_cam is not None
-        ):
-            odometry = result.previous_keyframe_from_cam
-        accepted = backend.add_keyframe(
-            result.index,
-            result.world_from_cam,
-            result.observation_ids,
-            result.observations,
-            mono_ids=result.mono_ids,
-            mono_uv=result.mono_uv,
-            landmark_guesses=guesses,
-            timestamp=result.timestamp,
-            odometry=odometry,
-        )
-        report = backend.update()
-        revised = backend.recent_poses(self.config.revise_window)
+    def _keyframe(self, frame: StereoFrame, result: FrameResult) -> None:
+        """Map a keyframe, apply the back end's revision, give the tracker its local map."""
+        assert result.world_from_cam is not None
+        self._kf_poses[result.index] = result.world_from_cam.copy()
+        self._kf_obs[result.index] = (result.observation_ids, result.observations)
+        self._remember_colors(frame, result)
+        t_be = time.perf_counter()
+        revision = self.mapper.add_keyframe(result, self.tracker.landmark_ids)
+        if self.backend is not None:
+            self._timings["backend"] = self._timings.get("backend", 0.0) + 1e3 * (
+                time.perf_counter() - t_be
+            )
+            self._apply(result, revision)
+        self.tracker.set_local_map(self.mapper.local_map(result.index, self.tracker.landmark_ids))
+
+    def _apply(self, result: FrameResult, revision: Revision) -> None:
+        """Push a back-end revision to the tracker and the subscribers."""
+        assert result.world_from_cam is not None
+        revised, positions = revision.keyframe_poses, revision.landmarks
         self._kf_poses.update(revised)
-        active = self.tracker.landmark_ids
-        positions = backend.landmark_positions(active)
-        rejected = [lid for lid in result.new_landmark_ids.tolist() if lid not in positions]
-        if rejected:
-            self.tracker.remove_landmarks(np.asarray(rejected, dtype=np.int64))
+        if len(revision.rejected):
+            self.tracker.remove_landmarks(revision.rejected)
         self.tracker.update_map(revised, positions)
         ids = np.fromiter(positions.keys(), dtype=np.int64, count=len(positions))
         pts = np.array(list(positions.values()), dtype=np.float64).reshape(-1, 3)
@@ -308,12 +288,13 @@ class Pipeline:
             KeyframeAdded(
                 result.index,
                 revised.get(result.index, result.world_from_cam),
-                accepted,
+                revision.accepted,
                 result.new_landmark_ids,
                 result.new_landmark_positions,
             )
         )
-        self.events.emit(MapUpdated(revised, ids, pts, report.duration_ms))
+        update_ms = revision.report.duration_ms if revision.report is not None else 0.0
+        self.events.emit(MapUpdated(revised, ids, pts, update_ms))
 
     # ------------------------------------------------------------------ whole runs
     def run(
@@ -388,12 +369,14 @@ class Pipeline:
         if self.backend is not None and self.config.final_iterations and complete:
             self.backend.optimize_more(self.config.final_iterations)
         kf_poses = dict(self._kf_poses)
+        kf_poses.update(self.mapper.final_poses())
         if self.backend is not None:
-            kf_poses.update(self.backend.poses())
             ids, pts = self.backend.landmarks()
+            self.mapper.map.set_landmarks(ids, pts)
         else:
-            ids = np.array(sorted(self._vo_landmarks), dtype=np.int64)
-            pts = np.array([self._vo_landmarks[i] for i in ids.tolist()]).reshape(-1, 3)
+            positions = self.mapper.map.landmarks.position
+            ids = np.array(sorted(positions), dtype=np.int64)
+            pts = np.array([positions[i] for i in ids.tolist()]).reshape(-1, 3)
         posed = [rec for rec in self._frames if rec.kf_from_cam is not None]
         n = len(posed)
         poses = np.empty((n, 4, 4))
@@ -424,6 +407,7 @@ class Pipeline:
             },
             frame_indices=np.array([r.index for r in posed], dtype=np.int64),
             uninitialized_frames=[r.index for r in self._frames if r.kf_from_cam is None],
+            slam_map=self.mapper.map,
         )
 
 

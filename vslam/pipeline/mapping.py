@@ -1,0 +1,149 @@
+"""Keyframes into the back end and the persistent map; revisions back out.
+
+`Mapper` is the mapping side of the pipeline: it hands each keyframe to iSAM2 (when the back end
+is on), records it in the `SlamMap` with its descriptors, writes the back end's revised poses
+and positions into the map, and answers the tracker's question "which landmarks should the next
+keyframe look for?" (the local map). It holds no tracking state, so it can later run apart from
+the tracker.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vslam.backend import Isam2Backend, UpdateReport
+from vslam.frontend import FrameResult
+from vslam.map import MapKeyframe, MapPoints, SlamMap
+from vslam.types import FloatArray
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Mapper", "Revision", "keyframe_record"]
+
+
+@dataclass
+class Revision:
+    """What one keyframe changed in the map.
+
+    Attributes:
+        keyframe_poses: {frame index: (4, 4) world_from_cam} of the revised keyframes.
+        landmarks: {id: (3,) world metres} revised positions of the landmarks asked about.
+        rejected: (R,) int64 landmarks of this keyframe the back end refused.
+        accepted: measurements the back end took for this keyframe (all, without back end).
+        report: the back end's update report (None without back end).
+    """
+
+    keyframe_poses: dict[int, FloatArray]
+    landmarks: dict[int, FloatArray]
+    rejected: NDArray[np.int64]
+    accepted: int
+    report: UpdateReport | None = None
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+def keyframe_record(result: FrameResult) -> MapKeyframe:
+    """The map's record of a keyframe result: stereo then monocular observations."""
+    assert result.world_from_cam is not None
+    mono = np.full((len(result.mono_ids), 3), np.nan)
+    if len(result.mono_ids):
+        mono[:, 0] = result.mono_uv[:, 0]
+        mono[:, 2] = result.mono_uv[:, 1]
+    return MapKeyframe(
+        id=result.index,
+        timestamp=result.timestamp,
+        world_from_cam=result.world_from_cam.copy(),
+        landmark_ids=np.concatenate([result.observation_ids, result.mono_ids]).astype(np.int64),
+        measurements=np.concatenate([result.observations, mono]),
+        descriptors=np.concatenate([result.observation_descriptors, result.mono_descriptors]),
+    )
+
+
+class Mapper:
+    """The back end (optional) and the persistent map, fed one keyframe at a time.
+
+    Args:
+        backend: iSAM2 back end, or None for visual odometry (the map then keeps the front end's
+            poses and triangulations).
+        slam_map: the map to grow (e.g. a saved map being reused); a new one by default.
+        revise_window: most recent keyframes read back after each update.
+        local_keyframes: covisible keyframes whose landmarks form the local map.
+    """
+
+    def __init__(
+        self,
+        backend: Isam2Backend | None,
+        slam_map: SlamMap | None = None,
+        revise_window: int = 10,
+        local_keyframes: int = 10,
+    ) -> None:
+        self.backend = backend
+        self.map = slam_map if slam_map is not None else SlamMap()
+        self.revise_window = revise_window
+        self.local_keyframes = local_keyframes
+
+    def add_keyframe(self, result: FrameResult, active_ids: NDArray[np.int64]) -> Revision:
+        """Map a keyframe; `active_ids` (A,) are the tracker's active landmarks whose revised
+        positions it wants back."""
+        record = keyframe_record(result)
+        new_ids = result.new_landmark_ids.tolist()
+        new = dict(zip(new_ids, result.new_landmark_positions, strict=True))
+        backend = self.backend
+        if backend is None:
+            self.map.add_keyframe(record, new)
+            return Revision({}, {}, np.zeros(0, np.int64), record.num_observations)
+        odometry = None
+        if (
+            result.status in ("reinitialized", "lost")
+            and result.previous_keyframe_from_cam is not None
+        ):
+            odometry = result.previous_keyframe_from_cam
+        accepted = backend.add_keyframe(
+            result.index,
+            result.world_from_cam,
+            result.observation_ids,
+            result.observations,
+            mono_ids=result.mono_ids,
+            mono_uv=result.mono_uv,
+            landmark_guesses=new,
+            timestamp=result.timestamp,
+            odometry=odometry,
+        )
+        report = backend.update()
+        revised = backend.recent_poses(self.revise_window)
+        positions = backend.landmark_positions(np.union1d(active_ids, record.landmark_ids))
+        rejected = np.array([i for i in new if i not in positions], dtype=np.int64)
+        self.map.add_keyframe(record, {i: p for i, p in new.items() if i in positions})
+        self.map.set_poses(revised)
+        if positions:
+            ids = np.fromiter(positions, np.int64, count=len(positions))
+            self.map.set_landmarks(ids, np.array(list(positions.values())))
+        return Revision(revised, positions, rejected, accepted, report)
+
+    def local_map(self, reference: int, exclude: NDArray[np.int64]) -> MapPoints:
+        """Landmarks the keyframe after `reference` should search for: those of `reference`'s
+        covisible keyframes that are not in `exclude`, at their latest positions (only those
+        the back end still holds, when it is on)."""
+        points = self.map.local_map(reference, exclude, self.local_keyframes)
+        if self.backend is None or len(points) == 0:
+            return points
+        current = self.backend.landmark_positions(points.ids)
+        keep = np.array([i in current for i in points.ids.tolist()], dtype=bool)
+        if not keep.any():
+            return MapPoints.empty()
+        ids = points.ids[keep]
+        positions = np.array([current[i] for i in ids.tolist()])
+        return MapPoints(ids, positions, points.descriptors[keep])
+
+    def final_poses(self) -> dict[int, FloatArray]:
+        """Every keyframe's latest pose (the back end's where it has one), also written to the
+        map."""
+        poses = {k: kf.world_from_cam for k, kf in self.map.keyframes.items()}
+        if self.backend is not None:
+            optimised = self.backend.poses()
+            poses.update(optimised)
+            self.map.set_poses(optimised)
+        return poses
