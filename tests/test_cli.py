@@ -128,6 +128,24 @@ def test_synth_rejects_a_bad_trajectory(tmp_path: Path) -> None:
     assert not (tmp_path / "x").exists()
 
 
+def test_synth_loop_returns_to_its_start(tmp_path: Path) -> None:
+    out = tmp_path / "loop"
+    args = ("--trajectory", "loop", "--frames", 22, "--width", 96, "--height", 72)
+    result = invoke("synth", out, *args)
+    assert result.exit_code == 0, result.output
+    seq = open_sequence(out)
+    assert len(seq) == 22 and seq.groundtruth is not None
+    assert np.allclose(seq.groundtruth[20], seq.groundtruth[0], atol=1e-6)  # 1.1 laps
+    assert not np.allclose(seq.groundtruth[10], seq.groundtruth[0], atol=0.5)
+    assert seq.frame(20).left.std() > 20
+
+
+def test_synth_rejects_a_bad_config(tmp_path: Path) -> None:
+    result = invoke("synth", tmp_path / "x", "--trajectory", "loop", "--turns", -1)
+    assert_failed(result, "turns")
+    assert not (tmp_path / "x").exists()
+
+
 def test_synth_is_deterministic(tmp_path: Path) -> None:
     args = ("--frames", 2, "--width", 64, "--height", 48, "--seed", 7)
     assert invoke("synth", tmp_path / "a", *args).exit_code == 0

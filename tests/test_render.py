@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 import yaml
 
+from vslam.config import ConfigError
 from vslam.geometry.se3 import check_se3, invert_se3, matrix_from_quat_xyzw, rotation_angle
 from vslam.synthetic.render import (
     RenderConfig,
+    cached_sequence,
     render_depth,
     render_frame,
     render_frames,
@@ -21,6 +23,7 @@ from vslam.synthetic.render import (
     trajectory,
     write_sequence,
 )
+from vslam.synthetic.rig import block_distance, loop_path
 from vslam.synthetic.room import build_scene
 
 # Same scene (seed, room, pillars, texel size) as the default config: the texture cache is shared.
@@ -55,8 +58,10 @@ def _subpixel_peak(scores: np.ndarray, idx: int) -> float:
     return float(idx)
 
 
-def _ray_cast_reference(config: RenderConfig, world_from_cam: np.ndarray) -> np.ndarray:
-    """(H, W) analytic z-depth: exit of the room box, nearest entry of any pillar box."""
+def _ray_cast_reference(
+    config: RenderConfig, world_from_cam: np.ndarray, with_block: bool = True
+) -> np.ndarray:
+    """(H, W) analytic z-depth: exit of the room box, nearest entry of any pillar or block box."""
     cam = stereo_camera(config).left
     u, v = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
     rays_cam = np.stack(
@@ -70,7 +75,10 @@ def _ray_cast_reference(config: RenderConfig, world_from_cam: np.ndarray) -> np.
     with np.errstate(divide="ignore", invalid="ignore"):
         t_exit = np.where(d > 0, (hi - o) / d, np.where(d < 0, (lo - o) / d, np.inf)).min(axis=-1)
         best = t_exit
-        for cx, cy, hx, hy in build_scene(config).pillars:
+        boxes = build_scene(config).pillars.tolist()
+        if with_block and config.block_size[0] > 0:
+            boxes.append([0.0, 0.0, config.block_size[0] / 2, config.block_size[1] / 2])
+        for cx, cy, hx, hy in boxes:
             blo = np.array([cx - hx, cy - hy])
             bhi = np.array([cx + hx, cy + hy])
             t1 = (blo - o[:2]) / d[..., :2]
@@ -268,3 +276,111 @@ def test_write_sequence_round_trip(tmp_path) -> None:
         assert np.allclose(matrix_from_quat_xyzw(row[4:]), T[:3, :3], atol=1e-6)
     readme = (out / "README.md").read_text()
     assert "write_sequence" in readme and "noise_sigma" in readme
+
+
+# ----------------------------------------------------------------------------- the loop
+LOOP = RenderConfig.preset("loop")
+
+
+def test_loop_preset_closes_around_the_block() -> None:
+    t, poses = trajectory(LOOP)
+    assert LOOP.num_frames >= 400 and poses.shape == (LOOP.num_frames, 4, 4)
+    assert np.allclose(np.diff(t), 1.0 / LOOP.rate_hz)
+    for T in poses:
+        check_se3(T)
+    per_lap = round(LOOP.num_frames / LOOP.turns)
+    assert per_lap == 400
+    assert np.allclose(poses[per_lap], poses[0], atol=1e-9)  # the start is revisited exactly
+    assert np.allclose(poses[per_lap + 25], poses[25], atol=1e-9)
+    xyz = poses[:, :3, 3]
+    steps = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
+    lx, ly = LOOP.loop_size
+    r = LOOP.corner_radius
+    lap_length = 2 * (lx + ly) - 8 * r + 2 * np.pi * r
+    assert steps.sum() == pytest.approx(lap_length * LOOP.turns * (1 - 1 / LOOP.num_frames), 1e-3)
+    assert steps.max() < 0.06 and steps.min() > 0.05  # even speed, about 0.56 m/s at 10 Hz
+    rel = [invert_se3(a) @ b for a, b in zip(poses[:-1], poses[1:], strict=True)]
+    assert max(rotation_angle(q[:3, :3]) for q in rel) < np.radians(4.0)
+    # the camera looks where it goes (up to the pitch oscillation)
+    forward = poses[:, :3, 2]
+    motion = np.gradient(xyz, axis=0)
+    cos = np.einsum("ij,ij->i", forward[:, :2], motion[:, :2]) / (
+        np.linalg.norm(forward[:, :2], axis=1) * np.linalg.norm(motion[:, :2], axis=1)
+    )
+    assert cos.min() > np.cos(np.radians(3.0))
+    # around the block, inside the room, away from the pillars
+    distance = block_distance(LOOP, xyz[:, :2])
+    assert distance.min() > 1.5
+    angles = np.unwrap(np.arctan2(xyz[:, 1], xyz[:, 0]))
+    assert np.all(np.diff(angles) > 0) and angles[per_lap] - angles[0] == pytest.approx(2 * np.pi)
+    sx, sy, _ = LOOP.room_size
+    assert (np.abs(xyz[:, 0]) < sx / 2 - 2).all() and (np.abs(xyz[:, 1]) < sy / 2 - 2).all()
+    pillars = build_scene(LOOP).pillars
+    assert pillars.shape == (LOOP.num_pillars, 4)
+    for cx, cy, _, _ in pillars:
+        assert np.hypot(xyz[:, 0] - cx, xyz[:, 1] - cy).min() > 1.5
+
+
+def test_loop_path_pieces_join_up() -> None:
+    lap = np.linspace(0.0, 2.0, 8001)
+    xy, heading = loop_path(LOOP, lap)
+    step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    assert step.max() / step.min() < 1.0001  # continuous, constant speed
+    assert np.all(np.diff(heading) >= 0) and heading[-1] == pytest.approx(4 * np.pi)
+    assert np.allclose(xy[0], [0.0, -LOOP.loop_size[1] / 2])
+    assert np.abs(xy).max(axis=0) == pytest.approx(np.array(LOOP.loop_size) / 2)
+
+
+def test_loop_revisit_looks_the_same_and_is_textured() -> None:
+    _, poses = trajectory(LOOP)
+    quiet = LOOP.with_(noise_sigma=0.0)
+    first, again = render_image(quiet, poses[0]), render_image(quiet, poses[400])
+    assert np.abs(first.astype(int) - again.astype(int)).max() <= 1
+    for i in (0, 50, 100, 150, 200, 250, 300, 350, 439):  # straights and corners
+        left, right = render_frame(LOOP, i)
+        for img in (left, right):
+            pts = cv2.goodFeaturesToTrack(img, 3000, 0.01, 7)
+            assert pts is not None and len(pts) > 300, i
+            cells = {(int(u // 160), int(v // 120)) for u, v in pts.reshape(-1, 2)}
+            assert len(cells) >= 14, i  # of 4 x 4
+            assert 60 < img.mean() < 200 and img.std() > 30
+
+
+def test_loop_block_is_seen_where_ray_casting_puts_it() -> None:
+    cfg = LOOP.resized(160, 120)
+    _, poses = trajectory(cfg.with_(num_frames=44))  # every 10th frame of the loop
+    on_block = []
+    for T in poses[::2]:
+        depth, ref = render_depth(cfg, T), _ray_cast_reference(cfg, T)
+        rel = np.abs(depth - ref) / ref
+        assert np.mean(rel > 1e-4) < 0.005 and np.median(rel) < 1e-6
+        on_block.append(np.mean(ref < _ray_cast_reference(cfg, T, with_block=False) - 0.05))
+    assert max(on_block) > 0.1
+
+
+@pytest.mark.parametrize(
+    ("changes", "fragment"),
+    [
+        ({"loop_size": (11.8, 5.0)}, "inside the room"),
+        ({"block_size": (6.5, 1.0)}, "from the block"),
+        ({"block_size": (3.0, 0.0)}, "block_size"),
+        ({"corner_radius": 2.6}, "corner_radius"),
+    ],
+)
+def test_loop_config_validation(changes: dict, fragment: str) -> None:
+    with pytest.raises(ConfigError, match=fragment):
+        LOOP.with_(**changes)
+    with pytest.raises(ConfigError, match="render preset"):
+        RenderConfig.preset("spiral")
+
+
+def test_cached_sequence_renders_once(tmp_path) -> None:
+    cfg = SMALL.resized(64, 48).with_(num_frames=3)  # the default scene: already built
+    first = cached_sequence(cfg, tmp_path)
+    assert first.parent == tmp_path and first.name.startswith("circle-")
+    assert [p.name for p in tmp_path.iterdir()] == [first.name]  # no temporary folder left
+    png = first / "left" / "000002.png"
+    stamp = png.stat().st_mtime_ns
+    assert cached_sequence(cfg, tmp_path) == first and png.stat().st_mtime_ns == stamp
+    other = cached_sequence(cfg.with_(noise_sigma=2.0), tmp_path)
+    assert other != first and len(list((other / "left").iterdir())) == 3

@@ -246,11 +246,18 @@ def _associate(est, est_t, gt, gt_t):  # noqa: ANN001, ANN202
 @app.command()
 def synth(
     out: Annotated[Path, typer.Argument(help="Output folder (vslam folder format).")],
-    frames: Annotated[int, typer.Option(min=2, help="Number of stereo frames.")] = 40,
+    frames: Annotated[
+        int | None, typer.Option(min=2, help="Number of stereo frames (40; loop: 440).")
+    ] = None,
     width: Annotated[int, typer.Option(min=32)] = 320,
     height: Annotated[int, typer.Option(min=32)] = 240,
-    turns: Annotated[float, typer.Option(help="Fraction of the circle travelled.")] = 0.25,
-    trajectory: Annotated[str, typer.Option(help="circle | line")] = "circle",
+    turns: Annotated[
+        float | None,
+        typer.Option(help="Fraction of the circle travelled (0.25), or laps of the loop (1.1)."),
+    ] = None,
+    trajectory: Annotated[
+        str, typer.Option(help="circle | line | loop (around a central block, 400 frames a lap)")
+    ] = "circle",
     noise: Annotated[float, typer.Option(help="Image noise sigma, grey levels.")] = 1.0,
     seed: Annotated[int, typer.Option()] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing sequence.")] = False,
@@ -261,17 +268,27 @@ def synth(
 
     from vslam.synthetic.render import RenderConfig, write_sequence
 
-    if trajectory not in ("circle", "line"):
-        raise fail(f"--trajectory must be circle or line, got {trajectory!r}")
+    if trajectory not in ("circle", "line", "loop"):
+        raise fail(f"--trajectory must be circle, line or loop, got {trajectory!r}")
+    base = RenderConfig.preset("loop") if trajectory == "loop" else RenderConfig(turns=0.25)
+    if frames is None:
+        frames = base.num_frames if trajectory == "loop" else 40
+    try:
+        config = base.with_(
+            num_frames=frames,
+            turns=base.turns if turns is None else turns,
+            trajectory=trajectory,
+            noise_sigma=noise,
+            seed=seed,
+        ).resized(width, height)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
     if out.exists() and not out.is_dir():
         raise fail(f"{out} exists and is not a folder")
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise fail(f"{out} exists and is not empty; pass --overwrite to replace it")
         shutil.rmtree(out)
-    config = RenderConfig(
-        num_frames=frames, turns=turns, trajectory=trajectory, noise_sigma=noise, seed=seed
-    ).resized(width, height)
     write_sequence(config, out, progress=True)
     typer.echo(f"wrote {frames} stereo frames ({width}x{height}) to {out}/")
 

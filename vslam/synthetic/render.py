@@ -9,7 +9,11 @@ sensor noise applied last, and write a whole sequence in the project's folder fo
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
+import os
+import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -28,6 +32,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "RenderConfig",
+    "cached_sequence",
     "render_depth",
     "render_frame",
     "render_frames",
@@ -123,6 +128,7 @@ def _readme(config: RenderConfig) -> str:
     return (
         "# Synthetic stereo sequence\n\n"
         "Rendered by `vslam.synthetic.render.write_sequence` (textured room with pillars, "
+        "optionally a central block, "
         "homography-based ray casting with trilinear mip-mapping, Gaussian optics blur and "
         "seeded Gaussian sensor noise). Images are rectified and undistorted; ground truth is "
         "exact.\n\n"
@@ -194,3 +200,30 @@ def write_sequence(config: RenderConfig, out_dir: Path, progress: bool = False) 
                 raise OSError(f"could not write {path}")
     logger.info("wrote %s", out_dir)
     return out_dir
+
+
+def cached_sequence(config: RenderConfig, cache_dir: Path, progress: bool = False) -> Path:
+    """The folder-format sequence of `config` under `cache_dir`, rendered only the first time.
+
+    The folder is `cache_dir / "<trajectory>-<digest>"`, the digest hashing the whole config. A
+    sequence is rendered into a temporary sibling folder and renamed into place when complete,
+    so an interrupted render is never reused.
+
+    Returns:
+        The sequence folder.
+    """
+    digest = hashlib.sha256(repr(config).encode()).hexdigest()[:12]
+    cache_dir = Path(cache_dir)
+    out = cache_dir / f"{config.trajectory}-{digest}"
+    if out.is_dir():
+        logger.info("reusing the rendered sequence %s", out)
+        return out
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=cache_dir))
+    try:
+        write_sequence(config, tmp, progress=progress)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return out

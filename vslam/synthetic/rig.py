@@ -9,16 +9,29 @@ camera is the left one translated by +baseline along its own x axis:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from vslam.config import Config, ConfigError
+from vslam.config import Config, ConfigError, lookup_preset
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.se3 import look_at, make_se3
 from vslam.types import FloatArray
 
-__all__ = ["RenderConfig", "poses_at", "right_camera_pose", "stereo_camera", "trajectory"]
+__all__ = [
+    "PRESETS",
+    "RenderConfig",
+    "block_distance",
+    "loop_path",
+    "path_xy",
+    "poses_at",
+    "right_camera_pose",
+    "stereo_camera",
+    "trajectory",
+]
+
+TRAJECTORIES = ("circle", "line", "loop")
 
 
 @dataclass(frozen=True)
@@ -35,11 +48,19 @@ class RenderConfig(Config):
         trajectory: "circle" (once around a horizontal circle of `radius` about the room centre,
             camera facing outward, turned `heading_offset_deg` toward the direction of motion) or
             "line" (a straight run of `line_length` along +x at y = -1 m, camera facing forward,
-            turned `heading_offset_deg` to the left).
+            turned `heading_offset_deg` to the left) or "loop" (counter-clockwise laps of a
+            rounded rectangle `loop_size` about the room centre, starting mid-way along its -y
+            side, camera facing the direction of travel turned `heading_offset_deg` to the left,
+            i.e. toward the inside).
         radius: circle radius, metres.
-        turns: how much of the circle the sequence covers (1 = once around, frames spaced by
-            turns * 360 / num_frames degrees; e.g. 0.25 for a slower quarter-circle sequence).
+        turns: how much of the circle (or laps of the loop) the sequence covers (1 = once
+            around, frames spaced by turns * 360 / num_frames degrees; e.g. 0.25 for a slower
+            quarter-circle sequence, 1.1 for a loop whose last tenth revisits its start).
         line_length: length of the line trajectory, metres.
+        loop_size: (x, y) outer extents of the loop trajectory, metres.
+        corner_radius: radius of the loop's four rounded corners, metres.
+        block_size: (x, y) footprint of a textured floor-to-ceiling block at the room centre,
+            metres; (0, 0) for none.
         room_size: (size x, size y, height), metres.
         camera_height: mean camera height above the floor, metres.
         heading_offset_deg: yaw of the look direction from the nominal one, degrees.
@@ -65,6 +86,9 @@ class RenderConfig(Config):
     radius: float = 2.0
     turns: float = 1.0
     line_length: float = 6.0
+    loop_size: tuple[float, float] = (7.0, 5.0)
+    corner_radius: float = 1.0
+    block_size: tuple[float, float] = (0.0, 0.0)
     room_size: tuple[float, float, float] = (10.0, 10.0, 4.0)
     camera_height: float = 1.5
     heading_offset_deg: float = 30.0
@@ -84,17 +108,34 @@ class RenderConfig(Config):
             raise ConfigError("fx, fy and baseline must be positive")
         if self.num_frames <= 0 or self.rate_hz <= 0:
             raise ConfigError("num_frames and rate_hz must be positive")
-        if self.trajectory not in ("circle", "line"):
-            raise ConfigError(f"trajectory must be 'circle' or 'line', got {self.trajectory!r}")
+        if self.trajectory not in TRAJECTORIES:
+            raise ConfigError(
+                f"trajectory must be one of {', '.join(TRAJECTORIES)}, got {self.trajectory!r}"
+            )
         sx, sy, sz = self.room_size
         if min(sx, sy, sz) <= 0 or not 0 < self.camera_height < sz:
             raise ConfigError("room_size must be positive and camera_height inside the room")
         if self.trajectory == "circle" and self.radius >= min(sx, sy) / 2 - 0.3:
             raise ConfigError("the circle trajectory must stay inside the room")
+        lx, ly = self.loop_size
+        if not 0 < self.corner_radius <= min(lx, ly) / 2:
+            raise ConfigError("corner_radius must be positive and at most half the loop_size")
+        if self.trajectory == "loop" and (lx >= sx - 0.6 or ly >= sy - 0.6):
+            raise ConfigError("the loop trajectory must stay inside the room")
+        bx, by = self.block_size
+        if min(bx, by) < 0 or (min(bx, by) == 0) != (max(bx, by) == 0):
+            raise ConfigError(f"block_size must be (0, 0) or positive, got {self.block_size}")
+        if bx > 0 and block_distance(self, path_xy(self, np.linspace(0, 1, 721))).min() < 0.5:
+            raise ConfigError("the camera path must pass at least 0.5 m from the block")
         if self.turns <= 0:
             raise ConfigError(f"turns must be positive, got {self.turns}")
         if self.texel_size <= 0 or self.noise_sigma < 0 or self.blur_sigma < 0:
             raise ConfigError("texel_size must be positive, noise_sigma and blur_sigma >= 0")
+
+    @classmethod
+    def preset(cls, name: str) -> RenderConfig:
+        """The named preset: a key of :data:`PRESETS` ("default", "loop")."""
+        return lookup_preset(PRESETS, name, "render")
 
     @property
     def principal_point(self) -> tuple[float, float]:
@@ -109,6 +150,87 @@ class RenderConfig(Config):
         return self.with_(
             width=width, height=height, fx=self.fx * f, fy=self.fy * f, cx=None, cy=None
         )
+
+
+def _loop_preset() -> RenderConfig:
+    """A 12 x 10 m room with a 3 x 1 m block at its centre; the camera drives 1.1 laps of a
+    7 x 5 m rounded rectangle around it (400 frames a lap), looking where it goes."""
+    return RenderConfig(
+        trajectory="loop",
+        num_frames=440,
+        turns=1.1,
+        room_size=(12.0, 10.0, 4.0),
+        loop_size=(7.0, 5.0),
+        corner_radius=1.0,
+        block_size=(3.0, 1.0),
+        heading_offset_deg=0.0,
+    )
+
+
+#: Named render presets: "default" (the circle in the 10 m room) and "loop" (a closed loop).
+PRESETS: dict[str, Callable[[], RenderConfig]] = {"default": RenderConfig, "loop": _loop_preset}
+
+
+def loop_path(config: RenderConfig, lap: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Points of the loop trajectory (z ignored) at lap coordinates (0 = start, 1 = one lap).
+
+    The rounded rectangle of `config.loop_size` with corners of `config.corner_radius`, centred
+    on the origin, travelled counter-clockwise at constant speed from (0, -loop_size[1] / 2).
+
+    Returns:
+        xy: (N, 2) float64 positions, metres.
+        heading: (N,) float64 direction of travel, radians from +x toward +y (unwrapped).
+    """
+    r = config.corner_radius
+    hx, hy = config.loop_size[0] / 2 - r, config.loop_size[1] / 2 - r
+    # pieces in travel order: (length, start x, start y, start heading, turns at a corner)
+    quarter = 0.5 * math.pi * r
+    pieces = [(hx, 0.0, -hy - r, 0.0, False)]
+    corners = [(hx, -hy), (hx, hy), (-hx, hy), (-hx, -hy)]
+    after = [2 * hy, 2 * hx, 2 * hy, hx]  # the straight after each corner; the last one ends at 0
+    for k, ((cx, cy), length) in enumerate(zip(corners, after, strict=True)):
+        h0 = 0.5 * math.pi * k  # heading entering the corner; (cx, cy) is the arc's centre
+        pieces.append((quarter, cx, cy, h0, True))
+        pieces.append(
+            (length, cx + r * math.cos(h0), cy + r * math.sin(h0), h0 + 0.5 * math.pi, False)
+        )
+    total = sum(p[0] for p in pieces)
+    lap = np.asarray(lap, dtype=np.float64)
+    s = np.mod(lap, 1.0) * total
+    xy = np.empty((lap.shape[0], 2))
+    heading = np.empty(lap.shape[0])
+    start = 0.0
+    for length, x0, y0, h0, is_arc in pieces:
+        sel = (s >= start) & (s <= start + length)
+        d = s[sel] - start
+        if is_arc:
+            ang = h0 - 0.5 * math.pi + d / r  # polar angle about the arc centre
+            xy[sel] = np.stack([x0 + r * np.cos(ang), y0 + r * np.sin(ang)], axis=1)
+            heading[sel] = h0 + d / r
+        else:
+            xy[sel] = np.stack([x0 + d * math.cos(h0), y0 + d * math.sin(h0)], axis=1)
+            heading[sel] = h0
+        start += length
+    heading += 2.0 * math.pi * np.floor(lap)  # whole laps keep the heading unwrapped
+    return xy, heading
+
+
+def path_xy(config: RenderConfig, phase: FloatArray) -> FloatArray:
+    """(N, 2) horizontal camera positions, metres, at path phases in [0, 1] (as `poses_at`)."""
+    phase = np.asarray(phase, dtype=np.float64)
+    if config.trajectory == "loop":
+        return loop_path(config, phase * config.turns)[0]
+    if config.trajectory == "circle":
+        a = 2.0 * math.pi * phase * config.turns
+        return config.radius * np.stack([np.cos(a), np.sin(a)], axis=1)
+    return np.stack([config.line_length * (phase - 0.5), np.full_like(phase, -1.0)], axis=1)
+
+
+def block_distance(config: RenderConfig, xy: FloatArray) -> FloatArray:
+    """(N,) distance of horizontal positions `xy` (N, 2) from the central block, metres."""
+    half = np.asarray(config.block_size, dtype=np.float64) / 2
+    excess = np.maximum(np.abs(np.asarray(xy, dtype=np.float64)) - half, 0.0)
+    return np.linalg.norm(excess, axis=1)
 
 
 def stereo_camera(config: RenderConfig) -> StereoCamera:
@@ -136,15 +258,19 @@ def poses_at(config: RenderConfig, phase: FloatArray) -> FloatArray:
     offset = math.radians(config.heading_offset_deg)
     pitch_amp = math.radians(config.pitch_amplitude_deg)
     roll_amp = math.radians(config.roll_amplitude_deg)
+    laps = config.turns if config.trajectory in ("circle", "loop") else 1.0
+    if config.trajectory == "loop":
+        loop_heading = loop_path(config, np.asarray(phase, dtype=np.float64) * laps)[1]
+    xy = path_xy(config, phase)
     for i, p in enumerate(phase):
-        a = 2.0 * math.pi * p * (config.turns if config.trajectory == "circle" else 1.0)
+        a = 2.0 * math.pi * p * laps
         z = config.camera_height + config.height_amplitude * math.sin(2.0 * a)
+        eye = np.array([xy[i, 0], xy[i, 1], z])
         if config.trajectory == "circle":
-            eye = np.array([config.radius * math.cos(a), config.radius * math.sin(a), z])
             yaw = a + offset  # outward radial direction is yaw = a; motion is toward +a
+        elif config.trajectory == "loop":
+            yaw = loop_heading[i] + offset
         else:
-            x = config.line_length * (p - 0.5)
-            eye = np.array([x, -1.0, z])
             yaw = offset
         pitch = pitch_amp * math.sin(3.0 * a)
         roll = roll_amp * math.sin(a + 1.0)
@@ -164,7 +290,7 @@ def trajectory(config: RenderConfig) -> tuple[FloatArray, FloatArray]:
     """
     n = config.num_frames
     timestamps = np.arange(n, dtype=np.float64) / config.rate_hz
-    if config.trajectory == "circle":
+    if config.trajectory in ("circle", "loop"):
         phase = np.arange(n, dtype=np.float64) / n  # a full turn never repeats frame 0
     else:
         phase = np.arange(n, dtype=np.float64) / max(n - 1, 1)

@@ -1,7 +1,8 @@
 """The textured room a synthetic sequence is rendered from, built once per scene and cached.
 
 The scene is a closed, textured room (4 walls, floor, ceiling) with optional floor-to-ceiling
-pillars, all planar quads. Each quad carries a seeded procedural texture (multi-scale noise,
+pillars and an optional floor-to-ceiling block at the room centre (for a loop around it), all
+planar quads. Each quad carries a seeded procedural texture (multi-scale noise,
 random rectangles, discs, polygons and strokes of random grey levels: rich in corners, never
 periodic) stored as a mip-map pyramid. Axes as in `vslam.synthetic.rig`.
 """
@@ -17,7 +18,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from vslam.synthetic.rig import RenderConfig, poses_at
+from vslam.synthetic.rig import RenderConfig, path_xy
 from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
@@ -50,7 +51,7 @@ class Quad:
 
 @dataclass(frozen=True)
 class TexturedScene:
-    """The quads of the room and its pillars; texel_size is metres per level-0 texel."""
+    """The quads of the room, its pillars and its block; texel_size is metres per level-0 texel."""
 
     quads: tuple[Quad, ...]
     texel_size: float
@@ -135,6 +136,19 @@ def _pyramid(tex: np.ndarray) -> tuple[NDArray[np.uint8], ...]:
     return tuple(levels)
 
 
+def _box_faces(
+    cx: float, cy: float, hx: float, hy: float, height: float
+) -> list[tuple[tuple[float, float, float], FloatArray, FloatArray, float, float]]:
+    """(origin, axis_s, axis_t, size_s, size_t) of the 4 outward faces of a floor-to-ceiling box."""
+    ex, ey, ez = np.eye(3)
+    return [
+        ((cx - hx, cy - hy, height), ex, -ez, 2 * hx, height),  # face y = cy - hy, normal -y
+        ((cx + hx, cy + hy, height), -ex, -ez, 2 * hx, height),  # face y = cy + hy, normal +y
+        ((cx + hx, cy - hy, height), ey, -ez, 2 * hy, height),  # face x = cx + hx, normal +x
+        ((cx - hx, cy + hy, height), -ey, -ez, 2 * hy, height),  # face x = cx - hx, normal -x
+    ]
+
+
 def _textured_quad(
     rng: np.random.Generator,
     origin: np.ndarray,
@@ -160,8 +174,10 @@ def _textured_quad(
 
 
 def _place_pillars(config: RenderConfig, rng: np.random.Generator) -> FloatArray:
-    """(P, 4) pillars (cx, cy, half x, half y) at least 1.6 m from the camera path and the walls."""
-    path = poses_at(config, np.linspace(0.0, 1.0, 361))[:, :2, 3]
+    """(P, 4) pillars (cx, cy, half x, half y) at least 1.6 m from the camera path, 0.6 m from the
+    walls and 0.5 m from the block."""
+    path = path_xy(config, np.linspace(0.0, 1.0, 361))
+    block_half = np.asarray(config.block_size, dtype=np.float64) / 2
     sx, sy, _ = config.room_size
     pillars: list[list[float]] = []
     for _ in range(2000):
@@ -172,6 +188,9 @@ def _place_pillars(config: RenderConfig, rng: np.random.Generator) -> FloatArray
             [-sx / 2 + 0.6 + hx, -sy / 2 + 0.6 + hy], [sx / 2 - 0.6 - hx, sy / 2 - 0.6 - hy]
         )
         if np.min(np.linalg.norm(path - c, axis=1)) < 1.6 + max(hx, hy):
+            continue
+        gap = np.abs(c) - (block_half + [hx, hy])
+        if block_half.any() and gap.max() < 0.5:
             continue
         if any(np.hypot(c[0] - p[0], c[1] - p[1]) < 2.0 for p in pillars):
             continue
@@ -220,14 +239,13 @@ def _build_scene_cached(key: RenderConfig) -> TexturedScene:
         quads.append(_textured_quad(quad_rng, o, a, b, ls, lt, tau, bounded=False))
     pillars = _place_pillars(key, rng)
     for j, (cx, cy, hx, hy) in enumerate(pillars):
-        faces = [
-            ((cx - hx, cy - hy, sz), ex, -ez, 2 * hx, sz),  # face y = cy - hy, normal -y
-            ((cx + hx, cy + hy, sz), -ex, -ez, 2 * hx, sz),  # face y = cy + hy, normal +y
-            ((cx + hx, cy - hy, sz), ey, -ez, 2 * hy, sz),  # face x = cx + hx, normal +x
-            ((cx - hx, cy + hy, sz), -ey, -ez, 2 * hy, sz),  # face x = cx - hx, normal -x
-        ]
-        for k, (o, a, b, ls, lt) in enumerate(faces):
+        for k, (o, a, b, ls, lt) in enumerate(_box_faces(cx, cy, hx, hy, sz)):
             quad_rng = np.random.default_rng([key.seed, 1000 + 10 * j + k])
+            quads.append(_textured_quad(quad_rng, o, a, b, ls, lt, tau, bounded=True))
+    bx, by = key.block_size
+    if bx > 0:
+        for k, (o, a, b, ls, lt) in enumerate(_box_faces(0.0, 0.0, bx / 2, by / 2, sz)):
+            quad_rng = np.random.default_rng([key.seed, 500 + k])
             quads.append(_textured_quad(quad_rng, o, a, b, ls, lt, tau, bounded=True))
     logger.debug("built scene: %d quads, %d pillars", len(quads), len(pillars))
     return TexturedScene(tuple(quads), tau, pillars)
