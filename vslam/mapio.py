@@ -7,7 +7,7 @@ any NumPy can read it without vslam, and it never needs pickle. Its entries:
 entry                       dtype, shape  meaning
 ==========================  ============  =====================================================
 ``magic``                   str           ``"vslam-map"``: identifies the file
-``format_version``          int64         ``MAP_FORMAT_VERSION`` (1)
+``format_version``          int64         ``MAP_FORMAT_VERSION`` (2; version 1 is read too)
 ``meta``                    uint8 (B,)    UTF-8 JSON: camera, config, run flags, provenance
 ``timestamps``              f8 (N,)       seconds, every processed frame
 ``world_from_cam``          f8 (N, 4, 4)  pose of every frame (left camera), metres
@@ -26,8 +26,14 @@ entry                       dtype, shape  meaning
 ``descriptors``             (L, D)        optional: one descriptor per landmark
 ==========================  ============  =====================================================
 
-The KLT front end has no descriptors, so maps written by `vslam run` have none (``descriptors``
-absent, ``meta["descriptors"]`` null); the format carries them when a producer has them.
+Version 2 adds the persistent SLAM map (`vslam.map.SlamMap`) when the run kept one
+(``meta["slam_map"]`` gives its counts, null otherwise): the ``slam_*`` entries of
+`vslam.map.codec` (keyframes in insertion order with their timestamps, poses and per-observation
+measurements and upright ORB descriptors, monocular ones with NaN uR; landmarks with positions
+and descriptors). The covisibility graph is rebuilt from the observations on load. Only such a
+map can start another run (`vslam.map.reuse.load_slam_map`); a version-1 file (no descriptors)
+loads for export only. The optional per-landmark ``descriptors`` entry of version 1 is still
+written when a producer passes it.
 
 A file that is not a zip archive, a zip/npz without the magic entry, a truncated or corrupted
 archive (every entry is CRC-checked on read), a newer format version or inconsistent shapes all
@@ -53,13 +59,15 @@ from numpy.typing import NDArray
 from vslam import __version__
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.io.atomic import atomic_write
+from vslam.map import SlamMap
+from vslam.map.codec import SLAM_ENTRIES, MapFormatError, decode_slam_map, encode_slam_map
 from vslam.pipeline import PipelineConfig, PipelineResult
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
 
 MAP_MAGIC = "vslam-map"
-MAP_FORMAT_VERSION = 1
+MAP_FORMAT_VERSION = 2
 MAP_FILENAME = "map.npz"
 _ZIP_MAGIC = b"PK\x03\x04"
 
@@ -81,10 +89,6 @@ _REQUIRED = (
     "obs_landmark_ids",
     "obs_measurements",
 )
-
-
-class MapFormatError(ValueError):
-    """A map file is missing, foreign, corrupt, too new or inconsistent."""
 
 
 @dataclass
@@ -252,8 +256,11 @@ def save_map(
             `keyframe_frame_ids(result)` infers (e.g. `SavedMap.keyframe_frame_ids`).
     Returns:
         the path written.
+    `result.slam_map`, when the run kept one, is stored too (the ``slam_*`` entries).
+
     Raises:
-        ValueError: inconsistent shapes (nothing is written).
+        ValueError: inconsistent shapes, a non-finite pose or position in the SLAM map
+            (nothing is written).
     """
     arrays = _result_arrays(result)
     k = len(arrays["keyframe_indices"])
@@ -279,6 +286,16 @@ def save_map(
         if not descriptor_type:
             raise ValueError("descriptor_type is required with descriptors")
         arrays["descriptors"] = desc
+    slam_counts = None
+    if result.slam_map is not None:
+        slam = encode_slam_map(result.slam_map)
+        arrays.update(slam)
+        slam_counts = {
+            "keyframes": len(slam["slam_keyframe_ids"]),
+            "landmarks": len(slam["slam_landmark_ids"]),
+            "observations": len(slam["slam_obs_landmark_ids"]),
+            "descriptor": "orb_upright",
+        }
     meta = {
         "format": MAP_MAGIC,
         "format_version": MAP_FORMAT_VERSION,
@@ -299,6 +316,7 @@ def save_map(
             "landmarks": len(arrays["landmark_ids"]),
             "observations": len(arrays["obs_landmark_ids"]),
         },
+        "slam_map": slam_counts,
         "extra": _jsonable(extra or {}),
     }
     if isinstance(meta["extra"].get("sequence"), str):  # relative paths break in another cwd
@@ -373,6 +391,12 @@ def _result_arrays(result: PipelineResult) -> dict[str, np.ndarray]:
 
 
 # ---------------------------------------------------------------------------- load
+def map_path(path: str | Path) -> Path:
+    """The map file `path` names: `path` itself, or `path/map.npz` when it is a folder."""
+    p = Path(path)
+    return p / MAP_FILENAME if p.is_dir() else p
+
+
 def load_map(path: str | Path) -> SavedMap:
     """Read a map file written by `save_map`.
 
@@ -381,9 +405,7 @@ def load_map(path: str | Path) -> SavedMap:
     Raises:
         MapFormatError: missing, not a vslam map, corrupt, a newer format, inconsistent.
     """
-    p = Path(path)
-    if p.is_dir():
-        p = p / MAP_FILENAME
+    p = map_path(path)
     if not p.is_file():
         raise MapFormatError(f"{p}: map file is missing")
     with p.open("rb") as fh:
@@ -484,6 +506,7 @@ def _saved_map_from_arrays(data: dict[str, np.ndarray], p: Path) -> SavedMap:
         fps=float(meta.get("fps", 0.0)),
         complete=bool(meta.get("complete", True)),
         keyframe_observations=observations,
+        slam_map=_slam_map_of(data, meta, p),
     )
     config = None
     if meta.get("config") is not None:
@@ -513,3 +536,13 @@ def _saved_map_from_arrays(data: dict[str, np.ndarray], p: Path) -> SavedMap:
         info=info,
         keyframe_frame_ids=kf_ids,
     )
+
+
+def _slam_map_of(data: dict[str, np.ndarray], meta: dict[str, Any], p: Path) -> SlamMap | None:
+    """The stored SlamMap of a version-2 file (None when the run kept none, and in version 1)."""
+    if int(data["format_version"]) < 2:
+        return None
+    present = [n for n in SLAM_ENTRIES if n in data]
+    if meta.get("slam_map") is None and not present:
+        return None
+    return decode_slam_map(data, str(p))
