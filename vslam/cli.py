@@ -83,19 +83,42 @@ def run(
             "--view-port", min=0, max=65535, help="Viewer port (0: any free; busy: the next free)."
         ),
     ] = 8080,
+    start_map: Annotated[
+        Path | None,
+        typer.Option(
+            "--map",
+            help="Start from the map of an earlier run (its output folder or its map.npz): "
+            "poses are reported in that map's frame and the map grows.",
+        ),
+    ] = None,
+    localize_only: Annotated[
+        bool,
+        typer.Option(
+            "--localize-only", help="With --map: track in the saved map without adding keyframes."
+        ),
+    ] = False,
 ) -> None:
     """Run stereo SLAM on SEQUENCE and write trajectories, map.ply and summary.json to OUT."""
     setup_logging(verbose)
     from vslam.io import SequenceError, detect_layout, open_sequence
-    from vslam.mapio import keyframe_frame_ids
+    from vslam.map.reuse import load_slam_map
+    from vslam.mapio import MapFormatError, keyframe_frame_ids
     from vslam.outputs import OUTPUT_FILES, write_outputs
-    from vslam.pipeline import PipelineConfig, run_sequence
+    from vslam.pipeline import Pipeline, PipelineConfig
 
+    if localize_only and start_map is None:
+        raise fail("--localize-only needs --map (the saved map to localise in)")
     try:
         layout = detect_layout(sequence)
         seq = open_sequence(sequence, max_frames=max_frames)
     except (SequenceError, FileNotFoundError, NotADirectoryError) as exc:
         raise fail(str(exc)) from None
+    loaded = None
+    if start_map is not None:  # before anything is written: a bad map leaves OUT as it was
+        try:
+            loaded = load_slam_map(start_map, seq.camera)
+        except MapFormatError as exc:
+            raise fail(str(exc)) from None
     name = preset or layout_preset(layout)
     try:
         config = PipelineConfig.preset(name)
@@ -103,6 +126,8 @@ def run(
         raise fail(str(exc)) from None
     if no_backend:
         config = config.with_(use_backend=False)
+    if localize_only:
+        config = config.with_(localize_only=True)
     if out.exists() and not out.is_dir():
         raise fail(f"--out {out} exists and is not a folder")
     # Results of an earlier run in OUT are removed first, so a failed run never leaves an old
@@ -110,6 +135,13 @@ def run(
     for stale in OUTPUT_FILES:
         (out / stale).unlink(missing_ok=True)
     typer.echo(f"{sequence}: {layout} layout, {len(seq)} frames, preset {name}", err=True)
+    if loaded is not None:
+        typer.echo(
+            f"starting from map {loaded.path}: {len(loaded.slam_map)} keyframes, "
+            f"{len(loaded.slam_map.landmarks)} landmarks"
+            + (" (localize only)" if localize_only else ""),
+            err=True,
+        )
     viewer = None
     frames, subscribers = seq, ()
     if view:
@@ -121,7 +153,14 @@ def run(
         typer.echo(f"viewer: {viewer.url}", err=True)
     try:
         try:
-            result = run_sequence(frames, config, progress=progress, subscribers=subscribers)
+            pipeline = (
+                Pipeline(seq.camera, config)
+                if loaded is None
+                else Pipeline(seq.camera, config, start_map=loaded.slam_map)
+            )
+            for callback in subscribers:
+                pipeline.subscribe(callback)
+            result = pipeline.run(frames, progress=progress)
         except SequenceError as exc:
             raise fail(f"{exc} (no results written)") from None
         extra = {
@@ -129,6 +168,8 @@ def run(
             "layout": layout,
             "preset": name,
             "backend": not no_backend,
+            "start_map": None if loaded is None else loaded.record(),
+            "localize_only": localize_only,
         }
         try:
             left_paths = getattr(seq, "left_paths", None)
