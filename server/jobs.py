@@ -40,6 +40,7 @@ from server.events import EventHub
 from server.models import job_out
 from server.settings import Settings
 from server.uploads import remove_tree
+from server.workers.common import START_MAP
 
 log = logging.getLogger(__name__)
 
@@ -421,6 +422,7 @@ class JobManager:
         folder = self.job_dir(job_id)
         if not self.settings.keep_inputs:
             remove_tree(folder / "sequence")
+            (folder / START_MAP).unlink(missing_ok=True)
         for work in folder.glob(".work-*"):
             remove_tree(work)
         with suppress(OSError):
@@ -454,6 +456,9 @@ class JobManager:
                 "preset": job["preset"],
                 "layout": job["layout"],
                 "name": job["name"],
+                "start_map": (
+                    str(job_dir / START_MAP) if (job_dir / START_MAP).is_file() else None
+                ),
                 "live_viewer": (
                     {"host": self.settings.viewer_host}
                     if self.settings.live_viewer and job["mode"] == "slam"

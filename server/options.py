@@ -40,7 +40,14 @@ CameraModel = Literal[
 ]
 
 #: Options that only apply to one job mode (giving one in the other mode is a 422).
-SLAM_ONLY_OPTIONS: tuple[str, ...] = ("preset", "backend", "keyframes", "max_frames")
+SLAM_ONLY_OPTIONS: tuple[str, ...] = (
+    "preset",
+    "backend",
+    "keyframes",
+    "max_frames",
+    "map_job_id",
+    "localize_only",
+)
 SFM_ONLY_OPTIONS: tuple[str, ...] = ("matching", "camera_model", "max_image_size")
 #: run_sfm's defaults for the SfM options a job leaves unset.
 SFM_DEFAULTS: dict[str, Any] = {
@@ -82,15 +89,31 @@ class RunOptions(BaseModel):
 class JobOptions(RunOptions):
     """The optional `options` JSON form field of `POST /v1/jobs`.
 
-    `mode` "slam" (default): the zip is a stereo sequence; `preset`, `backend`, `keyframes` and
-    `max_frames` apply. `mode` "sfm": the zip is a set of monocular images reconstructed by
-    structure from motion (pycolmap); `matching`, `camera_model` and `max_image_size` apply.
+    `mode` "slam" (default): the zip is a stereo sequence; `preset`, `backend`, `keyframes`,
+    `max_frames`, `map_job_id` and `localize_only` apply. `mode` "sfm": the zip is a set of
+    monocular images reconstructed by structure from motion (pycolmap); `matching`,
+    `camera_model` and `max_image_size` apply.
+
+    A SLAM job starts from a saved map when the form carries a `map` file (a `map.npz` of
+    `vslam run`) or when `map_job_id` names an earlier succeeded SLAM job of the same tenant
+    (its map.npz is used); not both.
     """
 
     mode: JobMode = Field(
         "slam", description="'slam' (stereo sequence) or 'sfm' (monocular image set, pycolmap)."
     )
     max_frames: int | None = Field(None, ge=1, description="Process at most this many frames.")
+    map_job_id: str | None = Field(
+        None,
+        max_length=64,
+        description="Start from the map of this earlier succeeded SLAM job (of the same "
+        "tenant); poses are then in that map's frame.",
+    )
+    localize_only: bool = Field(
+        False,
+        description="With a start map (`map` file or `map_job_id`): track in it without adding "
+        "keyframes.",
+    )
     matching: Literal["sequential", "exhaustive"] | None = Field(
         None,
         description="SfM: 'sequential' (ordered captures, default) or 'exhaustive' (all pairs).",
@@ -184,4 +207,6 @@ def pipeline_config(options: dict[str, Any], preset: str) -> PipelineConfig:
     }
     if overrides:
         config = config.with_(frontend=config.frontend.with_(**overrides))
+    if options.get("localize_only"):
+        config = config.with_(localize_only=True)
     return config

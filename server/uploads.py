@@ -63,11 +63,14 @@ class Limits:
 
 @dataclass(frozen=True)
 class ReceivedUpload:
-    """What the multipart body held: the zip's file name and size, the options text."""
+    """What the multipart body held: the zip's file name and size, the options text, and the
+    file name and size of the optional `map` file (None / 0 without one)."""
 
     filename: str
     size: int
     options: str | None
+    map_filename: str | None = None
+    map_size: int = 0
 
 
 @dataclass(frozen=True)
@@ -83,10 +86,14 @@ def _mb(n: int) -> str:
 
 # ---------------------------------------------------------------------------- multipart
 class _Sink:
-    """python-multipart callbacks: the `file` part goes to disk, `options` to memory."""
+    """python-multipart callbacks: the `file` part (and the `map` part, when `map_path` is
+    given) go to disk, `options` to memory. Both files count against `max_upload_bytes`."""
 
-    def __init__(self, file_path: Path, limits: Limits) -> None:
+    def __init__(self, file_path: Path, limits: Limits, map_path: Path | None = None) -> None:
         self.file_path = file_path
+        self.map_path = map_path
+        self.map_filename: str | None = None
+        self.map_size = 0
         self.limits = limits
         self.header_field = bytearray()
         self.header_value = bytearray()
@@ -130,6 +137,12 @@ class _Sink:
             self.filename = params.get(b"filename", b"upload.zip").decode("utf-8", "replace")
             self.out = self.file_path.open("wb")
             self.part = "file"
+        elif name == "map" and self.map_path is not None:
+            if self.map_filename is not None:
+                raise UploadError(400, "bad_form", "the form has more than one `map` field")
+            self.map_filename = params.get(b"filename", b"map.npz").decode("utf-8", "replace")
+            self.out = self.map_path.open("wb")
+            self.part = "map"
         elif name == "options":
             self.options = bytearray()
             self.part = "options"
@@ -138,10 +151,13 @@ class _Sink:
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         n = end - start
-        if self.part == "file":
+        if self.part in ("file", "map"):
             assert self.out is not None
-            self.size += n
-            if self.size > self.limits.max_upload_bytes:
+            if self.part == "file":
+                self.size += n
+            else:
+                self.map_size += n
+            if self.size + self.map_size > self.limits.max_upload_bytes:
                 raise UploadError(
                     413,
                     "upload_too_large",
@@ -157,7 +173,7 @@ class _Sink:
                 )
 
     def on_part_end(self) -> None:
-        if self.part == "file" and self.out is not None:
+        if self.part in ("file", "map") and self.out is not None:
             self.out.close()
             self.out = None
         self.part = None
@@ -174,8 +190,10 @@ async def receive_upload(
     stream: AsyncIterator[bytes],
     file_path: Path,
     limits: Limits,
+    map_path: Path | None = None,
 ) -> ReceivedUpload:
-    """Stream a multipart/form-data body (`file` = the zip, optional `options` = JSON text) to
+    """Stream a multipart/form-data body (`file` = the zip, optional `options` = JSON text,
+    optional `map` = a saved map.npz, written to `map_path`; ignored without it) to
     `file_path`, enforcing the size limit as bytes arrive.
 
     An over-size body is still read (and discarded) up to twice the limit so the client gets
@@ -194,7 +212,7 @@ async def receive_upload(
         raise UploadError(
             413, "upload_too_large", f"the upload exceeds the {_mb(limits.max_upload_bytes)} limit"
         )
-    sink = _Sink(file_path, limits)
+    sink = _Sink(file_path, limits, map_path)
     parser = MultipartParser(params[b"boundary"], sink.callbacks())
     error: UploadError | None = None
     received = 0
@@ -222,6 +240,8 @@ async def receive_upload(
         sink.close()
     if error is not None:
         file_path.unlink(missing_ok=True)
+        if map_path is not None:
+            map_path.unlink(missing_ok=True)
         raise error
     if not sink.got_file:
         raise UploadError(400, "missing_file", "the form has no `file` field (the zip)")
@@ -231,8 +251,20 @@ async def receive_upload(
             options = sink.options.decode("utf-8")
         except UnicodeDecodeError:
             raise UploadError(400, "bad_options", "the `options` field is not UTF-8") from None
-    filename = PurePosixPath((sink.filename or "upload.zip").replace("\\", "/")).name[:200]
-    return ReceivedUpload(filename=filename or "upload.zip", size=sink.size, options=options)
+    return ReceivedUpload(
+        filename=_base_name(sink.filename, "upload.zip"),
+        size=sink.size,
+        options=options,
+        map_filename=None
+        if sink.map_filename is None
+        else _base_name(sink.map_filename, "map.npz"),
+        map_size=sink.map_size,
+    )
+
+
+def _base_name(name: str | None, default: str) -> str:
+    """The last component of a client-given file name (at most 200 characters), or `default`."""
+    return PurePosixPath((name or default).replace("\\", "/")).name[:200] or default
 
 
 # ---------------------------------------------------------------------------- zip

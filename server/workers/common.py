@@ -23,6 +23,14 @@ log = logging.getLogger(__name__)
 #: Written next to what `vslam.outputs.write_outputs` writes (`OUTPUT_FILES`).
 EUROC_FILE = "trajectory_euroc.csv"
 RESULTS_ZIP = "results.zip"
+#: The saved map a SLAM job starts from, in the job's folder (uploaded, or an earlier job's).
+START_MAP = "start_map.npz"
+
+
+def map_label(options: dict[str, Any]) -> str:
+    """How messages and the summary name the start map of a job with these options."""
+    job_id = options.get("map_job_id")
+    return f"the map of job {job_id}" if job_id else "the uploaded map"
 
 
 class ParentGone(Exception):

@@ -14,6 +14,7 @@ from server.workers.common import (
     EUROC_FILE,
     ParentGone,
     event_payload,
+    map_label,
     publish_results,
 )
 
@@ -87,13 +88,16 @@ def run_slam_job(
 
     task keys: job_id, attempt, mode, sequence (folder), extract_root (where the zip was
     extracted), work_dir, results_dir, options (JobOptions dict), preset, layout, name,
-    frames_total, live_viewer (None, or {"host": ...} to run a SLAM job with a live browser
+    frames_total, start_map (None, or the saved map.npz to start from, checked when the job
+    was submitted), live_viewer (None, or {"host": ...} to run a SLAM job with a live browser
     viewer: `on_viewer(url, None)` when it starts, `on_viewer(None, "closed")` before it is
     closed, `on_viewer(None, reason)` when it could not start).
     """
     from server.options import pipeline_config
     from server.uploads import relative_message
     from vslam.io import SequenceError, open_sequence, write_euroc
+    from vslam.map.reuse import load_slam_map
+    from vslam.mapio import MapFormatError
     from vslam.outputs import write_outputs
     from vslam.pipeline import Pipeline
 
@@ -109,7 +113,12 @@ def run_slam_job(
     try:
         seq = open_sequence(seq_dir, max_frames=options.get("max_frames"))
         config = pipeline_config(options, task["preset"])
-        pipeline = Pipeline(seq.camera, config)
+        start = None
+        if task.get("start_map"):
+            start = load_slam_map(task["start_map"], seq.camera)
+            pipeline = Pipeline(seq.camera, config, start_map=start.slam_map)
+        else:
+            pipeline = Pipeline(seq.camera, config)
         total = len(seq)
         frames = seq
         if task.get("live_viewer"):
@@ -178,6 +187,8 @@ def run_slam_job(
             "layout": task["layout"],
             "preset": task["preset"],
             "backend": bool(options.get("backend", True)),
+            "start_map": None if start is None else {**start.record(), "path": map_label(options)},
+            "localize_only": bool(options.get("localize_only", False)),
         }
         summary = write_outputs(
             result, work, groundtruth=seq.groundtruth, extra=extra, config=config
@@ -188,6 +199,8 @@ def run_slam_job(
         return "succeeded", None, fields
     except SequenceError as exc:
         return "failed", relative_message(str(exc), extract_root), {}
+    except MapFormatError as exc:  # checked at submission; only a damaged job folder gets here
+        return "failed", str(exc).replace(str(task["start_map"]), map_label(options)), {}
     finally:
         if viewer is not None:  # the worker runs other jobs next: never leave it open
             _close_live_viewer(viewer, shown, notify)

@@ -39,6 +39,7 @@ from server.api.deps import (
     upload_limits,
 )
 from server.api.errors import ERRORS, ApiError, busy, errors_text, invalid, too_many
+from server.api.start_map import check_start_map, stage_start_map
 from server.auth import authorize_websocket, deny
 from server.models import ErrorBody, JobList, JobMode, JobOut, JobState, job_out, results_kind
 from server.options import JobOptions, pipeline_config
@@ -54,7 +55,7 @@ from server.uploads import (
     remove_tree,
     validate_images,
 )
-from server.workers.common import RESULTS_ZIP
+from server.workers.common import RESULTS_ZIP, START_MAP
 from vslam.config import layout_preset
 
 log = logging.getLogger(__name__)
@@ -80,8 +81,11 @@ _TRAJECTORY_FILES = {
 }
 
 
-def _prepare_upload(staging: Path, options: JobOptions, limits: Limits) -> dict[str, Any]:
-    """Extract, locate and fully validate an upload (runs in a thread)."""
+def _prepare_upload(
+    staging: Path, options: JobOptions, limits: Limits, start_map: str | None = None
+) -> dict[str, Any]:
+    """Extract, locate and fully validate an upload (runs in a thread); `start_map` names the
+    staged start map (`stage_start_map`), checked against the sequence's camera."""
     from vslam.io import SequenceError
 
     dest = staging / "sequence"
@@ -113,6 +117,8 @@ def _prepare_upload(staging: Path, options: JobOptions, limits: Limits) -> dict[
         pipeline_config(options.model_dump(), preset)
     except ValueError as exc:  # ConfigError included
         raise ApiError(422, "bad_options", f"invalid options: {exc}") from None
+    if start_map is not None:
+        check_start_map(staging / START_MAP, root, start_map)
     return {
         "layout": layout,
         "preset": preset,
@@ -137,6 +143,14 @@ _UPLOAD_BODY = {
                             "description": "Zip of a KITTI, EuRoC or vslam-folder sequence "
                             "(mode slam) or of monocular images (mode sfm), at the root or "
                             "inside one top-level folder.",
+                        },
+                        "map": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "Optional, mode slam: a map.npz written by `vslam "
+                            "run` (format 2) to start from, made with the sequence's camera. "
+                            "An earlier job's map is named by `map_job_id` in the options "
+                            "instead.",
                         },
                         "options": {
                             "type": "string",
@@ -180,7 +194,9 @@ def _queue_full(queued: int) -> ApiError:
         413: {"model": ErrorBody, "description": "Upload, uncompressed size or file count limit."},
         415: {"model": ErrorBody, "description": "Not a multipart/form-data body."},
         422: invalid(
-            "Unknown layout, bad sequence, too few or corrupt images (sfm) or bad options."
+            "Unknown layout, bad sequence, too few or corrupt images (sfm), bad options, or a "
+            "start map (`map` file or `map_job_id`) that is unusable, of another camera or not "
+            "a succeeded SLAM job of the caller."
         ),
         429: too_many("Too many queued jobs (`VSLAM_MAX_QUEUED_JOBS`)."),
     },
@@ -192,7 +208,8 @@ async def submit_job(
     limits: Annotated[Limits, Depends(upload_limits)],
 ) -> JSONResponse:
     """Upload a zipped sequence (or, with `"mode": "sfm"`, a zipped set of monocular images);
-    it is validated completely (every image decoded) before it is queued."""
+    it is validated completely (every image decoded) before it is queued. A SLAM job can start
+    from a saved map: a `map` file in the form, or `map_job_id` in the options."""
     settings = ctx.settings
     # Refused before the upload is read when the queue is full already; the limit itself is
     # enforced when the job is inserted (concurrent uploads pass this check together).
@@ -209,13 +226,15 @@ async def submit_job(
             request.stream(),
             staging / "upload.zip",
             limits,
+            map_path=staging / START_MAP,
         )
         try:
             options = JobOptions.model_validate_json(upload.options or "{}")
         except ValidationError as exc:
             raise ApiError(422, "bad_options", f"invalid options: {errors_text(exc)}") from None
+        start_map = await asyncio.to_thread(stage_start_map, ctx, caller, options, upload, staging)
         async with ctx.validation:
-            prepared = await asyncio.to_thread(_prepare_upload, staging, options, limits)
+            prepared = await asyncio.to_thread(_prepare_upload, staging, options, limits, start_map)
         job_dir = ctx.jobs.job_dir(job_id)
         job_dir.parent.mkdir(parents=True, exist_ok=True)
         os.replace(staging, job_dir)
