@@ -97,7 +97,8 @@ class SavedMap:
 
     Attributes:
         result: the run (poses, keyframes, landmarks, observations, ...), as `run_sequence`
-            returned it.
+            returned it; `result.slam_map` is the stored SlamMap of a version-2 file (None when
+            the run kept none, and for version 1).
         config: the PipelineConfig of the run, or None when the writer did not know it.
         image_names: (K,) left image of each keyframe relative to the sequence folder (POSIX
             separators), or None when unknown.
