@@ -46,8 +46,8 @@ def slam_map_of(result: PipelineResult, seq: StereoSequence) -> SlamMap:
     return slam_map
 
 
-def with_slam_map(result: PipelineResult, slam_map: SlamMap) -> PipelineResult:
-    """A copy of `result` that carries `slam_map`."""
+def with_slam_map(result: PipelineResult, slam_map: SlamMap | None) -> PipelineResult:
+    """A copy of `result` that carries `slam_map` (None: a run that kept no map)."""
     import dataclasses
 
     return dataclasses.replace(result, slam_map=slam_map)

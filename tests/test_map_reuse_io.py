@@ -308,7 +308,7 @@ def test_damaged_slam_entries_never_load_silently_wrong(
 def test_maps_without_a_usable_slam_map(
     run_dir: Path, result: PipelineResult, tmp_path: Path
 ) -> None:
-    none = save_map(tmp_path / "none.npz", result)  # a run that kept no SlamMap
+    none = save_map(tmp_path / "none.npz", with_slam_map(result, None))  # a run without one
     with pytest.raises(MapFormatError, match="holds no SLAM map") as info:
         load_slam_map(none)
     assert str(none) in str(info.value)
@@ -435,3 +435,11 @@ def test_cli_runs_from_a_saved_map(
     if localize_only:
         assert second.result.slam_map is not None
         assert len(second.result.slam_map) == len(first.slam_map)  # no keyframe added
+
+
+def test_the_pipelines_own_map_round_trips(result: PipelineResult, tmp_path: Path) -> None:
+    """The SlamMap the pipeline kept (local-map tracking's descriptors) is what the file gives
+    back."""
+    assert result.slam_map is not None and len(result.slam_map) >= 3
+    loaded = load_slam_map(save_map(tmp_path / "m.npz", result), result.camera)
+    assert_maps_equal(loaded.slam_map, result.slam_map)

@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from map_helpers import write_map_run
+from map_helpers import with_slam_map, write_map_run
 from service_helpers import ServiceProcess, submit, wait_state, zip_folder
 
 from server.db import TERMINAL
@@ -57,7 +57,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     (root / "garbage.npz").write_bytes(b"garbage, not a map")
     raw = good.read_bytes()
     (root / "truncated.npz").write_bytes(raw[: len(raw) // 2])
-    save_map(root / "plain.npz", result)  # a run that kept no SlamMap
+    save_map(root / "plain.npz", with_slam_map(result, None))  # a run that kept no SlamMap
     return {
         "seq.zip": root / "seq.zip",
         "other.zip": root / "other.zip",
