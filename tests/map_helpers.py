@@ -4,6 +4,7 @@ computed at the observed pixels in the real images, and a run folder holding it.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ import numpy as np
 from vslam.frames import StereoSequence
 from vslam.frontend.descriptors import OrbDescriber
 from vslam.map import MapKeyframe, SlamMap
+from vslam.map.codec import SLAM_ENTRIES
 from vslam.outputs import write_outputs
 from vslam.pipeline import PipelineResult
 
@@ -60,3 +62,19 @@ def write_map_run(result: PipelineResult, seq: StereoSequence, out: Path) -> Pat
     full = with_slam_map(result, slam_map_of(result, seq))
     write_outputs(full, out, groundtruth=seq.groundtruth, extra=extra)
     return out
+
+
+def write_version_1(src: Path, dest: Path) -> Path:
+    """The map file `src` (version 2) as a version-1 writer left it, written to `dest`: version
+    2 is version 1 plus the slam_* entries and the `slam_map` metadata, so dropping those gives
+    the older file."""
+    with np.load(src) as z:
+        data = {k: z[k] for k in z.files if k not in SLAM_ENTRIES}
+    meta = json.loads(data["meta"].tobytes().decode())
+    meta["format_version"] = 1
+    del meta["slam_map"]
+    data["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    data["format_version"] = np.asarray(1, np.int64)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(dest, **data)
+    return dest

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from map_helpers import slam_map_of, with_slam_map, write_map_run
+from map_helpers import slam_map_of, with_slam_map, write_map_run, write_version_1
 
 from vslam.export import export_run
 from vslam.geometry.camera import PinholeCamera, StereoCamera
@@ -57,14 +57,6 @@ def run_dir(result: PipelineResult, seq_dir: Path, tmp_path_factory) -> Path:
 def entries(path: Path) -> dict[str, np.ndarray]:
     with np.load(path) as z:
         return {k: z[k] for k in z.files}
-
-
-def meta_of(data: dict[str, np.ndarray]) -> dict:
-    return json.loads(data["meta"].tobytes().decode())
-
-
-def with_meta(data: dict[str, np.ndarray], meta: dict) -> dict[str, np.ndarray]:
-    return {**data, "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
 
 
 def assert_maps_equal(a: SlamMap, b: SlamMap) -> None:
@@ -151,16 +143,8 @@ def test_a_map_with_a_non_finite_pose_is_not_written(
 
 # ----------------------------------------------------------------------------- version 1
 def write_v1(run_dir: Path, dest: Path) -> Path:
-    """The map of `run_dir` as a version-1 writer left it: version 2 is version 1 plus the
-    slam_* entries and the `slam_map` metadata, so dropping those gives the older file."""
-    data = {k: v for k, v in entries(run_dir / MAP_FILENAME).items() if k not in SLAM_ENTRIES}
-    meta = meta_of(data)
-    meta["format_version"] = 1
-    del meta["slam_map"]
-    data = with_meta(data, meta)
-    data["format_version"] = np.asarray(1, np.int64)
-    dest.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(dest / MAP_FILENAME, **data)
+    """A run folder `dest` whose map.npz is `run_dir`'s as a version-1 writer left it."""
+    write_version_1(run_dir / MAP_FILENAME, dest / MAP_FILENAME)
     return dest
 
 

@@ -14,13 +14,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from map_helpers import with_slam_map, write_map_run
+from map_helpers import with_slam_map, write_map_run, write_version_1
 from service_helpers import ServiceProcess, submit, wait_state, zip_folder
 
 from server.db import TERMINAL
 from server.keys import hash_key
 from vslam.io import open_sequence
-from vslam.map.codec import SLAM_ENTRIES
 from vslam.mapio import MAP_FILENAME, save_map
 from vslam.pipeline import PipelineConfig, run_sequence
 from vslam.synthetic.render import RenderConfig, write_sequence
@@ -46,13 +45,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         data = {k: z[k] for k in z.files}
     newer = dict(data, format_version=np.asarray(3, np.int64))
     np.savez(root / "newer.npz", **newer)
-    v1 = {k: v for k, v in data.items() if k not in SLAM_ENTRIES}
-    meta = json.loads(v1["meta"].tobytes())
-    meta["format_version"] = 1
-    del meta["slam_map"]
-    v1["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    v1["format_version"] = np.asarray(1, np.int64)
-    np.savez(root / "v1.npz", **v1)
+    write_version_1(good, root / "v1.npz")
     np.savez(root / "foreign.npz", poses=np.eye(4))
     (root / "garbage.npz").write_bytes(b"garbage, not a map")
     raw = good.read_bytes()
