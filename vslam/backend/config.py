@@ -80,6 +80,17 @@ class BackendConfig(Config):
             placed well by its first step, and relinearised less when left as it is.
         extra_iterations: extra iSAM2 update() calls after each keyframe (0 = one update).
         evaluate_error: ask iSAM2 for the error before and after each update (costs time).
+        loop_pose_graph_translation, loop_pose_graph_rotation_deg: a loop whose correction (how
+            far its relative pose moves the newer keyframe from its estimate) exceeds either (m,
+            degrees) should go through the pose-graph route
+            (`Isam2Backend.correct_loop_with_pose_graph`); a smaller one is closed incrementally
+            (`add_loop`, `fuse_landmarks`). See `Isam2Backend.loop_needs_pose_graph`.
+        pose_graph_min_shared: keyframes sharing at least this many landmarks get an edge in the
+            keyframes' pose graph (consecutive keyframes always get one).
+        pose_graph_rot_sigma, pose_graph_trans_sigma: sigmas (rad, m) of a pose-graph edge
+            between keyframes sharing `pose_graph_min_shared` landmarks, scaled by
+            sqrt(min_shared / shared) for more; consecutive keyframes sharing fewer get the
+            odometry sigmas.
     """
 
     mode: Literal["stereo", "mono"] = "stereo"
@@ -114,6 +125,11 @@ class BackendConfig(Config):
     refine_pose_guess: bool | None = None
     extra_iterations: int = 0
     evaluate_error: bool = False
+    loop_pose_graph_translation: float = 1.0
+    loop_pose_graph_rotation_deg: float = 5.0
+    pose_graph_min_shared: int = 15
+    pose_graph_rot_sigma: float = 0.01
+    pose_graph_trans_sigma: float = 0.05
 
     def __post_init__(self) -> None:
         if self.mode not in ("stereo", "mono"):
@@ -144,6 +160,13 @@ class BackendConfig(Config):
             raise ConfigError("relinearize_skip must be >= 1")
         if min(self.outlier_check_delay_stereo, self.outlier_check_delay_mono) < 0:
             raise ConfigError("outlier check delays must be >= 0 solves")
+        loop_limits = (self.loop_pose_graph_translation, self.loop_pose_graph_rotation_deg)
+        if not all(v > 0 for v in loop_limits):
+            raise ConfigError("loop_pose_graph_translation and _rotation_deg must be positive")
+        if self.pose_graph_min_shared < 1:
+            raise ConfigError("pose_graph_min_shared must be >= 1 landmarks")
+        if not (self.pose_graph_rot_sigma > 0 and self.pose_graph_trans_sigma > 0):
+            raise ConfigError("pose_graph_rot_sigma and pose_graph_trans_sigma must be positive")
 
     @classmethod
     def preset(cls, name: str) -> BackendConfig:

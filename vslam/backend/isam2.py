@@ -43,6 +43,7 @@ from vslam.backend.landmarks import (
     Staged,
     checked_guesses,
 )
+from vslam.backend.loops import LoopCloser, LoopClosureMixin
 from vslam.backend.reports import BackendStats, UndeterminedPoseError, UpdateReport
 from vslam.backend.solver import Solver, SolverError
 from vslam.geometry.camera import PinholeCamera, StereoCamera
@@ -60,7 +61,7 @@ _FAR_SWEEP_LANDMARKS = 500
 _REPORTS_KEPT = 1000
 
 
-class Isam2Backend:
+class Isam2Backend(LoopClosureMixin):
     """iSAM2 smoother over keyframe poses and landmarks.
 
     Usage::
@@ -114,6 +115,7 @@ class Isam2Backend:
         self._since_far_sweep = 0  # updates since the last sweep for drifted landmarks
         self.reports: deque[UpdateReport] = deque(maxlen=_REPORTS_KEPT)
         self.stats = BackendStats()
+        self.loops = LoopCloser(self)  # loop factors, landmark fusion, aliases (`loops`)
 
     # ----------------------------------------------------------------- configuration
     def isam2_params(self) -> gtsam.ISAM2Params:
@@ -256,6 +258,9 @@ class Isam2Backend:
             odometry = check_se3(odometry, f"keyframe {kf_id} odometry", 1e-4)
         guesses = checked_guesses(landmark_guesses)
         kfs.check_timestamp(kf_id, timestamp)  # last: it records the timestamp
+        ids, meas, extra_ids, extra_uv, guesses = self.loops.aliased(
+            ids, meas, extra_ids, extra_uv, guesses
+        )
         if cfg.refine_pose_guess is not False:
             # Default (None): monocular guesses always, stereo ones only when they fit poorly.
             poor_only = cfg.refine_pose_guess is None and cfg.mode == "stereo"
@@ -356,6 +361,7 @@ class Isam2Backend:
         graph, values = staged.graph, staged.values
         kfs = tuple(staged.keyframes)
         new_landmarks = dict(staged.landmarks)
+        graph, loop = self.loops.take(graph, values, new_landmarks, staged.covisible)
         recovered = False
         lag = self.config.fixed_lag
         marginalized = freeze_leaving_window(self.solver, self.kf_book, self.lm_book, kfs, lag)
@@ -394,13 +400,22 @@ class Isam2Backend:
             marginalized=marginalized,
             recovered=recovered,
             duration_ms=(time.perf_counter() - t0) * 1e3,
+            loop_factors=loop.loop_factors,
+            fused_landmarks=loop.fusion.fused,
         )
-        self.reports.append(report)
-        self.stats.updates += 1
-        self.stats.recoveries += int(recovered)
-        self.stats.total_ms += report.duration_ms
+        self.record(report)
         self._pose_cache.clear()
         return report
+
+    def record(self, report: UpdateReport) -> None:
+        """Keep an update's report and count it in `stats`."""
+        self.reports.append(report)
+        self.stats.add(report)
+
+    def has_staged(self) -> bool:
+        """Whether keyframes, factors or fusions wait for the next update()."""
+        staged = self._staged
+        return bool(staged.keyframes or staged.graph.size() or self.loops.pending)
 
     def _solve_again(self, force_relinearize: bool = False) -> gtsam.ISAM2Result:
         """A solve with no new factors (pending removals and ties still go in)."""

@@ -23,6 +23,10 @@ class UpdateReport:
         marginalized: variables marginalised out by the fixed-lag window.
         recovered: GTSAM met an indeterminate system and the solver was rebuilt.
         duration_ms: wall time of the update, milliseconds.
+        loop_factors: relative-pose loop factors (`add_loop`) added.
+        fused_landmarks: duplicate landmarks fused into the ones they duplicate.
+        refactorized: the solver was rebuilt from all its factors at a new linearisation point
+            (the pose-graph route of a large loop correction): a one-off batch elimination.
     """
 
     keyframe_ids: tuple[int, ...]
@@ -37,6 +41,14 @@ class UpdateReport:
     marginalized: int
     recovered: bool
     duration_ms: float
+    loop_factors: int = 0
+    fused_landmarks: int = 0
+    refactorized: bool = False
+
+    @property
+    def closed_loop(self) -> bool:
+        """Whether this update added a loop (a loop factor or fused landmarks)."""
+        return self.loop_factors > 0 or self.fused_landmarks > 0 or self.refactorized
 
 
 @dataclass
@@ -46,6 +58,20 @@ class BackendStats:
     updates: int = 0
     recoveries: int = 0
     total_ms: float = 0.0
+    loops: int = 0  # updates that closed a loop
+    loop_factors: int = 0
+    fused_landmarks: int = 0
+    refactorizations: int = 0
+
+    def add(self, report: UpdateReport) -> None:
+        """Count one update."""
+        self.updates += 1
+        self.recoveries += int(report.recovered)
+        self.total_ms += report.duration_ms
+        self.loops += int(report.closed_loop)
+        self.loop_factors += report.loop_factors
+        self.fused_landmarks += report.fused_landmarks
+        self.refactorizations += int(report.refactorized)
 
 
 class UndeterminedPoseError(RuntimeError):
