@@ -85,6 +85,9 @@ class BackendConfig(Config):
             degrees) should go through the pose-graph route
             (`Isam2Backend.correct_loop_with_pose_graph`); a smaller one is closed incrementally
             (`add_loop`, `fuse_landmarks`). See `Isam2Backend.loop_needs_pose_graph`.
+        loop_settle_solves: after an update that closes a loop, the outlier test waits this
+            many solves (the loop's update included): one step from the drifted estimate leaves
+            residuals that would fail the test before the correction has settled.
         pose_graph_min_shared: keyframes sharing at least this many landmarks get an edge in the
             keyframes' pose graph (consecutive keyframes always get one).
         pose_graph_rot_sigma, pose_graph_trans_sigma: sigmas (rad, m) of a pose-graph edge
@@ -127,6 +130,7 @@ class BackendConfig(Config):
     evaluate_error: bool = False
     loop_pose_graph_translation: float = 1.0
     loop_pose_graph_rotation_deg: float = 5.0
+    loop_settle_solves: int = 3
     pose_graph_min_shared: int = 15
     pose_graph_rot_sigma: float = 0.01
     pose_graph_trans_sigma: float = 0.05
@@ -163,6 +167,8 @@ class BackendConfig(Config):
         loop_limits = (self.loop_pose_graph_translation, self.loop_pose_graph_rotation_deg)
         if not all(v > 0 for v in loop_limits):
             raise ConfigError("loop_pose_graph_translation and _rotation_deg must be positive")
+        if self.loop_settle_solves < 0:
+            raise ConfigError("loop_settle_solves must be >= 0")
         if self.pose_graph_min_shared < 1:
             raise ConfigError("pose_graph_min_shared must be >= 1 landmarks")
         if not (self.pose_graph_rot_sigma > 0 and self.pose_graph_trans_sigma > 0):

@@ -71,6 +71,7 @@ class OutlierCuller:
         # estimate has settled.
         self._recheck: deque[Queued] = deque()
         self._tested_pose: dict[int, gtsam.Pose3] = {}  # keyframe pose when last tested
+        self._hold_until = 0  # no test while solves <= this (see hold)
 
     @property
     def enabled(self) -> bool:
@@ -84,6 +85,13 @@ class OutlierCuller:
         for queue in self._queues:
             queue.clear()
         self._recheck.clear()
+
+    def hold(self, solves: int) -> None:
+        """Test nothing during the next `solves` solves (measurements stay queued).
+
+        A loop closure moves keyframes by up to metres; its measurements, and those of the
+        keyframes it moves, are only meaningful to test once the estimate has settled."""
+        self._hold_until = max(self._hold_until, self.solves + solves)
 
     def take_removals(self) -> list[int]:
         removals, self.removals = sorted(set(self.removals)), []
@@ -205,6 +213,8 @@ class OutlierCuller:
         A measurement goes only if its landmark keeps a stereo measurement (stereo) or two views
         (mono); a landmark that cannot spare it is dropped whole.
         """
+        if self.solves <= self._hold_until:
+            return
         cfg = self.config
         book = self.landmarks
         due = []

@@ -362,6 +362,8 @@ class Isam2Backend(LoopClosureMixin):
         kfs = tuple(staged.keyframes)
         new_landmarks = dict(staged.landmarks)
         graph, loop = self.loops.take(graph, values, new_landmarks, staged.covisible)
+        if loop.loop_factors or loop.fusion.fused:
+            self.culler.hold(self.config.loop_settle_solves)
         recovered = False
         lag = self.config.fixed_lag
         marginalized = freeze_leaving_window(self.solver, self.kf_book, self.lm_book, kfs, lag)
