@@ -360,7 +360,7 @@ def test_bad_pose_graph_input_is_refused() -> None:
         optimize_pose_graph(poses, [PoseEdge(0, 3, np.eye(4), LOOP_SIGMAS)], [0])
     with pytest.raises(ValueError, match="edge 0 sigmas"):
         optimize_pose_graph(poses, [PoseEdge(0, 1, np.eye(4), np.zeros(6))], [0])
-    with pytest.raises(ValueError, match="pose 1"):
+    with pytest.raises(ValueError, match=r"non-finite entries at pose indices \[1\]"):
         optimize_pose_graph({0: np.eye(4), 1: np.full((4, 4), np.nan)}, [edge], [0])
     with pytest.raises(ValueError, match="method"):
         optimize_pose_graph(poses, [edge], [0], method="sgd")  # type: ignore[arg-type]

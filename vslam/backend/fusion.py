@@ -181,6 +181,7 @@ class Fusion:
         dropped_staged: set[int] = set()
         out = gtsam.NonlinearFactorGraph()
         added: list[gtsam.NonlinearFactor] = []
+        added_on: dict[int, set[int]] = {}  # kept point key -> pose keys of its added factors
         for dup in sorted(self._pending):
             kept = self.aliases.resolve(dup)
             dkey = book.key(dup)
@@ -207,7 +208,7 @@ class Fusion:
             kkey, observers = self._kept_variable(kept, position, values, new_landmarks)
             for f in staged_on.get(kkey, []):
                 observers.add(graph.at(f).keys()[0])
-            observers.update(f.keys()[0] for f in added if f.keys()[1] == kkey)
+            observers |= added_on.setdefault(kkey, set())
             for f in factors:
                 if not isinstance(f, MEASUREMENT_FACTORS):
                     continue  # a weak prior of a rebuild: the kept landmark needs none
@@ -217,6 +218,7 @@ class Fusion:
                     result.conflicts += 1
                     continue
                 observers.add(pose_key)
+                added_on[kkey].add(pose_key)
                 stereo = isinstance(f, gtsam.GenericStereoFactor3D)
                 if stereo:
                     z = f.measured()

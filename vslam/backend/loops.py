@@ -193,6 +193,8 @@ class LoopCloser:
         }
         for i in range(n - 1):
             counts.setdefault((i, i + 1), 0)
+        stacked = np.stack([poses[k] for k in order])
+        inverse = invert_se3(stacked)
         strong = np.array([cfg.pose_graph_rot_sigma] * 3 + [cfg.pose_graph_trans_sigma] * 3)
         weak = np.array([cfg.odometry_rot_sigma] * 3 + [cfg.odometry_trans_sigma] * 3)
         edges = []
@@ -203,8 +205,7 @@ class LoopCloser:
                 sigmas = weak
             else:
                 sigmas = strong * math.sqrt(cfg.pose_graph_min_shared / count)
-            a, b = order[i], order[j]
-            edges.append(PoseEdge(a, b, invert_se3(poses[a]) @ poses[b], sigmas))
+            edges.append(PoseEdge(order[i], order[j], inverse[i] @ stacked[j], sigmas))
         return edges
 
     def correct_with_pose_graph(
@@ -229,6 +230,9 @@ class LoopCloser:
         est = backend.solver.estimate()
         values = gtsam.Values()
         book = backend.lm_book
+        ids = list(corrected)
+        after = np.stack([corrected[k] for k in ids])
+        moves = dict(zip(ids, after @ invert_se3(np.stack([poses[k] for k in ids])), strict=True))
         for key in est.keys():
             if is_pose_key(key):
                 values.insert(key, pose3_from_matrix(corrected[keyframe_of(key)]))
@@ -238,7 +242,7 @@ class LoopCloser:
             observers = book.observers.get(lid, []) if lid is not None else []
             anchor = next((k for k in observers if k in corrected), None)
             if anchor is not None:
-                move = corrected[anchor] @ invert_se3(poses[anchor])
+                move = moves[anchor]
                 p = move[:3, :3] @ p + move[:3, 3]
             values.insert(key, gtsam.Point3(*p))
         loop = gtsam.NonlinearFactorGraph()

@@ -19,7 +19,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from vslam.geometry.gtsam_adapter import matrix_from_pose3, pose3_from_matrix
-from vslam.geometry.se3 import check_se3
+from vslam.geometry.se3 import check_poses
 from vslam.types import FloatArray
 
 # Sigmas (rad, m) of the prior that holds a fixed pose where it is.
@@ -80,13 +80,27 @@ def checked_sigmas(sigmas: np.ndarray, name: str) -> FloatArray:
     return out
 
 
-def between_factor(edge: PoseEdge) -> gtsam.BetweenFactorPose3:
-    """The BetweenFactorPose3 of `edge` on X(a), X(b)."""
+def pose3s(matrices: FloatArray) -> list[gtsam.Pose3]:
+    """gtsam.Pose3s from (N, 4, 4) rigid matrices, re-orthonormalised in one batched SVD (as
+    `pose3_from_matrix` does one at a time)."""
+    U, _, Vt = np.linalg.svd(matrices[:, :3, :3])
+    flip = np.linalg.det(U @ Vt) < 0
+    U[flip, :, -1] *= -1
+    R = U @ Vt
+    return [
+        gtsam.Pose3(gtsam.Rot3(r), gtsam.Point3(*t))
+        for r, t in zip(R, matrices[:, :3, 3], strict=True)
+    ]
+
+
+def between_factor(edge: PoseEdge, a_from_b: gtsam.Pose3 | None = None) -> gtsam.BetweenFactorPose3:
+    """The BetweenFactorPose3 of `edge` on X(a), X(b) (`a_from_b`: its measurement, converted)."""
     noise: gtsam.noiseModel.Base = gtsam.noiseModel.Diagonal.Sigmas(edge.sigmas)
     if edge.robust:
         huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
         noise = gtsam.noiseModel.Robust.Create(huber, noise)
-    return gtsam.BetweenFactorPose3(X(edge.a), X(edge.b), pose3_from_matrix(edge.a_from_b), noise)
+    measured = a_from_b if a_from_b is not None else pose3_from_matrix(edge.a_from_b)
+    return gtsam.BetweenFactorPose3(X(edge.a), X(edge.b), measured, noise)
 
 
 def optimize_pose_graph(
@@ -117,21 +131,29 @@ def optimize_pose_graph(
     anchors = sorted({int(k) for k in fixed})
     if not anchors:
         raise ValueError("optimize_pose_graph needs at least one fixed pose (the gauge)")
+    ids = [int(k) for k in poses]
+    if not ids:
+        raise ValueError("optimize_pose_graph needs poses")
+    stacked = check_poses(np.stack([poses[k] for k in poses]), "poses (in the dict's order)", 1e-4)
     initial = gtsam.Values()
-    for k, T in poses.items():
-        initial.insert(X(int(k)), pose3_from_matrix(check_se3(T, f"pose {k}", 1e-4)))
+    for k, pose in zip(ids, pose3s(stacked), strict=True):
+        initial.insert(X(k), pose)
+    known = set(ids)
     graph = gtsam.NonlinearFactorGraph()
     for k in anchors:
-        if k not in poses:
+        if k not in known:
             raise ValueError(f"fixed pose {k} is not among the poses")
         anchor = gtsam.noiseModel.Isotropic.Sigma(6, _ANCHOR_SIGMA)
         graph.add(gtsam.PriorFactorPose3(X(k), initial.atPose3(X(k)), anchor))
     for i, edge in enumerate(edges):
-        if edge.a not in poses or edge.b not in poses:
+        if edge.a not in known or edge.b not in known:
             raise ValueError(f"edge {i} ({edge.a}, {edge.b}) names a pose that is not given")
-        check_se3(edge.a_from_b, f"edge {i} a_from_b", 1e-4)
         checked_sigmas(edge.sigmas, f"edge {i} sigmas")
-        graph.add(between_factor(edge))
+    if edges:
+        rel = np.stack([np.asarray(e.a_from_b, dtype=np.float64) for e in edges])
+        measured = pose3s(check_poses(rel, "edges' a_from_b (in edge order)", 1e-4))
+        for edge, m in zip(edges, measured, strict=True):
+            graph.add(between_factor(edge, m))
     error_before = graph.error(initial)
     if method == "lm":
         params = gtsam.LevenbergMarquardtParams()
