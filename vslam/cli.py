@@ -46,6 +46,14 @@ def _format_metrics(summary: dict) -> str:
                 f"KITTI drift {k['trans_pct']:.2f} % , {k['rot_deg_per_m']:.4f} deg/m "
                 f"({k['num_segments']} segments)"
             )
+    loops, reloc = summary.get("loops") or [], summary.get("relocalization") or {}
+    if loops or reloc.get("attempts"):
+        pairs = ", ".join(f"{lp['query_frame']}->{lp['match_frame']}" for lp in loops[:5])
+        lines.append(
+            f"loops {len(loops)}{f' ({pairs})' if pairs else ''};  relocalised "
+            f"{len(reloc.get('successes', []))} of {reloc.get('attempts', 0)} attempts, "
+            f"{len(reloc.get('stayed_lost', []))} frames stayed lost"
+        )
     return "\n".join(lines)
 
 
@@ -105,6 +113,7 @@ def run(
     from vslam.mapio import MapFormatError, keyframe_frame_ids
     from vslam.outputs import OUTPUT_FILES, write_outputs
     from vslam.pipeline import Pipeline, PipelineConfig
+    from vslam.pipeline.records import RunRecorder
 
     if localize_only and start_map is None:
         raise fail("--localize-only needs --map (the saved map to localise in)")
@@ -143,13 +152,14 @@ def run(
             err=True,
         )
     viewer = None
-    frames, subscribers = seq, ()
+    recorder = RunRecorder()
+    frames, subscribers = seq, (recorder,)
     if view:
         from vslam.viewer import SlamViewer, ViewerConfig, tap_images
 
         viewer = SlamViewer(ViewerConfig(port=view_port), camera=seq.camera)
         viewer.set_ground_truth(seq.groundtruth)
-        frames, subscribers = tap_images(seq, viewer), (viewer.on_event,)
+        frames, subscribers = tap_images(seq, viewer), (recorder, viewer.on_event)
         typer.echo(f"viewer: {viewer.url}", err=True)
     try:
         try:
@@ -188,6 +198,7 @@ def run(
                 extra=extra,
                 config=config,
                 image_names=image_names,
+                records=recorder,
             )
         except OSError as exc:
             raise fail(f"cannot write results to {out}: {exc}") from None

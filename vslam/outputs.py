@@ -20,6 +20,7 @@ from vslam.io import write_kitti, write_ply, write_tum
 from vslam.io.atomic import atomic_write
 from vslam.mapio import MAP_FILENAME, save_map
 from vslam.pipeline import PipelineConfig, PipelineResult
+from vslam.pipeline.records import RunRecorder
 
 log = logging.getLogger(__name__)
 
@@ -37,8 +38,13 @@ def build_summary(
     result: PipelineResult,
     groundtruth: np.ndarray | None = None,
     extra: dict[str, Any] | None = None,
+    records: RunRecorder | None = None,
 ) -> dict[str, Any]:
-    """JSON-ready run summary; ATE/RPE/drift when ground truth (N, 4, 4) is given."""
+    """JSON-ready run summary; ATE/RPE/drift when ground truth (N, 4, 4) is given.
+
+    With the `records` a `RunRecorder` collected during the run, the summary also has `loops`
+    (one entry per loop closure) and `relocalization` (see `RunRecorder.summary`).
+    """
     summary: dict[str, Any] = {
         "complete": result.complete,
         "frames": len(result.timestamps),
@@ -49,6 +55,8 @@ def build_summary(
         "fps": round(float(result.fps), 3),
         "timings_ms_per_frame": {k: round(float(v), 3) for k, v in result.timings_ms.items()},
     }
+    if records is not None:
+        summary.update(records.summary())
     if groundtruth is not None:
         gt = np.asarray(groundtruth)
         n = len(result.world_from_cam)
@@ -82,6 +90,7 @@ def write_outputs(
     *,
     config: PipelineConfig | None = None,
     image_names: Sequence[str] | None = None,
+    records: RunRecorder | None = None,
 ) -> dict[str, Any]:
     """Write every output file of a run into `out_dir`; returns the summary dict.
 
@@ -94,6 +103,8 @@ def write_outputs(
             `use_backend=extra["backend"]`), marked `config_source="preset"`.
         image_names: (K,) left image file of each keyframe relative to the sequence folder,
             stored in map.npz (used to name the images of a COLMAP export).
+        records: what a `RunRecorder` subscribed to the run collected: the loops and the
+            relocalisation record of summary.json.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -104,7 +115,7 @@ def write_outputs(
     atomic_write(out / "keyframes_tum.txt", lambda p: write_tum(p, poses[kf], stamps[kf]))
     write_map_ply(result, out / "map.ply")
     _save_map(result, out, extra, config, image_names)
-    summary = build_summary(result, groundtruth, extra)
+    summary = build_summary(result, groundtruth, extra, records)
     atomic_write(
         out / "summary.json",
         lambda p: p.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n"),
