@@ -3,13 +3,12 @@
 The pipeline runs on a freshly rendered 30-frame arc with a SlamViewer attached (port 0); the
 scene is checked through the viewer's handle registry and viser's own node registry. A headless
 Debian chromium (installed by `make system-deps`; the browser tests skip without it, and fail
-under VSLAM_REQUIRE_DATA=1) loads the viewer over the DevTools protocol and takes a screenshot,
-kept in test-artifacts/.
+under VSLAM_REQUIRE_DATA=1; see browser_helpers.py) loads the viewer over the DevTools protocol
+and takes a screenshot, kept in test-artifacts/.
 """
 
 from __future__ import annotations
 
-import base64
 import json
 import os
 import shutil
@@ -28,6 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from browser_helpers import chromium_fixture, color_pixels, viewer_page  # noqa: F401 (fixture)
 from typer.testing import CliRunner
 
 from vslam.cli import app
@@ -59,18 +59,6 @@ from vslam.viewer.viser_adapter import pose_from_viser, viser_pose
 RENDER = RenderConfig(num_frames=30, turns=0.25).resized(320, 240)
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = REPO_ROOT / "test-artifacts"
-REQUIRE = os.environ.get("VSLAM_REQUIRE_DATA") == "1"
-BROWSER_FLAGS = (
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-    "--window-size=1280,800",
-)
 
 runner = CliRunner()
 
@@ -480,110 +468,14 @@ def test_cli_view_serves_a_run_folder(run_out: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- real browser
-def _find_chromium() -> str | None:
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        path = shutil.which(name)
-        if path:
-            return path
-    return None
-
-
-@pytest.fixture(scope="session")
-def chromium() -> str:
-    """Path of the chromium binary; `make system-deps` installs it (Debian's `chromium`)."""
-    path = _find_chromium()
-    if path is None:
-        message = "chromium is not installed (run `make system-deps`)"
-        if REQUIRE:
-            pytest.fail(f"{message} and VSLAM_REQUIRE_DATA=1")
-        pytest.skip(message)
-    return path
-
-
-class DevTools:
-    """Minimal Chrome DevTools protocol client over one page's websocket."""
-
-    def __init__(self, ws_url: str) -> None:
-        from websockets.sync.client import connect
-
-        self._ws = connect(ws_url, max_size=64 * 1024 * 1024, open_timeout=10)
-        self._id = 0
-
-    def call(self, method: str, timeout: float = 20.0, **params: Any) -> dict[str, Any]:
-        self._id += 1
-        self._ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
-        deadline = time.monotonic() + timeout
-        while True:
-            message = json.loads(self._ws.recv(timeout=max(0.1, deadline - time.monotonic())))
-            if message.get("id") == self._id:
-                if "error" in message:
-                    raise RuntimeError(f"{method}: {message['error']}")
-                return message.get("result", {})
-
-    def evaluate(self, expression: str) -> Any:
-        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
-        return result.get("result", {}).get("value")
-
-    def close(self) -> None:
-        self._ws.close()
-
-
-def _start_browser(chromium: str, user_data: Path) -> tuple[subprocess.Popen[bytes], DevTools]:
-    proc = subprocess.Popen(
-        [
-            chromium,
-            *BROWSER_FLAGS,
-            f"--user-data-dir={user_data}",
-            "--remote-debugging-port=0",
-            "about:blank",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    port_file = user_data / "DevToolsActivePort"
-    deadline = time.monotonic() + 30
-    while not (port_file.is_file() and port_file.read_text().strip()):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise AssertionError(f"chromium did not start (exit code {proc.poll()})")
-        time.sleep(0.1)
-    port = int(port_file.read_text().split()[0])
-    with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as response:
-        pages = [t for t in json.loads(response.read()) if t.get("type") == "page"]
-    return proc, DevTools(pages[0]["webSocketDebuggerUrl"])
-
-
 def test_browser_renders_the_live_viewer(live: LiveRun, chromium: str, tmp_path: Path) -> None:
     viewer = live.viewer
-    user_data = tmp_path / "chromium-profile"
-    user_data.mkdir()
-    proc, devtools = _start_browser(chromium, user_data)
-    try:
-        devtools.call("Page.enable")
-        devtools.call(
-            "Emulation.setDeviceMetricsOverride",
-            width=1280,
-            height=800,
-            deviceScaleFactor=1,
-            mobile=False,
-        )
-        devtools.call("Page.navigate", url=viewer.url)
-        # the page connected: viser registered the browser as a client ...
-        deadline = time.monotonic() + 30
-        while viewer.num_clients == 0 and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert viewer.num_clients >= 1, "the viewer saw no browser connection"
-        # ... and the viser client built its DOM: a WebGL canvas and our panel
-        ready = (
-            "!!document.querySelector('canvas') && document.body.innerText.includes('Keyframes')"
-        )
-        while not devtools.evaluate(ready) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert devtools.evaluate(ready), devtools.evaluate("document.body.innerText")
+    # the page connected (viser registered the browser as a client) and built its DOM
+    with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
         text = devtools.evaluate("document.body.innerText")
         assert "Follow camera" in text and "frame 29" in text
         time.sleep(2.0)  # let the software renderer draw the scene
-        shot = devtools.call("Page.captureScreenshot", format="png")
+        png, image = devtools.screenshot()
         # follow camera: the browser's camera moves behind the current camera
         client = next(iter(viewer.server.get_clients().values()))
         target = viewer.current_camera_handle.position
@@ -598,22 +490,12 @@ def test_browser_renders_the_live_viewer(live: LiveRun, chromium: str, tmp_path:
         viewer.follow_camera = False
         assert near < 0.75 * far, f"browser camera at {near:.2f} m, was {far:.2f} m"
         assert np.linalg.norm(client.camera.look_at - target) < 1.0
-    finally:
-        devtools.close()
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    png = base64.b64decode(shot["data"])
     ARTIFACTS.mkdir(exist_ok=True)
     (ARTIFACTS / "viewer_live.png").write_bytes(png)
-    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-    assert image is not None and image.shape[:2] == (800, 1280)
+    assert image.shape[:2] == (800, 1280)
     grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     assert grey.std() > 10, "screenshot is blank"
     assert (grey < 200).mean() > 0.02, "almost nothing drawn"
     # the current camera's magenta frustum is on screen
-    rgb = image[:, :, ::-1].astype(np.int32)
-    near_current = (np.abs(rgb - np.array(CURRENT_RGB)).sum(axis=2) < 90).sum()
+    near_current = color_pixels(image, CURRENT_RGB)
     assert near_current > 50, f"current camera not visible ({near_current} pixels)"

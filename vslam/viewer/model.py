@@ -18,8 +18,18 @@ from numpy.typing import NDArray
 
 from vslam.geometry.camera import PinholeCamera
 from vslam.geometry.se3 import invert_se3
-from vslam.pipeline.events import Event, FrameTracked, KeyframeAdded, MapUpdated, TrackingLost
+from vslam.pipeline.events import (
+    Event,
+    FrameTracked,
+    KeyframeAdded,
+    LoopClosed,
+    MapUpdated,
+    RelocalizationFailed,
+    Relocalized,
+    TrackingLost,
+)
 from vslam.types import FloatArray
+from vslam.viewer.marks import LoopMarks
 from vslam.viewer.viser_adapter import camera_up
 
 log = logging.getLogger(__name__)
@@ -80,6 +90,7 @@ class RunStatus:
         fps: pipeline frames per second. status: latest tracking status.
         keyframes: keyframe count. landmarks: landmark count. lost: frames with lost tracking.
         update_ms: duration of the latest back-end update, milliseconds.
+        loops: loop closures. relocalizations: frames relocalised in the map.
     """
 
     frame: int
@@ -90,6 +101,8 @@ class RunStatus:
     landmarks: int
     lost: int
     update_ms: float
+    loops: int = 0
+    relocalizations: int = 0
 
 
 class MapModel:
@@ -133,6 +146,8 @@ class MapModel:
         self._update_ms = 0.0
         self._up: FloatArray | None = None
         self._poses_cache: tuple[int, FloatArray] | None = None
+        # Loop edges and relocalised frames (by frame index; drawn at their latest poses).
+        self.marks = LoopMarks()
         # Bumped whenever what they describe changes (the viewer compares them).
         self.frames_version = 0
         self.landmarks_version = 0
@@ -144,7 +159,7 @@ class MapModel:
         """Fold one pipeline event into the model.
 
         Args:
-            event: FrameTracked | KeyframeAdded | MapUpdated | TrackingLost.
+            event: any pipeline `Event`.
             image: (H, W) uint8 left image of a KeyframeAdded's frame, for landmark grey levels.
         """
         if isinstance(event, FrameTracked):
@@ -153,7 +168,12 @@ class MapModel:
             self._on_keyframe(event, image)
         elif isinstance(event, MapUpdated):
             self._on_map(event)
-        elif isinstance(event, TrackingLost):
+        elif isinstance(event, LoopClosed):
+            self._on_loop(event)
+        elif isinstance(event, Relocalized):
+            self.marks.add_relocalization(event.index, event.match_index, event.world_from_cam)
+            self._status = "relocalized"
+        elif isinstance(event, TrackingLost | RelocalizationFailed):
             self._status = "lost"
 
     def _on_frame(self, ev: FrameTracked) -> None:
@@ -201,6 +221,13 @@ class MapModel:
         self._pending_new_ids = None
         self._update_ms = float(ev.update_ms)
         self.frames_version += 1  # frames hang off keyframes that may have moved
+
+    def _on_loop(self, ev: LoopClosed) -> None:
+        # The corrected keyframes move their existing frustums and the frames attached to them.
+        for index, pose in ev.keyframe_poses.items():
+            self._set_keyframe(int(index), np.asarray(pose, dtype=np.float64))
+        self.marks.add_loop(ev.query_index, ev.match_index)
+        self._update_ms = float(ev.update_ms)
 
     # ------------------------------------------------------------------ whole runs
     def load_run(
@@ -471,6 +498,34 @@ class MapModel:
         alive = self._lm_alive[:n]
         return self._lm_id[:n][alive], self._lm_pos[:n][alive], self._lm_grey[:n][alive]
 
+    def loop_segments(self) -> FloatArray:
+        """(E, 2, 3) metres: the camera centres of the two keyframes of every loop edge (query
+        first) at their latest poses; edges with a keyframe not (yet) in the model are left out.
+        """
+        slot = self._kf_slot
+        ends = [
+            (self._kf_pose[slot[e.query], :3, 3], self._kf_pose[slot[e.match], :3, 3])
+            for e in self.marks.loops
+            if e.query in slot and e.match in slot
+        ]
+        return np.array(ends, dtype=np.float64).reshape(-1, 2, 3)
+
+    def relocalization_positions(self) -> tuple[NDArray[np.int64], FloatArray]:
+        """(frame indices (R,), camera centres (R, 3) metres) of the relocalised frames: the
+        frame's latest pose once it is in the model, the pose the relocalisation reported until
+        then (left out when neither is known)."""
+        marks = self.marks.relocalizations
+        idx = np.array([m.index for m in marks], dtype=np.int64)
+        pos = np.array([m.world_from_cam[:3, 3] for m in marks], dtype=np.float64).reshape(-1, 3)
+        if len(idx) and self._n:
+            frames = self._frame_index[: self._n]
+            order = np.argsort(frames, kind="stable")
+            at = np.minimum(np.searchsorted(frames[order], idx), self._n - 1)
+            found = frames[order[at]] == idx
+            pos[found] = self.frame_poses()[order[at[found]], :3, 3]
+        known = np.isfinite(pos).all(axis=1)  # a replayed mark whose frame is not shown
+        return idx[known], pos[known]
+
     @property
     def num_landmarks(self) -> int:
         return self._n_alive
@@ -496,4 +551,6 @@ class MapModel:
             landmarks=self._n_alive,
             lost=self._lost,
             update_ms=self._update_ms,
+            loops=len(self.marks.loops),
+            relocalizations=len(self.marks.relocalizations),
         )

@@ -14,6 +14,8 @@ TRAJECTORY_RGB: Rgb = (255, 140, 0)  # estimated trajectory: orange
 GROUND_TRUTH_RGB: Rgb = (0, 160, 60)  # ground truth: green
 CURRENT_RGB: Rgb = (230, 0, 90)  # current camera: magenta
 LOST_RGB: Rgb = (200, 0, 0)  # current camera while tracking is lost: red
+LOOP_RGB: Rgb = (0, 190, 220)  # loop edges between the keyframes a loop closure joined: cyan
+RELOCALIZED_RGB: Rgb = (150, 60, 220)  # frames relocalised in the map: purple
 NEW_KEYFRAME_RGB = np.array([255.0, 190.0, 0.0])  # newest keyframe: amber
 OLD_KEYFRAME_RGB = np.array([60.0, 90.0, 190.0])  # keyframes older than age_span: blue
 

@@ -136,6 +136,33 @@ def read_run(output_dir: str | Path, sequence: str | Path | None = None) -> RunR
     )
 
 
+def summary_marks(summary: dict[str, Any]) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """(loop (query, match) pairs, relocalised (frame, match) pairs) of a summary.json, as rows
+    of its trajectory (what `read_run` numbers the frames by).
+
+    The summary names pipeline frame indices; the trajectory has no row for the frames before
+    the map started (`uninitialized_frames`), so later frames move up by that many rows.
+    """
+    skipped = sorted(int(i) for i in summary.get("uninitialized_frames") or [])
+
+    def row(frame: Any) -> int:
+        return int(frame) - int(np.searchsorted(skipped, int(frame)))
+
+    loops = [
+        (row(lp["query_frame"]), row(lp["match_frame"]))
+        for lp in summary.get("loops") or []
+        if isinstance(lp, dict) and {"query_frame", "match_frame"} <= lp.keys()
+    ]
+    reloc = summary.get("relocalization") or {}
+    successes = reloc.get("successes") or [] if isinstance(reloc, dict) else []
+    relocalized = [
+        (row(s["frame"]), row(s["match_frame"]))
+        for s in successes
+        if isinstance(s, dict) and {"frame", "match_frame"} <= s.keys()
+    ]
+    return loops, relocalized
+
+
 def replay_viewer(
     output_dir: str | Path,
     host: str = "127.0.0.1",
@@ -172,6 +199,7 @@ def replay_viewer(
             fps=record.summary.get("fps"),
             lost=len(lost) if isinstance(lost, list) else None,
         )
+        viewer.add_marks(*summary_marks(record.summary))
         viewer.sync()
     except BaseException:
         viewer.close()

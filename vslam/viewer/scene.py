@@ -1,5 +1,5 @@
 """Draws a `MapModel` into a viser scene: keyframe frustums, trajectory, ground truth, the
-current camera with its image, and the landmark cloud.
+current camera with its image, the landmark cloud, loop edges and relocalisation marks.
 
 Scene nodes are created once and then updated in place: a revised keyframe moves its existing
 frustum (position / wxyz), the point cloud and polylines get new arrays. Only what changed since
@@ -21,7 +21,9 @@ from vslam.viewer.model import MapModel
 from vslam.viewer.points import (
     CURRENT_RGB,
     GROUND_TRUTH_RGB,
+    LOOP_RGB,
     LOST_RGB,
+    RELOCALIZED_RGB,
     TRAJECTORY_RGB,
     Rgb,
     age_color,
@@ -44,6 +46,8 @@ TRAJECTORY_NODE = "/trajectory"
 GROUND_TRUTH_NODE = "/ground_truth"
 CURRENT_NODE = "/current_camera"
 POINTS_NODE = "/landmarks"
+LOOPS_NODE = "/loops"
+RELOCALIZATIONS_NODE = "/relocalizations"
 DEFAULT_SCALE_M = 0.15
 
 
@@ -86,6 +90,9 @@ class SceneDrawer:
         self.gt: viser.LineSegmentsHandle | None = None
         self.current: viser.CameraFrustumHandle | None = None
         self.points: viser.PointCloudHandle | None = None
+        self.loops: viser.LineSegmentsHandle | None = None
+        self.relocs: viser.PointCloudHandle | None = None
+        self.reloc_labels: dict[int, viser.LabelHandle] = {}
         self.image_widget: viser.GuiImageHandle | None = None
         self._seen: dict[str, object] = {}
         self.shown_image_seq = 0
@@ -118,6 +125,8 @@ class SceneDrawer:
         self._update_keyframes()
         self._update_trajectory()
         self._update_ground_truth()
+        self._update_loops()
+        self._update_relocalizations()
         self._update_current(image, image_seq)
         self.update_points(force)
 
@@ -211,6 +220,55 @@ class SceneDrawer:
             return
         positions = m.frame_poses()[:, :3, 3]
         self.traj = self._polyline(self.traj, TRAJECTORY_NODE, positions, TRAJECTORY_RGB, 4.0)
+
+    def _update_loops(self) -> None:
+        """One cyan segment per loop edge, between its keyframes' latest camera centres."""
+        m = self._model
+        if not self._changed("loops", (m.marks.version, m.frames_version)):
+            return
+        segments = m.loop_segments().astype(np.float32)
+        if not len(segments):
+            if self.loops is not None:
+                self.loops.visible = False
+            return
+        if self.loops is None:
+            self.loops = self.server.scene.add_line_segments(
+                LOOPS_NODE, segments, colors=LOOP_RGB, thickness=3.0, thickness_units="screen"
+            )
+        elif not np.array_equal(self.loops.points, segments) or not self.loops.visible:
+            self.loops.points = segments
+            self.loops.visible = True
+
+    def _update_relocalizations(self) -> None:
+        """A purple point and a label with its frame index at every relocalised frame."""
+        m = self._model
+        if not self._changed("relocs", (m.marks.version, m.frames_version)):
+            return
+        idx, pos = m.relocalization_positions()
+        if not len(idx):
+            return
+        points = pos.astype(np.float32)
+        if self.relocs is None:
+            self.relocs = self.server.scene.add_point_cloud(
+                RELOCALIZATIONS_NODE,
+                points,
+                RELOCALIZED_RGB,
+                point_size=0.5 * self.frustum_scale,
+                point_shape="circle",
+                precision="float32",
+            )
+        elif not np.array_equal(self.relocs.points, points):
+            self.relocs.points = points
+        for index, p in zip(idx.tolist(), pos, strict=True):
+            label = self.reloc_labels.get(index)
+            if label is None:
+                self.reloc_labels[index] = self.server.scene.add_label(
+                    f"{RELOCALIZATIONS_NODE}/frame_{index:06d}",
+                    f"relocalised {index}",
+                    position=p,
+                )
+            elif not np.allclose(label.position, p):
+                label.position = p
 
     def _update_ground_truth(self) -> None:
         m = self._model

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
@@ -307,6 +307,45 @@ class SlamViewer:
         return self._scene.current
 
     @property
+    def loop_edges_handle(self) -> viser.LineSegmentsHandle | None:
+        """The loop edges' line segments ((E, 2, 3): query keyframe centre, match centre)."""
+        return self._scene.loops
+
+    @property
+    def relocalization_handle(self) -> viser.PointCloudHandle | None:
+        """The points marking the relocalised frames."""
+        return self._scene.relocs
+
+    @property
+    def relocalization_labels(self) -> Mapping[int, viser.LabelHandle]:
+        """Read-only {frame index: label} of the relocalised frames."""
+        with self._publish_lock:
+            return MappingProxyType(dict(self._scene.reloc_labels))
+
+    def add_marks(
+        self,
+        loops: Sequence[tuple[int, int]] = (),
+        relocalized: Sequence[tuple[int, int]] = (),
+    ) -> None:
+        """Draw loop edges and relocalisation marks of a finished run (e.g. from summary.json).
+
+        Args:
+            loops: (query keyframe, match keyframe) frame-index pairs.
+            relocalized: (frame index, keyframe it was localised against) pairs; each is drawn
+                at that frame's pose, so the frame must be shown.
+        """
+        pairs = [(int(q), int(m)) for q, m in loops]
+        relocs = [(int(i), int(m)) for i, m in relocalized]
+
+        def mark(model: MapModel) -> None:
+            for query, match in pairs:
+                model.marks.add_loop(query, match)
+            for index, match in relocs:
+                model.marks.add_relocalization(index, match, np.full((4, 4), np.nan))
+
+        self._queue_op(mark)
+
+    @property
     def follow_camera(self) -> bool:
         """Browser cameras follow the current camera (the panel's toggle)."""
         return self._scene.follow
@@ -392,9 +431,11 @@ class SlamViewer:
         self._g_fps.value = round(s.fps, 1)
         self._g_keyframes.value = s.keyframes
         self._g_landmarks.value = s.landmarks
+        self._g_loops.value = s.loops
         self._g_points.value = self._scene.points_shown
         lost = f", lost {s.lost}" if s.lost else ""
-        self._g_status.value = f"{s.status}{lost}"
+        relocs = f", relocalised {s.relocalizations}" if s.relocalizations else ""
+        self._g_status.value = f"{s.status}{lost}{relocs}"
 
     # ------------------------------------------------------------------ GUI
     def _build_gui(self) -> None:
@@ -405,6 +446,7 @@ class SlamViewer:
             self._g_fps = gui.add_number("FPS", 0.0, step=0.1, disabled=True)
             self._g_keyframes = gui.add_number("Keyframes", 0, disabled=True)
             self._g_landmarks = gui.add_number("Landmarks", 0, disabled=True)
+            self._g_loops = gui.add_number("Loops", 0, disabled=True)
             self._g_points = gui.add_number(
                 "Points shown", 0, disabled=True, hint=f"capped at {cfg.max_points}"
             )
