@@ -60,6 +60,16 @@ class JobOut(BaseModel):
     keyframes: int | None
     landmarks: int | None
     lost_frames: int | None
+    loops: list[dict[str, Any]] | None = Field(
+        description="SLAM jobs that succeeded: the loop closures of summary.json (query_frame, "
+        "match_frame, inliers, fused, correction_m, correction_deg, keyframes_moved, update_ms, "
+        "method); null before the job ends and for SfM jobs."
+    )
+    relocalization: dict[str, Any] | None = Field(
+        description="SLAM jobs that succeeded: the relocalisation record of summary.json "
+        "(attempts, successes [{frame, match_frame, inliers, attempts}], failures, "
+        "failure_reasons, stayed_lost, lost_at_end); null before the job ends and for SfM jobs."
+    )
     timing: Timing
     error: str | None
     cancel_requested: bool
@@ -90,6 +100,8 @@ class SessionOut(BaseModel):
     frames_failed: int
     keyframes: int
     landmarks: int
+    loops: int = Field(description="Loop closures so far (`loop_closed` messages).")
+    relocalized: int = Field(description="Frames relocalised in the map so far.")
     last_status: str | None
     last_pose: list[list[float]] | None
     error: str | None
@@ -127,6 +139,7 @@ def job_out(job: dict[str, Any]) -> dict[str, Any]:
         if results == "complete" or done > 0:  # a partial SfM model with registered images
             links.update(trajectory=f"{base}/trajectory?format=tum", map=f"{base}/map.ply")
         links.update(summary=f"{base}/summary", results=f"{base}/results.zip")
+    summary = job.get("summary") if isinstance(job.get("summary"), dict) else {}
     fraction = job.get("fraction")
     if fraction is None:
         fraction = done / total if total else 0.0
@@ -153,6 +166,8 @@ def job_out(job: dict[str, Any]) -> dict[str, Any]:
         "keyframes": job["keyframes"],
         "landmarks": job["landmarks"],
         "lost_frames": job["lost_frames"],
+        "loops": summary.get("loops"),
+        "relocalization": summary.get("relocalization"),
         "timing": {
             "queued_s": round(max(queued_s, 0.0), 3),
             "run_s": None if run_s is None else round(max(run_s, 0.0), 3),

@@ -16,7 +16,8 @@ Text messages are control messages: `{"type": "ping"}` -> `{"type": "pong"}`.
 Server -> client, JSON text messages: `hello` once, then per frame exactly one of `pose`
 (index, timestamp, status, keyframe, world_from_cam 4x4, tum [t x y z qx qy qz qw], timings,
 counters) / `dropped` (the frame was discarded by backpressure) / `error` (the frame could not
-be decoded or processed), plus `map`, `keyframe` and `lost` events as the back end works.
+be decoded or processed), plus `map`, `keyframe`, `lost`, `loop_closed`, `relocalized` and
+`relocalization_failed` events as the pipeline emits them (before the frame's `pose`).
 
 Backpressure: one frame is in the pipeline, at most `session_queue_size` wait in front of it.
 When a frame arrives and the queue is full, the *oldest* waiting frame is dropped (the
@@ -142,6 +143,8 @@ class LiveSession:
         self.frames_failed = 0
         self.keyframes = 0
         self.landmarks = 0
+        self.loops = 0
+        self.relocalized = 0
         self.last_status: str | None = None
         self.last_pose: list[list[float]] | None = None
         self._pending: deque[Frame] = deque()
@@ -357,6 +360,8 @@ class LiveSession:
                 self.last_pose = message.get("world_from_cam")
                 self.keyframes = message.get("keyframes", self.keyframes)
                 self.landmarks = message.get("landmarks", self.landmarks)
+                self.loops = message.get("loops", self.loops)
+                self.relocalized = message.get("relocalized", self.relocalized)
                 message["queue_ms"] = round(1e3 * (started - frame.received), 3)
                 message["latency_ms"] = round(1e3 * (now - frame.received), 3)
                 message["dropped"] = self.frames_dropped
@@ -383,6 +388,8 @@ class LiveSession:
             "frames_failed": self.frames_failed,
             "keyframes": self.keyframes,
             "landmarks": self.landmarks,
+            "loops": self.loops,
+            "relocalized": self.relocalized,
             "last_status": self.last_status,
             "last_pose": self.last_pose,
             "error": self.error,

@@ -77,9 +77,27 @@ def pose_payload(world_from_cam: np.ndarray | None, timestamp: float) -> dict[st
     }
 
 
+def _poses_payload(poses: dict[int, np.ndarray]) -> dict[str, list]:
+    """{str(frame index): 4x4 nested list world_from_cam}, in frame order."""
+    return {str(k): np.asarray(v, dtype=np.float64).tolist() for k, v in sorted(poses.items())}
+
+
 def event_payload(event: object) -> dict[str, Any] | None:
-    """JSON-ready dict of a pipeline event (None for events not forwarded)."""
-    from vslam.pipeline import FrameTracked, KeyframeAdded, MapUpdated, TrackingLost
+    """JSON-ready dict of a pipeline event (None for events not forwarded).
+
+    Its `type`: pose (FrameTracked), keyframe, map, lost, loop_closed, relocalized,
+    relocalization_failed (see the README's "Service" section for every field).
+    """
+    from vslam.pipeline import (
+        FrameTracked,
+        KeyframeAdded,
+        LoopClosed,
+        MapUpdated,
+        RelocalizationFailed,
+        Relocalized,
+        TrackingLost,
+    )
+    from vslam.pipeline.records import loop_record
 
     if isinstance(event, FrameTracked):
         return {
@@ -103,9 +121,7 @@ def event_payload(event: object) -> dict[str, Any] | None:
     if isinstance(event, MapUpdated):
         return {
             "type": "map",
-            "keyframes": {
-                str(k): np.asarray(v).tolist() for k, v in sorted(event.keyframe_poses.items())
-            },
+            "keyframes": _poses_payload(event.keyframe_poses),
             "active_landmarks": len(event.landmark_ids),
             "update_ms": float(event.update_ms),
         }
@@ -114,6 +130,30 @@ def event_payload(event: object) -> dict[str, Any] | None:
             "type": "lost",
             "index": int(event.index),
             "timestamp": float(event.timestamp),
+            "reason": event.reason,
+        }
+    if isinstance(event, LoopClosed):
+        return {
+            "type": "loop_closed",
+            **loop_record(event),
+            "keyframes": _poses_payload(event.keyframe_poses),
+        }
+    if isinstance(event, Relocalized):
+        return {
+            "type": "relocalized",
+            "index": int(event.index),
+            "timestamp": float(event.timestamp),
+            "match_frame": int(event.match_index),
+            "inliers": int(event.num_inliers),
+            "attempts": int(event.attempts),
+            **pose_payload(event.world_from_cam, event.timestamp),
+        }
+    if isinstance(event, RelocalizationFailed):
+        return {
+            "type": "relocalization_failed",
+            "index": int(event.index),
+            "timestamp": float(event.timestamp),
+            "attempts": int(event.attempts),
             "reason": event.reason,
         }
     return None

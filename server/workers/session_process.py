@@ -17,6 +17,9 @@ from server.workers.common import event_payload, init_process, next_message
 
 log = logging.getLogger(__name__)
 
+#: Event messages sent to the stream besides the frame's own `pose` reply (before it).
+FORWARDED = ("map", "keyframe", "lost", "loop_closed", "relocalized", "relocalization_failed")
+
 
 def _decode(data: bytes, what: str) -> np.ndarray:
     import cv2
@@ -87,6 +90,8 @@ def session_worker_main(
     processed = 0
     keyframes = 0
     landmarks = 0
+    loops = 0
+    relocalized = 0
     last_t: float | None = None
     while True:
         message = next_message(conn, parent)
@@ -119,9 +124,11 @@ def session_worker_main(
                 last_t = timestamp
                 t1 = time.perf_counter()
                 pose = next((e for e in events if e.get("type") == "pose"), None)
-                extra = [e for e in events if e.get("type") in ("map", "keyframe", "lost")]
+                extra = [e for e in events if e.get("type") in FORWARDED]
                 keyframes += sum(1 for e in extra if e["type"] == "keyframe")
                 landmarks += sum(e.get("new_landmarks", 0) for e in extra)
+                loops += sum(1 for e in extra if e["type"] == "loop_closed")
+                relocalized += sum(1 for e in extra if e["type"] == "relocalized")
                 reply = {
                     "type": "pose",
                     "frame": seq,
@@ -130,6 +137,8 @@ def session_worker_main(
                     "process_ms": round(1e3 * (t1 - t_decoded), 3),
                     "keyframes": keyframes,
                     "landmarks": landmarks,
+                    "loops": loops,
+                    "relocalized": relocalized,
                 }
                 conn.send(("frame", {"reply": reply, "events": extra}))
             elif kind == "snapshot":

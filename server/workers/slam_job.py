@@ -100,13 +100,14 @@ def run_slam_job(
     from vslam.mapio import MapFormatError
     from vslam.outputs import write_outputs
     from vslam.pipeline import Pipeline
+    from vslam.pipeline.records import RunRecorder
 
     seq_dir = Path(task["sequence"])
     extract_root = Path(task["extract_root"])
     work = Path(task["work_dir"])
     results = Path(task["results_dir"])
     options = task["options"]
-    counts = {"keyframes": 0, "landmarks": 0, "lost": 0}
+    counts = {"keyframes": 0, "landmarks": 0, "lost": 0, "loops": 0, "relocalized": 0}
     notify = on_viewer or _no_viewer
     viewer = None
     shown = False  # the live viewer was given the final result
@@ -144,6 +145,10 @@ def run_slam_job(
                 counts["landmarks"] += payload["new_landmarks"]
             elif kind == "lost":
                 counts["lost"] += 1
+            elif kind == "loop_closed":
+                counts["loops"] += 1
+            elif kind == "relocalized":
+                counts["relocalized"] += 1
             try:
                 send(payload)
             except ParentGone:  # the event bus would swallow it; should_stop ends the run
@@ -159,9 +164,13 @@ def run_slam_job(
                     "keyframes": counts["keyframes"],
                     "landmarks": counts["landmarks"],
                     "lost_frames": counts["lost"],
+                    "loops": counts["loops"],
+                    "relocalized": counts["relocalized"],
                 }
             )
 
+        recorder = RunRecorder()
+        pipeline.subscribe(recorder)
         pipeline.subscribe(on_event)
         result = pipeline.run(
             frames, should_stop=lambda: bool(gone) or should_stop(), on_frame=on_frame
@@ -191,7 +200,12 @@ def run_slam_job(
             "localize_only": bool(options.get("localize_only", False)),
         }
         summary = write_outputs(
-            result, work, groundtruth=seq.groundtruth, extra=extra, config=config
+            result,
+            work,
+            groundtruth=seq.groundtruth,
+            extra=extra,
+            config=config,
+            records=recorder,
         )
         write_euroc(work / EUROC_FILE, result.world_from_cam, result.timestamps)
         publish_results(work, results)

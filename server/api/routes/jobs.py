@@ -441,8 +441,15 @@ async def _until_disconnect(websocket: WebSocket) -> None:
 @streams.websocket("/v1/jobs/{job_id}/events")
 async def job_events(websocket: WebSocket, job_id: str) -> None:
     """Job events: first `{"type": "state", "job": ...}` (the current record), then `progress`,
-    `pose`, `keyframe`, `map`, `lost` and `state` events; closed after the terminal state.
-    SfM jobs send `progress` (`stage`, `fraction`, `frames_total`) and `state` events only."""
+    `pose`, `keyframe`, `map`, `lost`, `loop_closed`, `relocalized`, `relocalization_failed` and
+    `state` events; closed after the terminal state. SfM jobs send `progress` (`stage`,
+    `fraction`, `frames_total`) and `state` events only.
+
+    `loop_closed`: query_frame, match_frame, inliers, fused, correction_m, correction_deg,
+    keyframes_moved, update_ms, method ("isam2" | "pose_graph"), keyframes {frame index: 4x4
+    world_from_cam} of the keyframes it moved. `relocalized`: index, timestamp, match_frame,
+    inliers, attempts, world_from_cam 4x4, tum. `relocalization_failed`: index, timestamp,
+    attempts, reason."""
     caller = await authorize_websocket(websocket)
     if caller is None:
         return
