@@ -8,6 +8,7 @@ event is built so the expected scene is known exactly.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -33,7 +34,7 @@ from vslam.pipeline import (
 )
 from vslam.pipeline.records import RunRecorder
 from vslam.synthetic.render import RenderConfig, write_sequence
-from vslam.viewer import SlamViewer, ViewerConfig, keyframe_node_name, replay_viewer
+from vslam.viewer import SlamViewer, ViewerConfig, keyframe_node_name, read_run, replay_viewer
 from vslam.viewer.points import LOOP_RGB, RELOCALIZED_RGB
 from vslam.viewer.viser_adapter import pose_from_viser
 
@@ -195,6 +196,11 @@ def test_replay_draws_the_loops_and_relocalisations_of_summary_json(
             viewer.relocalization_handle.points[0], centre(final[20]), atol=1e-5
         )
         assert viewer.status().loops == 1
+    # a malformed entry is an error naming the file, not a crash
+    summary["loops"][0]["query_frame"] = "sixty"
+    (out / "summary.json").write_text(json.dumps(summary))
+    with pytest.raises(ValueError, match=r"summary\.json: malformed loops"):
+        read_run(out)
 
 
 def cyan_pixels(image: np.ndarray) -> int:

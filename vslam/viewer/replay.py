@@ -35,6 +35,8 @@ class RunRecord:
         groundtruth: (M, 4, 4) per frame index from the run's sequence, or None.
         camera: the sequence's calibration, or None.
         last_image: (frame index, (H, W) uint8 left image) of the last frame, or None.
+        loops: (query, match) keyframe rows of the loop closures in summary.json.
+        relocalized: (frame, match keyframe) rows of the relocalised frames in summary.json.
     """
 
     frame_indices: NDArray[np.int64]
@@ -47,6 +49,8 @@ class RunRecord:
     groundtruth: FloatArray | None
     camera: StereoCamera | None
     last_image: tuple[int, NDArray[np.uint8]] | None
+    loops: list[tuple[int, int]]
+    relocalized: list[tuple[int, int]]
 
 
 def _match_keyframes(timestamps: FloatArray, kf_timestamps: FloatArray, path: Path) -> np.ndarray:
@@ -71,6 +75,33 @@ def _open_run_sequence(summary: dict[str, Any], sequence: str | Path | None) -> 
     except (SequenceError, OSError, ValueError) as exc:
         log.warning("sequence %s not available for ground truth / images: %s", source, exc)
         return None
+
+
+def summary_marks(summary: dict[str, Any]) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """(loop (query, match) pairs, relocalised (frame, match) pairs) of a summary.json, as rows
+    of its trajectory (what `read_run` numbers the frames by); TypeError / ValueError when an
+    entry is malformed.
+
+    The summary names pipeline frame indices; the trajectory has no row for the frames before
+    the map started (`uninitialized_frames`), so later frames move up by that many rows.
+    """
+    skipped = sorted(int(i) for i in summary.get("uninitialized_frames") or [])
+
+    def row(frame: Any) -> int:
+        return int(frame) - int(np.searchsorted(skipped, int(frame)))
+
+    loops = [
+        (row(lp["query_frame"]), row(lp["match_frame"]))
+        for lp in summary.get("loops") or []
+        if isinstance(lp, dict) and {"query_frame", "match_frame"} <= lp.keys()
+    ]
+    reloc = summary.get("relocalization") or {}
+    relocalized = [
+        (row(s["frame"]), row(s["match_frame"]))
+        for s in reloc.get("successes") or []
+        if isinstance(s, dict) and {"frame", "match_frame"} <= s.keys()
+    ]
+    return loops, relocalized
 
 
 def read_run(output_dir: str | Path, sequence: str | Path | None = None) -> RunRecord:
@@ -112,6 +143,10 @@ def read_run(output_dir: str | Path, sequence: str | Path | None = None) -> RunR
             summary = json.loads(summary_path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"{summary_path}: not valid JSON ({exc})") from None
+    try:
+        loops, relocalized = summary_marks(summary)
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise ValueError(f"{summary_path}: malformed loops or relocalization ({exc})") from None
     seq = _open_run_sequence(summary, sequence)
     groundtruth = camera = last_image = None
     if seq is not None:
@@ -133,34 +168,9 @@ def read_run(output_dir: str | Path, sequence: str | Path | None = None) -> RunR
         groundtruth=groundtruth,
         camera=camera,
         last_image=last_image,
+        loops=loops,
+        relocalized=relocalized,
     )
-
-
-def summary_marks(summary: dict[str, Any]) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
-    """(loop (query, match) pairs, relocalised (frame, match) pairs) of a summary.json, as rows
-    of its trajectory (what `read_run` numbers the frames by).
-
-    The summary names pipeline frame indices; the trajectory has no row for the frames before
-    the map started (`uninitialized_frames`), so later frames move up by that many rows.
-    """
-    skipped = sorted(int(i) for i in summary.get("uninitialized_frames") or [])
-
-    def row(frame: Any) -> int:
-        return int(frame) - int(np.searchsorted(skipped, int(frame)))
-
-    loops = [
-        (row(lp["query_frame"]), row(lp["match_frame"]))
-        for lp in summary.get("loops") or []
-        if isinstance(lp, dict) and {"query_frame", "match_frame"} <= lp.keys()
-    ]
-    reloc = summary.get("relocalization") or {}
-    successes = reloc.get("successes") or [] if isinstance(reloc, dict) else []
-    relocalized = [
-        (row(s["frame"]), row(s["match_frame"]))
-        for s in successes
-        if isinstance(s, dict) and {"frame", "match_frame"} <= s.keys()
-    ]
-    return loops, relocalized
 
 
 def replay_viewer(
@@ -199,7 +209,7 @@ def replay_viewer(
             fps=record.summary.get("fps"),
             lost=len(lost) if isinstance(lost, list) else None,
         )
-        viewer.add_marks(*summary_marks(record.summary))
+        viewer.add_marks(record.loops, record.relocalized)
         viewer.sync()
     except BaseException:
         viewer.close()
