@@ -3,7 +3,7 @@
 The pipeline runs on a freshly rendered 30-frame arc with a SlamViewer attached (port 0); the
 scene is checked through the viewer's handle registry and viser's own node registry. A headless
 Debian chromium (installed by `make system-deps`; the browser tests skip without it, and fail
-under VSLAM_REQUIRE_DATA=1; see browser_helpers.py) loads the viewer over the DevTools protocol
+under VSLAM_REQUIRE_DATA=1; see viewer_helpers.py) loads the viewer over the DevTools protocol
 and takes a screenshot, kept in test-artifacts/.
 """
 
@@ -27,8 +27,13 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
-from browser_helpers import chromium_fixture, color_pixels, viewer_page  # noqa: F401 (fixture)
 from typer.testing import CliRunner
+from viewer_helpers import (  # noqa: F401 (fixture)
+    chromium_fixture,
+    color_pixels,
+    latest_keyframe_poses,
+    viewer_page,
+)
 
 from vslam.cli import app
 from vslam.geometry.se3 import exp_se3
@@ -104,17 +109,6 @@ def replayed_viewer(live: LiveRun, **config: Any) -> SlamViewer:
         viewer.on_event(event)
     viewer.sync()
     return viewer
-
-
-def latest_keyframe_poses(events: list[Event]) -> dict[int, np.ndarray]:
-    """{keyframe index: latest pose} from an event stream, as the pipeline reported them."""
-    poses: dict[int, np.ndarray] = {}
-    for ev in events:
-        if isinstance(ev, KeyframeAdded):
-            poses[ev.index] = ev.world_from_cam
-        elif isinstance(ev, MapUpdated):
-            poses.update(ev.keyframe_poses)
-    return poses
 
 
 def accepted_landmarks(events: list[Event]) -> set[int]:

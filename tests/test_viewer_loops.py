@@ -16,7 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from browser_helpers import chromium_fixture, viewer_page  # noqa: F401 (fixture)
+from viewer_helpers import (  # noqa: F401 (fixture)
+    chromium_fixture,
+    latest_keyframe_poses,
+    viewer_page,
+)
 
 from vslam.geometry.se3 import exp_se3
 from vslam.io import open_sequence
@@ -59,12 +63,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
     events: list[Event] = []
     pipeline.subscribe(events.append)
     result = pipeline.run(seq)
-    poses: dict[int, np.ndarray] = {}
-    for ev in events:
-        if isinstance(ev, KeyframeAdded):
-            poses[ev.index] = ev.world_from_cam
-        elif isinstance(ev, MapUpdated):
-            poses.update(ev.keyframe_poses)
+    poses = latest_keyframe_poses(events)
     keyframes = [ev.index for ev in events if isinstance(ev, KeyframeAdded)]
     assert len(keyframes) >= 5
     return Run(seq_dir, events, result, keyframes, poses)

@@ -1,5 +1,6 @@
-"""A real headless Chromium for the viewer tests: found on PATH (`make system-deps` installs
-Debian's `chromium`), driven over the DevTools protocol (no browser automation library)."""
+"""Helpers of the viewer tests: the latest keyframe poses of an event stream, and a real
+headless Chromium found on PATH (`make system-deps` installs Debian's `chromium`), driven over
+the DevTools protocol (no browser automation library)."""
 
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ import cv2
 import numpy as np
 import pytest
 
+from vslam.pipeline import Event, KeyframeAdded, MapUpdated
+
 REQUIRE = os.environ.get("VSLAM_REQUIRE_DATA") == "1"
 BROWSER_FLAGS = (
     "--headless",
@@ -31,6 +34,17 @@ BROWSER_FLAGS = (
     "--disable-quic",
     "--window-size=1280,800",
 )
+
+
+def latest_keyframe_poses(events: list[Event]) -> dict[int, np.ndarray]:
+    """{keyframe index: latest pose} from an event stream, as the pipeline reported them."""
+    poses: dict[int, np.ndarray] = {}
+    for ev in events:
+        if isinstance(ev, KeyframeAdded):
+            poses[ev.index] = ev.world_from_cam
+        elif isinstance(ev, MapUpdated):
+            poses.update(ev.keyframe_poses)
+    return poses
 
 
 def find_chromium() -> str | None:
