@@ -11,6 +11,8 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
+from conftest import require_data
 from typer.testing import CliRunner
 
 from server.workers.common import event_payload
@@ -140,3 +142,22 @@ def test_vslam_run_writes_the_records(tmp_path: Path) -> None:
     assert summary["loops"] == []
     assert summary["relocalization"]["attempts"] == 0
     assert summary["relocalization"]["lost_at_end"] is False
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="pipeline does not close loops yet")
+def test_vslam_run_lists_the_loop_of_there_and_back(tmp_path: Path) -> None:
+    """kitti_seqA there and back: summary.json lists a loop found on the way back."""
+    from vslam.io import open_sequence
+    from vslam.synthetic.variants import there_and_back, write_variant
+
+    variant = there_and_back(open_sequence(require_data("kitti_seqA")), seed=16)
+    seq = write_variant(variant, tmp_path / "there_and_back")
+    out = tmp_path / "out"
+    args = ["run", str(seq), "--out", str(out), "--preset", "kitti", "--no-progress"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    loops = json.loads((out / "summary.json").read_text())["loops"]
+    assert loops, "no loop in summary.json"
+    first_return = int(np.argmax(variant.is_return))
+    assert all(lp["query_frame"] >= first_return > lp["match_frame"] for lp in loops)
+    assert f"loops {len(loops)}" in result.output
