@@ -66,6 +66,9 @@ class PlaceConfig(Config):
             excluded keyframes and keeps the nearest `neighbours` (filtering inside faiss's flat
             search costs about 3x the search; the IVF index cannot filter at all).
         seed: seeds the IVF training sample and k-means.
+        num_threads: faiss's OpenMP threads, set when a database is made (None leaves faiss's
+            default, every core; OpenMP threads that compete with the rest of the pipeline for
+            the cores spin and slow each other down).
 
     Verification (`vslam.map.verify.verify_place`):
         match_max_hamming: a descriptor match needs a Hamming distance of at most this, bits.
@@ -84,11 +87,12 @@ class PlaceConfig(Config):
     min_score: float = 0.02
     min_ratio: float = 0.5
     max_candidates: int = 5
-    ivf_threshold: int = 200_000
-    ivf_nlist: int = 1024
+    ivf_threshold: int = 100_000
+    ivf_nlist: int = 256
     ivf_nprobe: int = 16
     overfetch: int = 4
     seed: int = 0
+    num_threads: int | None = 1
     match_max_hamming: int = 50
     match_ratio: float = 0.8
     min_inliers: int = 30
@@ -107,6 +111,8 @@ class PlaceConfig(Config):
             raise ConfigError(f"min_votes must be >= 1, got {self.min_votes}")
         if self.min_score < 0 or not 0 <= self.min_ratio <= 1:
             raise ConfigError("min_score must be >= 0 and min_ratio in [0, 1]")
+        if self.num_threads is not None and self.num_threads < 1:
+            raise ConfigError(f"num_threads must be >= 1 or None, got {self.num_threads}")
         if self.ivf_threshold < 40 * self.ivf_nlist:
             raise ConfigError(
                 f"ivf_threshold ({self.ivf_threshold}) must be at least 40 descriptors per IVF "
@@ -154,6 +160,8 @@ class PlaceDatabase:
 
     def __init__(self, config: PlaceConfig | None = None) -> None:
         self.config = config or PlaceConfig()
+        if self.config.num_threads is not None:
+            faiss.omp_set_num_threads(int(self.config.num_threads))
         self._descriptors: dict[int, NDArray[np.uint8]] = {}
         self._index: Any = faiss.IndexBinaryIDMap(faiss.IndexBinaryFlat(DESCRIPTOR_BITS))
         self._ivf = False
@@ -245,9 +253,11 @@ class PlaceDatabase:
                 f"ids for {desc.shape[0]} rows"
             )
         db = cls(config)
-        _, first = np.unique(ids, return_index=True)
-        for kf in ids[np.sort(first)].tolist():
-            db.add(kf, desc[ids == kf])
+        order = np.argsort(ids, kind="stable")
+        kfs, starts = np.unique(ids[order], return_index=True)
+        groups = np.split(order, starts[1:])
+        for i in np.argsort(order[starts], kind="stable").tolist():
+            db.add(int(kfs[i]), desc[groups[i]])
         return db
 
     def _build_ivf(self) -> None:
@@ -255,12 +265,13 @@ class PlaceDatabase:
         cfg = self.config
         ids, desc = self.to_arrays()
         rng = np.random.default_rng(cfg.seed)
-        sample = min(len(desc), 64 * cfg.ivf_nlist)
+        sample = min(len(desc), 40 * cfg.ivf_nlist)
         train = desc[np.sort(rng.choice(len(desc), sample, replace=False))]
         ivf = faiss.IndexBinaryIVF(
             faiss.IndexBinaryFlat(DESCRIPTOR_BITS), DESCRIPTOR_BITS, cfg.ivf_nlist
         )
         ivf.cp.seed = int(cfg.seed)
+        ivf.cp.niter = 10
         ivf.train(train)
         ivf.nprobe = int(cfg.ivf_nprobe)
         ivf.add_with_ids(desc, ids)
