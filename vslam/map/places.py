@@ -63,8 +63,8 @@ class PlaceConfig(Config):
         ivf_nlist: inverted lists of the IVF index (k-means centroids).
         ivf_nprobe: lists visited per query descriptor.
         overfetch: the search looks up `overfetch * neighbours` descriptors, drops those of
-            excluded keyframes and keeps the nearest `neighbours` (filtering inside faiss's flat
-            search costs about 3x the search; the IVF index cannot filter at all).
+            excluded keyframes and keeps the nearest `neighbours` (faiss's own id filter slows
+            the flat search down several times, and the IVF index has none).
         seed: seeds the IVF training sample and k-means.
         num_threads: faiss's OpenMP threads, set when a database is made (None leaves faiss's
             default, every core; OpenMP threads that compete with the rest of the pipeline for
