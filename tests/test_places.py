@@ -252,6 +252,9 @@ def test_database_rejects_bad_input(room) -> None:
     assert PlaceDatabase().query(frames[1].desc) == []
     with pytest.raises(ConfigError):
         PlaceConfig(max_hamming=300)
+    with pytest.raises(ConfigError, match="unknown place-recognition preset"):
+        PlaceConfig.preset("nope")
+    assert PlaceConfig.preset("DEFAULT") == PlaceConfig()
     with pytest.raises(ConfigError):
         PlaceConfig(ivf_nlist=4096, ivf_threshold=1000)
     with pytest.raises(ValueError, match="one row per descriptor"):

@@ -24,7 +24,7 @@ arrays and rebuild it (map reuse).
 from __future__ import annotations
 
 import logging
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,11 +32,11 @@ import faiss
 import numpy as np
 from numpy.typing import NDArray
 
-from vslam.config import Config, ConfigError
+from vslam.config import Config, ConfigError, lookup_preset
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DESCRIPTOR_BITS", "PlaceCandidate", "PlaceConfig", "PlaceDatabase"]
+__all__ = ["DESCRIPTOR_BITS", "PRESETS", "PlaceCandidate", "PlaceConfig", "PlaceDatabase"]
 
 #: Bits per ORB descriptor; descriptors are (N, DESCRIPTOR_BITS // 8) uint8 rows.
 DESCRIPTOR_BITS = 256
@@ -126,6 +126,16 @@ class PlaceConfig(Config):
             raise ConfigError(f"min_inlier_ratio must be in [0, 1], got {self.min_inlier_ratio}")
         if self.ransac_iterations < 1 or self.max_rms <= 0:
             raise ConfigError("ransac_iterations must be >= 1 and max_rms > 0")
+
+    @classmethod
+    def preset(cls, name: str) -> PlaceConfig:
+        """The named preset: a key of :data:`PRESETS`."""
+        return lookup_preset(PRESETS, name, "place-recognition")
+
+
+PRESETS: dict[str, Callable[[], PlaceConfig]] = {"default": PlaceConfig}
+"""Preset name -> factory returning the :class:`PlaceConfig` (the defaults were measured on
+kitti_seqA, kitti_raw_0001 and the rendered room)."""
 
 
 @dataclass(frozen=True)
