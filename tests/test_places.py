@@ -13,6 +13,7 @@ import math
 import time
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import pytest
 from conftest import require_data
@@ -23,7 +24,7 @@ from vslam.frontend.config import FrontendConfig
 from vslam.frontend.descriptors import OrbDescriber
 from vslam.frontend.features import detect_features
 from vslam.frontend.stereo import match_stereo
-from vslam.geometry.camera import StereoCamera
+from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.se3 import exp_se3, pose_error
 from vslam.io import open_sequence
 from vslam.map.places import PlaceCandidate, PlaceConfig, PlaceDatabase
@@ -375,3 +376,53 @@ def test_kitti_neighbour_with_changed_exposure_is_verified(kitti) -> None:
             degrees(dr),
         )
         assert dt < 0.05 and degrees(dr) < 0.3
+
+
+def kitti_raw_frames() -> tuple[StereoCamera, list[Described]]:
+    """kitti_raw_0001 (real traffic, no ground truth): the camera from P_rect_00 / P_rect_01 and
+    every frame described, with exposure changed (gain 0.8 plus noise) for queries."""
+    root = require_data("kitti_raw_0001")
+    rows = {}
+    for line in (root / "calib_cam_to_cam.txt").read_text().splitlines():
+        key, _, values = line.partition(":")
+        if key in ("P_rect_00", "P_rect_01"):
+            rows[key] = np.array(values.split(), dtype=np.float64).reshape(3, 4)
+    left_paths = sorted((root / "image_00" / "data").glob("*.png"))
+    right_paths = sorted((root / "image_01" / "data").glob("*.png"))
+    assert len(left_paths) == len(right_paths) > 40
+    p0, p1 = rows["P_rect_00"], rows["P_rect_01"]
+    first = cv2.imread(str(left_paths[0]), cv2.IMREAD_GRAYSCALE)
+    left_cam = PinholeCamera(p0[0, 0], p0[1, 1], p0[0, 2], p0[1, 2], first.shape[1], first.shape[0])
+    camera = StereoCamera(left_cam, -p1[0, 3] / p1[0, 0])
+    fc = FrontendConfig.kitti()
+    rng = np.random.default_rng(9)
+    frames = []
+    for lp, rp in zip(left_paths, right_paths, strict=True):
+        left = cv2.imread(str(lp), cv2.IMREAD_GRAYSCALE)
+        right = cv2.imread(str(rp), cv2.IMREAD_GRAYSCALE)
+        frames.append(
+            (
+                describe(left, right, fc),
+                describe(*(exposed(i, 0.8, rng) for i in (left, right)), fc),
+            )
+        )
+    return camera, frames
+
+
+def test_kitti_raw_traffic_has_no_verified_place() -> None:
+    """Real traffic (a tram, cyclists), forward only: frame k against the keyframes of frames
+    >= k + 20, landmarks in each keyframe's own camera frame (no ground truth needed)."""
+    camera, frames = kitti_raw_frames()
+    db = PlaceDatabase()
+    for i, (f, _) in enumerate(frames):
+        db.add(i, f.desc)
+    candidates = 0
+    for k in range(0, len(frames) - 20, 3):
+        query = frames[k][1]
+        for cand in db.query(query.desc, exclude=range(k + 20)):
+            candidates += 1
+            ids, pts, desc = frames[cand.keyframe_id][0].landmarks(camera, np.eye(4), 0, 80.0)
+            match = verify_place(camera, query.meas, query.desc, ids, pts, desc)
+            assert match is None, f"frame {k} verified against keyframe {cand.keyframe_id}"
+    log.info("kitti_raw_0001 forward-only: %d candidates, none verified", candidates)
+    assert candidates > 0
