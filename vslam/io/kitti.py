@@ -40,23 +40,7 @@ def parse_kitti_calib(path: Path) -> tuple[FloatArray, FloatArray]:
     Accepts `P0: ...` / `P1: ...` keyed lines (other keys ignored) or, when no line has a key,
     the first two lines of 12 numbers.
     """
-    if not path.is_file():
-        raise SequenceError(f"{path}: calibration file is missing")
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SequenceError(f"{path}: cannot read calibration file ({exc})") from exc
-    keyed: dict[str, tuple[int, list[str]]] = {}
-    plain: list[tuple[int, list[str]]] = []
-    for lineno, raw in enumerate(lines, start=1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        head, sep, rest = line.partition(":")
-        if sep and head.strip() and not _is_number(head.strip()):
-            keyed[head.strip()] = (lineno, rest.split())
-        else:
-            plain.append((lineno, line.split()))
+    keyed, plain = read_calib_lines(path)
     if keyed:
         missing = [k for k in ("P0", "P1") if k not in keyed]
         if missing:
@@ -71,13 +55,55 @@ def parse_kitti_calib(path: Path) -> tuple[FloatArray, FloatArray]:
                 f"{path}: expected two lines of 12 numbers (P0 and P1), found {len(plain)} line(s)"
             )
         entries = plain[:2]
-    mats = []
-    for name, (lineno, fields) in zip(("P0", "P1"), entries, strict=True):
-        if len(fields) != 12:
-            raise SequenceError(f"{path} line {lineno}: {name} needs 12 numbers, got {len(fields)}")
-        vals = [parse_float(f, f"{path} line {lineno}") for f in fields]
-        mats.append(np.asarray(vals, dtype=np.float64).reshape(3, 4))
-    return mats[0], mats[1]
+    P0, P1 = (
+        calib_numbers(path, name, lineno, fields, 12).reshape(3, 4)
+        for name, (lineno, fields) in zip(("P0", "P1"), entries, strict=True)
+    )
+    return P0, P1
+
+
+#: One calibration line: (1-based line number, whitespace-separated fields after the key).
+CalibLine = tuple[int, list[str]]
+
+
+def read_calib_lines(path: Path) -> tuple[dict[str, CalibLine], list[CalibLine]]:
+    """The lines of a KITTI-style calibration file: `key: fields` lines by key, and the lines
+    without a key in order. Blank lines and `#` comments are skipped; fields are not parsed.
+
+    Raises:
+        SequenceError: the file is missing or unreadable.
+    """
+    if not path.is_file():
+        raise SequenceError(f"{path}: calibration file is missing")
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SequenceError(f"{path}: cannot read calibration file ({exc})") from exc
+    keyed: dict[str, CalibLine] = {}
+    plain: list[CalibLine] = []
+    for lineno, raw in enumerate(lines, start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        head, sep, rest = line.partition(":")
+        if sep and head.strip() and not _is_number(head.strip()):
+            keyed[head.strip()] = (lineno, rest.split())
+        else:
+            plain.append((lineno, line.split()))
+    return keyed, plain
+
+
+def calib_numbers(path: Path, name: str, lineno: int, fields: list[str], count: int) -> FloatArray:
+    """(count,) float64 from the fields of calibration entry `name` on line `lineno` of `path`.
+
+    Raises:
+        SequenceError: not exactly `count` fields, or one is not a finite number.
+    """
+    if len(fields) != count:
+        raise SequenceError(
+            f"{path} line {lineno}: {name} needs {count} numbers, got {len(fields)}"
+        )
+    return np.asarray([parse_float(f, f"{path} line {lineno}") for f in fields], dtype=np.float64)
 
 
 def _is_number(text: str) -> bool:
@@ -89,17 +115,25 @@ def _is_number(text: str) -> bool:
 
 
 def stereo_camera_from_projections(
-    P0: np.ndarray, P1: np.ndarray, width: int, height: int, source: Path | str
+    P0: np.ndarray,
+    P1: np.ndarray,
+    width: int,
+    height: int,
+    source: Path | str,
+    names: tuple[str, str] = ("P0", "P1"),
 ) -> StereoCamera:
     """Rectified StereoCamera from left/right (3, 4) projection matrices.
 
     fx = P0[0,0], fy = P0[1,1], cx = P0[0,2], cy = P0[1,2];
     baseline = (P0[0,3] - P1[0,3]) / P1[0,0] (= -P1[0,3] / P1[0,0] when P0[0,3] = 0), metres.
+    `names` are the matrices' keys in `source`, for the error messages.
     """
+    n0, n1 = names
     fx, fy, cx, cy = P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2]
     if P1[0, 0] <= 0 or fx <= 0 or fy <= 0:
         raise SequenceError(
-            f"{source}: focal lengths must be positive, got P0 fx={fx}, fy={fy}, P1 fx={P1[0, 0]}"
+            f"{source}: focal lengths must be positive, got {n0} fx={fx}, fy={fy}, "
+            f"{n1} fx={P1[0, 0]}"
         )
     tol = 1e-6 * max(1.0, abs(fx))
     diffs = {
@@ -111,11 +145,11 @@ def stereo_camera_from_projections(
     bad = [k for k, d in diffs.items() if abs(d) > tol]
     if bad:
         raise SequenceError(
-            f"{source}: P0 and P1 intrinsics differ in {', '.join(bad)}; "
+            f"{source}: {n0} and {n1} intrinsics differ in {', '.join(bad)}; "
             "images must be rectified to a common camera"
         )
     if abs(P1[1, 3] - P0[1, 3]) > tol or abs(P1[2, 3] - P0[2, 3]) > 1e-9:
-        raise SequenceError(f"{source}: P1 is not a horizontal stereo partner of P0")
+        raise SequenceError(f"{source}: {n1} is not a horizontal stereo partner of {n0}")
     baseline = (P0[0, 3] - P1[0, 3]) / P1[0, 0]
     return make_stereo_camera(fx, fy, cx, cy, baseline, width, height, source)
 
