@@ -17,7 +17,12 @@ C = TypeVar("C")
 
 #: The pipeline preset chosen for a sequence layout (`vslam.io.detect_layout`) when none is named,
 #: by `vslam run` and by the service.
-LAYOUT_PRESETS: Mapping[str, str] = {"kitti": "kitti", "euroc": "euroc", "folder": "synthetic"}
+LAYOUT_PRESETS: Mapping[str, str] = {
+    "kitti": "kitti",
+    "kitti_raw": "kitti",
+    "euroc": "euroc",
+    "folder": "synthetic",
+}
 
 
 class ConfigError(ValueError):
@@ -52,5 +57,5 @@ def lookup_preset(presets: Mapping[str, Callable[[], C]], name: str, kind: str) 
 
 
 def layout_preset(layout: str) -> str:
-    """The pipeline preset for a sequence layout ("kitti", "euroc", "folder"); else "default"."""
+    """The pipeline preset for a sequence layout (a key of LAYOUT_PRESETS); else "default"."""
     return LAYOUT_PRESETS.get(layout, "default")

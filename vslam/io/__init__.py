@@ -9,6 +9,7 @@ from vslam.io.errors import SequenceError, TrajectoryFormatError
 from vslam.io.euroc import EurocSequence, interpolate_poses
 from vslam.io.folder import FolderSequence, write_folder_sequence
 from vslam.io.kitti import KittiSequence, parse_kitti_calib
+from vslam.io.kitti_raw import KittiRawSequence
 from vslam.io.ply import read_ply, write_ply
 from vslam.io.readers import LAYOUTS, detect_layout, open_sequence, validate
 from vslam.io.trajectory import (
@@ -28,6 +29,7 @@ __all__ = [
     "EurocSequence",
     "FolderSequence",
     "ImageStereoSequence",
+    "KittiRawSequence",
     "KittiSequence",
     "SequenceError",
     "Trajectory",

@@ -17,12 +17,16 @@ LAYOUTS: tuple[str, ...] = (
     "folder format (calib.yaml + left/ + right/)",
     "KITTI odometry (image_0/ + image_1/ + calib.txt)",
     "KITTI variant (image_l/ + image_r/ + calib.txt)",
+    "KITTI raw, synced + rectified (image_00/data/ + image_01/data/ + calib_cam_to_cam.txt)",
     "EuRoC ASL (mav0/, or cam0/ and cam1/ with sensor.yaml)",
 )
 
 
 def detect_layout(path: str | Path) -> str:
-    """'folder', 'kitti' or 'euroc' for a sequence folder.
+    """'folder', 'kitti', 'kitti_raw' or 'euroc' for a sequence folder.
+
+    A folder with `image_00/` or `calib_cam_to_cam.txt` is taken for KITTI raw, so that a
+    missing part of it is reported by name rather than as an unknown layout.
 
     Raises:
         SequenceError: the folder is missing or matches no known layout.
@@ -36,6 +40,8 @@ def detect_layout(path: str | Path) -> str:
         return "folder"
     if (root / "image_0").is_dir() or (root / "image_l").is_dir():
         return "kitti"
+    if (root / "image_00").is_dir() or (root / "calib_cam_to_cam.txt").is_file():
+        return "kitti_raw"
     if (root / "mav0").is_dir() or (
         (root / "cam0" / "sensor.yaml").is_file() and (root / "cam1" / "sensor.yaml").is_file()
     ):
@@ -64,6 +70,10 @@ def open_sequence(path: str | Path, max_frames: int | None = None) -> StereoSequ
         from vslam.io.kitti import KittiSequence
 
         return KittiSequence(path, max_frames=max_frames)
+    if layout == "kitti_raw":
+        from vslam.io.kitti_raw import KittiRawSequence
+
+        return KittiRawSequence(path, max_frames=max_frames)
     from vslam.io.euroc import EurocSequence
 
     return EurocSequence(path, max_frames=max_frames)
