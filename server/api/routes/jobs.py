@@ -140,9 +140,9 @@ _UPLOAD_BODY = {
                         "file": {
                             "type": "string",
                             "format": "binary",
-                            "description": "Zip of a KITTI, EuRoC or vslam-folder sequence "
-                            "(mode slam) or of monocular images (mode sfm), at the root or "
-                            "inside one top-level folder.",
+                            "description": "Zip of a KITTI (odometry or raw), EuRoC or vslam-folder"
+                            " sequence (mode slam) or of monocular images (mode sfm), at the root"
+                            " or inside one top-level folder.",
                         },
                         "map": {
                             "type": "string",
