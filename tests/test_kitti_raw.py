@@ -132,6 +132,17 @@ def test_small_drive_is_read(tmp_path: Path) -> None:
     assert len(open_sequence(root, max_frames=2)) == 2
 
 
+def test_calibration_in_the_date_folder(tmp_path: Path) -> None:
+    """The KITTI download keeps calib_cam_to_cam.txt one level up, beside the drive folders."""
+    root = make_raw(tmp_path / "2011_09_26" / "2011_09_26_drive_0001_sync")
+    (root / "calib_cam_to_cam.txt").rename(root.parent / "calib_cam_to_cam.txt")
+    assert detect_layout(root) == "kitti_raw"
+    assert open_sequence(root).camera.baseline == pytest.approx(BASELINE)
+    set_calib(root, P_rect_00=None)  # a file in the drive folder comes first
+    with raises_naming(root / "calib_cam_to_cam.txt", "missing P_rect_00"):
+        KittiRawSequence(root)
+
+
 def test_nanoseconds_are_kept(tmp_path: Path) -> None:
     """Stamps one nanosecond apart stay apart (a float of the absolute time would merge them)."""
     root = make_raw(tmp_path / "drive", n=3)

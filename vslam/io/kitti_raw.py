@@ -4,9 +4,10 @@ Layout:
     image_00/data/*.png      left (grey camera 0) rectified images, one per frame
     image_01/data/*.png      right (grey camera 1), the same file names
     image_0?/timestamps.txt  one `YYYY-MM-DD hh:mm:ss.nnnnnnnnn` per frame (local time, ~10 Hz)
-    calib_cam_to_cam.txt     `key: numbers` lines; the rectified projections `P_rect_00` and
-                             `P_rect_01` (row-major 3x4) and the rectified size `S_rect_00`
-                             (width height) are read, the raw K_/D_/R_/T_ entries ignored.
+    calib_cam_to_cam.txt     in the drive folder or, as the KITTI download has it, in the date
+                             folder above it; `key: numbers` lines. The rectified projections
+                             `P_rect_00` and `P_rect_01` (row-major 3x4) and the rectified size
+                             `S_rect_00` (width height) are read, the raw K_/D_/R_/T_ ignored.
     oxts/                    GPS/IMU poses, not read yet (the sequence has no ground truth).
 
 Timestamps become seconds since the first left frame, computed in integer nanoseconds.
@@ -88,7 +89,8 @@ class KittiRawSequence(ImageStereoSequence):
     """A KITTI raw synced + rectified drive folder (see module docstring); no ground truth.
 
     Args:
-        path: the drive folder (holding `image_00/`, `image_01/` and `calib_cam_to_cam.txt`).
+        path: the drive folder (holding `image_00/`, `image_01/` and `calib_cam_to_cam.txt`,
+            which may instead be in the folder above).
         max_frames: keep only the first `max_frames` frames.
     Raises:
         SequenceError: a missing folder or file, a count or name mismatch between the cameras
@@ -120,6 +122,8 @@ class KittiRawSequence(ImageStereoSequence):
         timestamps = self._timestamps(root, len(left))
 
         calib = root / CALIB_FILE
+        if not calib.is_file() and (root.resolve().parent / CALIB_FILE).is_file():
+            calib = root.resolve().parent / CALIB_FILE
         keyed, _ = read_calib_lines(calib)
         missing = [k for k in (P_LEFT, P_RIGHT, SIZE_KEY) if k not in keyed]
         if missing:
