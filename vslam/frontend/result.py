@@ -13,7 +13,9 @@ from vslam.types import FloatArray
 
 __all__ = ["FrameResult", "Status"]
 
-Status = Literal["not_initialized", "initialized", "tracking", "lost", "reinitialized"]
+Status = Literal[
+    "not_initialized", "initialized", "tracking", "lost", "reinitialized", "relocalized"
+]
 
 
 def _ids(n: int = 0) -> NDArray[np.int64]:
@@ -33,8 +35,9 @@ class FrameResult:
         world_from_cam: (4, 4) float64 front-end pose estimate of the left camera; None while
             ``status`` is ``"not_initialized"``.
         status: ``"not_initialized"`` (no map yet: the frame could not start one, no pose),
-            ``"initialized"`` (first map), ``"tracking"``, ``"lost"`` (pose = motion prior) or
-            ``"reinitialized"`` (new map segment placed at the predicted pose).
+            ``"initialized"`` (first map), ``"tracking"``, ``"lost"`` (pose = motion prior),
+            ``"reinitialized"`` (new map segment placed at the predicted pose) or
+            ``"relocalized"`` (localised again in the existing map after a loss).
         is_keyframe: the frame is a keyframe (observations and new landmarks are filled).
         num_tracked: landmarks KLT-tracked into this frame (before RANSAC).
         num_inliers: pose inliers (landmarks kept).

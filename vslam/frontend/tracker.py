@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import cv2
 import numpy as np
@@ -45,7 +45,13 @@ from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["NUMERIC_ERRORS", "StereoTracker"]
+__all__ = ["NUMERIC_ERRORS", "Relocalizer", "StereoTracker"]
+
+#: (frame index, (N, 3) stereo measurements, (N, 32) descriptors) ->
+#: (world_from_cam (4, 4), local map, keyframe index, inliers) or None.
+Relocalizer = Callable[
+    [int, FloatArray, NDArray[np.uint8]], tuple[FloatArray, MapPoints, int, int] | None
+]
 
 
 #: What OpenCV and NumPy raise when an image or the geometry is degenerate (a frame where
@@ -92,6 +98,17 @@ class StereoTracker:
         self._fail_counts = (0, 0)
         self._describer = OrbDescriber()
         self._local_map = MapPoints.empty()
+        #: Localises a frame in the map: (frame index, (N, 3) stereo measurements, (N, 32)
+        #: descriptors) -> (world_from_cam (4, 4), local map to continue with, keyframe index),
+        #: or None. Tried after a tracking loss before a new map segment is started.
+        self.relocalizer: Relocalizer | None = None
+        #: Frames must be localised in an existing map (a reused map): no new map is ever
+        #: started from scratch, every frame until then tries to relocalise.
+        self.must_relocalize = False
+        #: Lost frames that try relocalisation before a new map segment starts.
+        self.max_relocalize_frames = 30
+        self.relocalize_attempts = 0
+        self.last_relocalization: tuple[int, int] | None = None  # (keyframe, inliers)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -171,12 +188,26 @@ class StereoTracker:
         self, frame: StereoFrame, predicted: FloatArray, timings: dict[str, float]
     ) -> FrameResult:
         if not self._initialized:
+            if self.must_relocalize:
+                res = self._relocalize(frame, timings)
+                return res if res is not None else self._not_initialized(frame, timings)
             return self._initialize(frame, predicted, "initialized", timings)
         if self._lost_count > 0:
-            if self._lost_count <= self.config.max_lost_retrack and len(self._landmarks):
+            # Re-track the last good frame's landmarks through the motion prior; with a
+            # relocaliser, for as long as relocalisation is tried.
+            window = self.config.max_lost_retrack
+            if self.relocalizer is not None:
+                window = max(window, self.max_relocalize_frames)
+            if self._lost_count <= window and len(self._landmarks):
                 res = self._track_with_retry(frame, predicted, timings, recovering=True)
                 if res is not None:
                     return res
+            if self.relocalizer is not None:
+                res = self._relocalize(frame, timings)
+                if res is not None:
+                    return res
+                if self.must_relocalize or self._lost_count < self.max_relocalize_frames:
+                    return self._mark_lost(frame, predicted, 0, 0, timings)
             return self._initialize(frame, predicted, "reinitialized", timings)
         res = self._track_with_retry(frame, predicted, timings, recovering=False)
         if res is not None:
@@ -184,6 +215,10 @@ class StereoTracker:
         return self._mark_lost(frame, predicted, *self._fail_counts, timings)
 
     # ------------------------------------------------------------------ helpers
+    def reserve_ids(self, first: int) -> None:
+        """New landmarks get ids from `first` on (above a reused map's ids)."""
+        self._next_id = max(self._next_id, int(first))
+
     def _new_ids(self, n: int) -> NDArray[np.int64]:
         ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
         self._next_id += n
@@ -321,15 +356,39 @@ class StereoTracker:
         timings["local_map"] = timings.get("local_map", 0.0) + (time.perf_counter() - t) * 1e3
         return desc, refound
 
+    def _relocalize(self, frame: StereoFrame, timings: dict[str, float]) -> FrameResult | None:
+        """Localise the frame in the map through `relocalizer`; None when that fails."""
+        assert self.relocalizer is not None
+        self.relocalize_attempts += 1
+        lm, meas = self._triangulate_new(frame, np.eye(4), None, timings)
+        if len(lm) < self.config.min_init_landmarks:
+            return None
+        t = time.perf_counter()
+        desc = self._describer.compute(frame.left, lm.px)
+        found = self.relocalizer(frame.index, meas, desc)
+        timings["relocalize"] = timings.get("relocalize", 0.0) + (time.perf_counter() - t) * 1e3
+        if found is None:
+            return None
+        world_from_cam, points, keyframe, inliers = found
+        lm.pos = transform_points(world_from_cam, lm.pos)
+        self._local_map = points
+        self.last_relocalization = (keyframe, inliers)
+        logger.info("frame %d: relocalised against keyframe %d", frame.index, keyframe)
+        return self._initialize(frame, world_from_cam, "relocalized", timings, (lm, meas))
+
     def _initialize(
         self,
         frame: StereoFrame,
         world_from_cam: FloatArray,
         status: Status,
         timings: dict[str, float],
+        triangulated: tuple[LandmarkTable, FloatArray] | None = None,
     ) -> FrameResult:
-        """Start a (new) map from the current stereo pair at ``world_from_cam``."""
-        lm, meas = self._triangulate_new(frame, world_from_cam, None, timings)
+        """Start a (new) map from the current stereo pair at ``world_from_cam`` (or continue
+        the map at a relocalised pose), from `triangulated` landmarks if already made."""
+        if triangulated is None:
+            triangulated = self._triangulate_new(frame, world_from_cam, None, timings)
+        lm, meas = triangulated
         if len(lm) < self.config.min_init_landmarks:
             logger.info("frame %d: initialisation failed (%d landmarks)", frame.index, len(lm))
             return self._unusable(frame, world_from_cam, timings)
@@ -557,6 +616,28 @@ class StereoTracker:
         if world_from_cam_by_frame is not None:
             delta, ref = self._poses.correct(world_from_cam_by_frame)
         self._landmarks.correct(landmark_positions, delta, ref)
+
+    def relabel_landmarks(self, pairs: np.ndarray) -> None:
+        """Landmarks fused by a loop closure: rows (duplicate id, kept id) (P, 2) int64. Active
+        duplicates take the kept id (dropped when the kept one is active too)."""
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        if not len(pairs) or not len(self._landmarks):
+            return
+        table = self._landmarks
+        mapping = dict(zip(pairs[:, 0].tolist(), pairs[:, 1].tolist(), strict=True))
+        active = set(table.ids.tolist())
+        keep = np.ones(len(table), bool)
+        for row, lid in enumerate(table.ids.tolist()):
+            new = mapping.get(lid)
+            if new is None:
+                continue
+            if new in active:
+                keep[row] = False
+            else:
+                table.ids[row] = new
+                table.born[row] = -1
+                active.add(new)
+        self._landmarks = table.subset(keep).sorted()
 
     def remove_landmarks(self, ids: np.ndarray) -> None:
         """Drop landmarks (e.g. rejected by the back end) from the active set.
