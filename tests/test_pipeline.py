@@ -256,11 +256,15 @@ def test_live_finish_midway_then_continue(synthetic_frames, synthetic_seq) -> No
     assert ate(full.world_from_cam, synthetic_seq.groundtruth).rmse <= ATE_TOL_M
 
 
-@pytest.mark.parametrize(("num_blank", "recovery"), [(1, "tracking"), (6, "reinitialized")])
+@pytest.mark.parametrize(
+    ("num_blank", "relocalize", "recovery"),
+    [(1, True, "tracking"), (6, True, "tracking"), (6, False, "reinitialized")],
+)
 def test_blank_frames_are_lost_then_recovered(
-    synthetic_frames, synthetic_seq, num_blank: int, recovery: str
+    synthetic_frames, synthetic_seq, num_blank: int, relocalize: bool, recovery: str
 ) -> None:
-    """All-zero frames inserted mid-sequence: lost, then re-tracked (1) or re-initialised (6)."""
+    """All-zero frames inserted mid-sequence: lost, then found again in the same map; without
+    relocalisation a long gap re-initialises (a new map segment)."""
     at = 30
     frames = synthetic_frames
     blank = np.zeros_like(frames[0].left)
@@ -271,7 +275,9 @@ def test_blank_frames_are_lost_then_recovered(
         fed.append(StereoFrame(at + k, t, blank, blank.copy()))
     fed += [StereoFrame(f.index + num_blank, f.timestamp, f.left, f.right) for f in frames[at:]]
 
-    pipeline = Pipeline(synthetic_seq.camera, PipelineConfig.preset("synthetic"))
+    config = PipelineConfig.preset("synthetic")
+    config = config.with_(loops=config.loops.with_(relocalize=relocalize))
+    pipeline = Pipeline(synthetic_seq.camera, config)
     lost_events: list[int] = []
     pipeline.subscribe(lambda e: lost_events.append(e.index) if isinstance(e, TrackingLost) else 0)
     statuses = [pipeline.process(f).status for f in fed]

@@ -45,8 +45,9 @@ class Revision:
     extra: dict[str, float] = field(default_factory=dict)
 
 
-def keyframe_record(result: FrameResult) -> MapKeyframe:
-    """The map's record of a keyframe result: stereo then monocular observations."""
+def keyframe_record(result: FrameResult, time_offset: float = 0.0) -> MapKeyframe:
+    """The map's record of a keyframe result: stereo then monocular observations, at the
+    map's time (the frame's timestamp plus `time_offset` seconds)."""
     assert result.world_from_cam is not None
     mono = np.full((len(result.mono_ids), 3), np.nan)
     if len(result.mono_ids):
@@ -54,7 +55,7 @@ def keyframe_record(result: FrameResult) -> MapKeyframe:
         mono[:, 2] = result.mono_uv[:, 1]
     return MapKeyframe(
         id=result.index,
-        timestamp=result.timestamp,
+        timestamp=result.timestamp + time_offset,
         world_from_cam=result.world_from_cam.copy(),
         landmark_ids=np.concatenate([result.observation_ids, result.mono_ids]).astype(np.int64),
         measurements=np.concatenate([result.observations, mono]),
@@ -84,11 +85,14 @@ class Mapper:
         self.map = slam_map if slam_map is not None else SlamMap()
         self.revise_window = revise_window
         self.local_keyframes = local_keyframes
+        #: Added to this run's timestamps in the map and the back end, whose time must not go
+        #: back: a reused map's keyframes come first (see `seed_backend`).
+        self.time_offset = 0.0
 
     def add_keyframe(self, result: FrameResult, active_ids: NDArray[np.int64]) -> Revision:
         """Map a keyframe; `active_ids` (A,) are the tracker's active landmarks whose revised
         positions it wants back."""
-        record = keyframe_record(result)
+        record = keyframe_record(result, self.time_offset)
         new_ids = result.new_landmark_ids.tolist()
         new = dict(zip(new_ids, result.new_landmark_positions, strict=True))
         backend = self.backend
@@ -109,7 +113,7 @@ class Mapper:
             mono_ids=result.mono_ids,
             mono_uv=result.mono_uv,
             landmark_guesses=new,
-            timestamp=result.timestamp,
+            timestamp=record.timestamp,
             odometry=odometry,
         )
         report = backend.update()
@@ -137,6 +141,55 @@ class Mapper:
         ids = points.ids[keep]
         positions = np.array([current[i] for i in ids.tolist()])
         return MapPoints(ids, positions, points.descriptors[keep])
+
+    def seed_backend(self) -> None:
+        """Put a reused map's keyframes and landmarks into the back end (when it is on), in
+        their saved order, so that new keyframes can observe them and close loops with them."""
+        if self.map.keyframes:
+            last = max(kf.timestamp for kf in self.map.keyframes.values())
+            self.time_offset = last + 1.0
+        backend = self.backend
+        if backend is None:
+            return
+        known = self.map.landmarks.position
+        seen: set[int] = set()
+        for kf_id in self.map.keyframe_ids:
+            kf = self.map.keyframes[kf_id]
+            have = np.array([i in known for i in kf.landmark_ids.tolist()], dtype=bool)
+            stereo = have & kf.stereo_mask
+            mono = have & ~kf.stereo_mask
+            ids = kf.landmark_ids[stereo]
+            guesses = {i: known[i] for i in kf.landmark_ids[have].tolist() if i not in seen}
+            seen.update(guesses)
+            backend.add_keyframe(
+                kf_id,
+                kf.world_from_cam,
+                ids,
+                kf.measurements[stereo],
+                mono_ids=kf.landmark_ids[mono],
+                mono_uv=kf.measurements[mono][:, [0, 2]],
+                landmark_guesses=guesses,
+                timestamp=kf.timestamp,
+            )
+            backend.update()
+        log.info("seeded the back end with %d saved keyframes", len(self.map))
+
+    def next_landmark_id(self) -> int:
+        """An id above every landmark id the map has used (ids are never reused)."""
+        top = max(self.map.landmarks.position, default=-1)
+        for kf in self.map.keyframes.values():
+            if len(kf.landmark_ids):
+                top = max(top, int(kf.landmark_ids.max()))
+        return top + 1
+
+    def nearest_keyframes(self, world_from_cam: FloatArray, count: int = 1) -> list[int]:
+        """The `count` map keyframes whose camera centres are nearest to that pose's."""
+        if not self.map.keyframes:
+            return []
+        ids = list(self.map.keyframes)
+        centres = np.array([self.map.keyframes[k].world_from_cam[:3, 3] for k in ids])
+        order = np.argsort(np.linalg.norm(centres - world_from_cam[:3, 3], axis=1), kind="stable")
+        return [ids[i] for i in order[:count].tolist()]
 
     def final_poses(self) -> dict[int, FloatArray]:
         """Every keyframe's latest pose (the back end's where it has one), also written to the

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Iterable
@@ -17,16 +18,21 @@ from vslam.frontend import FrameResult, FrontendConfig, StereoTracker
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import invert_se3
 from vslam.io.errors import SequenceError
-from vslam.map import SlamMap
+from vslam.map import MapPoints, SlamMap
+from vslam.pipeline.closing import close_loop
 from vslam.pipeline.events import (
     EventBus,
     FrameTracked,
     KeyframeAdded,
+    LoopClosed,
     MapUpdated,
+    RelocalizationFailed,
+    Relocalized,
     Subscriber,
     TrackingLost,
 )
-from vslam.pipeline.mapping import Mapper, Revision
+from vslam.pipeline.loops import LoopConfig, LoopDetector, PlaceHit
+from vslam.pipeline.mapping import Mapper, Revision, keyframe_record
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
@@ -48,6 +54,9 @@ class PipelineConfig(Config):
         revise_window: after each back-end update, this many most recent keyframes are read back
             and pushed to the front end and the event subscribers (bounded cost per update).
         final_iterations: extra iSAM2 iterations when the run finishes.
+        loops: place recognition, loop closure and relocalisation.
+        localize_only: track in a reused map (`Pipeline(start_map=...)`) without adding
+            keyframes to it.
     """
 
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
@@ -55,6 +64,8 @@ class PipelineConfig(Config):
     use_backend: bool = True
     revise_window: int = 10
     final_iterations: int = 3
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    localize_only: bool = False
 
     def __post_init__(self) -> None:
         if self.revise_window < 1:
@@ -164,9 +175,23 @@ class PipelineResult:
 class Pipeline:
     """Online stereo SLAM: feed frames one at a time with `process`, or a sequence with `run`."""
 
-    def __init__(self, camera: StereoCamera, config: PipelineConfig | None = None) -> None:
+    def __init__(
+        self,
+        camera: StereoCamera,
+        config: PipelineConfig | None = None,
+        start_map: SlamMap | None = None,
+    ) -> None:
+        """Args:
+        camera: the rectified stereo calibration of the frames.
+        config: pipeline parameters (defaults by default).
+        start_map: a saved map to start from (map reuse): frames are first localised in it,
+            then tracking goes on in its frame and, unless `config.localize_only`, the map
+            grows. The caller checks that it was made with the same camera.
+        """
         self.camera = camera
         self.config = config or PipelineConfig()
+        if self.config.localize_only and start_map is None:
+            raise ConfigError("localize_only needs a map to localise in (start_map)")
         self.events = EventBus()
         self.tracker = StereoTracker(camera, self.config.frontend)
         self.backend = (
@@ -176,7 +201,38 @@ class Pipeline:
         self._kf_poses: dict[int, FloatArray] = {}  # latest pose of each keyframe
         self._kf_obs: dict[int, tuple[NDArray[np.int64], FloatArray]] = {}
         self._landmark_color: dict[int, int] = {}
-        self.mapper = Mapper(self.backend, None, self.config.revise_window)
+        self.mapper = Mapper(
+            self.backend,
+            start_map,
+            self.config.revise_window,
+            self.config.frontend.local_map.keyframes,
+        )
+        loops = self.config.loops
+        # Loops are closed in the full-smoothing back end; the fixed-lag window has
+        # marginalised the old landmarks a loop would re-observe.
+        self._close_loops = loops.enabled and self.backend is not None
+        if self._close_loops and self.backend is not None and self.backend.fixed_lag:
+            log.info("fixed-lag back end: loop closure is off (relocalisation stays on)")
+            self._close_loops = False
+        self.detector: LoopDetector | None = None
+        if loops.enabled or loops.relocalize:
+            self.detector = LoopDetector(camera, self.mapper.map, loops, self.config.frontend)
+        if loops.relocalize and self.detector is not None:
+            self.tracker.relocalizer = self._localize
+            self.tracker.max_relocalize_frames = loops.max_relocalize_frames
+        self._index_offset = 0
+        if start_map is not None:
+            if self.detector is None or not loops.relocalize:
+                raise ConfigError("a start map needs relocalisation on (loops.relocalize)")
+            self.mapper.seed_backend()
+            self.tracker.reserve_ids(self.mapper.next_landmark_id())
+            # Keyframe ids are frame indices; this run's come after the saved map's.
+            self._index_offset = max(start_map.keyframes, default=-1) + 1
+            self._kf_poses.update({k: kf.world_from_cam for k, kf in start_map.keyframes.items()})
+            self.tracker.must_relocalize = True
+        self._lost_since: int | None = None
+        self.loops: list[LoopClosed] = []
+        self.relocalizations: list[Relocalized] = []
         self._timings: dict[str, float] = {}
         self._t_start: float | None = None
         self._processing_s = 0.0
@@ -201,21 +257,30 @@ class Pipeline:
             raise ValueError(
                 f"frame {frame.index}: timestamp {frame.timestamp} is before the previous frame's"
             )
+        if self._index_offset:
+            frame = dataclasses.replace(frame, index=frame.index + self._index_offset)
         if self._t_start is None:
             self._t_start = time.perf_counter()
         t0 = time.perf_counter()
+        attempts_before = self.tracker.relocalize_attempts
         result = self.tracker.process(frame)
         for stage, ms in result.timings_ms.items():
             self._timings[stage] = self._timings.get(stage, 0.0) + ms
         if result.world_from_cam is None:  # no map yet: no pose, nothing for the back end
+            self._report_relocalization(result, attempts_before)
             self._frames.append(
                 _FrameRecord(result.index, result.timestamp, result.status, -1, None)
             )
             self._processing_s += time.perf_counter() - t0
             self._emit_tracked(result, None)
             return result
+        self._report_relocalization(result, attempts_before)
         if result.is_keyframe:
-            self._keyframe(frame, result)
+            if self.config.localize_only:
+                self._kf_poses[result.index] = result.world_from_cam.copy()
+                self._localized_keyframe(result)
+            else:
+                self._keyframe(frame, result)
         if result.is_keyframe:
             # A keyframe is its own reference: it follows every revision of its back-end pose.
             kf, kf_from_cam = result.index, np.eye(4)
@@ -237,7 +302,7 @@ class Pipeline:
         fps = n / self._processing_s if self._processing_s > 0 else 0.0
         self.events.emit(
             FrameTracked(
-                result.index,
+                result.index - self._index_offset,
                 result.timestamp,
                 world_from_cam,
                 result.status,
@@ -272,7 +337,105 @@ class Pipeline:
                 time.perf_counter() - t_be
             )
             self._apply(result, revision)
+        if self.detector is not None:
+            keyframe = self.mapper.map.keyframes[result.index]
+            if self._close_loops:
+                hit = self.detector.detect_loop(keyframe)
+                if hit is not None:
+                    self._close_loop(result, hit)
+            else:
+                self.detector.places.add(keyframe.id, keyframe.descriptors)
         self.tracker.set_local_map(self.mapper.local_map(result.index, self.tracker.landmark_ids))
+
+    def _localized_keyframe(self, result: FrameResult) -> None:
+        """Localise-only mode: the map does not grow; the tracker searches the map's
+        landmarks around the saved keyframe nearest to it."""
+        assert result.world_from_cam is not None and self.detector is not None
+        near = self.mapper.nearest_keyframes(result.world_from_cam, 3)
+        if not near:
+            return
+        nearest = near[0]
+        # Anchor the keyframe in the saved map: PnP against the nearest saved places.
+        hits = self.detector.verify(keyframe_record(result), near)
+        if hits:
+            pose = max(hits, key=lambda h: h.num_inliers).world_from_cam
+            self._kf_poses[result.index] = pose
+            self.tracker.update_map({result.index: pose})
+        self.tracker.set_local_map(self.mapper.local_map(nearest, self.tracker.landmark_ids))
+
+    def _localize(
+        self, index: int, meas: FloatArray, desc: NDArray[np.uint8]
+    ) -> tuple[FloatArray, MapPoints, int, int] | None:
+        """The tracker's relocaliser: a lost frame against the place database."""
+        assert self.detector is not None
+        hit = self.detector.relocalize(index, meas, desc)
+        if hit is None:
+            return None
+        return hit.world_from_cam, hit.points, hit.match, hit.num_inliers
+
+    def _report_relocalization(self, result: FrameResult, attempts_before: int) -> None:
+        """Relocalized / RelocalizationFailed events for a frame that tried to relocalise."""
+        tried = self.tracker.relocalize_attempts > attempts_before
+        if result.status == "relocalized":
+            keyframe, inliers = self.tracker.last_relocalization or (-1, 0)
+            since = self._lost_since if self._lost_since is not None else result.index
+            event = Relocalized(
+                result.index,
+                result.timestamp,
+                result.world_from_cam.copy(),  # type: ignore[union-attr]
+                keyframe,
+                inliers,
+                result.index - since,
+            )
+            self.relocalizations.append(event)
+            self.events.emit(event)
+            self._lost_since = None
+        elif self._lost_since is not None and result.status == "tracking":
+            # Re-tracked in the map through the motion prior after the loss.
+            event = Relocalized(
+                result.index,
+                result.timestamp,
+                result.world_from_cam.copy(),  # type: ignore[union-attr]
+                result.previous_keyframe_index,
+                result.num_inliers,
+                result.index - self._lost_since,
+            )
+            self.relocalizations.append(event)
+            self.events.emit(event)
+            self._lost_since = None
+        elif tried:
+            if self._lost_since is None:
+                self._lost_since = result.index - 1
+            self.events.emit(
+                RelocalizationFailed(
+                    result.index,
+                    result.timestamp,
+                    result.index - self._lost_since,
+                    "no verified place in the map",
+                )
+            )
+        elif result.status != "lost":
+            self._lost_since = None
+        if result.status == "lost" and self._lost_since is None:
+            self._lost_since = result.index
+
+    def _close_loop(self, result: FrameResult, hit: PlaceHit) -> None:
+        """Close a verified loop and push the corrections to the tracker and subscribers."""
+        assert self.backend is not None
+        closure = close_loop(self.backend, self.mapper.map, hit, self.config.loops.sigmas)
+        moved = {
+            k: p for k, p in closure.poses.items() if not np.allclose(p, self._kf_poses.get(k, p))
+        }
+        self._kf_poses.update(closure.poses)
+        self.tracker.relabel_landmarks(hit.pairs)
+        active = self.tracker.landmark_ids
+        self.tracker.update_map(closure.poses, self.backend.landmark_positions(active))
+        event = closure.event(result.index, hit, moved)
+        self.loops.append(event)
+        self.events.emit(event)
+        self.events.emit(
+            MapUpdated(closure.poses, closure.landmark_ids, closure.landmarks, closure.update_ms)
+        )
 
     def _apply(self, result: FrameResult, revision: Revision) -> None:
         """Push a back-end revision to the tracker and the subscribers."""
@@ -382,10 +545,12 @@ class Pipeline:
         poses = np.empty((n, 4, 4))
         for i, rec in enumerate(posed):
             poses[i] = kf_poses[rec.keyframe] @ rec.kf_from_cam
-        kf_idx = np.array(sorted(k for k in kf_poses), dtype=np.int64)
         pos_of_index = {rec.index: i for i, rec in enumerate(posed)}
+        # This run's keyframes (a reused map's earlier ones have no row here).
+        kf_idx = np.array(sorted(k for k in kf_poses if k in pos_of_index), dtype=np.int64)
         kf_rows = np.array([pos_of_index[k] for k in kf_idx.tolist()], dtype=np.int64)
         colors = np.array([self._landmark_color.get(i, 128) for i in ids.tolist()], dtype=np.uint8)
+        off = self._index_offset
         wall = time.perf_counter() - started if started is not None else self._processing_s
         processed = len(self._frames)
         timings = {k: v / max(processed, 1) for k, v in self._timings.items()}
@@ -398,15 +563,15 @@ class Pipeline:
             landmarks=pts,
             landmark_colors=colors,
             statuses=[r.status for r in posed],
-            lost_frames=[r.index for r in posed if r.status == "lost"],
+            lost_frames=[r.index - off for r in posed if r.status == "lost"],
             timings_ms=timings,
             fps=processed / wall if wall > 0 else 0.0,
             complete=complete,
             keyframe_observations={
-                int(k): self._kf_obs[k] for k in kf_idx.tolist() if k in self._kf_obs
+                int(k) - off: self._kf_obs[k] for k in kf_idx.tolist() if k in self._kf_obs
             },
-            frame_indices=np.array([r.index for r in posed], dtype=np.int64),
-            uninitialized_frames=[r.index for r in self._frames if r.kf_from_cam is None],
+            frame_indices=np.array([r.index - off for r in posed], dtype=np.int64),
+            uninitialized_frames=[r.index - off for r in self._frames if r.kf_from_cam is None],
             slam_map=self.mapper.map,
         )
 

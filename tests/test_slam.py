@@ -1,0 +1,124 @@
+"""SLAM on real frames: loops closed on a revisit and never on forward-only runs, relocalisation
+after a blackout without a new map segment, and a second run in the first run's map."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import require_data
+
+from vslam.eval import ate
+from vslam.io import open_sequence
+from vslam.map.reuse import load_slam_map
+from vslam.mapio import save_map
+from vslam.pipeline import Pipeline, PipelineConfig, PipelineResult
+from vslam.pipeline.events import Event, LoopClosed, Relocalized
+from vslam.synthetic.variants import SequenceVariant, blackout, there_and_back
+
+SAMPLE = Path(__file__).resolve().parents[1] / "sample_sequences" / "synthetic_circle"
+
+
+def _config(preset: str = "kitti", loops: bool = True) -> PipelineConfig:
+    cfg = PipelineConfig.preset(preset)
+    return cfg.with_(loops=cfg.loops.with_(enabled=loops, relocalize=loops))
+
+
+def _run(seq, cfg: PipelineConfig, start_map=None) -> tuple[PipelineResult, list[Event]]:
+    pipeline = Pipeline(seq.camera, cfg, start_map=start_map)
+    events: list[Event] = []
+    pipeline.subscribe(events.append)
+    return pipeline.run(seq), events
+
+
+@pytest.fixture(scope="module")
+def kitti() -> SequenceVariant:
+    return open_sequence(require_data("kitti_seqA"))
+
+
+@pytest.fixture(scope="module")
+def kitti_run(kitti) -> tuple[PipelineResult, list[Event]]:
+    return _run(kitti, _config())
+
+
+def _endpoint_error(est: np.ndarray, gt: np.ndarray) -> float:
+    """Metres between the last pose relative to the first, estimated and true."""
+    rel_est = np.linalg.inv(est[0]) @ est[-1]
+    rel_gt = np.linalg.inv(gt[0]) @ gt[-1]
+    return float(np.linalg.norm(rel_est[:3, 3] - rel_gt[:3, 3]))
+
+
+def _rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def test_there_and_back_closes_loops_on_the_way_back_only(kitti) -> None:
+    seq = there_and_back(kitti)
+    gt = seq.groundtruth
+    closed, events = _run(seq, _config(loops=True))
+    open_, _ = _run(seq, _config(loops=False))
+    loops = [e for e in events if isinstance(e, LoopClosed)]
+    assert loops, "no loop closed on the way back"
+    assert all(seq.is_return[e.query_index] for e in loops), "a loop on the forward pass"
+    assert all(not seq.is_return[e.match_index] for e in loops)
+    assert all(e.num_inliers >= 30 and e.method in ("isam2", "pose_graph") for e in loops)
+    end_closed = _endpoint_error(closed.world_from_cam, gt[closed.frame_indices])
+    end_open = _endpoint_error(open_.world_from_cam, gt[open_.frame_indices])
+    # Back at the start: with the loops the end is where the run began, without it has drifted.
+    assert end_closed < 0.05 < end_open
+    a_closed = ate(closed.world_from_cam, gt[closed.frame_indices]).rmse
+    a_open = ate(open_.world_from_cam, gt[open_.frame_indices]).rmse
+    assert a_closed <= a_open + 0.005
+    # Fused duplicates are gone from the map, and every map landmark is a back-end landmark.
+    assert closed.slam_map is not None
+    assert set(closed.landmark_ids.tolist()) <= set(closed.slam_map.landmarks.position)
+
+
+def test_forward_only_sequences_close_no_loop(kitti_run) -> None:
+    _, events = kitti_run
+    assert not [e for e in events if isinstance(e, LoopClosed)]
+    sample = open_sequence(SAMPLE)
+    _, events = _run(sample, _config("synthetic"))
+    assert not [e for e in events if isinstance(e, LoopClosed)]
+
+
+def test_blackout_relocalizes_on_the_first_good_frame_in_the_same_map(kitti) -> None:
+    start, count = 25, 5
+    seq = blackout(kitti, start, count)
+    result, events = _run(seq, _config())
+    first_good = start + count
+    relocs = [e for e in events if isinstance(e, Relocalized)]
+    assert [e.index for e in relocs] == [first_good]
+    assert "reinitialized" not in result.statuses  # no new map segment
+    rows = {int(f): i for i, f in enumerate(result.frame_indices.tolist())}
+    est, gt = result.world_from_cam, seq.groundtruth
+    before = start - 1
+    rel_est = np.linalg.inv(est[rows[before]]) @ est[rows[first_good]]
+    rel_gt = np.linalg.inv(gt[before]) @ gt[first_good]
+    assert np.linalg.norm(rel_est[:3, 3] - rel_gt[:3, 3]) < 0.1
+    assert _rotation_deg(rel_est[:3, :3].T @ rel_gt[:3, :3]) < 0.5
+    summary_statuses = set(result.statuses[rows[start] : rows[first_good]])
+    assert summary_statuses == {"lost"}
+
+
+def test_second_run_from_frame_10_reports_poses_in_the_first_runs_frame(
+    kitti, kitti_run, tmp_path: Path
+) -> None:
+    first, _ = kitti_run
+    path = tmp_path / "map.npz"
+    save_map(path, first, config=_config())
+    later = SequenceVariant(kitti, "from10", np.arange(10, len(kitti)), kitti.timestamps[10:])
+    by_frame = {int(f): i for i, f in enumerate(first.frame_indices.tolist())}
+    for localize_only, tolerance in ((False, 0.1), (True, 0.3)):
+        slam_map = load_slam_map(path, kitti.camera).slam_map
+        saved_keyframes = len(slam_map)
+        cfg = _config().with_(localize_only=localize_only)
+        second, events = _run(later, cfg, start_map=slam_map)
+        assert len(second.frame_indices) == len(later)  # the first frame is localised at once
+        src = later.source_index[second.frame_indices]
+        first_pos = first.world_from_cam[[by_frame[int(f)] for f in src]][:, :3, 3]
+        diff = np.linalg.norm(second.world_from_cam[:, :3, 3] - first_pos, axis=1)
+        assert diff.max() < tolerance, (localize_only, diff.max())
+        grown = len(second.slam_map)
+        assert (grown == saved_keyframes) if localize_only else (grown > saved_keyframes)
