@@ -31,7 +31,6 @@ from vslam.synthetic.render import RenderConfig, write_sequence
 RENDER = RenderConfig(num_frames=30, turns=0.25).resized(320, 240)
 #: Another camera: the same renderer at another image size (so other fx, cx, cy too).
 OTHER_RENDER = RenderConfig(num_frames=3, turns=0.05).resized(256, 192)
-PIPELINE_LANDED = hasattr(PipelineConfig(), "localize_only")
 
 
 @pytest.fixture(scope="module")
@@ -393,7 +392,6 @@ def test_cli_localize_only_needs_a_map(seq_dir: Path, tmp_path: Path) -> None:
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.xfail(not PIPELINE_LANDED, strict=True, reason="pipeline start_map not landed")
 @pytest.mark.parametrize("localize_only", [False, True])
 def test_cli_runs_from_a_saved_map(
     seq_dir: Path, run_dir: Path, result: PipelineResult, tmp_path: Path, localize_only: bool

@@ -11,7 +11,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 from conftest import require_data
 from typer.testing import CliRunner
 
@@ -144,7 +143,6 @@ def test_vslam_run_writes_the_records(tmp_path: Path) -> None:
     assert summary["relocalization"]["lost_at_end"] is False
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="pipeline does not close loops yet")
 def test_vslam_run_lists_the_loop_of_there_and_back(tmp_path: Path) -> None:
     """kitti_seqA there and back: summary.json lists a loop found on the way back."""
     from vslam.io import open_sequence

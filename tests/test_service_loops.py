@@ -29,12 +29,6 @@ TOKEN = "loops-token-41c9"
 KITTI_FRAMES = 51
 BLACKOUT_START = 20
 BLACKOUT_COUNT = 5
-NO_LOOPS_YET = pytest.mark.xfail(
-    strict=True, raises=AssertionError, reason="pipeline does not close loops yet"
-)
-NO_RELOCALISATION_YET = pytest.mark.xfail(
-    strict=True, raises=AssertionError, reason="pipeline does not relocalise yet"
-)
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +114,6 @@ def test_forward_only_job_reports_no_loop(client: httpx.Client, server: ServiceP
     assert summary["loops"] == job["loops"] and summary["relocalization"] == job["relocalization"]
 
 
-@NO_LOOPS_YET
 def test_there_and_back_job_reports_its_loop(
     client: httpx.Client, server: ServiceProcess, there_and_back_dir: Path
 ) -> None:
@@ -138,7 +131,6 @@ def test_there_and_back_job_reports_its_loop(
     assert [e for e in events if e["type"] == "progress"][-1]["loops"] == len(loops)
 
 
-@NO_LOOPS_YET
 def test_there_and_back_session_streams_its_loop(
     client: httpx.Client, server: ServiceProcess, there_and_back_seq: object
 ) -> None:
@@ -184,7 +176,6 @@ def test_there_and_back_session_streams_its_loop(
     assert info["loops"] == len(loops)
 
 
-@NO_RELOCALISATION_YET
 def test_blackout_job_reports_the_relocalisation(
     client: httpx.Client, server: ServiceProcess, blackout_dir: Path
 ) -> None:

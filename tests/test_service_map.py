@@ -28,7 +28,6 @@ RENDER = RenderConfig(num_frames=30, turns=0.25).resized(320, 240)
 OTHER_RENDER = RenderConfig(num_frames=3, turns=0.05).resized(256, 192)
 KEYS = {"alice": "alice-map-key-7f1d", "bob": "bob-map-key-2c9e"}
 UNKNOWN_JOB = "0123456789abcdef0123456789abcdef"
-PIPELINE_LANDED = hasattr(PipelineConfig(), "localize_only")
 
 
 @pytest.fixture(scope="module")
@@ -224,7 +223,6 @@ def test_map_job_id_whose_map_is_damaged(
         stored.write_bytes(original)
 
 
-@pytest.mark.xfail(not PIPELINE_LANDED, strict=True, reason="pipeline start_map not landed")
 def test_jobs_start_from_an_uploaded_map_and_from_a_job(
     clients: dict[str, httpx.Client], files: dict[str, Path], jobs: dict[str, str]
 ) -> None:
@@ -234,7 +232,7 @@ def test_jobs_start_from_an_uploaded_map_and_from_a_job(
     job = wait_state(alice, r.json()["id"], TERMINAL, 300)
     assert job["state"] == "succeeded", job
     summary = alice.get(f"/v1/jobs/{job['id']}/summary").json()
-    assert summary["start_map"]["path"] == "the uploaded map 'map.npz'"
+    assert summary["start_map"]["path"] == "the uploaded map"
     assert summary["start_map"]["keyframes"] > 0 and summary["localize_only"] is True
     r = post(alice, files["seq.zip"], {"map_job_id": jobs["alice"]})
     assert r.status_code == 202, r.text

@@ -144,6 +144,8 @@ def run(
     for stale in OUTPUT_FILES:
         (out / stale).unlink(missing_ok=True)
     typer.echo(f"{sequence}: {layout} layout, {len(seq)} frames, preset {name}", err=True)
+    # What the map held before this run grows it.
+    start_record = None if loaded is None else loaded.record()
     if loaded is not None:
         typer.echo(
             f"starting from map {loaded.path}: {len(loaded.slam_map)} keyframes, "
@@ -178,7 +180,7 @@ def run(
             "layout": layout,
             "preset": name,
             "backend": not no_backend,
-            "start_map": None if loaded is None else loaded.record(),
+            "start_map": start_record,
             "localize_only": localize_only,
         }
         try:

@@ -114,9 +114,11 @@ def run_slam_job(
     try:
         seq = open_sequence(seq_dir, max_frames=options.get("max_frames"))
         config = pipeline_config(options, task["preset"])
-        start = None
+        start_record = None
         if task.get("start_map"):
             start = load_slam_map(task["start_map"], seq.camera)
+            # What the map held before this run grows it.
+            start_record = {**start.record(), "path": map_label(options)}
             pipeline = Pipeline(seq.camera, config, start_map=start.slam_map)
         else:
             pipeline = Pipeline(seq.camera, config)
@@ -196,7 +198,7 @@ def run_slam_job(
             "layout": task["layout"],
             "preset": task["preset"],
             "backend": bool(options.get("backend", True)),
-            "start_map": None if start is None else {**start.record(), "path": map_label(options)},
+            "start_map": start_record,
             "localize_only": bool(options.get("localize_only", False)),
         }
         summary = write_outputs(
