@@ -99,6 +99,14 @@ def run_repeated(sequence: StereoSequence, config: PipelineConfig, repeats: int)
     return Runs(first, best, fps, identical, max_diff)
 
 
+def track_length(result: PipelineResult) -> float:
+    """Mean number of keyframes observing a landmark of the final map."""
+    slam_map = result.slam_map
+    if slam_map is None or not slam_map.landmarks.observers:
+        return 0.0
+    return float(np.mean([len(v) for v in slam_map.landmarks.observers.values()]))
+
+
 def report_timing(tag: str, runs: Runs, key: str) -> None:
     best = max(runs.fps)
     report(f"{tag}_fps{key}", best, summary=True)
@@ -122,35 +130,45 @@ def kitti(repeats: int) -> None:
     report("kitti_seqA_frames", len(seq))
     report("kitti_seqA_image_size", f"{seq.camera.width}x{seq.camera.height}", "px")
     report("kitti_seqA_path_length", path_length(gt), "m")
-    for preset in ("kitti", "kitti_accurate"):
-        for use_backend in (True, False):
-            key = f"[{preset}]" if use_backend else f"[{preset},no_backend]"
-            print(f"# kitti_seqA {key}: {repeats} runs", flush=True)
-            config = PipelineConfig.preset(preset).with_(use_backend=use_backend)
-            runs = run_repeated(seq, config, repeats)
-            r = runs.first
-            a = ate(r.world_from_cam, gt, "se3")
-            e = endpoint_drift(r.world_from_cam, gt, "se3")
-            k = kitti_drift(r.world_from_cam, gt)
-            report(f"kitti_seqA_ate_rmse{key}", a.rmse, "m", summary=True)
-            report(
-                f"kitti_seqA_ate_pct_path{key}", 100.0 * a.rmse / path_length(gt), "%", summary=True
-            )
-            report(f"kitti_seqA_endpoint_drift{key}", e.error_m, "m", summary=True)
-            report(f"kitti_seqA_endpoint_drift_pct{key}", e.error_pct, "%", summary=True)
-            report(f"kitti_seqA_endpoint_rot_error{key}", e.rot_error_deg, "deg")
-            lengths = "/".join(f"{x:g}" for x in k.lengths_used)
-            report(
-                f"kitti_seqA_kitti_drift{key}",
-                k.trans_pct,
-                f"% (segments {lengths} m{', fallback lengths' if k.fallback else ''})",
-            )
-            report(f"kitti_seqA_kitti_rot_drift{key}", k.rot_deg_per_m, "deg/m")
-            report(f"kitti_seqA_frames{key}", len(r.statuses))
-            report(f"kitti_seqA_keyframes{key}", len(r.keyframe_indices), summary=True)
-            report(f"kitti_seqA_landmarks{key}", len(r.landmark_ids), summary=True)
-            report(f"kitti_seqA_lost_frames{key}", len(r.lost_frames), summary=True)
-            report_timing("kitti_seqA", runs, key)
+    variants = [(p, b, True) for p in ("kitti", "kitti_accurate") for b in (True, False)]
+    variants.append(("kitti", True, False))
+    for preset, use_backend, local_map in variants:
+        key = f"[{preset}]" if use_backend else f"[{preset},no_backend]"
+        if not local_map:
+            key = f"[{preset},no_local_map]"
+        print(f"# kitti_seqA {key}: {repeats} runs", flush=True)
+        config = PipelineConfig.preset(preset).with_(use_backend=use_backend)
+        if not local_map:
+            fe = config.frontend
+            config = config.with_(frontend=fe.with_(local_map=fe.local_map.with_(enabled=False)))
+        runs = run_repeated(seq, config, repeats)
+        r = runs.first
+        a = ate(r.world_from_cam, gt, "se3")
+        e = endpoint_drift(r.world_from_cam, gt, "se3")
+        k = kitti_drift(r.world_from_cam, gt)
+        report(f"kitti_seqA_ate_rmse{key}", a.rmse, "m", summary=True)
+        report(f"kitti_seqA_ate_pct_path{key}", 100.0 * a.rmse / path_length(gt), "%", summary=True)
+        report(f"kitti_seqA_endpoint_drift{key}", e.error_m, "m", summary=True)
+        report(f"kitti_seqA_endpoint_drift_pct{key}", e.error_pct, "%", summary=True)
+        report(f"kitti_seqA_endpoint_rot_error{key}", e.rot_error_deg, "deg")
+        lengths = "/".join(f"{x:g}" for x in k.lengths_used)
+        report(
+            f"kitti_seqA_kitti_drift{key}",
+            k.trans_pct,
+            f"% (segments {lengths} m{', fallback lengths' if k.fallback else ''})",
+        )
+        report(f"kitti_seqA_kitti_rot_drift{key}", k.rot_deg_per_m, "deg/m")
+        report(f"kitti_seqA_frames{key}", len(r.statuses))
+        report(f"kitti_seqA_keyframes{key}", len(r.keyframe_indices), summary=True)
+        report(f"kitti_seqA_landmarks{key}", len(r.landmark_ids), summary=True)
+        report(f"kitti_seqA_lost_frames{key}", len(r.lost_frames), summary=True)
+        report(
+            f"kitti_seqA_track_length{key}",
+            track_length(r),
+            "keyframes per landmark",
+            summary=True,
+        )
+        report_timing("kitti_seqA", runs, key)
 
 
 def synthetic_run(tag: str, seq: StereoSequence, radius: float | None, repeats: int) -> Runs:
