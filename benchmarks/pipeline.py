@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 KITTI_SEQ = DATA / "kitti_seqA"
 SAMPLE = ROOT / "sample_sequences" / "synthetic_circle"
-STAGES = ("decode", "detect", "stereo", "track", "ransac", "total", "backend")
+STAGES = ("decode", "detect", "stereo", "track", "ransac", "local_map", "total", "backend", "loops")
 log = logging.getLogger("bench.pipeline")
 
 SUMMARY: list[str] = []

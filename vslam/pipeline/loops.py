@@ -47,6 +47,8 @@ class LoopConfig(Config):
             already connected (no loop to close).
         group_size: the candidate and its most covisible neighbours whose landmarks verify it.
         consecutive: verified places must agree over this many consecutive keyframes.
+        min_fused: a loop needs at least this many inliers that are duplicates (other ids than
+            the old landmarks they match); fewer means the query already tracks that place.
         max_candidates: candidates verified per query.
         rotation_sigma_deg, translation_sigma_m: the relative-pose loop factor's noise.
         max_relocalize_frames: lost frames tried for relocalisation before a new map segment
@@ -61,6 +63,7 @@ class LoopConfig(Config):
     max_shared: float = 0.1
     group_size: int = 5
     consecutive: int = 2
+    min_fused: int = 20
     max_candidates: int = 3
     rotation_sigma_deg: float = 1.0
     translation_sigma_m: float = 0.1
@@ -74,6 +77,8 @@ class LoopConfig(Config):
             raise ConfigError(f"max_shared must be a fraction in [0, 1], got {self.max_shared}")
         if self.group_size < 1 or self.max_candidates < 1:
             raise ConfigError("group_size and max_candidates must be >= 1")
+        if self.min_fused < 0:
+            raise ConfigError(f"min_fused must be >= 0, got {self.min_fused}")
         if self.consecutive < 1:
             raise ConfigError(f"consecutive must be >= 1, got {self.consecutive}")
         if self.rotation_sigma_deg <= 0 or self.translation_sigma_m <= 0:
@@ -207,6 +212,17 @@ class LoopDetector:
         query_ids = keyframe.landmark_ids[rows]
         differ = query_ids != map_ids
         pairs = np.stack([query_ids[differ], map_ids[differ]], axis=1)
+        if len(pairs) < cfg.min_fused:
+            # The inliers are mostly landmarks the query already tracks (far points seen all
+            # the way): the place is connected already, there is no loop to close.
+            log.debug(
+                "keyframe %d: place %d verified but only %d of %d inliers are duplicates",
+                keyframe.id,
+                best.match,
+                len(pairs),
+                best.num_inliers,
+            )
+            return None
         log.info(
             "keyframe %d: loop with keyframe %d (%d inliers, %d landmarks to fuse)",
             keyframe.id,

@@ -338,6 +338,7 @@ class Pipeline:
             )
             self._apply(result, revision)
         if self.detector is not None:
+            t_loop = time.perf_counter()
             keyframe = self.mapper.map.keyframes[result.index]
             if self._close_loops:
                 hit = self.detector.detect_loop(keyframe)
@@ -345,6 +346,9 @@ class Pipeline:
                     self._close_loop(result, hit)
             else:
                 self.detector.places.add(keyframe.id, keyframe.descriptors)
+            self._timings["loops"] = self._timings.get("loops", 0.0) + 1e3 * (
+                time.perf_counter() - t_loop
+            )
         self.tracker.set_local_map(self.mapper.local_map(result.index, self.tracker.landmark_ids))
 
     def _localized_keyframe(self, result: FrameResult) -> None:
