@@ -50,6 +50,8 @@ class LoopConfig(Config):
         min_fused: a loop needs at least this many inliers that are duplicates (other ids than
             the old landmarks they match); fewer means the query already tracks that place.
         max_candidates: candidates verified per query.
+        query_descriptors: descriptors a query asks the database with (an even sample; the
+            verification uses them all).
         rotation_sigma_deg, translation_sigma_m: the relative-pose loop factor's noise.
         max_relocalize_frames: lost frames tried for relocalisation before a new map segment
             starts (when a saved map is being localised in, or in localise-only mode, it never
@@ -65,6 +67,7 @@ class LoopConfig(Config):
     consecutive: int = 2
     min_fused: int = 20
     max_candidates: int = 3
+    query_descriptors: int = 250
     rotation_sigma_deg: float = 1.0
     translation_sigma_m: float = 0.1
     max_relocalize_frames: int = 30
@@ -75,8 +78,8 @@ class LoopConfig(Config):
             raise ConfigError(f"min_separation must be >= 1 keyframe, got {self.min_separation}")
         if not 0 <= self.max_shared <= 1:
             raise ConfigError(f"max_shared must be a fraction in [0, 1], got {self.max_shared}")
-        if self.group_size < 1 or self.max_candidates < 1:
-            raise ConfigError("group_size and max_candidates must be >= 1")
+        if self.group_size < 1 or self.max_candidates < 1 or self.query_descriptors < 1:
+            raise ConfigError("group_size, max_candidates and query_descriptors must be >= 1")
         if self.min_fused < 0:
             raise ConfigError(f"min_fused must be >= 0, got {self.min_fused}")
         if self.consecutive < 1:
@@ -177,6 +180,13 @@ class LoopDetector:
             )
         return hits
 
+    def _query_sample(self, descriptors: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """At most `query_descriptors` rows, evenly spread (the search is linear in them)."""
+        n, m = len(descriptors), self.config.query_descriptors
+        if n <= m:
+            return descriptors
+        return descriptors[np.linspace(0, n - 1, m).astype(np.int64)]
+
     def verify(self, keyframe: MapKeyframe, candidates: list[int]) -> list[PlaceHit]:
         """Verify a keyframe's observations against given candidate keyframes' places."""
         return self._verify(keyframe.id, keyframe.measurements, keyframe.descriptors, candidates)
@@ -199,7 +209,9 @@ class LoopDetector:
         hits: list[PlaceHit] = []
         if len(self.places) and cfg.enabled:
             cands = self.places.query(
-                keyframe.descriptors, exclude=recent | connected, max_candidates=cfg.max_candidates
+                self._query_sample(keyframe.descriptors),
+                exclude=recent | connected,
+                max_candidates=cfg.max_candidates,
             )
             ids = [c.keyframe_id for c in cands]
             hits = self._verify(keyframe.id, keyframe.measurements, keyframe.descriptors, ids)
@@ -248,6 +260,8 @@ class LoopDetector:
         map; the best verified place, or None."""
         if not len(self.places):
             return None
-        cands = self.places.query(desc, max_candidates=self.config.max_candidates)
+        cands = self.places.query(
+            self._query_sample(desc), max_candidates=self.config.max_candidates
+        )
         hits = self._verify(frame_index, meas, desc, [c.keyframe_id for c in cands])
         return max(hits, key=lambda h: h.num_inliers) if hits else None
