@@ -88,6 +88,9 @@ class Mapper:
         #: Added to this run's timestamps in the map and the back end, whose time must not go
         #: back: a reused map's keyframes come first (see `seed_backend`).
         self.time_offset = 0.0
+        # Without a back end only a reused map's landmarks are worth finding again: this run's
+        # keep their first triangulation, drifted with the odometry that made it.
+        self._saved_landmarks = frozenset(self.map.landmarks.position)
 
     def add_keyframe(self, result: FrameResult, active_ids: NDArray[np.int64]) -> Revision:
         """Map a keyframe; `active_ids` (A,) are the tracker's active landmarks whose revised
@@ -132,8 +135,11 @@ class Mapper:
         covisible keyframes that are not in `exclude`, at their latest positions (only those
         the back end still holds, when it is on)."""
         points = self.map.local_map(reference, exclude, self.local_keyframes)
-        if self.backend is None or len(points) == 0:
+        if len(points) == 0:
             return points
+        if self.backend is None:
+            keep = np.array([i in self._saved_landmarks for i in points.ids.tolist()], bool)
+            return MapPoints(points.ids[keep], points.positions[keep], points.descriptors[keep])
         current = self.backend.landmark_positions(points.ids)
         keep = np.array([i in current for i in points.ids.tolist()], dtype=bool)
         if not keep.any():
