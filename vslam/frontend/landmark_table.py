@@ -62,6 +62,28 @@ class LandmarkTable:
     def copy(self) -> LandmarkTable:
         return self.subset(slice(None))
 
+    def relabeled(self, pairs: np.ndarray) -> LandmarkTable:
+        """The table after a loop fused landmarks: rows (duplicate id, kept id) (P, 2) int64.
+        A duplicate takes the kept id (and is dropped when the kept one is in the table too)."""
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        if not len(pairs) or not len(self):
+            return self
+        table = self.copy()
+        mapping = dict(zip(pairs[:, 0].tolist(), pairs[:, 1].tolist(), strict=True))
+        present = set(table.ids.tolist())
+        keep = np.ones(len(table), bool)
+        for row, lid in enumerate(table.ids.tolist()):
+            new = mapping.get(lid)
+            if new is None:
+                continue
+            if new in present:
+                keep[row] = False
+            else:
+                table.ids[row] = new
+                table.born[row] = -1
+                present.add(new)
+        return table.subset(keep).sorted()
+
     def sorted(self) -> LandmarkTable:
         """The table in increasing id order (re-found landmarks have older ids)."""
         order = np.argsort(self.ids, kind="stable")

@@ -18,11 +18,13 @@ from scipy.spatial import cKDTree
 
 from vslam.config import Config, ConfigError
 from vslam.frontend.descriptors import hamming
+from vslam.frontend.landmark_table import LandmarkTable
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import invert_se3, transform_points
+from vslam.map.landmarks import MapPoints
 from vslam.types import FloatArray
 
-__all__ = ["LocalMapConfig", "match_local_map"]
+__all__ = ["LocalMapConfig", "match_local_map", "refind_landmarks"]
 
 
 @dataclass(frozen=True)
@@ -131,3 +133,45 @@ def match_local_map(
     first[1:] = corner[order][1:] != corner[order][:-1]
     keep = order[first]
     return corner[keep], row_arr[keep]
+
+
+def refind_landmarks(
+    points: MapPoints,
+    active: NDArray[np.int64],
+    world_from_cam: FloatArray,
+    camera: StereoCamera,
+    new_lm: LandmarkTable,
+    new_meas: FloatArray,
+    new_desc: NDArray[np.uint8],
+    config: LocalMapConfig,
+    max_depth: float,
+) -> NDArray[np.bool_]:
+    """Relabel a keyframe's new landmarks that re-find local-map landmarks, in place.
+
+    Args:
+        points: the local map (ids, world positions, descriptors).
+        active: (A,) ids the tracker holds already (not searched).
+        world_from_cam: (4, 4) the keyframe's pose.
+        camera: the stereo rig.
+        new_lm: the keyframe's new landmarks (corners); re-found rows take the old id, the map
+            position and born = -1.
+        new_meas: (M, 3) their (uL, uR, v) px; new_desc: (M, 32) their descriptors.
+        config: search parameters (`enabled` False: nothing is searched).
+        max_depth: metres; farther landmarks are not searched.
+    Returns:
+        (M,) bool, the re-found rows.
+    """
+    refound = np.zeros(len(new_lm), bool)
+    if not config.enabled or not len(points) or not len(new_lm):
+        return refound
+    free = ~np.isin(points.ids, active)
+    ids, pos = points.ids[free], points.positions[free]
+    c_rows, m_rows = match_local_map(
+        world_from_cam, camera, pos, points.descriptors[free], new_meas, new_desc, config, max_depth
+    )
+    if c_rows.size:
+        new_lm.ids[c_rows] = ids[m_rows]
+        new_lm.pos[c_rows] = pos[m_rows]
+        new_lm.born[c_rows] = -1
+        refound[c_rows] = True
+    return refound

@@ -31,7 +31,7 @@ from vslam.frontend.descriptors import OrbDescriber
 from vslam.frontend.features import detect_features
 from vslam.frontend.keyframes import KeyframePolicy
 from vslam.frontend.landmark_table import LandmarkTable, stereo_weight
-from vslam.frontend.local_map import match_local_map
+from vslam.frontend.local_map import refind_landmarks
 from vslam.frontend.pose import estimate_pose
 from vslam.frontend.pose_history import PoseHistory
 from vslam.frontend.result import FrameResult, Status
@@ -333,26 +333,17 @@ class StereoTracker:
         """
         t = time.perf_counter()
         desc = self._describer.compute(frame.left, new_lm.px)
-        refound = np.zeros(len(new_lm), bool)
-        cfg = self.config.local_map
-        points = self._local_map
-        if cfg.enabled and len(points) and len(new_lm):
-            free = ~np.isin(points.ids, active)
-            c_rows, m_rows = match_local_map(
-                world_from_cam,
-                self.camera,
-                points.positions[free],
-                points.descriptors[free],
-                new_meas,
-                desc,
-                cfg,
-                self.config.max_depth(self.camera.baseline),
-            )
-            if c_rows.size:
-                new_lm.ids[c_rows] = points.ids[free][m_rows]
-                new_lm.pos[c_rows] = points.positions[free][m_rows]
-                new_lm.born[c_rows] = -1
-                refound[c_rows] = True
+        refound = refind_landmarks(
+            self._local_map,
+            active,
+            world_from_cam,
+            self.camera,
+            new_lm,
+            new_meas,
+            desc,
+            self.config.local_map,
+            self.config.max_depth(self.camera.baseline),
+        )
         timings["local_map"] = timings.get("local_map", 0.0) + (time.perf_counter() - t) * 1e3
         return desc, refound
 
@@ -620,24 +611,7 @@ class StereoTracker:
     def relabel_landmarks(self, pairs: np.ndarray) -> None:
         """Landmarks fused by a loop closure: rows (duplicate id, kept id) (P, 2) int64. Active
         duplicates take the kept id (dropped when the kept one is active too)."""
-        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-        if not len(pairs) or not len(self._landmarks):
-            return
-        table = self._landmarks
-        mapping = dict(zip(pairs[:, 0].tolist(), pairs[:, 1].tolist(), strict=True))
-        active = set(table.ids.tolist())
-        keep = np.ones(len(table), bool)
-        for row, lid in enumerate(table.ids.tolist()):
-            new = mapping.get(lid)
-            if new is None:
-                continue
-            if new in active:
-                keep[row] = False
-            else:
-                table.ids[row] = new
-                table.born[row] = -1
-                active.add(new)
-        self._landmarks = table.subset(keep).sorted()
+        self._landmarks = self._landmarks.relabeled(pairs)
 
     def remove_landmarks(self, ids: np.ndarray) -> None:
         """Drop landmarks (e.g. rejected by the back end) from the active set.
