@@ -33,6 +33,7 @@ import numpy as np
 
 from vslam.eval import ate, path_length
 from vslam.frames import StereoSequence
+from vslam.geometry.se3 import rotation_angle
 from vslam.io import open_sequence
 from vslam.pipeline import Pipeline, PipelineConfig, PipelineResult
 from vslam.pipeline.events import LoopClosed
@@ -80,7 +81,7 @@ def endpoint_error(est: np.ndarray, gt: np.ndarray) -> float:
 
 
 def rotation_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    return float(np.degrees(rotation_angle(R)))
 
 
 def there_and_back_kitti() -> None:

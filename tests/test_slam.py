@@ -10,6 +10,7 @@ import pytest
 from conftest import require_data
 
 from vslam.eval import ate
+from vslam.geometry.se3 import rotation_angle
 from vslam.io import open_sequence
 from vslam.map.reuse import load_slam_map
 from vslam.mapio import save_map
@@ -50,7 +51,7 @@ def _endpoint_error(est: np.ndarray, gt: np.ndarray) -> float:
 
 
 def _rotation_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    return float(np.degrees(rotation_angle(R)))
 
 
 def test_there_and_back_closes_loops_on_the_way_back_only(kitti) -> None:

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.backend import Isam2Backend, UpdateReport
-from vslam.geometry.se3 import invert_se3
+from vslam.geometry.se3 import invert_se3, rotation_angle
 from vslam.map import SlamMap
 from vslam.pipeline.events import LoopClosed
 from vslam.pipeline.loops import PlaceHit
@@ -64,10 +64,6 @@ class LoopClosure:
         )
 
 
-def _rotation_deg(R: FloatArray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
 def close_loop(
     backend: Isam2Backend, slam_map: SlamMap, hit: PlaceHit, sigmas: FloatArray
 ) -> LoopClosure:
@@ -108,5 +104,5 @@ def close_loop(
         update_ms,
         report,
         float(np.linalg.norm(delta[:3, 3])),
-        _rotation_deg(delta[:3, :3]),
+        float(np.degrees(rotation_angle(delta[:3, :3]))),
     )

@@ -14,6 +14,7 @@ one verified frame is enough there, since the pose is then tracked and checked f
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 
@@ -200,12 +201,9 @@ class LoopDetector:
         order = self.map.keyframe_ids
         pos = order.index(keyframe.id) if keyframe.id in self.map.keyframes else len(order)
         recent = set(order[max(0, pos - cfg.min_separation) :])
-        n_obs = max(keyframe.num_observations, 1)
-        connected = {
-            k
-            for k in self.map.covisibility.neighbours(keyframe.id)
-            if self.map.covisibility.weight(keyframe.id, k) > cfg.max_shared * n_obs
-        }
+        # Keyframes sharing more than max_shared of the query's observations are connected.
+        most = int(np.floor(cfg.max_shared * max(keyframe.num_observations, 1)))
+        connected = set(self.map.covisibility.neighbours(keyframe.id, min_shared=most + 1))
         hits: list[PlaceHit] = []
         if len(self.places) and cfg.enabled:
             cands = self.places.query(
@@ -242,16 +240,7 @@ class LoopDetector:
             best.num_inliers,
             len(pairs),
         )
-        return PlaceHit(
-            best.query,
-            best.match,
-            best.group,
-            best.world_from_cam,
-            best.match_from_query,
-            pairs.astype(np.int64),
-            best.num_inliers,
-            best.points,
-        )
+        return dataclasses.replace(best, pairs=pairs.astype(np.int64))
 
     def relocalize(
         self, frame_index: int, meas: FloatArray, desc: NDArray[np.uint8]

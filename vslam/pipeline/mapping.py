@@ -10,7 +10,7 @@ the tracker.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,7 +42,6 @@ class Revision:
     rejected: NDArray[np.int64]
     accepted: int
     report: UpdateReport | None = None
-    extra: dict[str, float] = field(default_factory=dict)
 
 
 def keyframe_record(result: FrameResult, time_offset: float = 0.0) -> MapKeyframe:

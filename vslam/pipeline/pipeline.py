@@ -266,15 +266,14 @@ class Pipeline:
         result = self.tracker.process(frame)
         for stage, ms in result.timings_ms.items():
             self._timings[stage] = self._timings.get(stage, 0.0) + ms
+        self._report_relocalization(result, attempts_before)
         if result.world_from_cam is None:  # no map yet: no pose, nothing for the back end
-            self._report_relocalization(result, attempts_before)
             self._frames.append(
                 _FrameRecord(result.index, result.timestamp, result.status, -1, None)
             )
             self._processing_s += time.perf_counter() - t0
             self._emit_tracked(result, None)
             return result
-        self._report_relocalization(result, attempts_before)
         if result.is_keyframe:
             if self.config.localize_only:
                 self._kf_poses[result.index] = result.world_from_cam.copy()
@@ -380,8 +379,12 @@ class Pipeline:
     def _report_relocalization(self, result: FrameResult, attempts_before: int) -> None:
         """Relocalized / RelocalizationFailed events for a frame that tried to relocalise."""
         tried = self.tracker.relocalize_attempts > attempts_before
-        if result.status == "relocalized":
-            keyframe, inliers = self.tracker.last_relocalization or (-1, 0)
+        retracked = self._lost_since is not None and result.status == "tracking"
+        if result.status == "relocalized" or retracked:
+            if retracked:  # found again in the map through the motion prior after the loss
+                keyframe, inliers = result.previous_keyframe_index, result.num_inliers
+            else:
+                keyframe, inliers = self.tracker.last_relocalization or (-1, 0)
             since = self._lost_since if self._lost_since is not None else result.index
             event = Relocalized(
                 result.index,
@@ -390,19 +393,6 @@ class Pipeline:
                 keyframe,
                 inliers,
                 result.index - since,
-            )
-            self.relocalizations.append(event)
-            self.events.emit(event)
-            self._lost_since = None
-        elif self._lost_since is not None and result.status == "tracking":
-            # Re-tracked in the map through the motion prior after the loss.
-            event = Relocalized(
-                result.index,
-                result.timestamp,
-                result.world_from_cam.copy(),  # type: ignore[union-attr]
-                result.previous_keyframe_index,
-                result.num_inliers,
-                result.index - self._lost_since,
             )
             self.relocalizations.append(event)
             self.events.emit(event)
@@ -432,8 +422,7 @@ class Pipeline:
         }
         self._kf_poses.update(closure.poses)
         self.tracker.relabel_landmarks(hit.pairs)
-        active = self.tracker.landmark_ids
-        self.tracker.update_map(closure.poses, self.backend.landmark_positions(active))
+        self.tracker.update_map(closure.poses, (closure.landmark_ids, closure.landmarks))
         event = closure.event(result.index, hit, moved)
         self.loops.append(event)
         self.events.emit(event)
