@@ -442,11 +442,22 @@ def test_variant_there_and_back_and_blackout(tmp_path: Path) -> None:
     assert len(seq) == 40 and not seq.frame(14).left.any() and seq.frame(15).left.any()
 
 
+def test_variant_disparity_offset(tmp_path: Path) -> None:
+    out = tmp_path / "off"
+    result = invoke("variant", DEFAULT_SAMPLE, out, "--disparity-offset", "-1")
+    assert result.exit_code == 0, result.output
+    meta = json.loads((out / "variant.json").read_text())
+    assert meta["kind"] == "disparity_offset" and meta["pixels"] == -1.0
+    assert len(open_sequence(out)) == 40
+
+
 @pytest.mark.parametrize(
     ("args", "fragment"),
     [
         ((), "exactly one of"),
         (("--there-and-back", "--blackout", "3"), "exactly one of"),
+        (("--blackout", "3", "--disparity-offset", "1"), "exactly one of"),
+        (("--disparity-offset", "0"), "0 pixels"),
         (("--blackout", "x:2"), "START:COUNT"),
         (("--blackout", "38:5"), "does not fit"),
     ],

@@ -16,6 +16,7 @@ from vslam.synthetic.variants import (
     VARIANT_FILE,
     SequenceVariant,
     blackout,
+    disparity_offset,
     there_and_back,
     write_variant,
 )
@@ -136,6 +137,9 @@ def test_blackout(sample: FolderSequence) -> None:
         (lambda s: blackout(s, -1), "does not fit"),
         (lambda s: blackout(s, 3, 0), "does not fit"),
         (lambda s: there_and_back(s, step=0), "step"),
+        (lambda s: disparity_offset(s, 0.0), "0 pixels"),
+        (lambda s: disparity_offset(s, float("nan")), "finite"),
+        (lambda s: disparity_offset(s, 400.0), "quarter"),
         (lambda s: there_and_back(s, gain=0.0), "gain"),
         (lambda s: there_and_back(s, noise_sigma=-1.0), "noise_sigma"),
         (lambda s: SequenceVariant(s, "x", np.array([0, 40]), np.array([0.0, 0.1])), "[0, 40)"),
@@ -183,3 +187,25 @@ def test_variants_of_kitti_seq_a(kitti_seq_a: Path) -> None:
     assert f.left.mean() / s.left.mean() == pytest.approx(0.8, abs=0.01)
     b = blackout(seq, 23)
     assert not b.frame(25).left.any() and np.array_equal(b.frame(28).left, seq.frame(28).left)
+
+
+def test_disparity_offset_shifts_measured_disparities(sample: FolderSequence) -> None:
+    """Block-matched disparities of the variant are the source's plus the offset (sub-pixel)."""
+    import cv2
+
+    def disparities(seq: StereoSequence) -> np.ndarray:
+        f = seq.frame(5)
+        sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=96, blockSize=7)
+        return sgbm.compute(f.left, f.right).astype(np.float64) / 16.0
+
+    for pixels in (-1.0, 1.5):
+        v = disparity_offset(sample, pixels)
+        assert v.name == f"{sample.name}+disparity_offset" and v.params["pixels"] == pixels
+        assert np.array_equal(v.frame(5).left, sample.frame(5).left)
+        assert v.groundtruth is not None and sample.groundtruth is not None
+        assert np.array_equal(v.groundtruth, sample.groundtruth)
+        d0, d1 = disparities(sample), disparities(v)
+        valid = (d0 > 4) & (d1 > 4)
+        valid[:, :120] = False  # the left band the right camera does not see
+        assert valid.mean() > 0.3
+        assert float(np.median(d1[valid] - d0[valid])) == pytest.approx(pixels, abs=0.15)

@@ -1,4 +1,4 @@
-"""`vslam variant SRC OUT`: write a there-and-back or blackout variant of a sequence to disk."""
+"""`vslam variant SRC OUT`: write a there-and-back, blackout or disparity-offset variant to disk."""
 
 from __future__ import annotations
 
@@ -34,19 +34,28 @@ def variant(
         str | None,
         typer.Option(help="Black out frames START..START+COUNT-1 (START or START:COUNT, 5)."),
     ] = None,
+    disparity_offset: Annotated[
+        float | None,
+        typer.Option(
+            help="Add PX to every disparity (shift the right images by -PX): a rectification error."
+        ),
+    ] = None,
     step: Annotated[int, typer.Option(min=1, help="Frames per step on the way back.")] = 2,
     gain: Annotated[float, typer.Option(min=0.01, help="Exposure gain on the way back.")] = 0.8,
     noise: Annotated[float, typer.Option(min=0.0, help="Noise sigma on the way back.")] = 2.0,
     seed: Annotated[int, typer.Option(help="Seeds the noise.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
-    """Write a test variant of SOURCE to OUT: there and back (a revisit) or a blackout."""
+    """Write a test variant of SOURCE to OUT: there and back, a blackout or a disparity offset."""
     setup_logging(False)
     from vslam.io import SequenceError, open_sequence
     from vslam.synthetic import variants
 
-    if there_and_back == (blackout is not None):
-        raise fail("give exactly one of --there-and-back and --blackout START[:COUNT]")
+    if int(there_and_back) + (blackout is not None) + (disparity_offset is not None) != 1:
+        raise fail(
+            "give exactly one of --there-and-back, --blackout START[:COUNT] "
+            "and --disparity-offset PX"
+        )
     if out.exists() and not out.is_dir():
         raise fail(f"{out} exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not overwrite:
@@ -58,6 +67,8 @@ def variant(
     try:
         if there_and_back:
             made = variants.there_and_back(seq, step=step, gain=gain, noise_sigma=noise, seed=seed)
+        elif disparity_offset is not None:
+            made = variants.disparity_offset(seq, disparity_offset)
         else:
             assert blackout is not None
             start, count = _parse_blackout(blackout)

@@ -1,11 +1,12 @@
-"""Test sequences made from a real one: there and back (a revisit), and a blackout.
+"""Test sequences made from a real one: there and back (a revisit), a blackout, a disparity offset.
 
 A variant is a lazy `StereoSequence` over another sequence's frames: frame i of the variant
-decodes frame `source_index[i]` of the source when it is asked for, changes its exposure or
-blacks it out, and is renumbered `i`. Ground truth follows the frame order, so a variant of a
-sequence with ground truth has exact ground truth too. The variant says which of its frames are
-the revisit (`is_return`) and which are black (`is_black`), for tests and benchmarks, and
-`write_variant` stores it in the project's folder format with those masks in `variant.json`.
+decodes frame `source_index[i]` of the source when it is asked for, changes its exposure,
+blacks it out or shifts its right image sideways, and is renumbered `i`. Ground truth follows
+the frame order, so a variant of a sequence with ground truth has exact ground truth too. The
+variant says which of its frames are the revisit (`is_return`) and which are black
+(`is_black`), for tests and benchmarks, and `write_variant` stores it in the project's folder
+format with those masks in `variant.json`.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -26,7 +28,14 @@ from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["VARIANT_FILE", "SequenceVariant", "blackout", "there_and_back", "write_variant"]
+__all__ = [
+    "VARIANT_FILE",
+    "SequenceVariant",
+    "blackout",
+    "disparity_offset",
+    "there_and_back",
+    "write_variant",
+]
 
 #: Name of the file `write_variant` stores the variant's frame masks in.
 VARIANT_FILE = "variant.json"
@@ -46,7 +55,10 @@ class SequenceVariant:
     Frame i is frame `source_index[i]` of `source` with both images multiplied by `gain[i]`,
     plus Gaussian noise of `noise_sigma[i]` grey levels seeded by (seed, i, side), rounded and
     clipped to uint8; or, where `is_black[i]`, two all-zero images. Frames where gain is 1, the
-    noise 0 and the frame not black are the source's images byte for byte.
+    noise 0 and the frame not black are the source's images byte for byte. A non-zero
+    `disparity_shift` moves every right image's content `-disparity_shift` pixels along its rows
+    (bilinear, edge pixels replicated), so every measured disparity uL - uR changes by
+    `+disparity_shift` pixels: a rectification error as real rigs have them.
 
     Attributes:
         name: "<source name>+<kind>".
@@ -60,6 +72,7 @@ class SequenceVariant:
         noise_sigma: (N,) float64 sensor noise added to each frame, grey levels (0 = none).
         is_return: (N,) bool, True for the frames of the way back of `there_and_back`.
         is_black: (N,) bool, True for the blacked-out frames.
+        disparity_shift: pixels added to every disparity by shifting the right images.
         params: the arguments that made the variant (kind and values), JSON-serialisable.
     """
 
@@ -75,6 +88,7 @@ class SequenceVariant:
         is_black: np.ndarray | None = None,
         seed: int = 0,
         params: dict[str, Any] | None = None,
+        disparity_shift: float = 0.0,
     ) -> None:
         idx = np.asarray(source_index, dtype=np.int64).reshape(-1)
         n = idx.shape[0]
@@ -111,6 +125,12 @@ class SequenceVariant:
         self.is_black: NDArray[np.bool_] = per_frame(is_black, False, np.bool_)
         if (self.gain < 0).any() or (self.noise_sigma < 0).any():
             raise ValueError("gain and noise_sigma must be >= 0")
+        if not np.isfinite(disparity_shift) or abs(disparity_shift) > 0.25 * source.camera.width:
+            raise ValueError(
+                f"disparity_shift must be finite and within a quarter of the image width, "
+                f"got {disparity_shift}"
+            )
+        self.disparity_shift = float(disparity_shift)
         self.seed = int(seed)
         self.params: dict[str, Any] = {"kind": kind, **(params or {})}
 
@@ -152,11 +172,18 @@ class SequenceVariant:
             black = np.zeros((self.camera.height, self.camera.width), np.uint8)
             return StereoFrame(index=i, timestamp=timestamp, left=black, right=black.copy())
         src = self.source.frame(int(self.source_index[i]))
+        right = src.right
+        if self.disparity_shift != 0.0:
+            shift = np.array([[1.0, 0.0, -self.disparity_shift], [0.0, 1.0, 0.0]])
+            size = (right.shape[1], right.shape[0])
+            right = cv2.warpAffine(
+                right, shift, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+            )
         return StereoFrame(
             index=i,
             timestamp=timestamp,
             left=self._expose(src.left, i, 0),
-            right=self._expose(src.right, i, 1),
+            right=self._expose(right, i, 1),
         )
 
 
@@ -228,6 +255,26 @@ def blackout(seq: StereoSequence, start: int, count: int = 5) -> SequenceVariant
         np.asarray(seq.timestamps, dtype=np.float64),
         is_black=is_black,
         params={"start": start, "count": count},
+    )
+
+
+def disparity_offset(seq: StereoSequence, pixels: float) -> SequenceVariant:
+    """`seq` with every disparity changed by `pixels` (its right images shifted by -pixels).
+
+    The calibration is left as it is, so the variant is `seq` seen by a rig whose rectification
+    is `pixels` of disparity off: depth comes out too far for pixels < 0 and too near for
+    pixels > 0, most for far points (Z = f b / d). Timestamps and ground truth are the source's.
+    """
+    if pixels == 0:
+        raise ValueError("a disparity offset of 0 pixels is the source itself")
+    index = np.arange(len(seq), dtype=np.int64)
+    return SequenceVariant(
+        seq,
+        "disparity_offset",
+        index,
+        np.asarray(seq.timestamps, dtype=np.float64),
+        params={"pixels": float(pixels)},
+        disparity_shift=pixels,
     )
 
 
