@@ -8,6 +8,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from vslam.frontend.movers import MovingObject
 from vslam.geometry.se3 import invert_se3
 from vslam.types import FloatArray
 
@@ -63,6 +64,8 @@ class FrameResult:
         num_landmarks: active landmarks after this frame.
         num_refound: landmarks of the local map found again at this keyframe (observed under
             their old ids, not new).
+        moving_objects: the independently moving objects tracked in this frame (their points
+            are kept out of the map and the back end).
     """
 
     index: int
@@ -87,6 +90,7 @@ class FrameResult:
     segment: int = 0
     num_landmarks: int = 0
     num_refound: int = 0
+    moving_objects: tuple[MovingObject, ...] = ()
 
     @property
     def cam_from_world(self) -> FloatArray | None:
