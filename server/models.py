@@ -70,6 +70,12 @@ class JobOut(BaseModel):
         "(attempts, successes [{frame, match_frame, inliers, attempts}], failures, "
         "failure_reasons, stayed_lost, lost_at_end); null before the job ends and for SfM jobs."
     )
+    moving_objects: dict[str, Any] | None = Field(
+        description="SLAM jobs that succeeded: the moving-object record of summary.json "
+        "(frames_with_objects, tracks, per_track [{id, first_frame, last_frame, frames, "
+        "mean_speed_mps, max_points}], per_frame [{frame, ids}]); every frame's objects are in "
+        "`links.moving_objects`. null before the job ends and for SfM jobs."
+    )
     timing: Timing
     error: str | None
     cancel_requested: bool
@@ -102,6 +108,9 @@ class SessionOut(BaseModel):
     landmarks: int
     loops: int = Field(description="Loop closures so far (`loop_closed` messages).")
     relocalized: int = Field(description="Frames relocalised in the map so far.")
+    moving_objects: int = Field(
+        description="Distinct moving objects (track ids) seen so far (`moving_objects` messages)."
+    )
     last_status: str | None
     last_pose: list[list[float]] | None
     error: str | None
@@ -139,6 +148,8 @@ def job_out(job: dict[str, Any]) -> dict[str, Any]:
         if results == "complete" or done > 0:  # a partial SfM model with registered images
             links.update(trajectory=f"{base}/trajectory?format=tum", map=f"{base}/map.ply")
         links.update(summary=f"{base}/summary", results=f"{base}/results.zip")
+        if (job.get("mode") or "slam") == "slam":
+            links["moving_objects"] = f"{base}/moving_objects.json"
     summary = job.get("summary") if isinstance(job.get("summary"), dict) else {}
     fraction = job.get("fraction")
     if fraction is None:
@@ -168,6 +179,7 @@ def job_out(job: dict[str, Any]) -> dict[str, Any]:
         "lost_frames": job["lost_frames"],
         "loops": summary.get("loops"),
         "relocalization": summary.get("relocalization"),
+        "moving_objects": summary.get("moving_objects"),
         "timing": {
             "queued_s": round(max(queued_s, 0.0), 3),
             "run_s": None if run_s is None else round(max(run_s, 0.0), 3),

@@ -16,8 +16,9 @@ Text messages are control messages: `{"type": "ping"}` -> `{"type": "pong"}`.
 Server -> client, JSON text messages: `hello` once, then per frame exactly one of `pose`
 (index, timestamp, status, keyframe, world_from_cam 4x4, tum [t x y z qx qy qz qw], timings,
 counters) / `dropped` (the frame was discarded by backpressure) / `error` (the frame could not
-be decoded or processed), plus `map`, `keyframe`, `lost`, `loop_closed`, `relocalized` and
-`relocalization_failed` events as the pipeline emits them (before the frame's `pose`).
+be decoded or processed), plus `map`, `keyframe`, `lost`, `loop_closed`, `relocalized`,
+`relocalization_failed` and `moving_objects` events as the pipeline emits them (before the
+frame's `pose`).
 
 Backpressure: one frame is in the pipeline, at most `session_queue_size` wait in front of it.
 When a frame arrives and the queue is full, the *oldest* waiting frame is dropped (the
@@ -145,6 +146,7 @@ class LiveSession:
         self.landmarks = 0
         self.loops = 0
         self.relocalized = 0
+        self.moving_objects = 0
         self.last_status: str | None = None
         self.last_pose: list[list[float]] | None = None
         self._pending: deque[Frame] = deque()
@@ -362,6 +364,7 @@ class LiveSession:
                 self.landmarks = message.get("landmarks", self.landmarks)
                 self.loops = message.get("loops", self.loops)
                 self.relocalized = message.get("relocalized", self.relocalized)
+                self.moving_objects = message.get("moving_objects", self.moving_objects)
                 message["queue_ms"] = round(1e3 * (started - frame.received), 3)
                 message["latency_ms"] = round(1e3 * (now - frame.received), 3)
                 message["dropped"] = self.frames_dropped
@@ -390,6 +393,7 @@ class LiveSession:
             "landmarks": self.landmarks,
             "loops": self.loops,
             "relocalized": self.relocalized,
+            "moving_objects": self.moving_objects,
             "last_status": self.last_status,
             "last_pose": self.last_pose,
             "error": self.error,

@@ -68,6 +68,12 @@ def test_recorder_summarises_loops_and_relocalisation() -> None:
             "stayed_lost": [],
             "lost_at_end": False,
         },
+        "moving_objects": {
+            "frames_with_objects": 0,
+            "tracks": 0,
+            "per_track": [],
+            "per_frame": [],
+        },
     }
     for event in [loop(), *lost_and_found(), loop(70, 20)]:
         recorder(event)

@@ -1,4 +1,5 @@
-"""Writes what `vslam run` produces: trajectories, keyframes, point cloud, map file, summary.json.
+"""Writes what `vslam run` produces: trajectories, keyframes, point cloud, map file,
+summary.json and moving_objects.json.
 
 Every file is written to a temporary name in the same folder and renamed into place, so a reader
 never sees a half-written file.
@@ -20,6 +21,7 @@ from vslam.io import write_kitti, write_ply, write_tum
 from vslam.io.atomic import atomic_write
 from vslam.mapio import MAP_FILENAME, save_map
 from vslam.pipeline import PipelineConfig, PipelineResult
+from vslam.pipeline.movers import MOVING_OBJECTS_FILE, moving_objects_document
 from vslam.pipeline.records import RunRecorder
 
 log = logging.getLogger(__name__)
@@ -31,6 +33,7 @@ OUTPUT_FILES = (
     "map.ply",
     "map.npz",
     "summary.json",
+    MOVING_OBJECTS_FILE,
 )
 
 
@@ -43,7 +46,8 @@ def build_summary(
     """JSON-ready run summary; ATE/RPE/drift when ground truth (N, 4, 4) is given.
 
     With the `records` a `RunRecorder` collected during the run, the summary also has `loops`
-    (one entry per loop closure) and `relocalization` (see `RunRecorder.summary`).
+    (one entry per loop closure), `relocalization` and `moving_objects` (see
+    `RunRecorder.summary`).
     """
     summary: dict[str, Any] = {
         "complete": result.complete,
@@ -95,7 +99,9 @@ def write_outputs(
     """Write every output file of a run into `out_dir`; returns the summary dict.
 
     Besides the trajectories, map.ply and summary.json this writes `map.npz` (`vslam.mapio`:
-    keyframes, poses, landmarks, observations, camera and config), which `vslam export` reads.
+    keyframes, poses, landmarks, observations, camera and config), which `vslam export` reads,
+    and, with `records`, moving_objects.json (`vslam.pipeline.movers.moving_objects_document`:
+    every frame's moving objects).
 
     Args:
         config: the PipelineConfig of the run, stored in map.npz; when None and `extra` names a
@@ -104,7 +110,7 @@ def write_outputs(
         image_names: (K,) left image file of each keyframe relative to the sequence folder,
             stored in map.npz (used to name the images of a COLMAP export).
         records: what a `RunRecorder` subscribed to the run collected: the loops and the
-            relocalisation record of summary.json.
+            relocalisation record of summary.json, and the moving objects.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -116,6 +122,12 @@ def write_outputs(
     write_map_ply(result, out / "map.ply")
     _save_map(result, out, extra, config, image_names)
     summary = build_summary(result, groundtruth, extra, records)
+    if records is not None:
+        document = moving_objects_document(records.moving_objects)
+        atomic_write(
+            out / MOVING_OBJECTS_FILE,
+            lambda p: p.write_text(json.dumps(document, allow_nan=False) + "\n"),
+        )
     atomic_write(
         out / "summary.json",
         lambda p: p.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n"),

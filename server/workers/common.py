@@ -86,17 +86,19 @@ def event_payload(event: object) -> dict[str, Any] | None:
     """JSON-ready dict of a pipeline event (None for events not forwarded).
 
     Its `type`: pose (FrameTracked), keyframe, map, lost, loop_closed, relocalized,
-    relocalization_failed (see the README's "Service" section for every field).
+    relocalization_failed, moving_objects (see the README's "Service" section for every field).
     """
     from vslam.pipeline import (
         FrameTracked,
         KeyframeAdded,
         LoopClosed,
         MapUpdated,
+        MovingObjects,
         RelocalizationFailed,
         Relocalized,
         TrackingLost,
     )
+    from vslam.pipeline.movers import moving_objects_record
     from vslam.pipeline.records import loop_record
 
     if isinstance(event, FrameTracked):
@@ -156,6 +158,8 @@ def event_payload(event: object) -> dict[str, Any] | None:
             "attempts": int(event.attempts),
             "reason": event.reason,
         }
+    if isinstance(event, MovingObjects):
+        return {"type": "moving_objects", **moving_objects_record(event)}
     return None
 
 

@@ -18,7 +18,15 @@ from server.workers.common import event_payload, init_process, next_message
 log = logging.getLogger(__name__)
 
 #: Event messages sent to the stream besides the frame's own `pose` reply (before it).
-FORWARDED = ("map", "keyframe", "lost", "loop_closed", "relocalized", "relocalization_failed")
+FORWARDED = (
+    "map",
+    "keyframe",
+    "lost",
+    "loop_closed",
+    "relocalized",
+    "relocalization_failed",
+    "moving_objects",
+)
 
 
 def _decode(data: bytes, what: str) -> np.ndarray:
@@ -92,6 +100,7 @@ def session_worker_main(
     landmarks = 0
     loops = 0
     relocalized = 0
+    tracks: set[int] = set()  # ids of the moving objects seen so far
     last_t: float | None = None
     while True:
         message = next_message(conn, parent)
@@ -129,6 +138,9 @@ def session_worker_main(
                 landmarks += sum(e.get("new_landmarks", 0) for e in extra)
                 loops += sum(1 for e in extra if e["type"] == "loop_closed")
                 relocalized += sum(1 for e in extra if e["type"] == "relocalized")
+                for e in extra:
+                    if e["type"] == "moving_objects":
+                        tracks.update(int(o["id"]) for o in e["objects"])
                 reply = {
                     "type": "pose",
                     "frame": seq,
@@ -139,6 +151,7 @@ def session_worker_main(
                     "landmarks": landmarks,
                     "loops": loops,
                     "relocalized": relocalized,
+                    "moving_objects": len(tracks),
                 }
                 conn.send(("frame", {"reply": reply, "events": extra}))
             elif kind == "snapshot":

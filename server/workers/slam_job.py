@@ -108,6 +108,7 @@ def run_slam_job(
     results = Path(task["results_dir"])
     options = task["options"]
     counts = {"keyframes": 0, "landmarks": 0, "lost": 0, "loops": 0, "relocalized": 0}
+    tracks: set[int] = set()  # ids of the moving objects seen so far
     notify = on_viewer or _no_viewer
     viewer = None
     shown = False  # the live viewer was given the final result
@@ -151,6 +152,8 @@ def run_slam_job(
                 counts["loops"] += 1
             elif kind == "relocalized":
                 counts["relocalized"] += 1
+            elif kind == "moving_objects":
+                tracks.update(int(o["id"]) for o in payload["objects"])
             try:
                 send(payload)
             except ParentGone:  # the event bus would swallow it; should_stop ends the run
@@ -168,6 +171,7 @@ def run_slam_job(
                     "lost_frames": counts["lost"],
                     "loops": counts["loops"],
                     "relocalized": counts["relocalized"],
+                    "moving_objects": len(tracks),
                 }
             )
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from vslam.frontend.movers import MovingObject
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
@@ -147,6 +148,28 @@ class RelocalizationFailed:
     reason: str
 
 
+@dataclass(frozen=True)
+class MovingObjects:
+    """Independently moving objects the front end tracked in a frame (their points are kept
+    out of the map), or tracks that ended at it.
+
+    Emitted after the frame's `FrameTracked` for every frame with at least one object, and
+    once more for the first frame after a track was last seen (then `ended` names it, and
+    `objects` may be empty).
+
+    Attributes:
+        index: frame index. timestamp: seconds.
+        objects: the objects tracked in this frame (world frame of the map, metres, m/s).
+        ended: ids of the objects of the previous frame that this frame does not have (their
+            track ended), ascending.
+    """
+
+    index: int
+    timestamp: float
+    objects: tuple[MovingObject, ...]
+    ended: tuple[int, ...] = ()
+
+
 Event = (
     FrameTracked
     | KeyframeAdded
@@ -155,6 +178,7 @@ Event = (
     | LoopClosed
     | Relocalized
     | RelocalizationFailed
+    | MovingObjects
 )
 Subscriber = Callable[[Event], None]
 

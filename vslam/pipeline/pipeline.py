@@ -33,6 +33,7 @@ from vslam.pipeline.events import (
 )
 from vslam.pipeline.loops import LoopConfig, LoopDetector, PlaceHit
 from vslam.pipeline.mapping import Mapper, Revision, keyframe_record
+from vslam.pipeline.movers import MoverReports
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
@@ -231,6 +232,7 @@ class Pipeline:
             self._kf_poses.update({k: kf.world_from_cam for k, kf in start_map.keyframes.items()})
             self.tracker.must_relocalize = True
         self._lost_since: int | None = None
+        self._movers = MoverReports()
         self.loops: list[LoopClosed] = []
         self.relocalizations: list[Relocalized] = []
         self._timings: dict[str, float] = {}
@@ -310,6 +312,9 @@ class Pipeline:
                 fps,
             )
         )
+        moving = self._movers.event(result, result.index - self._index_offset)
+        if moving is not None:  # after the frame's FrameTracked
+            self.events.emit(moving)
 
     def _remember_colors(self, frame: StereoFrame, result: FrameResult) -> None:
         ids = result.observation_ids

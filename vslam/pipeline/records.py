@@ -1,9 +1,11 @@
-"""What a run reports about loop closure and relocalisation, collected from its events.
+"""What a run reports about loop closure, relocalisation and moving objects, collected from
+its events.
 
 `RunRecorder` subscribes to a pipeline and keeps the `LoopClosed`, `Relocalized`,
-`RelocalizationFailed` and `TrackingLost` events. `summary.json` (`vslam.outputs`), the service's
-jobs and its live sessions all build their loop and relocalisation records through it and the
-`*_record` functions here, so the command line and the service report the same fields.
+`RelocalizationFailed` and `TrackingLost` events and the records of the `MovingObjects` ones.
+`summary.json` (`vslam.outputs`), the service's jobs and its live sessions all build their loop,
+relocalisation and moving-object records through it and the `*_record` functions here and in
+`vslam.pipeline.movers`, so the command line and the service report the same fields.
 """
 
 from __future__ import annotations
@@ -16,10 +18,12 @@ from vslam.pipeline.events import (
     Event,
     FrameTracked,
     LoopClosed,
+    MovingObjects,
     RelocalizationFailed,
     Relocalized,
     TrackingLost,
 )
+from vslam.pipeline.movers import moving_objects_record, moving_objects_summary
 
 
 def loop_record(event: LoopClosed) -> dict[str, Any]:
@@ -56,9 +60,11 @@ def relocalized_record(event: Relocalized) -> dict[str, Any]:
 
 @dataclass
 class RunRecorder:
-    """Pipeline subscriber keeping the loop closures and the relocalisation history of a run.
+    """Pipeline subscriber keeping the loop closures, the relocalisation history and the moving
+    objects of a run.
 
     Use: `pipeline.subscribe(recorder)` (it is callable), then `recorder.summary()`.
+    `moving_objects` holds one `moving_objects_record` (bounded points) per `MovingObjects`.
     """
 
     loops: list[LoopClosed] = field(default_factory=list)
@@ -66,6 +72,7 @@ class RunRecorder:
     failed: list[RelocalizationFailed] = field(default_factory=list)
     lost: list[int] = field(default_factory=list)
     last_status: str | None = None
+    moving_objects: list[dict[str, Any]] = field(default_factory=list)
 
     def __call__(self, event: Event) -> None:
         if isinstance(event, FrameTracked):
@@ -78,6 +85,8 @@ class RunRecorder:
             self.failed.append(event)
         elif isinstance(event, TrackingLost):
             self.lost.append(int(event.index))
+        elif isinstance(event, MovingObjects):
+            self.moving_objects.append(moving_objects_record(event))
 
     def loops_summary(self) -> list[dict[str, Any]]:
         """One `loop_record` per loop closure, in the order they were closed."""
@@ -108,5 +117,10 @@ class RunRecorder:
         }
 
     def summary(self) -> dict[str, Any]:
-        """{"loops": `loops_summary()`, "relocalization": `relocalization_summary()`}."""
-        return {"loops": self.loops_summary(), "relocalization": self.relocalization_summary()}
+        """{"loops": `loops_summary()`, "relocalization": `relocalization_summary()`,
+        "moving_objects": `moving_objects_summary` of the recorded frames}."""
+        return {
+            "loops": self.loops_summary(),
+            "relocalization": self.relocalization_summary(),
+            "moving_objects": moving_objects_summary(self.moving_objects),
+        }

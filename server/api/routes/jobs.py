@@ -7,7 +7,7 @@ GET    /v1/jobs/{id}
 POST   /v1/jobs/{id}/cancel
 DELETE /v1/jobs/{id}
 GET    /v1/jobs/{id}/trajectory?format=tum|kitti|euroc[&keyframes=true]
-GET    /v1/jobs/{id}/map.ply | /summary | /results.zip
+GET    /v1/jobs/{id}/map.ply | /summary | /moving_objects.json | /results.zip
 WS     /v1/jobs/{id}/events
 """
 
@@ -423,6 +423,20 @@ def job_summary(job: Job, ctx: Ctx) -> FileResponse:
     return FileResponse(result_file(ctx, job, "summary.json"), media_type="application/json")
 
 
+@router.get("/{job_id}/moving_objects.json", responses=_RESULT_ERRORS)
+def job_moving_objects(job: Job, ctx: Ctx) -> FileResponse:
+    """moving_objects.json of a SLAM job: `points_per_object` and `frames`, one entry per frame
+    with moving objects (and per frame a track ended at): index, timestamp, objects [{id,
+    centroid, extent, velocity, speed_mps, num_points, age, points (at most points_per_object
+    world points)}], ended (track ids). SfM jobs have none (404)."""
+    from vslam.pipeline.movers import MOVING_OBJECTS_FILE
+
+    path = result_file(ctx, job, MOVING_OBJECTS_FILE)
+    return FileResponse(
+        path, media_type="application/json", filename=f"{job['id']}_{MOVING_OBJECTS_FILE}"
+    )
+
+
 @router.get("/{job_id}/results.zip", response_class=FileResponse, responses=_RESULT_ERRORS)
 def job_results(job: Job, ctx: Ctx) -> FileResponse:
     """Everything `vslam run` writes (plus the EuRoC trajectory), zipped; for SfM jobs what
@@ -441,15 +455,18 @@ async def _until_disconnect(websocket: WebSocket) -> None:
 @streams.websocket("/v1/jobs/{job_id}/events")
 async def job_events(websocket: WebSocket, job_id: str) -> None:
     """Job events: first `{"type": "state", "job": ...}` (the current record), then `progress`,
-    `pose`, `keyframe`, `map`, `lost`, `loop_closed`, `relocalized`, `relocalization_failed` and
-    `state` events; closed after the terminal state. SfM jobs send `progress` (`stage`,
-    `fraction`, `frames_total`) and `state` events only.
+    `pose`, `keyframe`, `map`, `lost`, `loop_closed`, `relocalized`, `relocalization_failed`,
+    `moving_objects` and `state` events; closed after the terminal state. SfM jobs send
+    `progress` (`stage`, `fraction`, `frames_total`) and `state` events only.
 
     `loop_closed`: query_frame, match_frame, inliers, fused, correction_m, correction_deg,
     keyframes_moved, update_ms, method ("isam2" | "pose_graph"), keyframes {frame index: 4x4
     world_from_cam} of the keyframes it moved. `relocalized`: index, timestamp, match_frame,
     inliers, attempts, world_from_cam 4x4, tum. `relocalization_failed`: index, timestamp,
-    attempts, reason."""
+    attempts, reason. `moving_objects` (a frame with independently moving objects, or the one
+    after a track was last seen): index, timestamp, objects [{id, centroid, extent, velocity
+    (world frame, metres, m/s), speed_mps, num_points, age, points (a bounded subsample of its
+    world points)}], ended (ids of the tracks that ended)."""
     caller = await authorize_websocket(websocket)
     if caller is None:
         return

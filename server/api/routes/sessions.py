@@ -149,8 +149,9 @@ def _control(session: LiveSession, text: str | None) -> None:
 @streams.websocket("/v1/sessions/{session_id}/stream")
 async def session_stream(websocket: WebSocket, session_id: str) -> None:
     """Live stream: binary stereo pairs in, `pose` / `dropped` / `error` JSON out per frame, and
-    `map`, `keyframe`, `lost`, `loop_closed`, `relocalized`, `relocalization_failed` events (the
-    fields of the job events WebSocket) before the frame's `pose`."""
+    `map`, `keyframe`, `lost`, `loop_closed`, `relocalized`, `relocalization_failed` and
+    `moving_objects` events (the fields of the job events WebSocket) before the frame's
+    `pose`."""
     caller = await authorize_websocket(websocket)
     if caller is None:
         return

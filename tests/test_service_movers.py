@@ -1,0 +1,151 @@
+"""Moving objects through the service: a real `vslam serve` on 127.0.0.1, the real pipeline on
+rendered frames, real WebSockets.
+
+Whatever `moving_objects` messages the job events WebSocket carries, the job record, its
+summary.json, its moving_objects.json download and results.zip must say the same; a live
+session must forward the same messages before each frame's `pose` and count the tracks.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+import yaml
+from service_helpers import (  # noqa: F401 (fixtures)
+    ServiceProcess,
+    get_job,
+    submit,
+    synthetic_dir_fixture,
+    ws_connect,
+    ws_messages,
+    zip_folder,
+)
+
+from server.sessions import encode_frame
+from vslam.pipeline.movers import MOVING_OBJECTS_FILE
+
+TOKEN = "movers-token-7e21"
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]:
+    root = tmp_path_factory.mktemp("movers")
+    env = {"VSLAM_LIVE_VIEWER": "false"}
+    svc = ServiceProcess(root / "data", token=TOKEN, workers=1, env=env).start()
+    yield svc
+    svc.stop()
+
+
+@pytest.fixture
+def client(server: ServiceProcess) -> Iterator[httpx.Client]:
+    with server.client(trust_env=False) as c:
+        yield c
+
+
+def run_job(client: httpx.Client, server: ServiceProcess, folder: Path) -> tuple[dict, list]:
+    """(final job record, every events-WebSocket message) of a synthetic-preset job."""
+    r = submit(client, zip_folder(folder), {"preset": "synthetic"}, name=f"{folder.name}.zip")
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    with ws_connect(f"{server.ws_url}/v1/jobs/{job_id}/events", token=TOKEN) as ws:
+        events = list(ws_messages(ws, timeout=600))
+    job = get_job(client, job_id)
+    assert job["state"] == "succeeded", job
+    return job, events
+
+
+def check_job_reports(client: httpx.Client, job: dict, events: list[dict]) -> list[dict]:
+    """Assert that the record, summary.json, moving_objects.json and results.zip agree with
+    the `moving_objects` messages of `events`; returns those messages."""
+    messages = [e for e in events if e["type"] == "moving_objects"]
+    for msg in messages:
+        assert isinstance(msg["index"], int) and isinstance(msg["ended"], list)
+        for obj in msg["objects"]:
+            assert len(obj["centroid"]) == len(obj["extent"]) == len(obj["velocity"]) == 3
+            assert 0 < len(obj["points"]) <= 64 and obj["num_points"] >= len(obj["points"])
+    base = f"/v1/jobs/{job['id']}"
+    assert job["links"]["moving_objects"] == f"{base}/moving_objects.json"
+    r = client.get(job["links"]["moving_objects"])
+    assert r.status_code == 200 and r.headers["content-type"].startswith("application/json")
+    document = r.json()
+    assert document["frames"] == [{k: v for k, v in m.items() if k != "type"} for m in messages]
+    summary = client.get(f"{base}/summary").json()
+    record = summary["moving_objects"]
+    assert job["moving_objects"] == record
+    assert record["per_frame"] == [
+        {"frame": m["index"], "ids": [o["id"] for o in m["objects"]]}
+        for m in messages
+        if m["objects"]
+    ]
+    ids = {o["id"] for m in messages for o in m["objects"]}
+    assert record["tracks"] == len(ids) == len(record["per_track"])
+    progress = [e for e in events if e["type"] == "progress"]
+    assert progress and progress[-1]["moving_objects"] == len(ids)
+    with zipfile.ZipFile(io.BytesIO(client.get(f"{base}/results.zip").content)) as zf:
+        assert json.loads(zf.read(MOVING_OBJECTS_FILE)) == document
+    return messages
+
+
+def test_static_scene_job_reports_its_moving_objects(
+    client: httpx.Client, server: ServiceProcess, synthetic_dir: Path
+) -> None:
+    """A rendered static scene: the reports agree (and hardly any object is found)."""
+    job, events = run_job(client, server, synthetic_dir)
+    messages = check_job_reports(client, job, events)
+    assert sum(1 for m in messages if m["objects"]) <= 0.2 * job["progress"]["frames_total"]
+
+
+def test_unknown_job_has_no_moving_objects(client: httpx.Client) -> None:
+    r = client.get("/v1/jobs/0123456789abcdef/moving_objects.json")
+    assert r.status_code == 404 and r.json()["code"] == "not_found"
+
+
+def stream_session(
+    client: httpx.Client, server: ServiceProcess, folder: Path
+) -> tuple[list[dict], list[dict], dict]:
+    """(pose replies, moving_objects messages, final session record) of streaming `folder`."""
+    cal = yaml.safe_load((folder / "calib.yaml").read_text())
+    calibration = {k: cal[k] for k in ("fx", "fy", "cx", "cy", "baseline", "width", "height")}
+    r = client.post("/v1/sessions", json={"calibration": calibration, "preset": "synthetic"})
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    times = [float(t) for t in (folder / "times.txt").read_text().split()]
+    pairs = zip(
+        sorted((folder / "left").iterdir()), sorted((folder / "right").iterdir()), strict=True
+    )
+    poses: list[dict] = []
+    movers: list[dict] = []
+    try:
+        with ws_connect(f"{server.ws_url}/v1/sessions/{sid}/stream", token=TOKEN) as ws:
+            assert json.loads(ws.recv(timeout=30))["type"] == "hello"
+            for i, (t, (left, right)) in enumerate(zip(times, pairs, strict=True)):
+                ws.send(encode_frame(t, left.read_bytes(), right.read_bytes(), frame=i))
+                while True:  # events first, then the frame's own reply
+                    msg = json.loads(ws.recv(timeout=120))
+                    if msg["type"] == "moving_objects":
+                        assert msg["index"] == i  # before the pose of its own frame
+                        movers.append(msg)
+                    if msg["type"] in ("pose", "dropped", "error"):
+                        break
+                assert msg["type"] == "pose", msg
+                poses.append(msg)
+                assert msg["moving_objects"] == len({o["id"] for m in movers for o in m["objects"]})
+        info = client.get(f"/v1/sessions/{sid}").json()
+    finally:
+        client.delete(f"/v1/sessions/{sid}")
+    return poses, movers, info
+
+
+def test_static_scene_session_streams_its_moving_objects(
+    client: httpx.Client, server: ServiceProcess, synthetic_dir: Path
+) -> None:
+    poses, movers, info = stream_session(client, server, synthetic_dir)
+    assert len(poses) == 30
+    assert info["moving_objects"] == poses[-1]["moving_objects"]
+    assert sum(1 for m in movers if m["objects"]) <= 6
