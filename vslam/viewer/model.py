@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from vslam.frontend.movers import MovingObject
 from vslam.geometry.camera import PinholeCamera
 from vslam.geometry.se3 import invert_se3
 from vslam.pipeline.events import (
@@ -24,6 +25,7 @@ from vslam.pipeline.events import (
     KeyframeAdded,
     LoopClosed,
     MapUpdated,
+    MovingObjects,
     RelocalizationFailed,
     Relocalized,
     TrackingLost,
@@ -91,6 +93,7 @@ class RunStatus:
         keyframes: keyframe count. landmarks: landmark count. lost: frames with lost tracking.
         update_ms: duration of the latest back-end update, milliseconds.
         loops: loop closures. relocalizations: frames relocalised in the map.
+        moving_objects: moving objects shown now. mover_tracks: distinct moving objects seen.
     """
 
     frame: int
@@ -103,6 +106,8 @@ class RunStatus:
     update_ms: float
     loops: int = 0
     relocalizations: int = 0
+    moving_objects: int = 0
+    mover_tracks: int = 0
 
 
 class MapModel:
@@ -148,6 +153,11 @@ class MapModel:
         self._poses_cache: tuple[int, FloatArray] | None = None
         # Loop edges and relocalised frames (by frame index; drawn at their latest poses).
         self.marks = LoopMarks()
+        # Moving objects of the latest frame that had any (cleared by the next frame without).
+        self._movers: tuple[MovingObject, ...] = ()
+        self._movers_frame = -1
+        self._mover_ids: set[int] = set()
+        self.movers_version = 0
         # Bumped whenever what they describe changes (the viewer compares them).
         self.frames_version = 0
         self.landmarks_version = 0
@@ -175,8 +185,21 @@ class MapModel:
             self._status = "relocalized"
         elif isinstance(event, TrackingLost | RelocalizationFailed):
             self._status = "lost"
+        elif isinstance(event, MovingObjects):
+            self.set_moving_objects(event.objects, event.index)
+
+    def set_moving_objects(self, objects: tuple[MovingObject, ...], frame: int = -1) -> None:
+        """Show `objects` (replacing those shown) as the moving objects of frame `frame`
+        (-1: of no particular frame, e.g. every track as last seen in a replayed run)."""
+        self._movers = tuple(objects)
+        self._movers_frame = int(frame)
+        self._mover_ids.update(int(o.object_id) for o in objects)
+        self.movers_version += 1
 
     def _on_frame(self, ev: FrameTracked) -> None:
+        if self._movers and self._movers_frame >= 0 and ev.index != self._movers_frame:
+            self._movers = ()  # a frame without a MovingObjects event has no moving object
+            self.movers_version += 1
         if ev.world_from_cam is None:  # no map yet: a status, nothing to draw
             self._status, self._fps = ev.status, float(ev.fps)
             return
@@ -526,6 +549,10 @@ class MapModel:
         known = np.isfinite(pos).all(axis=1)  # a replayed mark whose frame is not shown
         return idx[known], pos[known]
 
+    def moving_objects(self) -> tuple[MovingObject, ...]:
+        """The moving objects shown now (those of the latest frame, while it is the latest)."""
+        return self._movers
+
     @property
     def num_landmarks(self) -> int:
         return self._n_alive
@@ -553,4 +580,6 @@ class MapModel:
             update_ms=self._update_ms,
             loops=len(self.marks.loops),
             relocalizations=len(self.marks.relocalizations),
+            moving_objects=len(self._movers),
+            mover_tracks=len(self._mover_ids),
         )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import colorsys
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -88,3 +90,11 @@ def age_color(age: int, age_span: int) -> Rgb:
     t = min(max(age, 0) / max(age_span, 1), 1.0)
     rgb = (1.0 - t) * NEW_KEYFRAME_RGB + t * OLD_KEYFRAME_RGB
     return (int(rgb[0]), int(rgb[1]), int(rgb[2]))
+
+
+def mover_color(object_id: int) -> Rgb:
+    """RGB of moving object `object_id`: a saturated hue stepped by the golden ratio per id, so
+    objects with nearby ids get clearly different colours."""
+    hue = (0.13 + 0.618033988749895 * int(object_id)) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(hue, 0.9, 1.0)
+    return (round(255 * r), round(255 * g), round(255 * b))

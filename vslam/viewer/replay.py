@@ -11,8 +11,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from vslam.frontend.movers import MovingObject
 from vslam.geometry.camera import StereoCamera
 from vslam.io import SequenceError, nearest_timestamps, open_sequence, read_ply, read_tum
+from vslam.pipeline.movers import MOVING_OBJECTS_FILE, tracks_last_seen
 from vslam.types import FloatArray
 from vslam.viewer.config import ViewerConfig
 from vslam.viewer.viewer import SlamViewer
@@ -37,6 +39,8 @@ class RunRecord:
         last_image: (frame index, (H, W) uint8 left image) of the last frame, or None.
         loops: (query, match) keyframe rows of the loop closures in summary.json.
         relocalized: (frame, match keyframe) rows of the relocalised frames in summary.json.
+        moving_objects: every moving object of moving_objects.json as last seen ([] without
+            the file).
     """
 
     frame_indices: NDArray[np.int64]
@@ -51,6 +55,24 @@ class RunRecord:
     last_image: tuple[int, NDArray[np.uint8]] | None
     loops: list[tuple[int, int]]
     relocalized: list[tuple[int, int]]
+    moving_objects: list[MovingObject]
+
+
+def _read_movers(path: Path) -> list[MovingObject]:
+    """Every track of a moving_objects.json as last seen ([] when the file is missing).
+
+    Raises:
+        ValueError: the file is not valid JSON or an entry is malformed (naming the file).
+    """
+    if not path.is_file():
+        return []
+    try:
+        document = json.loads(path.read_text())
+        return tracks_last_seen(document["frames"])
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ValueError(f"{path}: malformed moving objects ({exc!r})") from None
 
 
 def _match_keyframes(timestamps: FloatArray, kf_timestamps: FloatArray, path: Path) -> np.ndarray:
@@ -105,7 +127,8 @@ def summary_marks(summary: dict[str, Any]) -> tuple[list[tuple[int, int]], list[
 
 
 def read_run(output_dir: str | Path, sequence: str | Path | None = None) -> RunRecord:
-    """Read a run folder: trajectory_tum.txt (required), keyframes_tum.txt, map.ply, summary.json.
+    """Read a run folder: trajectory_tum.txt (required), keyframes_tum.txt, map.ply, summary.json,
+    moving_objects.json.
 
     Ground truth, calibration and the last left image come from the run's sequence (the
     `sequence` argument, else summary.json's "sequence" entry) when it can still be opened.
@@ -147,6 +170,7 @@ def read_run(output_dir: str | Path, sequence: str | Path | None = None) -> RunR
         loops, relocalized = summary_marks(summary)
     except (TypeError, ValueError, AttributeError) as exc:
         raise ValueError(f"{summary_path}: malformed loops or relocalization ({exc})") from None
+    movers = _read_movers(out / MOVING_OBJECTS_FILE)
     seq = _open_run_sequence(summary, sequence)
     groundtruth = camera = last_image = None
     if seq is not None:
@@ -170,6 +194,7 @@ def read_run(output_dir: str | Path, sequence: str | Path | None = None) -> RunR
         last_image=last_image,
         loops=loops,
         relocalized=relocalized,
+        moving_objects=movers,
     )
 
 
@@ -210,6 +235,7 @@ def replay_viewer(
             lost=len(lost) if isinstance(lost, list) else None,
         )
         viewer.add_marks(record.loops, record.relocalized)
+        viewer.show_moving_objects(record.moving_objects)
         viewer.sync()
     except BaseException:
         viewer.close()

@@ -1,5 +1,6 @@
 """Draws a `MapModel` into a viser scene: keyframe frustums, trajectory, ground truth, the
-current camera with its image, the landmark cloud, loop edges and relocalisation marks.
+current camera with its image, the landmark cloud, loop edges, relocalisation marks and the
+moving objects (`vslam.viewer.movers`).
 
 Scene nodes are created once and then updated in place: a revised keyframe moves its existing
 frustum (position / wxyz), the point cloud and polylines get new arrays. Only what changed since
@@ -18,6 +19,7 @@ from numpy.typing import NDArray
 from vslam.types import FloatArray
 from vslam.viewer.config import ViewerConfig
 from vslam.viewer.model import MapModel
+from vslam.viewer.movers import MoverDrawer
 from vslam.viewer.points import (
     CURRENT_RGB,
     GROUND_TRUTH_RGB,
@@ -108,6 +110,7 @@ class SceneDrawer:
         self.keyframes_root = server.scene.add_frame(
             KEYFRAMES_NODE, show_axes=False, visible=config.show_frustums
         )
+        self.movers = MoverDrawer(server, model, 2 * self._point_size())
 
     def draw(
         self, image: tuple[int, NDArray[np.uint8]] | None, image_seq: int, force: bool
@@ -127,6 +130,8 @@ class SceneDrawer:
         self._update_ground_truth()
         self._update_loops()
         self._update_relocalizations()
+        self.movers.point_size = 2 * self._point_size()  # for the cloud when first drawn
+        self.movers.draw(self._model.up)
         self._update_current(image, image_seq)
         self.update_points(force)
 
@@ -149,6 +154,10 @@ class SceneDrawer:
             handle.scale = self._scale
         if self.current is not None:
             self.current.scale = 1.6 * self._scale
+
+    def _point_size(self) -> float:
+        """Landmark point size, metres."""
+        return self.config.point_size or self.frustum_scale / 10.0
 
     @property
     def frustum_scale(self) -> float:
@@ -382,7 +391,7 @@ class SceneDrawer:
                 POINTS_NODE,
                 points32,
                 colors,
-                point_size=self.config.point_size or self.frustum_scale / 10.0,
+                point_size=self._point_size(),
                 point_shape="circle",
                 precision="float32",
                 point_shading="flat",

@@ -22,6 +22,7 @@ import numpy as np
 import viser
 from numpy.typing import NDArray
 
+from vslam.frontend.movers import MovingObject
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.pipeline.events import Event, KeyframeAdded
 from vslam.types import FloatArray
@@ -346,6 +347,29 @@ class SlamViewer:
         self._queue_op(mark)
 
     @property
+    def moving_object_boxes(self) -> Mapping[int, viser.BoxHandle]:
+        """Read-only {object id: box} of the moving objects in the scene."""
+        with self._publish_lock:
+            return MappingProxyType(dict(self._scene.movers.boxes))
+
+    @property
+    def moving_object_labels(self) -> Mapping[int, viser.LabelHandle]:
+        """Read-only {object id: label (id and speed)} of the moving objects in the scene."""
+        with self._publish_lock:
+            return MappingProxyType(dict(self._scene.movers.labels))
+
+    @property
+    def moving_points_handle(self) -> viser.PointCloudHandle | None:
+        """The points of the moving objects (coloured by object id)."""
+        return self._scene.movers.points
+
+    def show_moving_objects(self, objects: Sequence[MovingObject]) -> None:
+        """Show these moving objects (e.g. every track of a finished run as last seen) in place
+        of those shown, until other objects are shown."""
+        chosen = tuple(objects)
+        self._queue_op(lambda model: model.set_moving_objects(chosen))
+
+    @property
     def follow_camera(self) -> bool:
         """Browser cameras follow the current camera (the panel's toggle)."""
         return self._scene.follow
@@ -432,6 +456,7 @@ class SlamViewer:
         self._g_keyframes.value = s.keyframes
         self._g_landmarks.value = s.landmarks
         self._g_loops.value = s.loops
+        self._g_movers.value = s.moving_objects
         self._g_points.value = self._scene.points_shown
         lost = f", lost {s.lost}" if s.lost else ""
         relocs = f", relocalised {s.relocalizations}" if s.relocalizations else ""
@@ -447,6 +472,9 @@ class SlamViewer:
             self._g_keyframes = gui.add_number("Keyframes", 0, disabled=True)
             self._g_landmarks = gui.add_number("Landmarks", 0, disabled=True)
             self._g_loops = gui.add_number("Loops", 0, disabled=True)
+            self._g_movers = gui.add_number(
+                "Moving objects", 0, disabled=True, hint="in the latest frame"
+            )
             self._g_points = gui.add_number(
                 "Points shown", 0, disabled=True, hint=f"capped at {cfg.max_points}"
             )
