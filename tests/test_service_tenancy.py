@@ -256,6 +256,7 @@ JOB_ROUTES = [
     ("GET", "/v1/jobs/{job_id}/trajectory", {"keyframes": "true"}),
     ("GET", "/v1/jobs/{job_id}/map.ply", {}),
     ("GET", "/v1/jobs/{job_id}/summary", {}),
+    ("GET", "/v1/jobs/{job_id}/moving_objects.json", {}),
     ("GET", "/v1/jobs/{job_id}/results.zip", {}),
     ("GET", "/v1/jobs/{job_id}/viewer", {}),
     ("POST", "/v1/jobs/{job_id}/cancel", {}),

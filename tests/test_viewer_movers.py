@@ -30,6 +30,8 @@ RENDER = RenderConfig(num_frames=30, turns=0.25).resized(320, 240)
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 #: The object drawn in the browser test: its colour is red, a hue nothing else in that scene has.
 RED_ID = 3
+#: A software-rendered screenshot can take long on a loaded machine.
+SHOT_TIMEOUT_S = 90.0
 
 
 @dataclass
@@ -207,25 +209,25 @@ def test_browser_shows_the_moving_object(run: Run, chromium: str, tmp_path: Path
         viewer.sync()
         with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
             time.sleep(2.0)  # let the software renderer draw the scene
-            _, before = devtools.screenshot()
+            _, before = devtools.screenshot(SHOT_TIMEOUT_S)
             # the object beside the middle of the arc, where the overview camera looks
             viewer.on_event(
-                MovingObjects(last.index, last.timestamp, (object_ahead(middle, RED_ID, 3.0),))
+                MovingObjects(last.index, last.timestamp, (object_ahead(middle, RED_ID, 2.0),))
             )
             viewer.sync()
-            deadline = time.monotonic() + 20
+            deadline = time.monotonic() + 60
             while True:
-                time.sleep(0.5)
-                png, during = devtools.screenshot()
-                if red_pixels(during) > 200 or time.monotonic() > deadline:
+                time.sleep(1.0)
+                png, during = devtools.screenshot(SHOT_TIMEOUT_S)
+                if red_pixels(during) > red_pixels(before) + 2000 or time.monotonic() > deadline:
                     break
             text = devtools.evaluate("document.body.innerText")
             viewer.on_event(next_frame(last, 1))
             viewer.sync()
-            deadline = time.monotonic() + 20
+            deadline = time.monotonic() + 60
             while True:
-                time.sleep(0.5)
-                _, after = devtools.screenshot()
+                time.sleep(1.0)
+                _, after = devtools.screenshot(SHOT_TIMEOUT_S)
                 if red_pixels(after) <= red_pixels(before) + 20 or time.monotonic() > deadline:
                     break
     ARTIFACTS.mkdir(exist_ok=True)

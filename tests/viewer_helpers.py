@@ -91,9 +91,10 @@ class DevTools:
         result = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
         return result.get("result", {}).get("value")
 
-    def screenshot(self) -> tuple[bytes, np.ndarray]:
-        """(PNG bytes, (800, 1280, 3) BGR image) of the page."""
-        png = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+    def screenshot(self, timeout: float = 20.0) -> tuple[bytes, np.ndarray]:
+        """(PNG bytes, (800, 1280, 3) BGR image) of the page, within `timeout` seconds."""
+        shot = self.call("Page.captureScreenshot", timeout=timeout, format="png")
+        png = base64.b64decode(shot["data"])
         image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
         assert image is not None
         return png, image

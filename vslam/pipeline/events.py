@@ -151,17 +151,17 @@ class RelocalizationFailed:
 @dataclass(frozen=True)
 class MovingObjects:
     """Independently moving objects the front end tracked in a frame (their points are kept
-    out of the map), or tracks that ended at it.
+    out of the map), or objects that left it.
 
     Emitted after the frame's `FrameTracked` for every frame with at least one object, and
-    once more for the first frame after a track was last seen (then `ended` names it, and
+    once more for the first frame after an object was last seen (then `ended` names it, and
     `objects` may be empty).
 
     Attributes:
         index: frame index. timestamp: seconds.
         objects: the objects tracked in this frame (world frame of the map, metres, m/s).
-        ended: ids of the objects of the previous frame that this frame does not have (their
-            track ended), ascending.
+        ended: ids of the objects of the previous frame that this frame does not have, ascending:
+            their track ended, or missed this frame (a track found again keeps its id).
     """
 
     index: int

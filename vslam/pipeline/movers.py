@@ -96,7 +96,7 @@ def moving_objects_record(
     """JSON-ready fields of a `MovingObjects` event.
 
     Keys: index (frame index), timestamp (seconds), objects (one `object_record` each, in id
-    order), ended (ids of the tracks that ended at this frame).
+    order), ended (ids of the previous frame's objects that this frame does not have).
     """
     objects = sorted(event.objects, key=lambda o: int(o.object_id))
     return {
@@ -109,7 +109,7 @@ def moving_objects_record(
 
 class MoverReports:
     """The pipeline's side: one `MovingObjects` event per frame that has objects, and one for
-    the frame after a track was last seen (naming it in `ended`)."""
+    the frame after an object was last seen (naming it in `ended`)."""
 
     def __init__(self) -> None:
         self._previous: set[int] = set()

@@ -426,9 +426,10 @@ def job_summary(job: Job, ctx: Ctx) -> FileResponse:
 @router.get("/{job_id}/moving_objects.json", responses=_RESULT_ERRORS)
 def job_moving_objects(job: Job, ctx: Ctx) -> FileResponse:
     """moving_objects.json of a SLAM job: `points_per_object` and `frames`, one entry per frame
-    with moving objects (and per frame a track ended at): index, timestamp, objects [{id,
-    centroid, extent, velocity, speed_mps, num_points, age, points (at most points_per_object
-    world points)}], ended (track ids). SfM jobs have none (404)."""
+    with moving objects (and the frame after one was last seen): index, timestamp, objects
+    [{id, centroid, extent, velocity, speed_mps, num_points, age, points (at most
+    points_per_object world points)}], ended (ids of the previous frame's objects not in this
+    one). SfM jobs have none (404)."""
     from vslam.pipeline.movers import MOVING_OBJECTS_FILE
 
     path = result_file(ctx, job, MOVING_OBJECTS_FILE)
@@ -464,9 +465,9 @@ async def job_events(websocket: WebSocket, job_id: str) -> None:
     world_from_cam} of the keyframes it moved. `relocalized`: index, timestamp, match_frame,
     inliers, attempts, world_from_cam 4x4, tum. `relocalization_failed`: index, timestamp,
     attempts, reason. `moving_objects` (a frame with independently moving objects, or the one
-    after a track was last seen): index, timestamp, objects [{id, centroid, extent, velocity
+    after one was last seen): index, timestamp, objects [{id, centroid, extent, velocity
     (world frame, metres, m/s), speed_mps, num_points, age, points (a bounded subsample of its
-    world points)}], ended (ids of the tracks that ended)."""
+    world points)}], ended (ids of the previous frame's objects not in this one)."""
     caller = await authorize_websocket(websocket)
     if caller is None:
         return
