@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 from vslam.cli import DEFAULT_SAMPLE, app
 from vslam.io import open_sequence, read_kitti, read_ply, read_tum
 from vslam.outputs import OUTPUT_FILES
+from vslam.synthetic.movers import read_labels, read_movers
 from vslam.synthetic.render import RenderConfig, write_sequence
 
 RENDER = RenderConfig(num_frames=30, turns=0.2, seed=1).resized(320, 240)
@@ -138,6 +139,27 @@ def test_synth_loop_returns_to_its_start(tmp_path: Path) -> None:
     assert np.allclose(seq.groundtruth[20], seq.groundtruth[0], atol=1e-6)  # 1.1 laps
     assert not np.allclose(seq.groundtruth[10], seq.groundtruth[0], atol=0.5)
     assert seq.frame(20).left.std() > 20
+
+
+def test_synth_renders_movers_with_ground_truth(tmp_path: Path) -> None:
+    out = tmp_path / "movers"
+    size = ("--frames", 10, "--width", 96, "--height", 72)
+    result = invoke("synth", out, *size, "--movers", 2, "--mover-speed", 0.8)
+    assert result.exit_code == 0, result.output
+    frames = read_movers(out)
+    assert len(frames) == 10 and [s.object_id for s in frames[3]] == [1, 2]
+    assert all(np.isclose(np.linalg.norm(s.velocity), 0.8) for f in frames for s in f)
+    assert len(list((out / "labels").glob("*.png"))) == 10
+
+    out = tmp_path / "crossing"
+    result = invoke("synth", out, *size, "--preset", "mover_crossing")
+    assert result.exit_code == 0, result.output
+    assert read_labels(out, 5).mean() > 0.2  # half-way round the box crosses close in front
+
+    assert_failed(invoke("synth", tmp_path / "x", *size, "--preset", "nope"), "nope")
+    result = invoke("synth", tmp_path / "x", *size, "--movers", 80, "--mover-speed", 1)
+    assert_failed(result, "could not place 80 movers")
+    assert not (tmp_path / "x").exists()
 
 
 def test_synth_rejects_a_bad_config(tmp_path: Path) -> None:

@@ -310,8 +310,20 @@ def synth(
         typer.Option(help="Fraction of the circle travelled (0.25), or laps of the loop (1.1)."),
     ] = None,
     trajectory: Annotated[
-        str, typer.Option(help="circle | line | loop (around a central block, 400 frames a lap)")
-    ] = "circle",
+        str | None,
+        typer.Option(help="circle | line | loop (around a central block, 400 frames a lap)"),
+    ] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            help="Start from a render preset: default | loop | movers | mover_crossing "
+            "(its frames and turns unless given)."
+        ),
+    ] = None,
+    movers: Annotated[
+        int | None, typer.Option(min=0, help="Independently moving textured boxes.")
+    ] = None,
+    mover_speed: Annotated[float | None, typer.Option(help="Speed of the movers, m/s.")] = None,
     noise: Annotated[float, typer.Option(help="Image noise sigma, grey levels.")] = 1.0,
     seed: Annotated[int, typer.Option()] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing sequence.")] = False,
@@ -320,23 +332,33 @@ def synth(
     setup_logging(False)
     import shutil
 
+    from vslam.synthetic.movers import mover_tracks
     from vslam.synthetic.render import RenderConfig, write_sequence
 
-    if trajectory not in ("circle", "line", "loop"):
+    if trajectory not in (None, "circle", "line", "loop"):
         raise fail(f"--trajectory must be circle, line or loop, got {trajectory!r}")
-    base = RenderConfig.preset("loop") if trajectory == "loop" else RenderConfig(turns=0.25)
-    if frames is None:
-        frames = base.num_frames if trajectory == "loop" else 40
     try:
-        config = base.with_(
-            num_frames=frames,
-            turns=base.turns if turns is None else turns,
-            trajectory=trajectory,
-            noise_sigma=noise,
-            seed=seed,
-        ).resized(width, height)
+        if preset is not None:
+            base = RenderConfig.preset(preset)
+        elif trajectory == "loop":
+            base = RenderConfig.preset("loop")
+        else:
+            base = RenderConfig(turns=0.25, num_frames=40)
+        changes: dict[str, object] = {"noise_sigma": noise, "seed": seed}
+        for name, value in (
+            ("num_frames", frames),
+            ("turns", turns),
+            ("trajectory", trajectory),
+            ("movers", movers),
+            ("mover_speed", mover_speed),
+        ):
+            if value is not None:
+                changes[name] = value
+        config = base.with_(**changes).resized(width, height)
+        mover_tracks(config)  # movers that cannot be placed are refused before any writing
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    frames = config.num_frames
     if out.exists() and not out.is_dir():
         raise fail(f"{out} exists and is not a folder")
     if out.exists() and any(out.iterdir()):

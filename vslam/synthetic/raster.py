@@ -9,13 +9,14 @@ the depth is exact at every pixel centre).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from vslam.geometry.camera import PinholeCamera
-from vslam.synthetic.room import TexturedScene
+from vslam.synthetic.room import Quad, TexturedScene
 from vslam.types import FloatArray
 
 __all__ = ["rasterise"]
@@ -40,9 +41,20 @@ def _clip_near(points_cam: FloatArray, near: float) -> FloatArray:
 
 
 def rasterise(
-    scene: TexturedScene, cam: PinholeCamera, world_from_cam: np.ndarray, with_image: bool = True
+    scene: TexturedScene,
+    cam: PinholeCamera,
+    world_from_cam: np.ndarray,
+    with_image: bool = True,
+    dynamic: Sequence[tuple[int, Quad]] = (),
+    labels: NDArray[np.int32] | None = None,
 ) -> tuple[NDArray[np.float32] | None, NDArray[np.float32]]:
-    """Noise-free render.
+    """Noise-free render of the static scene and of this frame's `dynamic` quads on top of it.
+
+    Args:
+        dynamic: (label, quad) pairs in the world frame, e.g. the faces of moving objects
+            (labels > 0); they occlude and are occluded like the static quads (label 0).
+        labels: optional (H, W) int32 array, overwritten with the label of the surface seen at
+            each pixel (0 for the static scene or nothing).
 
     Returns:
         image: (H, W) float32 grey levels (before blur and noise), or None.
@@ -59,7 +71,11 @@ def rasterise(
     M = np.array([[tau, 0.0, 0.5 * tau], [0.0, tau, 0.5 * tau], [0.0, 0.0, 1.0]])
     us = np.arange(W, dtype=np.float64)
     vs = np.arange(H, dtype=np.float64)
-    for q in scene.quads:
+    if labels is not None:
+        labels[...] = 0
+    quads = [(0, q) for q in scene.quads]
+    quads.extend(dynamic)
+    for label, q in quads:
         n = q.normal
         d_c = float(n @ (q.origin - c))  # signed distance; > 0 when the camera sees the front
         if d_c <= 1e-9:
@@ -118,6 +134,8 @@ def rasterise(
         if not sel.any():
             continue
         np.copyto(best_roi, idep, where=sel)
+        if labels is not None:
+            labels[v0:v1, u0:u1][sel] = label
         if image is None:
             continue
         val = _sample_mipmapped(q.pyramid, H_roi_to_tex, w_roi, h_roi)

@@ -23,6 +23,7 @@ import yaml
 from numpy.typing import NDArray
 
 from vslam.geometry.se3 import quat_xyzw_from_matrix
+from vslam.synthetic.movers import LABELS_DIR, mover_quads, mover_tracks, write_movers
 from vslam.synthetic.raster import rasterise
 from vslam.synthetic.rig import RenderConfig, right_camera_pose, stereo_camera, trajectory
 from vslam.synthetic.room import build_scene
@@ -37,6 +38,7 @@ __all__ = [
     "render_frame",
     "render_frames",
     "render_image",
+    "render_labels",
     "render_stereo_pair",
     "right_camera_pose",
     "stereo_camera",
@@ -62,26 +64,57 @@ def render_image(
     config: RenderConfig,
     world_from_cam: np.ndarray,
     rng: np.random.Generator | None = None,
+    frame_index: int = 0,
 ) -> NDArray[np.uint8]:
     """Render one (H, W) uint8 image from a camera pose with the intrinsics of `config`.
 
     Args:
         world_from_cam: (4, 4) pose of an OpenCV camera.
         rng: noise generator; None renders without sensor noise.
+        frame_index: the frame whose movers are drawn (none without movers).
     """
-    image, _ = rasterise(build_scene(config), stereo_camera(config).left, world_from_cam)
+    image, _ = rasterise(
+        build_scene(config),
+        stereo_camera(config).left,
+        world_from_cam,
+        dynamic=mover_quads(config, frame_index),
+    )
     assert image is not None
     return _finish(image, config, rng)
 
 
-def render_depth(config: RenderConfig, world_from_cam: np.ndarray) -> FloatArray:
-    """Exact z-depth (H, W) float64, metres, at every pixel centre (inf where nothing is hit)."""
+def render_depth(
+    config: RenderConfig, world_from_cam: np.ndarray, frame_index: int = 0
+) -> FloatArray:
+    """Exact z-depth (H, W) float64, metres, at every pixel centre (inf where nothing is hit),
+    movers of frame `frame_index` included."""
     _, inv = rasterise(
-        build_scene(config), stereo_camera(config).left, world_from_cam, with_image=False
+        build_scene(config),
+        stereo_camera(config).left,
+        world_from_cam,
+        with_image=False,
+        dynamic=mover_quads(config, frame_index),
     )
     inv64 = inv.astype(np.float64)
     with np.errstate(divide="ignore"):
         return np.where(inv64 > 0, 1.0 / inv64, np.inf)
+
+
+def render_labels(config: RenderConfig, index: int, side: int = 0) -> NDArray[np.int32]:
+    """(H, W) int32 object id seen at each pixel of frame `index`: 0 for the static scene, k
+    for mover k (`vslam.synthetic.movers`); side 0 is the left camera, 1 the right one."""
+    _, poses = trajectory(config)
+    T = poses[index] if side == 0 else right_camera_pose(poses[index], config.baseline)
+    labels = np.zeros((config.height, config.width), np.int32)
+    rasterise(
+        build_scene(config),
+        stereo_camera(config).left,
+        T,
+        with_image=False,
+        dynamic=mover_quads(config, index),
+        labels=labels,
+    )
+    return labels
 
 
 def _noise_rng(config: RenderConfig, frame_index: int, side: int) -> np.random.Generator:
@@ -91,13 +124,15 @@ def _noise_rng(config: RenderConfig, frame_index: int, side: int) -> np.random.G
 def render_stereo_pair(
     config: RenderConfig, world_from_cam0: np.ndarray, frame_index: int = 0
 ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-    """(left, right) (H, W) uint8 images for a left-camera pose; noise seeded by frame_index."""
+    """(left, right) (H, W) uint8 images for a left-camera pose; noise seeded by frame_index,
+    which also says where the movers are."""
     scene = build_scene(config)
     cam = stereo_camera(config).left
     T1 = right_camera_pose(world_from_cam0, config.baseline)
+    dynamic = mover_quads(config, frame_index)
     images = []
     for side, T in enumerate((world_from_cam0, T1)):
-        img, _ = rasterise(scene, cam, T)
+        img, _ = rasterise(scene, cam, T, dynamic=dynamic)
         assert img is not None
         images.append(_finish(img, config, _noise_rng(config, frame_index, side)))
     return images[0], images[1]
@@ -137,7 +172,15 @@ def _readme(config: RenderConfig) -> str:
         "per line), `groundtruth.txt` (TUM format `t tx ty tz qx qy qz qw`, pose "
         "world_from_cam0 of the left camera, OpenCV camera axes, world z up). The right camera "
         "is the left one translated by +baseline along its own x axis.\n\n"
-        "Reproduce with:\n\n"
+        + (
+            "Movers (independently moving textured boxes): `movers.json` (per frame, per "
+            "object: id, world_from_object pose of the box centre, size, velocity, yaw rate, "
+            "pixels; read with `vslam.synthetic.movers.read_movers`) and `labels/` (uint8 "
+            "object id per left-image pixel, 0 = static; `read_labels`).\n\n"
+            if config.movers
+            else ""
+        )
+        + "Reproduce with:\n\n"
         "```python\n"
         "from vslam.synthetic.render import RenderConfig, write_sequence\n"
         f"write_sequence({config!r}, out_dir)\n"
@@ -150,14 +193,20 @@ def write_sequence(config: RenderConfig, out_dir: Path, progress: bool = False) 
     """Render the sequence and write it in the project's folder format.
 
     Layout: `calib.yaml`, `left/000000.png ...`, `right/000000.png ...`, `times.txt`,
-    `groundtruth.txt` (TUM, world_from_cam0), `README.md`.
+    `groundtruth.txt` (TUM, world_from_cam0), `README.md`; with movers also `movers.json`
+    (per-frame poses, sizes and velocities, `vslam.synthetic.movers.write_movers`) and
+    `labels/000000.png ...` (uint8 mover id per left-image pixel, 0 = static).
+
+    Raises:
+        ConfigError: the movers cannot be placed.
 
     Returns:
         out_dir.
     """
     out_dir = Path(out_dir)
-    (out_dir / "left").mkdir(parents=True, exist_ok=True)
-    (out_dir / "right").mkdir(parents=True, exist_ok=True)
+    mover_tracks(config)  # refuses movers that cannot be placed before anything is written
+    for side in ("left", "right", LABELS_DIR) if config.movers else ("left", "right"):
+        (out_dir / side).mkdir(parents=True, exist_ok=True)
     cam = stereo_camera(config)
     timestamps, poses = trajectory(config)
     calib = {
@@ -193,11 +242,25 @@ def write_sequence(config: RenderConfig, out_dir: Path, progress: bool = False) 
 
         frames = tqdm(frames, total=config.num_frames, desc="render", unit="frame")
     png = [cv2.IMWRITE_PNG_COMPRESSION, 9]
+    pixels = np.zeros((config.num_frames, config.movers), np.int64)
     for i, (left, right) in enumerate(frames):
-        for side, img in (("left", left), ("right", right)):
+        images = [("left", left), ("right", right)]
+        if config.movers:
+            labels = render_labels(config, i)
+            pixels[i] = np.bincount(labels.ravel(), minlength=config.movers + 1)[1:]
+            images.append((LABELS_DIR, labels.astype(np.uint8)))
+        for side, img in images:
             path = out_dir / side / f"{i:06d}.png"
             if not cv2.imwrite(str(path), img, png):
                 raise OSError(f"could not write {path}")
+    if config.movers:
+        write_movers(config, out_dir, pixels)
+        share = pixels.sum(axis=1) / (config.width * config.height)
+        logger.info(
+            "movers cover %.1f %% of the left image (median), %.1f %% at most",
+            100 * np.median(share),
+            100 * share.max(),
+        )
     logger.info("wrote %s", out_dir)
     return out_dir
 

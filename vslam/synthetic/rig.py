@@ -20,6 +20,7 @@ from vslam.geometry.se3 import look_at, make_se3
 from vslam.types import FloatArray
 
 __all__ = [
+    "MOVER_FIELDS",
     "PRESETS",
     "RenderConfig",
     "block_distance",
@@ -32,6 +33,16 @@ __all__ = [
 ]
 
 TRAJECTORIES = ("circle", "line", "loop")
+MOVER_LAYOUTS = ("random", "crossing")
+#: The fields that only shape the movers (the static scene ignores them).
+MOVER_FIELDS = (
+    "movers",
+    "mover_speed",
+    "mover_size",
+    "mover_distance",
+    "mover_yaw_rate_deg",
+    "mover_layout",
+)
 
 
 @dataclass(frozen=True)
@@ -70,7 +81,18 @@ class RenderConfig(Config):
         texel_size: texture resolution on every surface, metres per texel (level 0).
         blur_sigma: Gaussian optics blur, pixels (0 disables).
         noise_sigma: additive Gaussian sensor noise, grey levels (0 disables).
-        seed: seeds textures, pillar placement and noise.
+        seed: seeds textures, pillar placement, movers and noise.
+        movers: number of independently moving textured boxes (`vslam.synthetic.movers`).
+        mover_speed: speed of every mover, m/s.
+        mover_size: nominal (length, width, height) of a mover box, metres; "random" movers
+            scale each axis by a seeded factor in [0.75, 1.25], "crossing" ones use it as is.
+        mover_distance: how far in front of the camera a mover crosses its view, metres
+            (random movers: a seeded factor in [0.7, 1.3] of it).
+        mover_yaw_rate_deg: random movers spin about their vertical axis at a seeded rate in
+            [-rate, +rate], degrees per second.
+        mover_layout: "random" (each mover crosses the view at a seeded frame, point and
+            heading) or "crossing" (mover k crosses the optical axis square-on at frame
+            (k + 1) * num_frames / (movers + 1), moving to the camera's left).
     """
 
     width: int = 640
@@ -100,6 +122,12 @@ class RenderConfig(Config):
     blur_sigma: float = 0.5
     noise_sigma: float = 1.0
     seed: int = 0
+    movers: int = 0
+    mover_speed: float = 1.0
+    mover_size: tuple[float, float, float] = (1.0, 0.6, 1.0)
+    mover_distance: float = 2.0
+    mover_yaw_rate_deg: float = 0.0
+    mover_layout: str = "random"
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
@@ -131,10 +159,30 @@ class RenderConfig(Config):
             raise ConfigError(f"turns must be positive, got {self.turns}")
         if self.texel_size <= 0 or self.noise_sigma < 0 or self.blur_sigma < 0:
             raise ConfigError("texel_size must be positive, noise_sigma and blur_sigma >= 0")
+        self._check_movers()
+
+    def _check_movers(self) -> None:
+        if not 0 <= self.movers <= 255:
+            raise ConfigError(f"movers must be in 0..255, got {self.movers}")
+        if self.mover_speed <= 0 or self.mover_yaw_rate_deg < 0:
+            raise ConfigError("mover_speed must be positive and mover_yaw_rate_deg >= 0")
+        if min(self.mover_size) <= 0 or self.mover_size[2] >= self.room_size[2]:
+            raise ConfigError(
+                f"mover_size must be positive and lower than the room, got {self.mover_size}"
+            )
+        if max(self.mover_size[:2]) >= min(self.room_size[:2]) / 2:
+            raise ConfigError(f"mover_size {self.mover_size} does not fit the room")
+        if self.mover_distance <= 0.3 + self.mover_size[1] / 2:
+            raise ConfigError("mover_distance must keep the movers more than 0.3 m from the camera")
+        if self.mover_layout not in MOVER_LAYOUTS:
+            raise ConfigError(
+                f"mover_layout must be one of {', '.join(MOVER_LAYOUTS)}, got {self.mover_layout!r}"
+            )
 
     @classmethod
     def preset(cls, name: str) -> RenderConfig:
-        """The named preset: a key of :data:`PRESETS` ("default", "loop")."""
+        """The named preset: a key of :data:`PRESETS` ("default", "loop", "movers",
+        "mover_crossing")."""
         return lookup_preset(PRESETS, name, "render")
 
     @property
@@ -167,8 +215,28 @@ def _loop_preset() -> RenderConfig:
     )
 
 
-#: Named render presets: "default" (the circle in the 10 m room) and "loop" (a closed loop).
-PRESETS: dict[str, Callable[[], RenderConfig]] = {"default": RenderConfig, "loop": _loop_preset}
+def _movers_preset() -> RenderConfig:
+    """The default circle with five movers crossing the view; compare with `movers=0`."""
+    return RenderConfig(movers=5, mover_size=(1.0, 0.7, 1.2), mover_distance=2.6)
+
+
+def _mover_crossing_preset() -> RenderConfig:
+    """The default circle with one long box, as tall as the camera, crossing 1.5 m in front of
+    it half-way round; compare with `movers=0`."""
+    return RenderConfig(
+        movers=1, mover_layout="crossing", mover_size=(2.5, 0.5, 1.5), mover_distance=1.5
+    )
+
+
+#: Named render presets: "default" (the circle in the 10 m room), "loop" (a closed loop),
+#: "movers" (the circle with movers covering up to about 30 % of the image) and
+#: "mover_crossing" (the circle with one mover filling about half the image for about 10 frames).
+PRESETS: dict[str, Callable[[], RenderConfig]] = {
+    "default": RenderConfig,
+    "loop": _loop_preset,
+    "movers": _movers_preset,
+    "mover_crossing": _mover_crossing_preset,
+}
 
 
 def loop_path(config: RenderConfig, lap: FloatArray) -> tuple[FloatArray, FloatArray]:

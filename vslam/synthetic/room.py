@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from vslam.synthetic.rig import RenderConfig, path_xy
+from vslam.synthetic.rig import MOVER_FIELDS, RenderConfig, path_xy
 from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
@@ -137,16 +137,20 @@ def _pyramid(tex: np.ndarray) -> tuple[NDArray[np.uint8], ...]:
 
 
 def _box_faces(
-    cx: float, cy: float, hx: float, hy: float, height: float
+    cx: float, cy: float, hx: float, hy: float, height: float, top: bool = False
 ) -> list[tuple[tuple[float, float, float], FloatArray, FloatArray, float, float]]:
-    """(origin, axis_s, axis_t, size_s, size_t) of the 4 outward faces of a floor-to-ceiling box."""
+    """(origin, axis_s, axis_t, size_s, size_t) of the 4 outward side faces of a box standing
+    on z = 0 (floor-to-ceiling when `height` is the room's), and its top face if `top`."""
     ex, ey, ez = np.eye(3)
-    return [
+    faces = [
         ((cx - hx, cy - hy, height), ex, -ez, 2 * hx, height),  # face y = cy - hy, normal -y
         ((cx + hx, cy + hy, height), -ex, -ez, 2 * hx, height),  # face y = cy + hy, normal +y
         ((cx + hx, cy - hy, height), ey, -ez, 2 * hy, height),  # face x = cx + hx, normal +x
         ((cx - hx, cy + hy, height), -ey, -ez, 2 * hy, height),  # face x = cx - hx, normal -x
     ]
+    if top:  # seen from above, like the floor
+        faces.append(((cx - hx, cy + hy, height), ex, -ey, 2 * hx, 2 * hy))
+    return faces
 
 
 def _textured_quad(
@@ -214,6 +218,7 @@ def _scene_key(config: RenderConfig) -> RenderConfig:
         rate_hz=1.0,
         blur_sigma=0.0,
         noise_sigma=0.0,
+        **{name: getattr(RenderConfig, name) for name in MOVER_FIELDS},
     )
 
 
