@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from vslam.cli import DEFAULT_SAMPLE, app
 from vslam.io import open_sequence, read_kitti, read_ply, read_tum
 from vslam.outputs import OUTPUT_FILES
-from vslam.synthetic.movers import read_labels, read_movers
+from vslam.synthetic.movers import read_coverage, read_labels, read_movers
 from vslam.synthetic.render import RenderConfig, write_sequence
 
 RENDER = RenderConfig(num_frames=30, turns=0.2, seed=1).resized(320, 240)
@@ -150,6 +150,8 @@ def test_synth_renders_movers_with_ground_truth(tmp_path: Path) -> None:
     assert len(frames) == 10 and [s.object_id for s in frames[3]] == [1, 2]
     assert all(np.isclose(np.linalg.norm(s.velocity), 0.8) for f in frames for s in f)
     assert len(list((out / "labels").glob("*.png"))) == 10
+    share = read_coverage(out)
+    assert f"2 movers (movers.json, labels/) cover {100 * np.median(share):.1f} %" in result.stdout
 
     out = tmp_path / "crossing"
     result = invoke("synth", out, *size, "--preset", "mover_crossing")

@@ -18,6 +18,7 @@ from vslam.synthetic.movers import (
     _sample_times,
     mover_states,
     mover_tracks,
+    read_coverage,
     read_labels,
     read_movers,
 )
@@ -220,6 +221,7 @@ def test_write_sequence_writes_ground_truth_and_labels(tmp_path: Path) -> None:
             np.testing.assert_allclose(got.size, want.size)
             np.testing.assert_allclose(got.velocity, want.velocity)
         np.testing.assert_array_equal(read_labels(out, i), render_labels(config, i))
+        assert read_coverage(out)[i] == pytest.approx((render_labels(config, i) > 0).mean())
     seq = open_sequence(out)
     assert len(seq) == config.num_frames
     assert np.array_equal(seq.frame(12).left, render_frame(config, 12)[0])
@@ -227,6 +229,7 @@ def test_write_sequence_writes_ground_truth_and_labels(tmp_path: Path) -> None:
     # a sequence without movers has no movers file and reads back as no movers
     plain = write_sequence(config.with_(movers=0, num_frames=2), tmp_path / "plain")
     assert read_movers(plain) == []
+    assert read_coverage(plain).shape == (0,)
     assert not (plain / "labels").exists()
     with pytest.raises(FileNotFoundError, match="no label mask"):
         read_labels(plain, 0)

@@ -301,7 +301,8 @@ def _associate(est, est_t, gt, gt_t):  # noqa: ANN001, ANN202
 def synth(
     out: Annotated[Path, typer.Argument(help="Output folder (vslam folder format).")],
     frames: Annotated[
-        int | None, typer.Option(min=2, help="Number of stereo frames (40; loop: 440).")
+        int | None,
+        typer.Option(min=2, help="Number of stereo frames (40; loop: 440; a preset: its own)."),
     ] = None,
     width: Annotated[int, typer.Option(min=32)] = 320,
     height: Annotated[int, typer.Option(min=32)] = 240,
@@ -332,7 +333,9 @@ def synth(
     setup_logging(False)
     import shutil
 
-    from vslam.synthetic.movers import mover_tracks
+    import numpy as np
+
+    from vslam.synthetic.movers import mover_tracks, read_coverage
     from vslam.synthetic.render import RenderConfig, write_sequence
 
     if trajectory not in (None, "circle", "line", "loop"):
@@ -367,6 +370,13 @@ def synth(
         shutil.rmtree(out)
     write_sequence(config, out, progress=True)
     typer.echo(f"wrote {frames} stereo frames ({width}x{height}) to {out}/")
+    if config.movers:
+        share = read_coverage(out)
+        typer.echo(
+            f"{config.movers} movers (movers.json, labels/) cover {100 * np.median(share):.1f} % "
+            f"of the left image (median), {100 * share.max():.1f} % at most, "
+            f"at least 40 % in {int(np.sum(share >= 0.4))} frames"
+        )
 
 
 @app.command()

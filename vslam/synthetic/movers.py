@@ -47,6 +47,7 @@ __all__ = [
     "mover_quads",
     "mover_states",
     "mover_tracks",
+    "read_coverage",
     "read_labels",
     "read_movers",
     "write_movers",
@@ -484,6 +485,17 @@ def write_movers(config: RenderConfig, out_dir: Path, pixels: NDArray[np.int64])
     return path
 
 
+def _read_doc(folder: Path) -> dict | None:
+    """The parsed `movers.json` of a sequence folder; None if it has none."""
+    path = Path(folder) / MOVERS_FILE
+    if not path.is_file():
+        return None
+    doc = json.loads(path.read_text())
+    if not isinstance(doc, dict) or doc.get("format") != _FORMAT:
+        raise ValueError(f"{path}: not a {_FORMAT} file")
+    return doc
+
+
 def read_movers(folder: Path) -> list[list[MoverState]]:
     """The movers of every frame of a rendered sequence folder, from its `movers.json`.
 
@@ -493,12 +505,9 @@ def read_movers(folder: Path) -> list[list[MoverState]]:
     Raises:
         ValueError: the file is not a movers file of this format.
     """
-    path = Path(folder) / MOVERS_FILE
-    if not path.is_file():
+    doc = _read_doc(folder)
+    if doc is None:
         return []
-    doc = json.loads(path.read_text())
-    if not isinstance(doc, dict) or doc.get("format") != _FORMAT:
-        raise ValueError(f"{path}: not a {_FORMAT} file")
     return [
         [
             MoverState(
@@ -512,6 +521,18 @@ def read_movers(folder: Path) -> list[list[MoverState]]:
         ]
         for frame in doc["frames"]
     ]
+
+
+def read_coverage(folder: Path) -> FloatArray:
+    """(N,) share of each frame's left-image pixels on movers, from `movers.json` (empty for
+    a sequence without movers).
+
+    Raises:
+        ValueError: the file is not a movers file of this format.
+    """
+    doc = _read_doc(folder)
+    frames = [] if doc is None else doc["frames"]
+    return np.array([float(f["coverage"]) for f in frames], dtype=np.float64)
 
 
 def read_labels(folder: Path, index: int) -> NDArray[np.int32]:
