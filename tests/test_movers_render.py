@@ -97,6 +97,8 @@ def test_config_refuses_bad_movers() -> None:
     # valid fields, but no room for the movers: refused when they are placed
     with pytest.raises(ConfigError, match="cross the view"):
         mover_tracks(CROSSING.with_(mover_distance=4.5))
+    with pytest.raises(ValueError, match="side must be 0"):
+        render_labels(CROSSING, 0, side=2)
     with pytest.raises(ConfigError, match="could not place"):
         mover_tracks(SMALL.with_(movers=60, mover_size=(2.0, 1.0, 1.0)))
 
@@ -176,19 +178,21 @@ def test_depth_and_labels_put_the_boxes_where_the_ground_truth_says(
     assert seen >= 2
 
 
-def test_static_scene_is_unchanged_outside_mover_pixels() -> None:
-    static = CROSSING.with_(movers=0)
-    index = 12  # the crossing frame
-    labels = render_labels(CROSSING, index)
-    assert labels.mean() > 0.2  # the box is well in view
-    moving = cv2.dilate((labels > 0).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-    for img_m, img_s in zip(
-        render_frame(CROSSING, index), render_frame(static, index), strict=True
-    ):
+@pytest.mark.parametrize("config", [SMALL, CROSSING], ids=["random", "crossing"])
+def test_static_scene_is_unchanged_outside_mover_pixels(config: RenderConfig) -> None:
+    static = config.with_(movers=0)
+    index = max(range(0, config.num_frames, 4), key=lambda i: render_labels(config, i).mean())
+    assert render_labels(config, index).mean() > 0.05  # movers well in view
+    images = zip(render_frame(config, index), render_frame(static, index), strict=True)
+    for side, (img_m, img_s) in enumerate(images):
+        labels = render_labels(config, index, side)
+        # the optics blur spreads a mover's edge by a pixel or two
+        moving = cv2.dilate((labels > 0).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
         assert np.array_equal(img_m[~moving], img_s[~moving])
-        assert not np.array_equal(img_m, img_s)
-    T = trajectory(CROSSING)[1][index]
-    d_m, d_s = render_depth(CROSSING, T, index), render_depth(static, T)
+        assert np.abs(img_m[labels > 0].astype(int) - img_s[labels > 0]).mean() > 10
+    T = trajectory(config)[1][index]
+    labels = render_labels(config, index)
+    d_m, d_s = render_depth(config, T, index), render_depth(static, T)
     assert np.array_equal(d_m[labels == 0], d_s[labels == 0])
     assert np.all(d_m[labels > 0] < d_s[labels > 0])  # movers stand in front of the room
 

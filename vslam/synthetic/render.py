@@ -102,7 +102,13 @@ def render_depth(
 
 def render_labels(config: RenderConfig, index: int, side: int = 0) -> NDArray[np.int32]:
     """(H, W) int32 object id seen at each pixel of frame `index`: 0 for the static scene, k
-    for mover k (`vslam.synthetic.movers`); side 0 is the left camera, 1 the right one."""
+    for mover k (`vslam.synthetic.movers`); side 0 is the left camera, 1 the right one.
+
+    Raises:
+        ValueError: side is neither 0 nor 1.
+    """
+    if side not in (0, 1):
+        raise ValueError(f"side must be 0 (left) or 1 (right), got {side}")
     _, poses = trajectory(config)
     T = poses[index] if side == 0 else right_camera_pose(poses[index], config.baseline)
     labels = np.zeros((config.height, config.width), np.int32)
