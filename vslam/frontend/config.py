@@ -10,6 +10,86 @@ from vslam.frontend.local_map import LocalMapConfig
 
 
 @dataclass(frozen=True)
+class MoverConfig(Config):
+    """Detection and tracking of independently moving objects (``movers.py``).
+
+    Attributes:
+        enabled: run the detector after every tracked frame.
+        pixel_sigma: measurement noise of uL and v, px.
+        disparity_sigma: measurement noise of uR (the disparity), px.
+        gate_chi2: a point moves when its world displacement between two frames exceeds this
+            squared Mahalanobis distance (3 degrees of freedom) under its stereo noise; the
+            same threshold says a point fits a rigid motion.
+        min_displacement: m; smaller world displacements never count as moving.
+        min_points: fewest points that make (or keep) an object.
+        sample_radius: m, the largest spread of one RANSAC sample (objects are compact).
+        cluster_link: m, points of one object are linked when closer than this (plus their depth
+            noise), so two objects with the same motion far apart stay two.
+        ransac_iterations: samples per search for a new motion.
+        max_new_objects: searches for a new motion per frame.
+        track_radius: m, a new object continues a missed track whose predicted centroid is
+            this near.
+        max_missed: frames a track is kept without support before it is retired.
+        min_hits: frames of support before an object is reported.
+        velocity_smoothing: weight of the newest velocity in the exponential average.
+        target_points: corners kept per object; fewer make the detector look for new ones in
+            the object's image region.
+        mask_margin: px around an object's points where no new landmark is made.
+        ego_guard: check that the ego-motion RANSAC did not lock onto a mover (a second RANSAC
+            on its outliers; the hypothesis nearer the motion prior is the ego motion).
+        ego_min_fraction: the outliers must be at least this fraction of the inliers to test.
+        ego_translation_tol: m, plus ``ego_relative_tol`` times the predicted step: a pose this
+            far from the prior is a surprise.
+        ego_rotation_tol_deg: degrees, the same for rotation.
+        seed: seeds every RANSAC (with the frame index).
+    """
+
+    enabled: bool = False
+    pixel_sigma: float = 0.5
+    disparity_sigma: float = 0.5
+    gate_chi2: float = 16.0
+    min_displacement: float = 0.03
+    min_points: int = 6
+    sample_radius: float = 2.0
+    cluster_link: float = 1.0
+    ransac_iterations: int = 60
+    max_new_objects: int = 6
+    track_radius: float = 2.0
+    max_missed: int = 5
+    min_hits: int = 3
+    velocity_smoothing: float = 0.3
+    target_points: int = 60
+    mask_margin: float = 6.0
+    ego_guard: bool = True
+    ego_min_fraction: float = 0.2
+    ego_translation_tol: float = 0.03
+    ego_relative_tol: float = 0.3
+    ego_rotation_tol_deg: float = 2.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        positive = ("pixel_sigma", "disparity_sigma", "gate_chi2", "sample_radius")
+        positive += ("cluster_link", "track_radius", "ego_rotation_tol_deg")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"movers.{name} must be > 0, got {getattr(self, name)}")
+        if self.min_points < 3:
+            raise ConfigError(f"movers.min_points must be >= 3, got {self.min_points}")
+        if self.ransac_iterations < 1 or self.max_new_objects < 0 or self.max_missed < 0:
+            raise ConfigError("movers: ransac_iterations >= 1, max_new_objects, max_missed >= 0")
+        if self.min_hits < 1 or self.target_points < self.min_points:
+            raise ConfigError("movers: min_hits >= 1 and target_points >= min_points")
+        if not 0 < self.velocity_smoothing <= 1:
+            raise ConfigError(
+                f"movers.velocity_smoothing must be in (0, 1], got {self.velocity_smoothing}"
+            )
+        if self.min_displacement < 0 or self.mask_margin < 0 or self.ego_min_fraction < 0:
+            raise ConfigError("movers: min_displacement, mask_margin, ego_min_fraction >= 0")
+        if self.ego_translation_tol <= 0 or self.ego_relative_tol < 0:
+            raise ConfigError("movers: ego_translation_tol > 0 and ego_relative_tol >= 0")
+
+
+@dataclass(frozen=True)
 class FrontendConfig(Config):
     """All parameters of the stereo visual-odometry front end.
 
@@ -82,6 +162,9 @@ class FrontendConfig(Config):
 
     Local map (``local_map.py``):
         local_map: how keyframes search the covisible keyframes' landmarks KLT lost.
+
+    Moving objects (``movers.py``):
+        movers: finding, tracking and masking independently moving objects.
     """
 
     # features
@@ -139,6 +222,8 @@ class FrontendConfig(Config):
     max_lost_retrack: int = 3
     # local map
     local_map: LocalMapConfig = field(default_factory=LocalMapConfig)
+    # moving objects
+    movers: MoverConfig = field(default_factory=MoverConfig)
 
     def __post_init__(self) -> None:
         for name in ("stereo_win", "klt_win"):
@@ -189,12 +274,12 @@ class FrontendConfig(Config):
     @classmethod
     def kitti(cls) -> FrontendConfig:
         """KITTI odometry: 1241x376-ish, fast forward motion (~1 m/frame), 0.54 m baseline."""
-        return cls()
+        return cls(movers=MoverConfig(enabled=True, cluster_link=1.5, sample_radius=3.0))
 
     @classmethod
     def kitti_fast(cls) -> FrontendConfig:
         """KITTI with fewer features and keyframes (cheaper front end and back end)."""
-        return cls(per_cell=6, kf_min_tracked_ratio=0.45, kf_max_translation=5.0)
+        return cls.kitti().with_(per_cell=6, kf_min_tracked_ratio=0.45, kf_max_translation=5.0)
 
     @classmethod
     def euroc(cls) -> FrontendConfig:
@@ -224,6 +309,7 @@ class FrontendConfig(Config):
             max_row_diff=0.5,
             kf_min_tracked=60,
             min_init_landmarks=20,
+            movers=MoverConfig(enabled=True, pixel_sigma=0.3, disparity_sigma=0.3),
         )
 
 

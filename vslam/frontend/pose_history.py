@@ -33,6 +33,11 @@ class PoseHistory:
         self.keyframe_pose = np.eye(4)
         self._keyframes: OrderedDict[int, FloatArray] = OrderedDict()
 
+    @property
+    def has_motion(self) -> bool:
+        """Two frames are known, so the prediction carries a velocity (not just the last pose)."""
+        return self._before_last is not None
+
     def predict(self, timestamp: float) -> FloatArray:
         """Constant-velocity prediction of world_from_cam at ``timestamp`` (s).
 

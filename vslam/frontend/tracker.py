@@ -28,10 +28,12 @@ from numpy.typing import NDArray
 from vslam.frames import StereoFrame
 from vslam.frontend.config import FrontendConfig
 from vslam.frontend.descriptors import OrbDescriber
+from vslam.frontend.ego_guard import guard_ego
 from vslam.frontend.features import detect_features
 from vslam.frontend.keyframes import KeyframePolicy
 from vslam.frontend.landmark_table import LandmarkTable, stereo_weight
 from vslam.frontend.local_map import refind_landmarks
+from vslam.frontend.movers import MoverDetector, MovingObject
 from vslam.frontend.pose import estimate_pose
 from vslam.frontend.pose_history import PoseHistory
 from vslam.frontend.result import FrameResult, Status
@@ -98,6 +100,7 @@ class StereoTracker:
         self._fail_counts = (0, 0)
         self._describer = OrbDescriber()
         self._local_map = MapPoints.empty()
+        self._movers = MoverDetector(camera, self.config) if self.config.movers.enabled else None
         #: Localises a frame in the map: (frame index, (N, 3) stereo measurements, (N, 32)
         #: descriptors) -> (world_from_cam (4, 4), local map to continue with, keyframe index),
         #: or None. Tried after a tracking loss before a new map segment is started.
@@ -279,14 +282,16 @@ class StereoTracker:
         world_from_cam: FloatArray,
         existing_px: np.ndarray | None,
         timings: dict[str, float],
+        mask: NDArray[np.uint8] | None = None,
     ) -> tuple[LandmarkTable, FloatArray]:
-        """Detect corners away from ``existing_px``, stereo-match, triangulate into the world.
+        """Detect corners away from ``existing_px`` (and where ``mask`` is non-zero, if given),
+        stereo-match, triangulate into the world.
 
         Returns the new landmarks (ids assigned) and their (M, 3) (uL, uR, v) measurements.
         """
         cfg = self.config
         t = time.perf_counter()
-        feats = detect_features(frame.left, cfg, existing=existing_px)
+        feats = detect_features(frame.left, cfg, existing=existing_px, mask=mask)
         timings["detect"] += (time.perf_counter() - t) * 1e3
         if len(feats) == 0:
             return LandmarkTable.empty(), np.zeros((0, 3))
@@ -388,6 +393,8 @@ class StereoTracker:
         )
         if self._initialized and status == "reinitialized":
             self._segment += 1
+        if self._movers is not None:
+            self._movers.reset()
         self._initialized = True
         self._lost_count = 0
         self._landmarks = lm.sorted()
@@ -484,6 +491,10 @@ class StereoTracker:
         # 3. P3P RANSAC + stereo refinement.
         t = time.perf_counter()
         est = estimate_pose(pos, meas, cam, cfg, prior_world_from_cam=predicted)
+        if self._movers is not None:
+            last = self._poses.last if self._poses.has_motion and not recovering else None
+            ages = (frame.index - lm.born[trk]).astype(np.float64)
+            est = guard_ego(est, pos, meas, cam, cfg, predicted, last, ages)
         timings["ransac"] += (time.perf_counter() - t) * 1e3
         if not est.success:
             self._fail_counts = (num_tracked, est.num_inliers)
@@ -494,6 +505,12 @@ class StereoTracker:
         kept.px = cur_px[inl].astype(np.float32)
         meas = meas[inl]
         num_inliers = int(inl.sum())
+        movers = self._detect_movers(frame, pose, pos[~inl], cur_px[~inl], recovering, timings)
+        if movers is not None:
+            # Landmarks in a mover's image region are not tracked as static ones any more.
+            off = ~self._movers.inside_region(kept.px) if self._movers is not None else None
+            if off is not None and not off.all():
+                kept, meas = kept.subset(off), meas[off]
         # 4. Keyframe decision.
         kf_from_cam = invert_se3(self._poses.keyframe_pose) @ pose
         decision = self.policy.decide(
@@ -518,7 +535,8 @@ class StereoTracker:
             has_r = np.isfinite(meas[:, 1])
             if cfg.landmark_fusion:
                 kept.fuse(meas, has_r, pose, cam, cfg.min_landmark_depth)
-            new_lm, new_meas = self._triangulate_new(frame, pose, kept.px, timings)
+            free = self._movers.free_mask() if self._movers is not None else None
+            new_lm, new_meas = self._triangulate_new(frame, pose, kept.px, timings, free)
             new_desc, refound = self._refind(frame, pose, new_lm, new_meas, kept.ids, timings)
             kept_desc = self._describer.compute(frame.left, kept.px)
             result_kwargs = dict(
@@ -553,8 +571,30 @@ class StereoTracker:
             keyframe_reason=reason,
             segment=self._segment,
             num_landmarks=len(kept),
+            moving_objects=movers or (),
             **result_kwargs,  # type: ignore[arg-type]
         )
+
+    def _detect_movers(
+        self,
+        frame: StereoFrame,
+        pose: FloatArray,
+        outlier_pos: FloatArray,
+        outlier_px: np.ndarray,
+        recovering: bool,
+        timings: dict[str, float],
+    ) -> tuple[MovingObject, ...] | None:
+        """Moving objects in `frame` from the ego RANSAC's outliers (None: detection is off)."""
+        if self._movers is None:
+            return None
+        last = self._poses.last
+        if recovering or last is None or self._prev_img is None:
+            self._movers.reset()  # the last pose is a guess and the last image is older
+            return ()
+        t = time.perf_counter()
+        update = self._movers.update(frame, self._prev_img, last, pose, outlier_pos, outlier_px)
+        timings["movers"] = (time.perf_counter() - t) * 1e3
+        return update.objects
 
     def _stereo_tracked(
         self,

@@ -1,0 +1,177 @@
+"""Mover detection on synthetic point scenes: static points plus rigid moving clusters, projected
+to noisy stereo measurements frame after frame, with exact ego poses."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from vslam.config import ConfigError
+from vslam.frontend.config import FrontendConfig, MoverConfig
+from vslam.frontend.mover_motion import cluster_points, fit_rigid, motion_ransac
+from vslam.frontend.movers import MoverDetector
+from vslam.geometry.se3 import exp_se3, invert_se3, make_se3, transform_points
+from vslam.synthetic.scenes import kitti_like_camera
+
+DT = 0.1
+
+
+@dataclass
+class Cluster:
+    """Points on the faces of a box moving at a constant velocity (m/s) and yaw rate."""
+
+    points: np.ndarray  # (P, 3) at frame 0, world
+    velocity: np.ndarray  # (3,)
+    yaw_rate: float = 0.0  # rad/s about the world y axis (down in camera terms)
+
+    def at(self, k: int) -> np.ndarray:
+        c0 = self.points.mean(axis=0)
+        angle = self.yaw_rate * k * DT
+        R = exp_se3(np.array([0.0, angle, 0.0, 0.0, 0.0, 0.0]))[:3, :3]
+        return (self.points - c0) @ R.T + c0 + self.velocity * k * DT
+
+
+def box_points(rng: np.random.Generator, centre: tuple[float, float, float], size: float, n: int):
+    """`n` points on the faces of a cube of edge `size` about `centre`."""
+    p = rng.uniform(-0.5, 0.5, size=(n, 3))
+    axis = rng.integers(0, 3, n)
+    p[np.arange(n), axis] = rng.choice([-0.5, 0.5], n)
+    return p * size + np.asarray(centre)
+
+
+def ego_pose(k: int) -> np.ndarray:
+    """Forward 1 m per frame along the camera's z, turning slowly."""
+    return make_se3(exp_se3(np.array([0, 0.01 * k, 0, 0, 0, 0]))[:3, :3], [0.1 * k, 0, 1.0 * k])
+
+
+def run_scene(
+    clusters: list[Cluster], num_frames: int = 12, seed: int = 0, sigma: float = 0.3
+) -> tuple[list, list[np.ndarray], int]:
+    """Feed every point visible in two consecutive frames to `MoverDetector.detect`.
+
+    Returns per frame (objects, labels of the points fed (-1 static, else cluster index),
+    candidate_is_mover mask, true world positions of the points fed) and the clusters.
+    """
+    rng = np.random.default_rng(seed)
+    cam = kitti_like_camera()
+    static = np.column_stack(
+        [rng.uniform(-20, 20, 1500), rng.uniform(-4, 2, 1500), rng.uniform(4, 80, 1500)]
+    )
+    detector = MoverDetector(cam, FrontendConfig.kitti())
+    frames = []
+    prev = None
+    for k in range(num_frames):
+        pts = [static] + [c.at(k) for c in clusters]
+        labels = np.concatenate([np.full(len(p), i - 1) for i, p in enumerate(pts)])
+        pw = np.concatenate(pts)
+        pc = transform_points(invert_se3(ego_pose(k)), pw)
+        meas = cam.project(pc) + rng.normal(0, sigma, (len(pw), 3))
+        seen = (pc[:, 2] > 2) & cam.left.in_image(meas[:, [0, 2]]) & (meas[:, 1] > 0)
+        if prev is not None:
+            both = seen & prev[1]
+            upd = detector.detect(
+                k, k * DT, ego_pose(k - 1), ego_pose(k), prev[0][both], meas[both]
+            )
+            frames.append((upd.objects, labels[both], upd.candidate_is_mover, pw[both]))
+        prev = (meas, seen)
+    return frames, clusters
+
+
+def test_detector_finds_each_cluster_with_its_velocity() -> None:
+    rng = np.random.default_rng(3)
+    clusters = [
+        Cluster(box_points(rng, (-4.0, 0.0, 18.0), 2.0, 60), np.array([0.0, 0.0, 6.0])),
+        Cluster(box_points(rng, (6.0, 0.0, 25.0), 2.0, 60), np.array([-3.0, 0.0, 0.0]), 0.3),
+        # Same motion as the first one, 8 m to its left: must be a separate object.
+        Cluster(box_points(rng, (-12.0, 0.0, 18.0), 2.0, 60), np.array([0.0, 0.0, 6.0])),
+    ]
+    frames, _ = run_scene(clusters)
+    ids_per_cluster: list[set[int]] = [set() for _ in clusters]
+    called, static_total = 0, 0
+    for k, (objects, labels, is_mover, truth_pos) in enumerate(frames):
+        static_total += int((labels < 0).sum())
+        called += int((is_mover & (labels < 0)).sum())
+        if k < 2:
+            continue  # a track is reported from its third frame of support (min_hits)
+        visible = [int((labels == ci).sum()) for ci in range(len(clusters))]
+        expected = [ci for ci, n in enumerate(visible) if n >= 20]
+        present = sum(n >= 3 for n in visible)
+        assert len(expected) <= len(objects) <= present, f"frame {k + 1}: {len(objects)} objects"
+        for ci in expected:
+            cluster = clusters[ci]
+            truth = truth_pos[labels == ci].mean(axis=0)
+            best = min(objects, key=lambda o: np.linalg.norm(o.centroid - truth))
+            assert np.linalg.norm(best.centroid - truth) < 0.3
+            assert np.linalg.norm(best.velocity - cluster.velocity) < 1.0, best.velocity
+            assert best.num_points >= 0.9 * visible[ci]
+            assert np.all(best.extent[:2] < 2.3) and best.extent[2] < 3.5, best.extent
+            ids_per_cluster[ci].add(best.object_id)
+    assert all(len(ids) == 1 for ids in ids_per_cluster), ids_per_cluster
+    assert len(set.union(*ids_per_cluster)) == len(clusters)
+    assert called <= 0.02 * static_total, (called, static_total)
+
+
+def test_static_scene_has_no_movers() -> None:
+    frames, _ = run_scene([], num_frames=10, seed=5)
+    assert all(not objects for objects, *_ in frames)
+    called = sum(int(m.sum()) for _, _, m, _ in frames)
+    total = sum(len(lab) for _, lab, _, _ in frames)
+    assert called <= 0.005 * total
+
+
+def test_track_retired_and_ids_never_reused() -> None:
+    rng = np.random.default_rng(1)
+    cam = kitti_like_camera()
+    detector = MoverDetector(cam, FrontendConfig.kitti())
+    box = Cluster(box_points(rng, (0.0, 0.0, 15.0), 2.0, 50), np.array([4.0, 0.0, 0.0]))
+    pose = np.eye(4)
+    seen_ids: list[int] = []
+
+    def feed(k: int, visible: bool) -> None:
+        pw = box.at(k) if visible else np.zeros((0, 3))
+        pw_prev = box.at(k - 1) if visible else np.zeros((0, 3))
+        upd = detector.detect(k, k * DT, pose, pose, cam.project(pw_prev), cam.project(pw))
+        seen_ids.extend(o.object_id for o in upd.objects)
+
+    for k in range(1, 5):
+        feed(k, True)
+    for k in range(5, 5 + MoverConfig().max_missed + 2):
+        feed(k, False)  # the track is retired
+    for k in range(20, 24):
+        feed(k, True)  # far from the predicted centroid of the old track: a new id
+    assert len(set(seen_ids)) == 2 and seen_ids[0] < seen_ids[-1]
+
+
+def test_rigid_fit_and_ransac_recover_motion() -> None:
+    rng = np.random.default_rng(0)
+    src = rng.uniform(-1, 1, (40, 3)) + [0, 0, 10]
+    motion = exp_se3(np.array([0.02, -0.05, 0.01, 0.3, 0.0, -0.2]))
+    dst = src @ motion[:3, :3].T + motion[:3, 3]
+    np.testing.assert_allclose(fit_rigid(src, dst), motion, atol=1e-9)
+    dst_noisy = dst.copy()
+    dst_noisy[:10] += rng.uniform(-2, 2, (10, 3))  # a quarter are outliers
+    cov_inv = np.tile(np.eye(3) / 0.01**2, (40, 1, 1))
+    found, inl = motion_ransac(
+        src, dst_noisy, cov_inv, np.ones(40), 16.0, 6, 3.0, 40, np.random.default_rng(0)
+    )
+    assert found is not None and inl[10:].all() and not inl[:10].any()
+    np.testing.assert_allclose(found, motion, atol=1e-6)
+
+
+def test_cluster_points_splits_far_groups() -> None:
+    pts = np.array([[0, 0, 0], [0.5, 0, 0], [1.0, 0, 0], [5, 0, 0], [5.5, 0, 0.0]])
+    labels = cluster_points(pts, 1.0)
+    assert labels[0] == labels[1] == labels[2] != labels[3] == labels[4]
+    # A larger link (noisier points) joins them.
+    assert len(set(cluster_points(pts, 5.0).tolist())) == 1
+
+
+def test_mover_config_validation() -> None:
+    with pytest.raises(ConfigError):
+        MoverConfig(min_points=2)
+    with pytest.raises(ConfigError):
+        MoverConfig(velocity_smoothing=0.0)
+    assert FrontendConfig.kitti().movers.enabled and FrontendConfig.kitti_fast().movers.enabled
+    assert not FrontendConfig().movers.enabled
