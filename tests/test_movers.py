@@ -175,3 +175,47 @@ def test_mover_config_validation() -> None:
         MoverConfig(velocity_smoothing=0.0)
     assert FrontendConfig.kitti().movers.enabled and FrontendConfig.kitti_fast().movers.enabled
     assert not FrontendConfig().movers.enabled
+
+
+def _two_motion_scene(num_static: int, num_mover: int, seed: int = 0):
+    """Landmarks (world, as of the last frame) and this frame's stereo measurements: static
+    points plus a big box that moved 0.5 m sideways since the last frame."""
+    rng = np.random.default_rng(seed)
+    cam = kitti_like_camera()
+    last, truth = ego_pose(4), ego_pose(5)
+    static = np.column_stack(
+        [
+            rng.uniform(-15, 15, num_static),
+            rng.uniform(-3, 1, num_static),
+            5 + 40 * rng.random(num_static),
+        ]
+    )
+    static = transform_points(last, static)
+    box = transform_points(last, box_points(rng, (1.0, -0.5, 9.0), 4.0, num_mover))
+    moved = box + np.array([0.5, 0.0, 0.2])
+    pw = np.concatenate([static, box])
+    now = np.concatenate([static, moved])
+    meas = cam.project(transform_points(invert_se3(truth), now))
+    meas += rng.normal(0, 0.3, meas.shape)
+    ages = np.concatenate([np.full(num_static, 30.0), np.full(num_mover, 2.0)])
+    return cam, last, truth, pw, meas, ages
+
+
+def test_ego_pose_does_not_follow_a_mover_holding_the_majority() -> None:
+    from vslam.frontend.ego_guard import guard_ego
+    from vslam.frontend.pose import estimate_pose
+    from vslam.geometry.se3 import pose_error
+
+    cam, last, truth, pw, meas, ages = _two_motion_scene(120, 260)
+    cfg = FrontendConfig.kitti()
+    predicted = last @ invert_se3(ego_pose(3)) @ last  # constant velocity: exact here
+    plain = estimate_pose(pw, meas, cam, cfg, prior_world_from_cam=predicted)
+    assert plain.success and pose_error(plain.world_from_cam, truth)[0] > 0.3  # locked on
+    guarded = guard_ego(plain, pw, meas, cam, cfg, predicted, last, ages)
+    assert pose_error(guarded.world_from_cam, truth)[0] < 0.03
+    assert guarded.inliers[:120].mean() > 0.9 and not guarded.inliers[120:].any()
+    # With the static points in the majority the guard leaves the estimate alone.
+    cam, last, truth, pw, meas, ages = _two_motion_scene(300, 80, seed=1)
+    plain = estimate_pose(pw, meas, cam, cfg, prior_world_from_cam=predicted)
+    again = guard_ego(plain, pw, meas, cam, cfg, predicted, last, ages)
+    assert again is plain and pose_error(plain.world_from_cam, truth)[0] < 0.03

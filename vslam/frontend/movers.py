@@ -544,10 +544,15 @@ class MoverDetector:
         )
 
     # ---------------------------------------------------------------- image regions
-    def _labels(self, shape: tuple[int, ...], margin: float) -> NDArray[np.int32]:
-        """(H, W) int32: 1 + object id inside each object's (dilated) hull, 0 elsewhere."""
+    def _labels(
+        self, shape: tuple[int, ...], margin: float, confirmed: bool = False
+    ) -> NDArray[np.int32]:
+        """(H, W) int32: 1 + object id inside each object's (dilated) hull, 0 elsewhere
+        (`confirmed`: only objects with `min_hits` frames of support)."""
         labels = np.zeros(shape[:2], np.int32)
         for oid in np.unique(self._pts.obj).tolist():
+            if confirmed and self._tracks[oid].hits < self.cfg.min_hits:
+                continue
             px = self._pts.px[self._pts.obj == oid]
             hull = cv2.convexHull(np.rint(px).astype(np.int32).reshape(-1, 1, 2))
             one = np.zeros(shape[:2], np.uint8)
@@ -562,7 +567,7 @@ class MoverDetector:
         if len(self._pts.obj) == 0:
             self.region = None
             return
-        labels = self._labels(shape, self.cfg.mask_margin)
+        labels = self._labels(shape, self.cfg.mask_margin, confirmed=True)
         self.region = np.where(labels > 0, 255, 0).astype(np.uint8)
 
     def _replenish(self, frame: StereoFrame, world_from_cam: FloatArray) -> None:
