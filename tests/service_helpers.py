@@ -251,6 +251,21 @@ def ws_messages(ws, timeout: float = 120.0) -> Iterator[dict]:
             return
 
 
+def run_job(
+    client: httpx.Client, server: ServiceProcess, folder: Path, preset: str, token: str
+) -> tuple[dict, list[dict]]:
+    """(final job record, every events-WebSocket message) of a job with `preset` on `folder`,
+    which must succeed."""
+    r = submit(client, zip_folder(folder), {"preset": preset}, name=f"{folder.name}.zip")
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    with ws_connect(f"{server.ws_url}/v1/jobs/{job_id}/events", token=token) as ws:
+        events = list(ws_messages(ws, timeout=600))
+    job = get_job(client, job_id)
+    assert job["state"] == "succeeded", job
+    return job, events
+
+
 # ---------------------------------------------------------------------------- zips
 def zip_folder(folder: Path, top: str | None = None, stored: bool = True) -> bytes:
     """Zip `folder`'s files, at the root or inside `top/`."""

@@ -18,8 +18,9 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+import service_helpers
 from conftest import require_data
-from service_helpers import ServiceProcess, get_job, submit, ws_connect, ws_messages, zip_folder
+from service_helpers import ServiceProcess, ws_connect
 
 from server.sessions import encode_frame
 from vslam.io import open_sequence
@@ -71,14 +72,7 @@ def blackout_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def run_job(client: httpx.Client, server: ServiceProcess, folder: Path) -> tuple[dict, list]:
     """(final job record, every events-WebSocket message) of a kitti-preset job on `folder`."""
-    r = submit(client, zip_folder(folder), {"preset": "kitti"}, name=f"{folder.name}.zip")
-    assert r.status_code == 202, r.text
-    job_id = r.json()["id"]
-    with ws_connect(f"{server.ws_url}/v1/jobs/{job_id}/events", token=TOKEN) as ws:
-        events = list(ws_messages(ws, timeout=600))
-    job = get_job(client, job_id)
-    assert job["state"] == "succeeded", job
-    return job, events
+    return service_helpers.run_job(client, server, folder, "kitti", TOKEN)
 
 
 def assert_pose(matrix: object) -> None:

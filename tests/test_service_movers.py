@@ -16,6 +16,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+import service_helpers
 import yaml
 from service_helpers import (  # noqa: F401 (fixtures)
     ServiceProcess,
@@ -50,14 +51,7 @@ def client(server: ServiceProcess) -> Iterator[httpx.Client]:
 
 def run_job(client: httpx.Client, server: ServiceProcess, folder: Path) -> tuple[dict, list]:
     """(final job record, every events-WebSocket message) of a synthetic-preset job."""
-    r = submit(client, zip_folder(folder), {"preset": "synthetic"}, name=f"{folder.name}.zip")
-    assert r.status_code == 202, r.text
-    job_id = r.json()["id"]
-    with ws_connect(f"{server.ws_url}/v1/jobs/{job_id}/events", token=TOKEN) as ws:
-        events = list(ws_messages(ws, timeout=600))
-    job = get_job(client, job_id)
-    assert job["state"] == "succeeded", job
-    return job, events
+    return service_helpers.run_job(client, server, folder, "synthetic", TOKEN)
 
 
 def check_job_reports(client: httpx.Client, job: dict, events: list[dict]) -> list[dict]:

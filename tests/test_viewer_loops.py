@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from viewer_helpers import (  # noqa: F401 (fixture)
     chromium_fixture,
+    fed_viewer,
     latest_keyframe_poses,
     viewer_page,
 )
@@ -81,11 +82,7 @@ def loop_event(run: Run) -> LoopClosed:
 @pytest.fixture
 def viewer(run: Run) -> Iterator[SlamViewer]:
     """A viewer (no publisher thread) fed the run's recorded events."""
-    seq = open_sequence(run.seq_dir)
-    with SlamViewer(ViewerConfig(port=0), camera=seq.camera, start=False) as v:
-        for ev in run.events:
-            v.on_event(ev)
-        v.sync()
+    with fed_viewer(run.seq_dir, run.events) as v:
         yield v
 
 
@@ -212,13 +209,9 @@ def cyan_pixels(image: np.ndarray) -> int:
 def test_browser_shows_the_loop_edge(run: Run, chromium: str, tmp_path: Path) -> None:
     """A real Chromium draws the cyan loop edge once the LoopClosed arrives (not before)."""
     assert LOOP_RGB[1] - LOOP_RGB[0] > 60 and LOOP_RGB[2] - LOOP_RGB[0] > 60
-    seq = open_sequence(run.seq_dir)
     # No points: the height colour map has cyan too.
     config = ViewerConfig(port=0, show_points=False)
-    with SlamViewer(config, camera=seq.camera, start=False) as viewer:
-        for ev in run.events:
-            viewer.on_event(ev)
-        viewer.sync()
+    with fed_viewer(run.seq_dir, run.events, config) as viewer:
         with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
             time.sleep(2.0)  # let the software renderer draw the scene
             _, before = devtools.screenshot()

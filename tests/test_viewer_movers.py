@@ -13,7 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from viewer_helpers import chromium_fixture, viewer_page  # noqa: F401 (fixture)
+from viewer_helpers import (  # noqa: F401 (fixture)
+    DevTools,
+    chromium_fixture,
+    fed_viewer,
+    viewer_page,
+)
 
 from vslam.frontend.movers import MovingObject
 from vslam.io import open_sequence
@@ -78,11 +83,7 @@ def object_ahead(
 @pytest.fixture
 def viewer(run: Run) -> Iterator[SlamViewer]:
     """A viewer (no publisher thread) fed the run's events up to its last frame."""
-    seq = open_sequence(run.seq_dir)
-    with SlamViewer(ViewerConfig(port=0), camera=seq.camera, start=False) as v:
-        for ev in run.events:
-            v.on_event(ev)
-        v.sync()
+    with fed_viewer(run.seq_dir, run.events) as v:
         yield v
 
 
@@ -187,29 +188,43 @@ def test_replay_draws_every_track_as_last_seen(run: Run, tmp_path: Path) -> None
         replay_viewer(out, host="127.0.0.1", port=0)
 
 
-def red_pixels(image: np.ndarray) -> int:
-    """Pixels of a BGR screenshot in the red object's hue (the renderer shades and blends the
-    translucent box, so the hue is tested, not the exact colour)."""
+def red_mask(image: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels of a BGR screenshot in the red object's hue (the renderer shades and
+    blends the translucent box, so the hue is tested, not the exact colour)."""
     r, g, b = (image[:, :, c].astype(np.int32) for c in (2, 1, 0))
-    return int(((r - g > 40) & (r - b > 40) & (np.abs(g - b) < 40)).sum())
+    return (r - g > 60) & (r - b > 60) & (np.abs(g - b) < 25)
+
+
+def new_red_pixels(image: np.ndarray, reference: np.ndarray) -> int:
+    """Pixels red in `image` and not in `reference` (the scene's own red: the axes gizmo, the
+    magenta camera drawn over the orange trajectory)."""
+    return int((red_mask(image) & ~red_mask(reference)).sum())
+
+
+def settled_screenshot(devtools: DevTools, timeout: float = 60.0) -> np.ndarray:
+    """A screenshot once the page stopped changing (two in a row alike): the software
+    renderer has drawn the whole scene."""
+    deadline = time.monotonic() + timeout
+    _, previous = devtools.screenshot(SHOT_TIMEOUT_S)
+    while True:
+        time.sleep(1.0)
+        _, image = devtools.screenshot(SHOT_TIMEOUT_S)
+        if np.array_equal(image, previous) or time.monotonic() > deadline:
+            return image
+        previous = image
 
 
 def test_browser_shows_the_moving_object(run: Run, chromium: str, tmp_path: Path) -> None:
     """A real Chromium draws the red box of object RED_ID once its MovingObjects arrives, and
     stops drawing it when a later frame has none."""
     rgb = mover_color(RED_ID)
-    assert rgb[0] - rgb[1] > 150 and rgb[0] - rgb[2] > 150 and abs(rgb[1] - rgb[2]) < 40
-    seq = open_sequence(run.seq_dir)
+    assert rgb[0] - rgb[1] > 150 and rgb[0] - rgb[2] > 150 and abs(rgb[1] - rgb[2]) < 25
     config = ViewerConfig(port=0, show_points=False)  # the height colour map has red too
     last = run.frames[-1]
     middle = run.frames[len(run.frames) // 2]
-    with SlamViewer(config, camera=seq.camera, start=False) as viewer:
-        for ev in run.events:
-            viewer.on_event(ev)
-        viewer.sync()
+    with fed_viewer(run.seq_dir, run.events, config) as viewer:
         with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
-            time.sleep(2.0)  # let the software renderer draw the scene
-            _, before = devtools.screenshot(SHOT_TIMEOUT_S)
+            before = settled_screenshot(devtools)
             # the object beside the middle of the arc, where the overview camera looks
             viewer.on_event(
                 MovingObjects(last.index, last.timestamp, (object_ahead(middle, RED_ID, 2.0),))
@@ -219,7 +234,7 @@ def test_browser_shows_the_moving_object(run: Run, chromium: str, tmp_path: Path
             while True:
                 time.sleep(1.0)
                 png, during = devtools.screenshot(SHOT_TIMEOUT_S)
-                if red_pixels(during) > red_pixels(before) + 2000 or time.monotonic() > deadline:
+                if new_red_pixels(during, before) > 2000 or time.monotonic() > deadline:
                     break
             text = devtools.evaluate("document.body.innerText")
             viewer.on_event(next_frame(last, 1))
@@ -228,12 +243,11 @@ def test_browser_shows_the_moving_object(run: Run, chromium: str, tmp_path: Path
             while True:
                 time.sleep(1.0)
                 _, after = devtools.screenshot(SHOT_TIMEOUT_S)
-                if red_pixels(after) <= red_pixels(before) + 20 or time.monotonic() > deadline:
+                if new_red_pixels(after, before) < 20 or time.monotonic() > deadline:
                     break
     ARTIFACTS.mkdir(exist_ok=True)
     (ARTIFACTS / "viewer_moving_object.png").write_bytes(png)
-    # (the axes gizmo in a corner has some red of its own)
-    shown = red_pixels(during) - red_pixels(before)
-    assert shown > 2000, f"no object box drawn ({shown} more red pixels)"
-    assert red_pixels(after) <= red_pixels(before) + 20, "the object stayed after its track"
+    shown, left = new_red_pixels(during, before), new_red_pixels(after, before)
+    assert shown > 2000, f"no object box drawn ({shown} red pixels more than before)"
+    assert left < 20, f"the object stayed after a frame without it ({left} red pixels)"
     assert "Moving objects" in text

@@ -47,6 +47,21 @@ def latest_keyframe_poses(events: list[Event]) -> dict[int, np.ndarray]:
     return poses
 
 
+@contextmanager
+def fed_viewer(seq_dir: Path, events: list[Event], config: Any = None) -> Iterator[Any]:
+    """A `SlamViewer` (no publisher thread; port 0 unless `config` says otherwise) with the
+    camera of the sequence in `seq_dir`, fed `events` and synced; closed on exit."""
+    from vslam.io import open_sequence
+    from vslam.viewer import SlamViewer, ViewerConfig
+
+    seq = open_sequence(seq_dir)
+    with SlamViewer(config or ViewerConfig(port=0), camera=seq.camera, start=False) as viewer:
+        for ev in events:
+            viewer.on_event(ev)
+        viewer.sync()
+        yield viewer
+
+
 def find_chromium() -> str | None:
     for name in ("chromium", "chromium-browser", "google-chrome"):
         path = shutil.which(name)
