@@ -314,10 +314,8 @@ def _clear(
     return True
 
 
-def _view_frame(config: RenderConfig, index: int) -> tuple[FloatArray, FloatArray]:
-    """Horizontal position (2,) and unit forward direction (2,) of the left camera at a frame."""
-    _, poses = trajectory(config)
-    T = poses[index]
+def _view_frame(T: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Horizontal position (2,) and unit forward direction (2,) of a camera pose (4, 4)."""
     forward = T[:2, 2] / max(float(np.linalg.norm(T[:2, 2])), 1e-9)
     return T[:2, 3].copy(), forward
 
@@ -327,13 +325,14 @@ def _place_tracks(config: RenderConfig, round_: int) -> tuple[MoverTrack, ...] |
     one by one; None if a random mover finds no room (`round_` seeds another try)."""
     cameras = _camera_xy(config)
     obstacles = _obstacles(config)
+    _, poses = trajectory(config)
     n = config.num_frames
     placed: list[MoverTrack] = []
     for k in range(config.movers):
         object_id = k + 1
         if config.mover_layout == "crossing":
             frame = min(n - 1, round((k + 1) * n / (config.movers + 1)))
-            eye, forward = _view_frame(config, frame)
+            eye, forward = _view_frame(poses[frame])
             left = np.array([-forward[1], forward[0]])
             point = eye + config.mover_distance * forward
             size = np.asarray(config.mover_size, dtype=np.float64)
@@ -359,7 +358,7 @@ def _place_tracks(config: RenderConfig, round_: int) -> tuple[MoverTrack, ...] |
         for _ in range(_ATTEMPTS):
             # stratified crossing frames spread the movers over the sequence
             frame = min(n - 1, int((k + rng.random()) * n / config.movers))
-            eye, forward = _view_frame(config, frame)
+            eye, forward = _view_frame(poses[frame])
             left = np.array([-forward[1], forward[0]])
             d = config.mover_distance * rng.uniform(0.7, 1.3)
             point = eye + d * forward + d * rng.uniform(-0.4, 0.4) * left
