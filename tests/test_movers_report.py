@@ -220,3 +220,21 @@ def test_vslam_run_reports_the_movers_its_pipeline_found(seq_dir: Path, tmp_path
     assert record["tracks"] == len({o.object_id for ev in events for o in ev.objects})
     # a static scene: at most a stray object now and then, never most frames
     assert record["frames_with_objects"] <= 0.2 * len(seq)
+
+
+def test_vslam_run_reports_a_rendered_mover(tmp_path: Path) -> None:
+    """`vslam synth --movers 2 --mover-speed 1` then `vslam run`: moving_objects.json and
+    summary.json report the boxes the renderer moved through the view."""
+    seq = tmp_path / "movers"
+    args = ["synth", str(seq), "--frames", "30", "--turns", "0.25", "--seed", "3"]
+    result = runner.invoke(app, [*args, "--movers", "2", "--mover-speed", "1.0"])
+    assert result.exit_code == 0, result.output
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["run", str(seq), "--out", str(out), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    frames = json.loads((out / MOVING_OBJECTS_FILE).read_text())["frames"]
+    with_objects = [f for f in frames if f["objects"]]
+    assert len(with_objects) >= 10, f"movers reported in {len(with_objects)} of 30 frames"
+    record = json.loads((out / "summary.json").read_text())["moving_objects"]
+    assert record["frames_with_objects"] == len(with_objects) and record["tracks"] >= 1
+    assert [p["frame"] for p in record["per_frame"]] == [f["index"] for f in with_objects]

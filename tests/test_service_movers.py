@@ -1,9 +1,11 @@
 """Moving objects through the service: a real `vslam serve` on 127.0.0.1, the real pipeline on
-rendered frames, real WebSockets.
+rendered frames (a static scene, and one with a textured box crossing the view), real
+WebSockets.
 
 Whatever `moving_objects` messages the job events WebSocket carries, the job record, its
 summary.json, its moving_objects.json download and results.zip must say the same; a live
-session must forward the same messages before each frame's `pose` and count the tracks.
+session must forward the same messages before each frame's `pose` and count the tracks. With
+the mover they must not be empty.
 """
 
 from __future__ import annotations
@@ -30,8 +32,13 @@ from service_helpers import (  # noqa: F401 (fixtures)
 
 from server.sessions import encode_frame
 from vslam.pipeline.movers import MOVING_OBJECTS_FILE
+from vslam.synthetic.render import RenderConfig, write_sequence
 
 TOKEN = "movers-token-7e21"
+#: 30 frames of the service tests' arc with one box crossing the view square-on at 1 m/s.
+MOVER_RENDER = RenderConfig(
+    num_frames=30, turns=0.25, movers=1, mover_layout="crossing", mover_speed=1.0
+).resized(320, 240)
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +54,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]
 def client(server: ServiceProcess) -> Iterator[httpx.Client]:
     with server.client(trust_env=False) as c:
         yield c
+
+
+@pytest.fixture(scope="module")
+def mover_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_sequence(MOVER_RENDER, tmp_path_factory.mktemp("movers") / "crossing")
 
 
 def run_job(client: httpx.Client, server: ServiceProcess, folder: Path) -> tuple[dict, list]:
@@ -143,3 +155,30 @@ def test_static_scene_session_streams_its_moving_objects(
     assert len(poses) == 30
     assert info["moving_objects"] == poses[-1]["moving_objects"]
     assert sum(1 for m in movers if m["objects"]) <= 6
+
+
+def test_a_crossing_mover_is_reported_by_the_job(
+    client: httpx.Client, server: ServiceProcess, mover_dir: Path
+) -> None:
+    job, events = run_job(client, server, mover_dir)
+    messages = check_job_reports(client, job, events)
+    with_objects = [m for m in messages if m["objects"]]
+    assert len(with_objects) >= 10, f"the mover was reported in {len(with_objects)} frames"
+    record = job["moving_objects"]
+    assert record["frames_with_objects"] == len(with_objects)
+    longest = max(record["per_track"], key=lambda t: t["frames"])
+    assert longest["frames"] >= 10
+    # rendered at 1 m/s; the reported speed (world frame, smoothed) is of that order
+    assert 0.4 <= longest["mean_speed_mps"] <= 2.0, longest
+    obj = next(o for m in with_objects for o in m["objects"] if o["id"] == longest["id"])
+    assert obj["points"] and max(obj["extent"]) < 3.0  # a box of about 1 x 0.6 x 1 m
+
+
+def test_a_crossing_mover_is_streamed_by_a_session(
+    client: httpx.Client, server: ServiceProcess, mover_dir: Path
+) -> None:
+    poses, movers, info = stream_session(client, server, mover_dir)
+    assert len(poses) == MOVER_RENDER.num_frames
+    with_objects = [m for m in movers if m["objects"]]
+    assert len(with_objects) >= 10, f"the mover was streamed in {len(with_objects)} frames"
+    assert info["moving_objects"] == poses[-1]["moving_objects"] >= 1

@@ -214,6 +214,34 @@ def settled_screenshot(devtools: DevTools, timeout: float = 60.0) -> np.ndarray:
         previous = image
 
 
+def test_a_rendered_mover_is_drawn_live(tmp_path: Path) -> None:
+    """The real pipeline on a rendered box crossing the view, its events fed to the viewer as
+    they come: while the box is tracked the viewer shows it, in its colour, at the reported
+    centroid."""
+    config = RenderConfig(
+        num_frames=16, turns=0.25, movers=1, mover_layout="crossing", mover_speed=1.0
+    ).resized(320, 240)
+    seq = open_sequence(write_sequence(config, tmp_path / "crossing"))
+    pipeline = Pipeline(seq.camera, PipelineConfig.preset("synthetic"))
+    reported: list[MovingObjects] = []
+    pipeline.subscribe(lambda ev: reported.append(ev) if isinstance(ev, MovingObjects) else None)
+    with SlamViewer(ViewerConfig(port=0), camera=seq.camera, start=False) as viewer:
+        viewer.attach(pipeline)
+        drawn = 0
+        for frame in seq:
+            pipeline.process(frame)
+            viewer.sync()
+            last = reported[-1] if reported and reported[-1].index == frame.index else None
+            objects = {o.object_id: o for o in last.objects} if last is not None else {}
+            boxes = viewer.moving_object_boxes
+            assert sorted(boxes) == sorted(objects), frame.index
+            for oid, obj in objects.items():
+                np.testing.assert_allclose(boxes[oid].position, obj.centroid, atol=1e-6)
+                assert tuple(boxes[oid].color) == mover_color(oid)
+            drawn += bool(objects)
+    assert drawn >= 5, f"the mover was drawn in {drawn} frames"
+
+
 def test_browser_shows_the_moving_object(run: Run, chromium: str, tmp_path: Path) -> None:
     """A real Chromium draws the red box of object RED_ID once its MovingObjects arrives, and
     stops drawing it when a later frame has none."""
