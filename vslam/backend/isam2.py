@@ -44,6 +44,7 @@ from vslam.backend.landmarks import (
     checked_guesses,
 )
 from vslam.backend.loops import LoopCloser, LoopClosureMixin
+from vslam.backend.recalibrate import shift_disparities
 from vslam.backend.reports import BackendStats, UndeterminedPoseError, UpdateReport
 from vslam.backend.solver import Solver, SolverError
 from vslam.geometry.camera import PinholeCamera, StereoCamera
@@ -351,6 +352,11 @@ class Isam2Backend(LoopClosureMixin):
                 staged.graph.add(self.factors.scale_range(kfs.order[0], kf_id, dist))
                 self._scale_fixed = True
         return accepted
+
+    def shift_disparities(self, shift: float) -> int:
+        """Stage every stereo factor in the solver again with uR - `shift` px (a new disparity
+        offset of the front end); returns how many (see `vslam.backend.recalibrate`)."""
+        return shift_disparities(self, self._staged.graph, shift)
 
     # ----------------------------------------------------------------- solving
     def update(self) -> UpdateReport:

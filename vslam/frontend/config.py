@@ -6,6 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from vslam.config import Config, ConfigError, lookup_preset
+from vslam.frontend.disparity import DisparityConfig
 from vslam.frontend.local_map import LocalMapConfig
 
 
@@ -165,6 +166,10 @@ class FrontendConfig(Config):
 
     Moving objects (``movers.py``):
         movers: finding, tracking and masking independently moving objects.
+
+    Stereo self-calibration (``disparity.py``):
+        disparity: online estimate of a constant disparity offset (a rectification error) and
+            the correction of every stereo match by it.
     """
 
     # features
@@ -224,6 +229,7 @@ class FrontendConfig(Config):
     local_map: LocalMapConfig = field(default_factory=LocalMapConfig)
     # moving objects
     movers: MoverConfig = field(default_factory=MoverConfig)
+    disparity: DisparityConfig = field(default_factory=DisparityConfig)
 
     def __post_init__(self) -> None:
         for name in ("stereo_win", "klt_win"):

@@ -118,6 +118,26 @@ class LandmarkTable:
         self.pos[idx] = (self.pos[idx] * w_old[:, None] + pw * w_new[:, None]) / tot[:, None]
         self.weight[idx] = tot
 
+    def retriangulate(
+        self,
+        meas: FloatArray,
+        has_r: NDArray[np.bool_],
+        world_from_cam: FloatArray,
+        camera: StereoCamera,
+        min_depth: float,
+    ) -> None:
+        """Replace the positions of rows with a valid right match by their triangulation from
+        `meas` (N, 3) (uL, uR, v) px at `world_from_cam`, and restart their fusion weight
+        (after a change of the stereo calibration, earlier triangulations are biased)."""
+        idx = np.flatnonzero(has_r)
+        if idx.size == 0:
+            return
+        pc = camera.triangulate(meas[idx])
+        ok = np.isfinite(pc).all(axis=1) & (pc[:, 2] > min_depth)
+        idx, pc = idx[ok], pc[ok]
+        self.pos[idx] = transform_points(world_from_cam, pc)
+        self.weight[idx] = stereo_weight(meas[idx], camera)
+
     def correct(
         self,
         landmark_positions: Mapping[int, np.ndarray] | tuple[np.ndarray, np.ndarray] | None,

@@ -64,6 +64,8 @@ class FrameResult:
         num_landmarks: active landmarks after this frame.
         num_refound: landmarks of the local map found again at this keyframe (observed under
             their old ids, not new).
+        disparity_offset: px added to every raw disparity of this frame's stereo measurements
+            (the front end's estimate of the rig's rectification error when it measured them).
         moving_objects: the independently moving objects tracked in this frame (their points
             are kept out of the map and the back end).
     """
@@ -90,6 +92,7 @@ class FrameResult:
     segment: int = 0
     num_landmarks: int = 0
     num_refound: int = 0
+    disparity_offset: float = 0.0
     moving_objects: tuple[MovingObject, ...] = ()
 
     @property

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from vslam.frames import StereoFrame
 from vslam.frontend.config import FrontendConfig
 from vslam.frontend.descriptors import OrbDescriber
+from vslam.frontend.disparity import DisparityOffsetEstimator
 from vslam.frontend.ego_guard import guard_ego
 from vslam.frontend.features import detect_features
 from vslam.frontend.keyframes import KeyframePolicy
@@ -37,7 +38,7 @@ from vslam.frontend.movers import MoverDetector, MovingObject
 from vslam.frontend.pose import estimate_pose
 from vslam.frontend.pose_history import PoseHistory
 from vslam.frontend.result import FrameResult, Status
-from vslam.frontend.stereo import match_stereo
+from vslam.frontend.stereo import StereoMatches, match_stereo
 from vslam.frontend.tracking import predict_pixels, track_features
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.resection import refine_pose, stereo_residuals
@@ -99,6 +100,9 @@ class StereoTracker:
         self._kf_num = 0  # active landmarks at the last keyframe
         self._fail_counts = (0, 0)
         self._describer = OrbDescriber()
+        #: Corrects every stereo match by the disparity offset it estimates from keyframes.
+        self.disparity = DisparityOffsetEstimator(camera, self.config.disparity)
+        self._kf_raw: tuple[NDArray[np.int64], FloatArray] | None = None
         self._local_map = MapPoints.empty()
         self._movers = MoverDetector(camera, self.config) if self.config.movers.enabled else None
         #: Localises a frame in the map: (frame index, (N, 3) stereo measurements, (N, 32)
@@ -227,10 +231,58 @@ class StereoTracker:
         self._next_id += n
         return ids
 
-    def _set_keyframe(self, index: int, pose: FloatArray) -> tuple[int, FloatArray | None]:
-        """Make ``index`` the last keyframe; returns (previous index, previous_from_cam)."""
+    def _set_keyframe(
+        self, index: int, pose: FloatArray, ids: NDArray[np.int64], measurements: FloatArray
+    ) -> tuple[int, FloatArray | None]:
+        """Make ``index`` the last keyframe; returns (previous index, previous_from_cam).
+
+        Its stereo observations (ids (K,), corrected (uL, uR, v) (K, 3) px) are kept, raw, for
+        the disparity-offset estimate of the next keyframe.
+        """
+        self._kf_raw = (ids.copy(), self.disparity.raw(measurements))
         self._kf_num = len(self._landmarks)
         return self._poses.set_keyframe(index, pose)
+
+    def _calibrate(self, ids: NDArray[np.int64], meas: FloatArray, pose: FloatArray) -> float:
+        """Refine the disparity offset from the last keyframe and this one, tracked from it.
+
+        Args:
+            ids: (K,) landmarks measured in stereo at this keyframe; meas: (K, 3) corrected
+                (uL, uR, v) px. pose: (4, 4) world_from_cam of this keyframe.
+        Returns:
+            The change of the applied offset, px (0 when it stayed).
+        """
+        if not self.config.disparity.enabled or self._kf_raw is None:
+            return 0.0
+        prev_ids, prev_raw = self._kf_raw
+        common, ia, ib = np.intersect1d(prev_ids, ids, assume_unique=True, return_indices=True)
+        if common.size == 0:
+            return 0.0
+        before = self.disparity.offset
+        a_from_b = invert_se3(self._poses.keyframe_pose) @ pose
+        self.disparity.add_pair(prev_raw[ia], self.disparity.raw(meas[ib]), a_from_b)
+        return self.disparity.offset - before
+
+    def _match_stereo(
+        self, frame: StereoFrame, px: np.ndarray, predicted_disparity: np.ndarray | None = None
+    ) -> StereoMatches:
+        """Stereo matches of left pixels `px`, corrected by the estimated disparity offset."""
+        cfg = self.config
+        if predicted_disparity is None:
+            sm = match_stereo(frame.left, frame.right, px, cfg)
+        else:
+            sm = match_stereo(
+                frame.left,
+                frame.right,
+                px,
+                cfg,
+                predicted_disparity=predicted_disparity - self.disparity.offset,
+                levels=cfg.stereo_levels_tracked,
+                lr_check=cfg.stereo_lr_check_tracked,
+            )
+        if self.disparity.offset == 0.0:
+            return sm
+        return StereoMatches(self.disparity.correct(sm.measurements), sm.valid)
 
     def _not_initialized(self, frame: StereoFrame, timings: dict[str, float]) -> FrameResult:
         """A frame before the map: no pose, nothing kept (the next frame tries to start it)."""
@@ -296,7 +348,7 @@ class StereoTracker:
         if len(feats) == 0:
             return LandmarkTable.empty(), np.zeros((0, 3))
         t = time.perf_counter()
-        sm = match_stereo(frame.left, frame.right, feats.keypoints, cfg)
+        sm = self._match_stereo(frame, feats.keypoints)
         timings["stereo"] += (time.perf_counter() - t) * 1e3
         meas = sm.measurements[sm.valid]
         px = feats.keypoints[sm.valid]
@@ -400,7 +452,7 @@ class StereoTracker:
         self._landmarks = lm.sorted()
         self._prev_img = frame.left.copy()
         self._poses.push(world_from_cam, frame.timestamp)
-        prev_kf, odom = self._set_keyframe(frame.index, world_from_cam)
+        prev_kf, odom = self._set_keyframe(frame.index, world_from_cam, lm.ids, meas)
         logger.info("frame %d: %s with %d landmarks", frame.index, status, len(lm))
         return FrameResult(
             index=frame.index,
@@ -413,6 +465,7 @@ class StereoTracker:
             timings_ms=timings,
             observation_ids=lm.ids.copy(),
             observations=meas,
+            disparity_offset=self.disparity.offset,
             observation_descriptors=desc,
             new_landmark_ids=lm.ids[~refound].copy(),
             new_landmark_positions=lm.pos[~refound].copy(),
@@ -533,13 +586,20 @@ class StereoTracker:
                 meas[~(np.abs(res[:, 1]) < cfg.refine_threshold), 1] = np.nan
                 timings["ransac"] += (time.perf_counter() - t) * 1e3
             has_r = np.isfinite(meas[:, 1])
-            if cfg.landmark_fusion:
+            shift = 0.0 if recovering else self._calibrate(kept.ids[has_r], meas[has_r], pose)
+            if shift:
+                # The offset moved: this keyframe's measurements and the landmarks it measures
+                # in stereo take it now, so the motion from here on has the corrected scale.
+                meas[:, 1] -= shift
+                kept.retriangulate(meas, has_r, pose, cam, cfg.min_landmark_depth)
+            elif cfg.landmark_fusion:
                 kept.fuse(meas, has_r, pose, cam, cfg.min_landmark_depth)
             free = self._movers.free_mask() if self._movers is not None else None
             new_lm, new_meas = self._triangulate_new(frame, pose, kept.px, timings, free)
             new_desc, refound = self._refind(frame, pose, new_lm, new_meas, kept.ids, timings)
             kept_desc = self._describer.compute(frame.left, kept.px)
             result_kwargs = dict(
+                disparity_offset=self.disparity.offset,
                 observation_ids=np.concatenate([kept.ids[has_r], new_lm.ids]),
                 observations=np.concatenate([meas[has_r], new_meas]),
                 observation_descriptors=np.concatenate([kept_desc[has_r], new_desc]),
@@ -556,7 +616,12 @@ class StereoTracker:
         self._lost_count = 0
         self._poses.push(pose, frame.timestamp)
         if is_kf:
-            prev_kf, odom = self._set_keyframe(frame.index, pose)
+            prev_kf, odom = self._set_keyframe(
+                frame.index,
+                pose,
+                result_kwargs["observation_ids"],  # type: ignore[arg-type]
+                result_kwargs["observations"],  # type: ignore[arg-type]
+            )
             result_kwargs["previous_keyframe_index"] = prev_kf
             result_kwargs["previous_keyframe_from_cam"] = odom
         return FrameResult(
@@ -607,16 +672,7 @@ class StereoTracker:
         pc = transform_points(invert_se3(world_from_cam), pos)
         with np.errstate(divide="ignore", invalid="ignore"):
             d0 = np.where(pc[:, 2] > 0, self.camera.fx * self.camera.baseline / pc[:, 2], np.nan)
-        cfg = self.config
-        sm = match_stereo(
-            frame.left,
-            frame.right,
-            px,
-            cfg,
-            predicted_disparity=d0,
-            levels=cfg.stereo_levels_tracked,
-            lr_check=cfg.stereo_lr_check_tracked,
-        )
+        sm = self._match_stereo(frame, px, d0)
         return sm.measurements, sm.valid
 
     # ------------------------------------------------------------------ map interface

@@ -233,6 +233,7 @@ class Pipeline:
             self.tracker.must_relocalize = True
         self._lost_since: int | None = None
         self._movers = MoverReports()
+        self._mapped_offset = 0.0  # disparity offset of the back end's stereo measurements
         self.loops: list[LoopClosed] = []
         self.relocalizations: list[Relocalized] = []
         self._timings: dict[str, float] = {}
@@ -335,6 +336,7 @@ class Pipeline:
         self._kf_obs[result.index] = (result.observation_ids, result.observations)
         self._remember_colors(frame, result)
         t_be = time.perf_counter()
+        self._recalibrate(result.disparity_offset)
         revision = self.mapper.add_keyframe(result, self.tracker.landmark_ids)
         if self.backend is not None:
             self._timings["backend"] = self._timings.get("backend", 0.0) + 1e3 * (
@@ -354,6 +356,14 @@ class Pipeline:
                 time.perf_counter() - t_loop
             )
         self.tracker.set_local_map(self.mapper.local_map(result.index, self.tracker.landmark_ids))
+
+    def _recalibrate(self, offset: float) -> None:
+        """The front end's disparity offset moved: while the map is small, the back end's
+        earlier stereo measurements take the new offset too."""
+        shift, self._mapped_offset = offset - self._mapped_offset, offset
+        window = self.config.frontend.disparity.backfill_keyframes
+        if shift and self.backend is not None and self.backend.num_keyframes <= window:
+            self.backend.shift_disparities(shift)
 
     def _localized_keyframe(self, result: FrameResult) -> None:
         """Localise-only mode: the map does not grow; the tracker searches the map's
