@@ -196,6 +196,8 @@ def test_run_writes_every_output(run_out: Path, seq_dir: Path) -> None:
     assert summary["fps"] > 0
     assert summary["layout"] == "folder" and summary["preset"] == "synthetic"
     assert summary["backend"] is True
+    calibration = summary["stereo_calibration"]  # a rendered rig: exact, nothing to correct
+    assert calibration["enabled"] is True and abs(calibration["disparity_offset_px"]) < 0.2
     rmse = summary["evaluation"]["ate"]["rmse_m"]
     assert 0 <= rmse <= ATE_TOL_M
 

@@ -45,6 +45,7 @@ def build_summary(
 ) -> dict[str, Any]:
     """JSON-ready run summary; ATE/RPE/drift when ground truth (N, 4, 4) is given.
 
+    `stereo_calibration` is the disparity offset the front end estimated and applied (px).
     With the `records` a `RunRecorder` collected during the run, the summary also has `loops`
     (one entry per loop closure), `relocalization` and `moving_objects` (see
     `RunRecorder.summary`).
@@ -58,6 +59,7 @@ def build_summary(
         "uninitialized_frames": [int(i) for i in result.uninitialized_frames],
         "fps": round(float(result.fps), 3),
         "timings_ms_per_frame": {k: round(float(v), 3) for k, v in result.timings_ms.items()},
+        "stereo_calibration": result.stereo_calibration,
     }
     if records is not None:
         summary.update(records.summary())

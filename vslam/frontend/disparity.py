@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -292,6 +293,16 @@ class DisparityOffsetEstimator:
     def num_pairs(self) -> int:
         """Keyframe pairs that gave an estimate so far."""
         return len(self.pairs)
+
+    def record(self) -> dict[str, Any]:
+        """JSON-ready state: enabled, the applied offset and its sigma (px), pairs measured."""
+        sigma = float(self.sigma) if np.isfinite(self.sigma) else None
+        return {
+            "enabled": bool(self.config.enabled),
+            "disparity_offset_px": round(float(self.offset), 4),
+            "sigma_px": None if sigma is None else round(sigma, 4),
+            "pairs": self.num_pairs,
+        }
 
     def history(self) -> NDArray[np.float64]:
         """(P, 3) rows (offset px, points, sigma px) of every pair estimate so far."""

@@ -7,6 +7,7 @@ import logging
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -139,6 +140,8 @@ class PipelineResult:
         uninitialized_frames: indices of the frames before the map started (no pose).
         slam_map: the persistent map (keyframes with descriptors, landmarks, covisibility) with
             the final poses and positions, for saving and reuse; None when not kept.
+        stereo_calibration: the front end's disparity-offset estimate at the end of the run
+            (`DisparityOffsetEstimator.record`).
     """
 
     camera: StereoCamera
@@ -159,6 +162,7 @@ class PipelineResult:
     frame_indices: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     uninitialized_frames: list[int] = field(default_factory=list)
     slam_map: SlamMap | None = field(default=None, repr=False)
+    stereo_calibration: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = len(self.timestamps)
@@ -581,6 +585,7 @@ class Pipeline:
             frame_indices=np.array([r.index - off for r in posed], dtype=np.int64),
             uninitialized_frames=[r.index - off for r in self._frames if r.kf_from_cam is None],
             slam_map=self.mapper.map,
+            stereo_calibration=self.tracker.disparity.record(),
         )
 
 
