@@ -180,6 +180,30 @@ def test_synth_is_deterministic(tmp_path: Path) -> None:
             assert a == (tmp_path / "b" / side / name).read_bytes()
 
 
+def test_synth_kitti00_street(tmp_path: Path, kitti00_gt: Path) -> None:
+    out = tmp_path / "street"
+    args = ("--preset", "kitti00", "--frames", "100:103", "--width", 310, "--height", 94)
+    result = invoke("synth", out, *args)
+    assert result.exit_code == 0, result.output
+    assert "wrote 3 stereo frames (310x94)" in result.stdout
+    seq = open_sequence(out)
+    assert len(seq) == 3 and seq.groundtruth is not None
+    gt = read_kitti(kitti00_gt / "KITTI_00_gt.txt")[100:103]
+    assert np.allclose(seq.groundtruth, gt, atol=1e-6)
+    assert seq.camera.baseline == pytest.approx(0.5372)
+    assert seq.frame(2).left.shape == (94, 310) and seq.frame(2).left.std() > 20
+    # the same street along an explicit poses file, and bad frame ranges
+    poses = tmp_path / "poses.txt"
+    poses.write_text("".join((kitti00_gt / "KITTI_00_gt.txt").read_text().splitlines(True)[:50]))
+    result = invoke("synth", tmp_path / "p", "--poses", poses, "--frames", "48:52")
+    assert_failed(result, "50 poses", "48..51")
+    assert not (tmp_path / "p").exists()
+    assert_failed(invoke("synth", tmp_path / "q", "--frames", "5:x"), "--frames", "5:x")
+    assert_failed(invoke("synth", tmp_path / "q", "--frames", "3:5"), "needs poses")
+    missing = invoke("synth", tmp_path / "q", "--poses", tmp_path / "none.txt")
+    assert_failed(missing, "cannot read the poses")
+
+
 # ----------------------------------------------------------------------------- run
 def test_run_writes_every_output(run_out: Path, seq_dir: Path) -> None:
     for name in OUTPUT_FILES:

@@ -297,15 +297,35 @@ def _associate(est, est_t, gt, gt_t):  # noqa: ANN001, ANN202
     return est[ok], gt[rows[ok]]
 
 
+def _frame_range(text: str | None) -> tuple[int | None, int]:
+    """`--frames` as (number of frames or None, first frame): "N" or "A:B" (frames A .. B-1)."""
+    if text is None:
+        return None, 0
+    try:
+        if ":" in text:
+            a, b = (int(x) for x in text.split(":"))
+            count, first = b - a, a
+        else:
+            count, first = int(text), 0
+    except ValueError:
+        raise fail(f"--frames must be N or A:B (frames A to B-1), got {text!r}") from None
+    if first < 0 or count < 2:
+        raise fail(f"--frames must name at least 2 frames from frame 0 on, got {text!r}")
+    return count, first
+
+
 @app.command()
 def synth(
     out: Annotated[Path, typer.Argument(help="Output folder (vslam folder format).")],
     frames: Annotated[
-        int | None,
-        typer.Option(min=2, help="Number of stereo frames (40; loop: 440; a preset: its own)."),
+        str | None,
+        typer.Option(
+            help="Number of stereo frames N (40; loop: 440; a preset: its own), or A:B for "
+            "frames A to B-1 of the poses (street only)."
+        ),
     ] = None,
-    width: Annotated[int, typer.Option(min=32)] = 320,
-    height: Annotated[int, typer.Option(min=32)] = 240,
+    width: Annotated[int | None, typer.Option(min=32, help="(320; a street: its own)")] = None,
+    height: Annotated[int | None, typer.Option(min=32, help="(240; a street: its own)")] = None,
     turns: Annotated[
         float | None,
         typer.Option(help="Fraction of the circle travelled (0.25), or laps of the loop (1.1)."),
@@ -317,9 +337,14 @@ def synth(
     preset: Annotated[
         str | None,
         typer.Option(
-            help="Start from a render preset: default | loop | movers | mover_crossing "
-            "(its frames and turns unless given)."
+            help="Start from a render preset: default | loop | movers | mover_crossing | kitti00 "
+            "(a street along KITTI 00's ground truth, KITTI camera; its frames and turns unless "
+            "given)."
         ),
+    ] = None,
+    poses: Annotated[
+        Path | None,
+        typer.Option(help="KITTI pose file: render a street along these poses (KITTI camera)."),
     ] = None,
     movers: Annotated[
         int | None, typer.Option(min=0, help="Independently moving textured boxes.")
@@ -329,7 +354,7 @@ def synth(
     seed: Annotated[int, typer.Option()] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing sequence.")] = False,
 ) -> None:
-    """Render a synthetic stereo sequence (textured room, exact ground truth)."""
+    """Render a synthetic stereo sequence (textured room or street, exact ground truth)."""
     setup_logging(False)
     import shutil
 
@@ -337,19 +362,30 @@ def synth(
 
     from vslam.synthetic.movers import mover_tracks, read_coverage
     from vslam.synthetic.render import RenderConfig, write_sequence
+    from vslam.synthetic.render import trajectory as path_of
 
     if trajectory not in (None, "circle", "line", "loop"):
         raise fail(f"--trajectory must be circle, line or loop, got {trajectory!r}")
+    count, first = _frame_range(frames)
     try:
         if preset is not None:
             base = RenderConfig.preset(preset)
+        elif poses is not None:
+            base = RenderConfig.preset("kitti00")
         elif trajectory == "loop":
             base = RenderConfig.preset("loop")
         else:
             base = RenderConfig(turns=0.25, num_frames=40)
+        if poses is not None:
+            if base.scene != "street":
+                raise fail(f"--poses needs a street preset, not {preset!r}")
+            base = base.with_(poses_file=str(poses))
+        if first and base.scene != "street":
+            raise fail("--frames A:B needs poses to pick frames from (--preset kitti00)")
         changes: dict[str, object] = {"noise_sigma": noise, "seed": seed}
         for name, value in (
-            ("num_frames", frames),
+            ("num_frames", count),
+            ("first_frame", first if first else None),
             ("turns", turns),
             ("trajectory", trajectory),
             ("movers", movers),
@@ -357,11 +393,20 @@ def synth(
         ):
             if value is not None:
                 changes[name] = value
-        config = base.with_(**changes).resized(width, height)
+        config = base.with_(**changes)
+        if base.scene != "street":
+            config = config.resized(width or 320, height or 240)
+        elif width is not None or height is not None:
+            config = config.resized(width or config.width, height or config.height)
+        try:
+            path_of(config)  # reads and checks the poses file before anything is written
+        except (OSError, ValueError) as exc:
+            if isinstance(exc, ConfigError):
+                raise
+            raise fail(f"cannot read the poses: {exc}") from None
         mover_tracks(config)  # movers that cannot be placed are refused before any writing
     except ConfigError as exc:
         raise fail(str(exc)) from None
-    frames = config.num_frames
     if out.exists() and not out.is_dir():
         raise fail(f"{out} exists and is not a folder")
     if out.exists() and any(out.iterdir()):
@@ -369,7 +414,9 @@ def synth(
             raise fail(f"{out} exists and is not empty; pass --overwrite to replace it")
         shutil.rmtree(out)
     write_sequence(config, out, progress=True)
-    typer.echo(f"wrote {frames} stereo frames ({width}x{height}) to {out}/")
+    typer.echo(
+        f"wrote {config.num_frames} stereo frames ({config.width}x{config.height}) to {out}/"
+    )
     if config.movers:
         share = read_coverage(out)
         typer.echo(

@@ -65,10 +65,7 @@ def rasterise(
     T = np.asarray(world_from_cam, dtype=np.float64)
     R, c = T[:3, :3], T[:3, 3]
     best = np.zeros((H, W), np.float32)
-    image = np.zeros((H, W), np.float32) if with_image else None
-    tau = scene.texel_size
-    # texel (level 0) -> plane metres, pixel-centre convention
-    M = np.array([[tau, 0.0, 0.5 * tau], [0.0, tau, 0.5 * tau], [0.0, 0.0, 1.0]])
+    image = np.full((H, W), scene.background, np.float32) if with_image else None
     us = np.arange(W, dtype=np.float64)
     vs = np.arange(H, dtype=np.float64)
     if labels is not None:
@@ -112,6 +109,9 @@ def rasterise(
         sel = idep > best_roi
 
         # homography: texture level-0 texel -> image pixel, then image ROI pixel -> texel
+        # texel (level 0) -> plane metres, pixel-centre convention
+        tau = scene.texel_size if q.texel_size is None else q.texel_size
+        M = np.array([[tau, 0.0, 0.5 * tau], [0.0, tau, 0.5 * tau], [0.0, 0.0, 1.0]])
         H_tex_to_img = (
             K @ np.column_stack([R.T @ q.axis_s, R.T @ q.axis_t, R.T @ (q.origin - c)]) @ M
         )
@@ -121,9 +121,9 @@ def rasterise(
 
         if q.bounded:
             th, tw = q.pyramid[0].shape
-            ones = np.full((th, tw), 255, np.uint8)
+            cover = np.full((th, tw), 255, np.uint8) if q.mask is None else q.mask
             inside = cv2.warpPerspective(
-                ones,
+                cover,
                 H_roi_to_tex,
                 (w_roi, h_roi),
                 flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,

@@ -1,7 +1,8 @@
 """Rendered synthetic stereo image sequences with exact ground truth.
 
 The public entry points: render images, depth maps and stereo frames of the textured room
-(`vslam.synthetic.room`, rasterised by `vslam.synthetic.raster`) along the camera path of a
+(`vslam.synthetic.room`) or street (`vslam.synthetic.street`), rasterised by
+`vslam.synthetic.raster`, along the camera path of a
 `RenderConfig` (`vslam.synthetic.rig`), with a mild Gaussian "optics" blur and seeded Gaussian
 sensor noise applied last, and write a whole sequence in the project's folder format.
 """
@@ -26,7 +27,8 @@ from vslam.geometry.se3 import quat_xyzw_from_matrix
 from vslam.synthetic.movers import LABELS_DIR, mover_quads, mover_tracks, write_movers
 from vslam.synthetic.raster import rasterise
 from vslam.synthetic.rig import RenderConfig, right_camera_pose, stereo_camera, trajectory
-from vslam.synthetic.room import build_scene
+from vslam.synthetic.room import TexturedScene, build_scene
+from vslam.synthetic.street import street_scene
 from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
@@ -60,6 +62,17 @@ def _finish(
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
 
 
+def _scene(config: RenderConfig, world_from_cam: np.ndarray) -> TexturedScene:
+    """The quads to rasterise for one camera pose: the whole room, or the street in view."""
+    if config.scene == "street":
+        assert config.poses_file is not None
+        cam = stereo_camera(config).left
+        return street_scene(
+            config.poses_file, config.camera_height, config.seed, cam, world_from_cam
+        )
+    return build_scene(config)
+
+
 def render_image(
     config: RenderConfig,
     world_from_cam: np.ndarray,
@@ -74,7 +87,7 @@ def render_image(
         frame_index: the frame whose movers are drawn (none without movers).
     """
     image, _ = rasterise(
-        build_scene(config),
+        _scene(config, world_from_cam),
         stereo_camera(config).left,
         world_from_cam,
         dynamic=mover_quads(config, frame_index),
@@ -89,7 +102,7 @@ def render_depth(
     """Exact z-depth (H, W) float64, metres, at every pixel centre (inf where nothing is hit),
     movers of frame `frame_index` included."""
     _, inv = rasterise(
-        build_scene(config),
+        _scene(config, world_from_cam),
         stereo_camera(config).left,
         world_from_cam,
         with_image=False,
@@ -113,7 +126,7 @@ def render_labels(config: RenderConfig, index: int, side: int = 0) -> NDArray[np
     T = poses[index] if side == 0 else right_camera_pose(poses[index], config.baseline)
     labels = np.zeros((config.height, config.width), np.int32)
     rasterise(
-        build_scene(config),
+        _scene(config, T),
         stereo_camera(config).left,
         T,
         with_image=False,
@@ -132,13 +145,12 @@ def render_stereo_pair(
 ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
     """(left, right) (H, W) uint8 images for a left-camera pose; noise seeded by frame_index,
     which also says where the movers are."""
-    scene = build_scene(config)
     cam = stereo_camera(config).left
     T1 = right_camera_pose(world_from_cam0, config.baseline)
     dynamic = mover_quads(config, frame_index)
     images = []
     for side, T in enumerate((world_from_cam0, T1)):
-        img, _ = rasterise(scene, cam, T, dynamic=dynamic)
+        img, _ = rasterise(_scene(config, T), cam, T, dynamic=dynamic)
         assert img is not None
         images.append(_finish(img, config, _noise_rng(config, frame_index, side)))
     return images[0], images[1]
@@ -166,17 +178,22 @@ def _readme(config: RenderConfig) -> str:
     fields = "\n".join(
         f"- `{f.name}`: {getattr(config, f.name)!r}" for f in dataclasses.fields(config)
     )
+    scene = (
+        "a textured street (ground, buildings, far blocks, parked cars) around the poses of "
+        f"{config.poses_file}, in that file's world (y down)"
+        if config.scene == "street"
+        else "textured room with pillars, optionally a central block, world z up"
+    )
     return (
         "# Synthetic stereo sequence\n\n"
-        "Rendered by `vslam.synthetic.render.write_sequence` (textured room with pillars, "
-        "optionally a central block, "
+        f"Rendered by `vslam.synthetic.render.write_sequence` ({scene}; "
         "homography-based ray casting with trilinear mip-mapping, Gaussian optics blur and "
         "seeded Gaussian sensor noise). Images are rectified and undistorted; ground truth is "
         "exact.\n\n"
         "Files: `calib.yaml` (fx, fy, cx, cy in pixels, baseline in metres, width, height, "
         "rate_hz), `left/`, `right/` (lossless 8-bit PNG, `%06d.png`), `times.txt` (seconds, one "
         "per line), `groundtruth.txt` (TUM format `t tx ty tz qx qy qz qw`, pose "
-        "world_from_cam0 of the left camera, OpenCV camera axes, world z up). The right camera "
+        "world_from_cam0 of the left camera, OpenCV camera axes). The right camera "
         "is the left one translated by +baseline along its own x axis.\n\n"
         + (
             "Movers (independently moving textured boxes): `movers.json` (per frame, per "

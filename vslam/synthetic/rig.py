@@ -11,15 +11,18 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from vslam.config import Config, ConfigError, lookup_preset
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.se3 import look_at, make_se3
+from vslam.synthetic.scenes import load_kitti_poses
 from vslam.types import FloatArray
 
 __all__ = [
+    "KITTI00_POSES",
     "MOVER_FIELDS",
     "PRESETS",
     "RenderConfig",
@@ -32,7 +35,12 @@ __all__ = [
     "trajectory",
 ]
 
-TRAJECTORIES = ("circle", "line", "loop")
+TRAJECTORIES = ("circle", "line", "loop", "poses")
+SCENES = ("room", "street")
+#: KITTI odometry sequence 00 ground truth in the shared data folder next to the repository.
+KITTI00_POSES = str(
+    Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti00_gt" / "KITTI_00_gt.txt"
+)
 MOVER_LAYOUTS = ("random", "crossing")
 #: The fields that only shape the movers (the static scene ignores them).
 MOVER_FIELDS = (
@@ -62,7 +70,8 @@ class RenderConfig(Config):
             turned `heading_offset_deg` to the left) or "loop" (counter-clockwise laps of a
             rounded rectangle `loop_size` about the room centre, starting mid-way along its -y
             side, camera facing the direction of travel turned `heading_offset_deg` to the left,
-            i.e. toward the inside).
+            i.e. toward the inside) or "poses" (rows `first_frame` .. `first_frame +
+            num_frames - 1` of `poses_file`, exactly; only with the street scene).
         radius: circle radius, metres.
         turns: how much of the circle (or laps of the loop) the sequence covers (1 = once
             around, frames spaced by turns * 360 / num_frames degrees; e.g. 0.25 for a slower
@@ -93,6 +102,13 @@ class RenderConfig(Config):
         mover_layout: "random" (each mover crosses the view at a seeded frame, point and
             heading) or "crossing" (mover k crosses the optical axis square-on at frame
             (k + 1) * num_frames / (movers + 1), moving to the camera's left).
+        scene: "room" (the textured room above) or "street" (`vslam.synthetic.street`: ground,
+            buildings, far blocks and parked cars around every pose of `poses_file`, in that
+            file's world, whose y axis points down; `camera_height` is the path's height above
+            the ground; the room fields are unused).
+        poses_file: KITTI pose file (row-major 3x4 world_from_cam0 per line) of the "poses"
+            trajectory.
+        first_frame: the row of `poses_file` that is frame 0 of the sequence.
     """
 
     width: int = 640
@@ -128,6 +144,9 @@ class RenderConfig(Config):
     mover_distance: float = 2.0
     mover_yaw_rate_deg: float = 0.0
     mover_layout: str = "random"
+    scene: str = "room"
+    poses_file: str | None = None
+    first_frame: int = 0
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
@@ -159,6 +178,14 @@ class RenderConfig(Config):
             raise ConfigError(f"turns must be positive, got {self.turns}")
         if self.texel_size <= 0 or self.noise_sigma < 0 or self.blur_sigma < 0:
             raise ConfigError("texel_size must be positive, noise_sigma and blur_sigma >= 0")
+        if self.scene not in SCENES:
+            raise ConfigError(f"scene must be one of {', '.join(SCENES)}, got {self.scene!r}")
+        if (self.scene == "street") != (self.trajectory == "poses"):
+            raise ConfigError('the "street" scene goes with the "poses" trajectory, and only it')
+        if self.trajectory == "poses" and not self.poses_file:
+            raise ConfigError('the "poses" trajectory needs a poses_file')
+        if self.first_frame < 0:
+            raise ConfigError(f"first_frame must be >= 0, got {self.first_frame}")
         self._check_movers()
 
     def _check_movers(self) -> None:
@@ -182,7 +209,7 @@ class RenderConfig(Config):
     @classmethod
     def preset(cls, name: str) -> RenderConfig:
         """The named preset: a key of :data:`PRESETS` ("default", "loop", "movers",
-        "mover_crossing")."""
+        "mover_crossing", "kitti00")."""
         return lookup_preset(PRESETS, name, "render")
 
     @property
@@ -228,14 +255,36 @@ def _mover_crossing_preset() -> RenderConfig:
     )
 
 
+def _kitti00_preset() -> RenderConfig:
+    """KITTI odometry 00, frames 0-600 (about 390 m with four turns of about 90 degrees), with
+    its left camera, baseline and frame rate, through a rendered street."""
+    return RenderConfig(
+        width=1241,
+        height=376,
+        fx=718.856,
+        fy=718.856,
+        cx=607.1928,
+        cy=185.2157,
+        baseline=0.5372,
+        num_frames=601,
+        rate_hz=10.0,
+        trajectory="poses",
+        scene="street",
+        poses_file=KITTI00_POSES,
+        camera_height=1.65,
+    )
+
+
 #: Named render presets: "default" (the circle in the 10 m room), "loop" (a closed loop),
-#: "movers" (the circle with movers covering up to about 30 % of the image) and
-#: "mover_crossing" (the circle with one mover filling about half the image for about 10 frames).
+#: "movers" (the circle with movers covering up to about 30 % of the image),
+#: "mover_crossing" (the circle with one mover filling about half the image for about 10 frames)
+#: and "kitti00" (a street along KITTI 00's ground truth).
 PRESETS: dict[str, Callable[[], RenderConfig]] = {
     "default": RenderConfig,
     "loop": _loop_preset,
     "movers": _movers_preset,
     "mover_crossing": _mover_crossing_preset,
+    "kitti00": _kitti00_preset,
 }
 
 
@@ -352,12 +401,26 @@ def poses_at(config: RenderConfig, phase: FloatArray) -> FloatArray:
 def trajectory(config: RenderConfig) -> tuple[FloatArray, FloatArray]:
     """Timestamps and true poses of the left camera.
 
+    Raises:
+        ConfigError: the poses file has too few rows for the frames asked for.
+        OSError, ValueError: the poses file cannot be read.
+
     Returns:
         timestamps: (N,) float64 seconds, i / rate_hz.
         world_from_cam0: (N, 4, 4) float64.
     """
     n = config.num_frames
     timestamps = np.arange(n, dtype=np.float64) / config.rate_hz
+    if config.trajectory == "poses":
+        assert config.poses_file is not None
+        poses = load_kitti_poses(config.poses_file)
+        first = config.first_frame
+        if first + n > len(poses):
+            raise ConfigError(
+                f"{config.poses_file} has {len(poses)} poses; frames {first}..{first + n - 1} "
+                "were asked for"
+            )
+        return timestamps, poses[first : first + n]
     if config.trajectory in ("circle", "loop"):
         phase = np.arange(n, dtype=np.float64) / n  # a full turn never repeats frame 0
     else:

@@ -23,7 +23,7 @@ from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Quad", "TexturedScene", "build_scene"]
+__all__ = ["Quad", "TexturedScene", "build_scene", "make_texture", "texture_pyramid"]
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,9 @@ class Quad:
     Seen from the front, axis_s points right and axis_t down in the image (like image x, y), so
     the normal axis_s x axis_t points away from the viewer; back faces are culled.
     `bounded` False means the quad may be treated as an infinite plane (room walls: from inside a
-    convex room the nearest plane hit is always on the real wall).
+    convex room the nearest plane hit is always on the real wall). `texel_size` (metres per
+    level-0 texel) overrides the scene's for this quad, and `mask` (uint8, the shape of the
+    level-0 texture, 0 outside) cuts a bounded quad to a shape, e.g. a triangle.
     """
 
     origin: FloatArray
@@ -43,6 +45,8 @@ class Quad:
     size_t: float
     pyramid: tuple[NDArray[np.uint8], ...]
     bounded: bool
+    texel_size: float | None = None
+    mask: NDArray[np.uint8] | None = None
 
     @property
     def normal(self) -> FloatArray:
@@ -51,11 +55,13 @@ class Quad:
 
 @dataclass(frozen=True)
 class TexturedScene:
-    """The quads of the room, its pillars and its block; texel_size is metres per level-0 texel."""
+    """The quads of the room, its pillars and its block; texel_size is metres per level-0 texel,
+    background the grey level where no quad is hit."""
 
     quads: tuple[Quad, ...]
     texel_size: float
     pillars: FloatArray  # (P, 4): centre x, centre y, half size x, half size y
+    background: float = 0.0
 
 
 def _noise_octaves(rng: np.random.Generator, h: int, w: int, cells: list[int]) -> np.ndarray:
@@ -72,7 +78,7 @@ def _noise_octaves(rng: np.random.Generator, h: int, w: int, cells: list[int]) -
     return out
 
 
-def _make_texture(rng: np.random.Generator, h: int, w: int, texel_size: float) -> np.ndarray:
+def make_texture(rng: np.random.Generator, h: int, w: int, texel_size: float) -> np.ndarray:
     """(h, w) uint8 corner-rich, aperiodic texture for a surface of h x w texels."""
     px_per_m = 1.0 / texel_size
     base = 128.0 + 22.0 * _noise_octaves(rng, h, w, [max(2, int(c * px_per_m)) for c in (0.8, 0.2)])
@@ -128,7 +134,7 @@ def _make_texture(rng: np.random.Generator, h: int, w: int, texel_size: float) -
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
-def _pyramid(tex: np.ndarray) -> tuple[NDArray[np.uint8], ...]:
+def texture_pyramid(tex: np.ndarray) -> tuple[NDArray[np.uint8], ...]:
     """Mip-map levels by cv2.pyrDown: level-k texel i has its centre at level-0 coordinate i*2^k."""
     levels = [tex]
     while min(levels[-1].shape) >= 16 and len(levels) < 9:
@@ -165,14 +171,14 @@ def _textured_quad(
 ) -> Quad:
     w = max(2, math.ceil(size_s / texel_size))
     h = max(2, math.ceil(size_t / texel_size))
-    tex = _make_texture(rng, h, w, texel_size)
+    tex = make_texture(rng, h, w, texel_size)
     return Quad(
         np.asarray(origin, np.float64),
         np.asarray(axis_s, np.float64),
         np.asarray(axis_t, np.float64),
         float(size_s),
         float(size_t),
-        _pyramid(tex),
+        texture_pyramid(tex),
         bounded,
     )
 
