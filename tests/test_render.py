@@ -174,28 +174,38 @@ def test_pillars_are_visible_and_occlude() -> None:
     assert max(occluded) > 0.05
 
 
+def stereo_disparity_errors(
+    cfg: RenderConfig, world_from_cam0: np.ndarray, left: np.ndarray, right: np.ndarray
+) -> list[float]:
+    """Pixels between the right-image match of textured left pixels (template matching along
+    the row) and where the rendered depth puts them, for the pixels seen by both cameras."""
+    r, search = 6, 6
+    depth = render_depth(cfg, world_from_cam0)
+    depth_r = render_depth(cfg, right_camera_pose(world_from_cam0, cfg.baseline))
+    errors = []
+    for u, v in _strong_pixels(left, depth, margin=r + search + 2):
+        disp = cfg.fx * cfg.baseline / depth[v, u]
+        ur = u - disp
+        x0 = int(np.floor(ur)) - search
+        if x0 - r < 0 or x0 + 2 * search + r + 1 >= cfg.width:
+            continue
+        if abs(depth_r[v, int(round(ur))] - depth[v, u]) > 0.02 * depth[v, u]:
+            continue  # occluded in the right view
+        tmpl = left[v - r : v + r + 1, u - r : u + r + 1]
+        strip = right[v - r : v + r + 1, x0 - r : x0 + 2 * search + r + 1]
+        scores = cv2.matchTemplate(strip, tmpl, cv2.TM_CCOEFF_NORMED)[0]
+        k = int(np.argmax(scores))
+        errors.append(x0 + _subpixel_peak(scores, k) - ur)
+    return errors
+
+
 def test_stereo_disparity_matches_depth() -> None:
     cfg = MEDIUM
     _, poses = trajectory(cfg)
-    r, search = 6, 6
     errors = []
     for i in (0, 40, 80):
         left, right = render_frame(cfg, i)
-        depth = render_depth(cfg, poses[i])
-        depth_r = render_depth(cfg, right_camera_pose(poses[i], cfg.baseline))
-        for u, v in _strong_pixels(left, depth, margin=r + search + 2):
-            disp = cfg.fx * cfg.baseline / depth[v, u]
-            ur = u - disp
-            x0 = int(np.floor(ur)) - search
-            if x0 - r < 0 or x0 + 2 * search + r + 1 >= cfg.width:
-                continue
-            if abs(depth_r[v, int(round(ur))] - depth[v, u]) > 0.02 * depth[v, u]:
-                continue  # occluded in the right view
-            tmpl = left[v - r : v + r + 1, u - r : u + r + 1]
-            strip = right[v - r : v + r + 1, x0 - r : x0 + 2 * search + r + 1]
-            scores = cv2.matchTemplate(strip, tmpl, cv2.TM_CCOEFF_NORMED)[0]
-            k = int(np.argmax(scores))
-            errors.append(x0 + _subpixel_peak(scores, k) - ur)
+        errors.extend(stereo_disparity_errors(cfg, poses[i], left, right))
     errors = np.abs(np.array(errors))
     assert errors.size >= 100
     assert np.mean(errors < 0.5) > 0.9, np.percentile(errors, [50, 90])

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
-from test_render import _strong_pixels, _subpixel_peak
+from test_render import stereo_disparity_errors
 
 from vslam.config import ConfigError
 from vslam.synthetic.render import (
@@ -16,7 +16,6 @@ from vslam.synthetic.render import (
     cached_sequence,
     render_depth,
     render_frame,
-    right_camera_pose,
     stereo_camera,
     trajectory,
 )
@@ -99,32 +98,18 @@ def test_nothing_but_the_ground_comes_near_the_path(poses_file: str) -> None:
 
 
 def test_street_depth_agrees_with_stereo_and_has_far_points(poses_file: str) -> None:
-    cfg = HALF
-    _, poses = trajectory(cfg.with_(num_frames=300))
-    r, search = 6, 6
+    cfg = HALF.with_(num_frames=300)
+    _, poses = trajectory(cfg)
     errors, depths = [], []
     for i in (0, 1, 250):  # a straight, the next frame, a turn
-        left, right = render_frame(cfg.with_(num_frames=300), i)
+        left, right = render_frame(cfg, i)
         assert 40 < left.mean() < 220 and left.std() > 30
         depth = render_depth(cfg, poses[i])
-        depth_r = render_depth(cfg, right_camera_pose(poses[i], cfg.baseline))
         horizon_45m = int(cfg.principal_point[1] + cfg.fy * cfg.camera_height / 45.0)
         assert np.isfinite(depth[horizon_45m:]).all()  # ground, no cracks, up to 45 m ahead
         corners = cv2.goodFeaturesToTrack(left, 1000, 0.01, 5).reshape(-1, 2).astype(int)
         depths.extend(depth[corners[:, 1], corners[:, 0]])
-        for u, v in _strong_pixels(left, depth, margin=r + search + 2):
-            disp = cfg.fx * cfg.baseline / depth[v, u]
-            ur = u - disp
-            x0 = int(np.floor(ur)) - search
-            if x0 - r < 0 or x0 + 2 * search + r + 1 >= cfg.width:
-                continue
-            if abs(depth_r[v, int(round(ur))] - depth[v, u]) > 0.02 * depth[v, u]:
-                continue  # occluded in the right view
-            tmpl = left[v - r : v + r + 1, u - r : u + r + 1]
-            strip = right[v - r : v + r + 1, x0 - r : x0 + 2 * search + r + 1]
-            scores = cv2.matchTemplate(strip, tmpl, cv2.TM_CCOEFF_NORMED)[0]
-            k = int(np.argmax(scores))
-            errors.append(x0 + _subpixel_peak(scores, k) - ur)
+        errors.extend(stereo_disparity_errors(cfg, poses[i], left, right))
     errors = np.abs(np.array(errors))
     assert errors.size >= 200
     assert np.mean(errors < 0.5) > 0.9, np.percentile(errors, [50, 90])
