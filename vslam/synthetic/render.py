@@ -291,14 +291,20 @@ def write_sequence(config: RenderConfig, out_dir: Path, progress: bool = False) 
 def cached_sequence(config: RenderConfig, cache_dir: Path, progress: bool = False) -> Path:
     """The folder-format sequence of `config` under `cache_dir`, rendered only the first time.
 
-    The folder is `cache_dir / "<trajectory>-<digest>"`, the digest hashing the whole config. A
-    sequence is rendered into a temporary sibling folder and renamed into place when complete,
-    so an interrupted render is never reused.
+    The folder is `cache_dir / "<trajectory>-<digest>"`, the digest hashing every field that
+    differs from its default, so a field added later (at its default) keeps existing caches
+    valid. A sequence is rendered into a temporary sibling folder and renamed into place when
+    complete, so an interrupted render is never reused.
 
     Returns:
         The sequence folder.
     """
-    digest = hashlib.sha256(repr(config).encode()).hexdigest()[:12]
+    changed = [
+        (f.name, getattr(config, f.name))
+        for f in dataclasses.fields(config)
+        if getattr(config, f.name) != f.default
+    ]
+    digest = hashlib.sha256(repr(changed).encode()).hexdigest()[:12]
     cache_dir = Path(cache_dir)
     out = cache_dir / f"{config.trajectory}-{digest}"
     if out.is_dir():
