@@ -1,4 +1,5 @@
-"""Trajectory evaluation: Umeyama alignment, ATE, RPE, KITTI segment drift, endpoint drift."""
+"""Trajectory evaluation: Umeyama alignment, ATE, RPE, KITTI segment drift, endpoint drift, and
+the shape agreement with an SfM reconstruction (for clips without ground truth)."""
 
 from vslam.eval.align import (
     ALIGN_MODES,
@@ -20,6 +21,12 @@ from vslam.eval.metrics import (
     path_length,
     rpe,
 )
+from vslam.eval.sfm_agreement import (
+    SfmAgreement,
+    read_sfm_centres,
+    sfm_agreement,
+    trajectory_agreement,
+)
 
 __all__ = [
     "ALIGN_MODES",
@@ -29,6 +36,7 @@ __all__ = [
     "KittiDriftResult",
     "KittiLengthStats",
     "RpeResult",
+    "SfmAgreement",
     "align_trajectory",
     "ate",
     "check_trajectory_pair",
@@ -36,6 +44,9 @@ __all__ = [
     "evaluate",
     "kitti_drift",
     "path_length",
+    "read_sfm_centres",
     "rpe",
+    "sfm_agreement",
+    "trajectory_agreement",
     "umeyama",
 ]
