@@ -262,6 +262,10 @@ def test_bad_input(synthetic_frame: Path, tmp_path: Path) -> None:
         run_sfm(one, tmp_path / "out", matching="random")  # type: ignore[arg-type]
     with pytest.raises(SfmError, match="camera model"):
         run_sfm(one, tmp_path / "out", camera_model="FISHEYE_9000")
+    with pytest.raises(SfmError, match="init_max_forward_motion must be in"):
+        run_sfm(one, tmp_path / "out", init_max_forward_motion=1.5)
+    with pytest.raises(SfmError, match="init_min_tri_angle_deg in"):
+        run_sfm(one, tmp_path / "out", init_min_tri_angle_deg=0.0)
     res = invoke("sfm", one, "--out", tmp_path / "o", "--matching", "random")
     assert res.exit_code == 2 and "error:" in res.stderr
     res = invoke("sfm", one, "--out", tmp_path / "o", "--no-progress")

@@ -193,6 +193,8 @@ def run_sfm(
     max_image_size: int = 1600,
     max_num_features: int = 8192,
     sequential_overlap: int = 10,
+    init_max_forward_motion: float = 0.95,
+    init_min_tri_angle_deg: float = 16.0,
     num_threads: int = -1,
     seed: int = 0,
     model_format: Literal["binary", "text", "both"] = "binary",
@@ -217,6 +219,11 @@ def run_sfm(
         max_image_size: images are downscaled so their longer side is at most this (px) for
             feature extraction (keypoints are reported at full resolution).
         max_num_features: SIFT features per image.
+        init_max_forward_motion, init_min_tri_angle_deg: the incremental mapper's tests of its
+            first image pair (COLMAP's defaults): the largest forward component of their unit
+            baseline, and the smallest median triangulation angle (degrees; halved twice when
+            no pair passes). A car driving straight needs 1.0 and a few degrees: every pair of
+            its images moves forward.
         num_threads: threads for pycolmap (-1: all cores).
         seed: random seed for pycolmap's RANSAC and mapping (repeatable runs).
         model_format: COLMAP model files to write: "binary", "text" or "both".
@@ -227,7 +234,8 @@ def run_sfm(
         `total_images`, `unregistered_images`, `mean_reprojection_error_px`, counts, camera,
         timings (s) and the files written.
     Raises:
-        SfmError: missing folder, fewer than 2 images, unknown matching or camera model.
+        SfmError: missing folder, fewer than 2 images, unknown matching or camera model, an
+            initial-pair test out of range.
     """
     t_start = time.perf_counter()
     if matching not in MATCHING_MODES:
@@ -238,6 +246,11 @@ def run_sfm(
         raise SfmError(f"camera_mode must be one of {list(CAMERA_MODES)}, got {camera_mode!r}")
     if model_format not in ("binary", "text", "both"):
         raise SfmError(f"model_format must be binary, text or both, got {model_format!r}")
+    if not 0.0 < init_max_forward_motion <= 1.0 or not 0.0 < init_min_tri_angle_deg < 90.0:
+        raise SfmError(
+            "init_max_forward_motion must be in (0, 1] and init_min_tri_angle_deg in (0, 90), "
+            f"got {init_max_forward_motion!r} and {init_min_tri_angle_deg!r}"
+        )
     root = Path(images_dir)
     names = list_images(root)
     if len(names) < 2:
@@ -253,6 +266,8 @@ def run_sfm(
         "max_image_size": max_image_size,
         "max_num_features": max_num_features,
         "sequential_overlap": sequential_overlap,
+        "init_max_forward_motion": init_max_forward_motion,
+        "init_min_tri_angle_deg": init_min_tri_angle_deg,
         "num_threads": num_threads,
         "seed": seed,
     }
@@ -421,6 +436,8 @@ def _map(
     opts.random_seed = int(options["seed"])
     opts.mapper.random_seed = int(options["seed"])
     opts.triangulation.random_seed = int(options["seed"])
+    opts.mapper.init_max_forward_motion = float(options["init_max_forward_motion"])
+    opts.mapper.init_min_tri_angle = float(options["init_min_tri_angle_deg"])
     registered = [0]
 
     def on_initial_pair() -> None:
