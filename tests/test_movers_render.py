@@ -94,6 +94,8 @@ def test_config_refuses_bad_movers() -> None:
     for changes, fragment in cases:
         with pytest.raises(ConfigError, match=fragment):
             RenderConfig(**changes)
+    with pytest.raises(ConfigError, match="room scene only"):
+        RenderConfig.preset("kitti00").with_(movers=1)
     # valid fields, but no room for the movers: refused when they are placed
     with pytest.raises(ConfigError, match="cross the view"):
         mover_tracks(CROSSING.with_(mover_distance=4.5))

@@ -91,7 +91,8 @@ class RenderConfig(Config):
         blur_sigma: Gaussian optics blur, pixels (0 disables).
         noise_sigma: additive Gaussian sensor noise, grey levels (0 disables).
         seed: seeds textures, pillar placement, movers and noise.
-        movers: number of independently moving textured boxes (`vslam.synthetic.movers`).
+        movers: number of independently moving textured boxes (`vslam.synthetic.movers`;
+            room scene only).
         mover_speed: speed of every mover, m/s.
         mover_size: nominal (length, width, height) of a mover box, metres; "random" movers
             scale each axis by a seeded factor in [0.75, 1.25], "crossing" ones use it as is.
@@ -191,6 +192,8 @@ class RenderConfig(Config):
     def _check_movers(self) -> None:
         if not 0 <= self.movers <= 255:
             raise ConfigError(f"movers must be in 0..255, got {self.movers}")
+        if self.movers and self.scene != "room":
+            raise ConfigError(f"movers are placed in the room scene only, not in {self.scene!r}")
         if self.mover_speed <= 0 or self.mover_yaw_rate_deg < 0:
             raise ConfigError("mover_speed must be positive and mover_yaw_rate_deg >= 0")
         if min(self.mover_size) <= 0 or self.mover_size[2] >= self.room_size[2]:
