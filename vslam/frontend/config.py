@@ -53,7 +53,7 @@ class MoverConfig(Config):
     min_points: int = 6
     sample_radius: float = 2.0
     cluster_link: float = 1.0
-    ransac_iterations: int = 60
+    ransac_iterations: int = 40
     max_new_objects: int = 6
     track_radius: float = 2.0
     max_missed: int = 5

@@ -18,6 +18,9 @@ from scipy.spatial import cKDTree
 from vslam.geometry.camera import StereoCamera
 from vslam.types import FloatArray
 
+#: Points a RANSAC hypothesis is scored on at most.
+SCORE_POINTS = 200
+
 __all__ = [
     "apply_motion",
     "cluster_points",
@@ -68,7 +71,18 @@ def rotate_covariance(rotation: FloatArray, cov: FloatArray) -> FloatArray:
 
 def mahalanobis2(residual: FloatArray, cov_inv: FloatArray) -> FloatArray:
     """Squared Mahalanobis norm r^T C^-1 r of residuals (..., N, 3) with (N, 3, 3) inverses."""
-    return np.einsum("...ni,nij,...nj->...n", residual, cov_inv, residual)
+    # The symmetric quadratic form spelled out: elementwise work, far faster than a batched
+    # 3x3 product over (hypotheses x points).
+    x, y, z = residual[..., 0], residual[..., 1], residual[..., 2]
+    c = cov_inv
+    return (
+        c[:, 0, 0] * x * x
+        + c[:, 1, 1] * y * y
+        + c[:, 2, 2] * z * z
+        + (c[:, 0, 1] + c[:, 1, 0]) * x * y
+        + (c[:, 0, 2] + c[:, 2, 0]) * x * z
+        + (c[:, 1, 2] + c[:, 2, 1]) * y * z
+    )
 
 
 def apply_motion(motion: FloatArray, points: FloatArray) -> FloatArray:
@@ -133,9 +147,9 @@ def refine_rigid(
         J[:, 1, 0], J[:, 1, 2] = p[:, 2], -p[:, 0]
         J[:, 2, 0], J[:, 2, 1] = -p[:, 1], p[:, 0]
         J[:, :, 3:] = -np.eye(3)
-        JtW = np.einsum("nji,njk->nik", J, cov_inv)
-        H = np.einsum("nik,nkj->ij", JtW, J)
-        g = np.einsum("nik,nk->i", JtW, r)
+        JtW = np.swapaxes(J, 1, 2) @ cov_inv  # (N, 6, 3)
+        H = (JtW @ J).sum(axis=0)
+        g = (JtW @ r[:, :, None]).sum(axis=0)[:, 0]
         try:
             delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
@@ -219,17 +233,18 @@ def motion_ransac(
     neigh = tree.query_ball_point(dst[seeds], r=sample_radius)
     samples = []
     for s, nb in zip(seeds.tolist(), neigh, strict=True):
-        others = [j for j in nb if j != s]
-        if len(others) < 2:
+        if len(nb) < 3:
             continue
-        pick = rng.choice(len(others), size=2, replace=False)
-        tri = [s, others[pick[0]], others[pick[1]]]
-        p = src[tri]
-        if np.linalg.norm(np.cross(p[1] - p[0], p[2] - p[0])) < 1e-4:
-            continue  # (nearly) collinear: the rotation about the line is free
-        samples.append(tri)
+        pick = rng.choice(len(nb), size=2, replace=False)
+        a, b = nb[pick[0]], nb[pick[1]]
+        if s not in (a, b):
+            samples.append((s, a, b))
     if samples:
         idx = np.asarray(samples)
+        p = src[idx]
+        area = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+        idx = idx[area > 1e-4]  # (nearly) collinear samples leave a rotation free
+    if samples and len(idx):
         cands.extend(fit_rigid(src[idx], dst[idx], weights[idx]))
         w = weights[idx] / weights[idx].sum(axis=1, keepdims=True)
         shift = np.einsum("kn,kni->ki", w, dst[idx] - src[idx])
@@ -239,9 +254,11 @@ def motion_ransac(
     if not cands:
         return none
     stack = np.asarray(cands)
-    m2 = mahalanobis2(dst[None] - apply_motion(stack, src), cov_inv)
+    # Hypotheses are scored on at most SCORE_POINTS points (a large object has plenty).
+    sub = np.arange(n) if n <= SCORE_POINTS else rng.choice(n, SCORE_POINTS, replace=False)
+    m2 = mahalanobis2(dst[sub][None] - apply_motion(stack, src[sub]), cov_inv[sub])
     best = int(np.argmax((m2 < gate).sum(axis=1)))
-    if (m2[best] < gate).sum() < min_points:
+    if (m2[best] < gate).sum() * n / len(sub) < min_points:
         return none
     motion, inl = _refine(stack[best], src, dst, cov_inv, weights, gate, min_points)
     if inl.sum() < min_points:

@@ -544,31 +544,30 @@ class MoverDetector:
         )
 
     # ---------------------------------------------------------------- image regions
-    def _labels(
-        self, shape: tuple[int, ...], margin: float, confirmed: bool = False
-    ) -> NDArray[np.int32]:
-        """(H, W) int32: 1 + object id inside each object's (dilated) hull, 0 elsewhere
-        (`confirmed`: only objects with `min_hits` frames of support)."""
+    def _labels(self, shape: tuple[int, ...]) -> NDArray[np.int32]:
+        """(H, W) int32: 1 + object id inside the hull of each object's points, 0 elsewhere."""
         labels = np.zeros(shape[:2], np.int32)
         for oid in np.unique(self._pts.obj).tolist():
-            if confirmed and self._tracks[oid].hits < self.cfg.min_hits:
-                continue
             px = self._pts.px[self._pts.obj == oid]
-            hull = cv2.convexHull(np.rint(px).astype(np.int32).reshape(-1, 1, 2))
-            one = np.zeros(shape[:2], np.uint8)
-            cv2.fillConvexPoly(one, hull, 255)
-            if margin > 0:
-                k = 2 * int(np.ceil(margin)) + 1
-                one = cv2.dilate(one, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-            labels[(one > 0) & (labels == 0)] = oid + 1
+            hull = cv2.convexHull(np.rint(px).astype(np.int32))
+            cv2.fillConvexPoly(labels, hull, oid + 1)
         return labels
 
     def _draw_region(self, shape: tuple[int, ...]) -> None:
-        if len(self._pts.obj) == 0:
+        """`region`: the hulls of the confirmed objects' points, dilated by `mask_margin`."""
+        region = np.zeros(shape[:2], np.uint8)
+        for oid in np.unique(self._pts.obj).tolist():
+            if self._tracks[oid].hits < self.cfg.min_hits:
+                continue
+            px = self._pts.px[self._pts.obj == oid]
+            cv2.fillConvexPoly(region, cv2.convexHull(np.rint(px).astype(np.int32)), 255)
+        if not region.any():
             self.region = None
             return
-        labels = self._labels(shape, self.cfg.mask_margin, confirmed=True)
-        self.region = np.where(labels > 0, 255, 0).astype(np.uint8)
+        if self.cfg.mask_margin > 0:
+            k = 2 * int(np.ceil(self.cfg.mask_margin)) + 1
+            region = cv2.dilate(region, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        self.region = region
 
     def _replenish(self, frame: StereoFrame, world_from_cam: FloatArray) -> None:
         """New corners in the hull of objects short of points (checked by motion next frame)."""
@@ -579,8 +578,10 @@ class MoverDetector:
         short = ids[counts < self.cfg.target_points]
         if short.size == 0:
             return
-        labels = self._labels(frame.left.shape, 0.0)
-        labels[~np.isin(labels - 1, short)] = 0
+        labels = self._labels(frame.left.shape)
+        wanted = np.zeros(int(labels.max()) + 1, bool)
+        wanted[short[short + 1 < len(wanted)] + 1] = True
+        labels[~wanted[labels]] = 0
         if not labels.any():
             return
         mask = np.where(labels > 0, 255, 0).astype(np.uint8)
