@@ -219,3 +219,27 @@ def test_ego_pose_does_not_follow_a_mover_holding_the_majority() -> None:
     plain = estimate_pose(pw, meas, cam, cfg, prior_world_from_cam=predicted)
     again = guard_ego(plain, pw, meas, cam, cfg, predicted, last, ages)
     assert again is plain and pose_error(plain.world_from_cam, truth)[0] < 0.03
+
+
+def test_a_stopped_object_is_retired_and_takes_no_static_points() -> None:
+    rng = np.random.default_rng(2)
+    cam = kitti_like_camera()
+    detector = MoverDetector(cam, FrontendConfig.kitti())
+    box = box_points(rng, (0.0, 0.0, 15.0), 2.0, 50)
+    static = np.column_stack(
+        [rng.uniform(-10, 10, 300), rng.uniform(-3, 1, 300), 8 + 30 * rng.random(300)]
+    )
+    pose = np.eye(4)
+    ids: list[list[int]] = []
+    for k in range(1, 16):
+        moving = k < 6  # 4 m/s, then it stops
+        prev = box + [0.4 * min(k - 1, 5), 0, 0]
+        cur = box + [0.4 * min(k, 5), 0, 0] if moving else prev
+        pts_prev, pts_cur = np.concatenate([prev, static]), np.concatenate([cur, static])
+        point_ids = np.arange(len(pts_cur))  # the box's points stay its own, as if tracked
+        upd = detector.detect(
+            k, k * DT, pose, pose, cam.project(pts_prev), cam.project(pts_cur), point_ids
+        )
+        assert not upd.candidate_is_mover[len(box) :].any(), f"frame {k}: static points taken"
+        ids.append([o.object_id for o in upd.objects])
+    assert ids[3] and not any(ids[8:]), ids

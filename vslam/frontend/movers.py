@@ -153,6 +153,7 @@ class MoverDetector:
         self._pts = _Points.empty()
         self._next_id = 0
         self._last_time: float | None = None
+        self._owner: dict[int, int] = {}  # point id -> object, for `detect`
         #: (H, W) uint8, 255 inside the image region of the objects of the last frame.
         self.region: NDArray[np.uint8] | None = None
 
@@ -216,6 +217,7 @@ class MoverDetector:
         world_from_cam: FloatArray,
         prev_meas: FloatArray,
         cur_meas: FloatArray,
+        point_ids: NDArray[np.int64] | None = None,
     ) -> MoverUpdate:
         """Detect and track movers from N points' stereo measurements in two frames (no images:
         the points are given, the detector tracks none of its own).
@@ -224,6 +226,8 @@ class MoverDetector:
             index, timestamp: the current frame's index and time, s.
             world_from_prev, world_from_cam: (4, 4) ego poses of the previous and this frame.
             prev_meas, cur_meas: (N, 3) (uL, uR, v) px of the same points in the two frames.
+            point_ids: (N,) ids of the points; a point that joined an object in the last call
+                is then one of that object's own points (as tracked points are with images).
         """
         prev_meas = np.asarray(prev_meas, dtype=np.float64).reshape(-1, 3)
         cur_meas = np.asarray(cur_meas, dtype=np.float64).reshape(-1, 3)
@@ -236,9 +240,15 @@ class MoverDetector:
         xp[~ok] = 0.0
         xc[~ok] = 0.0
         prev_obj = np.full(len(xp), -1, np.int64)
+        if point_ids is not None:
+            prev_obj = np.array([self._owner.get(int(i), -1) for i in point_ids], np.int64)
         assigned, report = self._classify(
             index, float(timestamp), xp, xc, cov, cur_meas, prev_obj, ok
         )
+        if point_ids is not None:
+            self._owner = {
+                int(i): int(o) for i, o in zip(point_ids, assigned, strict=True) if o >= 0
+            }
         return MoverUpdate(report, assigned >= 0)
 
     def _classify(
@@ -294,7 +304,11 @@ class MoverDetector:
                     rng,
                     hypotheses=[track.motion],
                 )
-                if motion is not None:
+                # A stopped object is static scene again: every static point would fit its
+                # motion, so it keeps no points (and retires).
+                if motion is not None and self._significant(
+                    motion, xp[rows[inl]], cov_inv[rows[inl]]
+                ):
                     motions[oid] = motion
                     assigned[rows[inl]] = oid
         # 3b. Moving points that fit one object's (fitted or predicted) motion near it; the
@@ -327,7 +341,7 @@ class MoverDetector:
                     rng,
                     hypotheses=[motion],
                 )
-                if fitted is None:
+                if fitted is None or not self._significant(fitted, xp[r[inl]], cov_inv[r[inl]]):
                     continue
                 motions.setdefault(oid, fitted)
                 d2 = mahalanobis2(xc[r] - apply_motion(fitted, xp[r]), cov_inv[r])
