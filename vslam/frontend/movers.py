@@ -25,6 +25,7 @@ where the tracker makes no landmark.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -143,10 +144,19 @@ class MoverDetector:
         camera: the rectified stereo rig (image size set).
         config: front-end parameters; ``config.movers`` drives the detector, the KLT, stereo and
             corner parameters are the tracker's.
+        correct: applied to every stereo match the detector makes, as the tracker corrects its
+            own (the disparity offset); None: none.
     """
 
-    def __init__(self, camera: StereoCamera, config: FrontendConfig) -> None:
+    def __init__(
+        self,
+        camera: StereoCamera,
+        config: FrontendConfig,
+        correct: Callable[[FloatArray], FloatArray] | None = None,
+    ) -> None:
         self.camera = camera
+        #: Corrects (N, 3) stereo measurements (e.g. by an estimated disparity offset).
+        self.correct = correct
         self.config = config
         self.cfg: MoverConfig = config.movers
         self._tracks: dict[int, _Track] = {}
@@ -418,7 +428,10 @@ class MoverDetector:
         sm = match_stereo(
             frame.left, frame.right, px, self.config, predicted_disparity=d0, levels=levels
         )
-        return sm.measurements, sm.valid
+        return self._corrected(sm.measurements), sm.valid
+
+    def _corrected(self, meas: FloatArray) -> FloatArray:
+        return meas if self.correct is None else self.correct(meas)
 
     def _track_own(
         self,
@@ -609,7 +622,8 @@ class MoverDetector:
         ]
         obj = lab.astype(np.int64) - 1
         sm = match_stereo(frame.left, frame.right, px, self.config)
-        pc = self.camera.triangulate(sm.measurements)
+        meas = self._corrected(sm.measurements)
+        pc = self.camera.triangulate(meas)
         ok = sm.valid & (obj >= 0) & np.isfinite(pc).all(axis=1)
         for oid in short.tolist():
             # A corner of the hull must also lie at the object's depth (not the background).
@@ -621,7 +635,7 @@ class MoverDetector:
             return
         self._pts = _Points(
             np.concatenate([pts.px, px[ok].astype(np.float32)]),
-            np.concatenate([pts.meas, sm.measurements[ok]]),
+            np.concatenate([pts.meas, meas[ok]]),
             np.concatenate([pts.cam, pc[ok]]),
             np.concatenate([pts.obj, obj[ok]]),
         )

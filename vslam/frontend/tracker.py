@@ -104,7 +104,11 @@ class StereoTracker:
         self.disparity = DisparityOffsetEstimator(camera, self.config.disparity)
         self._kf_raw: tuple[NDArray[np.int64], FloatArray] | None = None
         self._local_map = MapPoints.empty()
-        self._movers = MoverDetector(camera, self.config) if self.config.movers.enabled else None
+        self._movers = (
+            MoverDetector(camera, self.config, self.disparity.correct)
+            if self.config.movers.enabled
+            else None
+        )
         #: Localises a frame in the map: (frame index, (N, 3) stereo measurements, (N, 32)
         #: descriptors) -> (world_from_cam (4, 4), local map to continue with, keyframe index),
         #: or None. Tried after a tracking loss before a new map segment is started.
