@@ -201,6 +201,12 @@ def new_red_pixels(image: np.ndarray, reference: np.ndarray) -> int:
     return int((red_mask(image) & ~red_mask(reference)).sum())
 
 
+def still_red(image: np.ndarray, during: np.ndarray, reference: np.ndarray) -> int:
+    """Pixels of the object's box (red in `during`, not in `reference`) still red in `image`."""
+    box = red_mask(during) & ~red_mask(reference)
+    return int((red_mask(image) & box).sum())
+
+
 def settled_screenshot(devtools: DevTools, timeout: float = 60.0) -> np.ndarray:
     """A screenshot once the page stopped changing (two in a row alike): the software
     renderer has drawn the whole scene."""
@@ -271,11 +277,11 @@ def test_browser_shows_the_moving_object(run: Run, chromium: str, tmp_path: Path
             while True:
                 time.sleep(1.0)
                 _, after = devtools.screenshot(SHOT_TIMEOUT_S)
-                if new_red_pixels(after, before) < 20 or time.monotonic() > deadline:
+                if still_red(after, during, before) < 20 or time.monotonic() > deadline:
                     break
     ARTIFACTS.mkdir(exist_ok=True)
     (ARTIFACTS / "viewer_moving_object.png").write_bytes(png)
-    shown, left = new_red_pixels(during, before), new_red_pixels(after, before)
+    shown, left = new_red_pixels(during, before), still_red(after, during, before)
     assert shown > 2000, f"no object box drawn ({shown} red pixels more than before)"
     assert left < 20, f"the object stayed after a frame without it ({left} red pixels)"
     assert "Moving objects" in text
