@@ -96,6 +96,7 @@ class LandmarkTable:
         world_from_cam: FloatArray,
         camera: StereoCamera,
         min_depth: float,
+        restart: bool = False,
     ) -> None:
         """Information-weighted average of the stored positions and new triangulations.
 
@@ -104,6 +105,8 @@ class LandmarkTable:
             has_r: (N,) rows with a valid right match (the others are left alone).
             world_from_cam: (4, 4) pose of the left camera that measured them.
             min_depth: metres; nearer triangulations are ignored.
+            restart: replace the stored positions and weights instead (after a change of the
+                stereo calibration the earlier triangulations are biased).
         """
         idx = np.flatnonzero(has_r)
         if idx.size == 0:
@@ -113,30 +116,10 @@ class LandmarkTable:
         idx, pc = idx[ok], pc[ok]
         pw = transform_points(world_from_cam, pc)
         w_new = stereo_weight(meas[idx], camera)
-        w_old = self.weight[idx]
+        w_old = np.zeros_like(w_new) if restart else self.weight[idx]
         tot = w_old + w_new
         self.pos[idx] = (self.pos[idx] * w_old[:, None] + pw * w_new[:, None]) / tot[:, None]
         self.weight[idx] = tot
-
-    def retriangulate(
-        self,
-        meas: FloatArray,
-        has_r: NDArray[np.bool_],
-        world_from_cam: FloatArray,
-        camera: StereoCamera,
-        min_depth: float,
-    ) -> None:
-        """Replace the positions of rows with a valid right match by their triangulation from
-        `meas` (N, 3) (uL, uR, v) px at `world_from_cam`, and restart their fusion weight
-        (after a change of the stereo calibration, earlier triangulations are biased)."""
-        idx = np.flatnonzero(has_r)
-        if idx.size == 0:
-            return
-        pc = camera.triangulate(meas[idx])
-        ok = np.isfinite(pc).all(axis=1) & (pc[:, 2] > min_depth)
-        idx, pc = idx[ok], pc[ok]
-        self.pos[idx] = transform_points(world_from_cam, pc)
-        self.weight[idx] = stereo_weight(meas[idx], camera)
 
     def correct(
         self,

@@ -595,7 +595,7 @@ class StereoTracker:
                 # The offset moved: this keyframe's measurements and the landmarks it measures
                 # in stereo take it now, so the motion from here on has the corrected scale.
                 meas[:, 1] -= shift
-                kept.retriangulate(meas, has_r, pose, cam, cfg.min_landmark_depth)
+                kept.fuse(meas, has_r, pose, cam, cfg.min_landmark_depth, restart=True)
             elif cfg.landmark_fusion:
                 kept.fuse(meas, has_r, pose, cam, cfg.min_landmark_depth)
             free = self._movers.free_mask() if self._movers is not None else None
