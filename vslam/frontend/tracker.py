@@ -26,9 +26,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vslam.frames import StereoFrame
+from vslam.frontend.calibrated_stereo import CalibratedStereo
 from vslam.frontend.config import FrontendConfig
 from vslam.frontend.descriptors import OrbDescriber
-from vslam.frontend.disparity import DisparityOffsetEstimator
 from vslam.frontend.ego_guard import guard_ego
 from vslam.frontend.features import detect_features
 from vslam.frontend.keyframes import KeyframePolicy
@@ -38,7 +38,6 @@ from vslam.frontend.movers import MoverDetector, MovingObject
 from vslam.frontend.pose import estimate_pose
 from vslam.frontend.pose_history import PoseHistory
 from vslam.frontend.result import FrameResult, Status
-from vslam.frontend.stereo import StereoMatches, match_stereo
 from vslam.frontend.tracking import predict_pixels, track_features
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.resection import refine_pose, stereo_residuals
@@ -101,8 +100,8 @@ class StereoTracker:
         self._fail_counts = (0, 0)
         self._describer = OrbDescriber()
         #: Corrects every stereo match by the disparity offset it estimates from keyframes.
-        self.disparity = DisparityOffsetEstimator(camera, self.config.disparity)
-        self._kf_raw: tuple[NDArray[np.int64], FloatArray] | None = None
+        self.stereo = CalibratedStereo(camera, self.config)
+        self.disparity = self.stereo.estimator
         self._local_map = MapPoints.empty()
         self._movers = (
             MoverDetector(camera, self.config, self.disparity.correct)
@@ -240,53 +239,12 @@ class StereoTracker:
     ) -> tuple[int, FloatArray | None]:
         """Make ``index`` the last keyframe; returns (previous index, previous_from_cam).
 
-        Its stereo observations (ids (K,), corrected (uL, uR, v) (K, 3) px) are kept, raw, for
-        the disparity-offset estimate of the next keyframe.
+        Its stereo observations (ids (K,), corrected (uL, uR, v) (K, 3) px) are kept for the
+        disparity-offset estimate of the next keyframe.
         """
-        self._kf_raw = (ids.copy(), self.disparity.raw(measurements))
+        self.stereo.keyframe(ids, measurements)
         self._kf_num = len(self._landmarks)
         return self._poses.set_keyframe(index, pose)
-
-    def _calibrate(self, ids: NDArray[np.int64], meas: FloatArray, pose: FloatArray) -> float:
-        """Refine the disparity offset from the last keyframe and this one, tracked from it.
-
-        Args:
-            ids: (K,) landmarks measured in stereo at this keyframe; meas: (K, 3) corrected
-                (uL, uR, v) px. pose: (4, 4) world_from_cam of this keyframe.
-        Returns:
-            The change of the applied offset, px (0 when it stayed).
-        """
-        if not self.config.disparity.enabled or self._kf_raw is None:
-            return 0.0
-        prev_ids, prev_raw = self._kf_raw
-        common, ia, ib = np.intersect1d(prev_ids, ids, assume_unique=True, return_indices=True)
-        if common.size == 0:
-            return 0.0
-        before = self.disparity.offset
-        a_from_b = invert_se3(self._poses.keyframe_pose) @ pose
-        self.disparity.add_pair(prev_raw[ia], self.disparity.raw(meas[ib]), a_from_b)
-        return self.disparity.offset - before
-
-    def _match_stereo(
-        self, frame: StereoFrame, px: np.ndarray, predicted_disparity: np.ndarray | None = None
-    ) -> StereoMatches:
-        """Stereo matches of left pixels `px`, corrected by the estimated disparity offset."""
-        cfg = self.config
-        if predicted_disparity is None:
-            sm = match_stereo(frame.left, frame.right, px, cfg)
-        else:
-            sm = match_stereo(
-                frame.left,
-                frame.right,
-                px,
-                cfg,
-                predicted_disparity=predicted_disparity - self.disparity.offset,
-                levels=cfg.stereo_levels_tracked,
-                lr_check=cfg.stereo_lr_check_tracked,
-            )
-        if self.disparity.offset == 0.0:
-            return sm
-        return StereoMatches(self.disparity.correct(sm.measurements), sm.valid)
 
     def _not_initialized(self, frame: StereoFrame, timings: dict[str, float]) -> FrameResult:
         """A frame before the map: no pose, nothing kept (the next frame tries to start it)."""
@@ -352,7 +310,7 @@ class StereoTracker:
         if len(feats) == 0:
             return LandmarkTable.empty(), np.zeros((0, 3))
         t = time.perf_counter()
-        sm = self._match_stereo(frame, feats.keypoints)
+        sm = self.stereo.match(frame, feats.keypoints)
         timings["stereo"] += (time.perf_counter() - t) * 1e3
         meas = sm.measurements[sm.valid]
         px = feats.keypoints[sm.valid]
@@ -543,7 +501,7 @@ class StereoTracker:
         have_stereo = cfg.stereo_every_frame and not wide
         if have_stereo:
             t = time.perf_counter()
-            meas, _ = self._stereo_tracked(frame, predicted, pos, cur_px)
+            meas, _ = self.stereo.tracked(frame, predicted, pos, cur_px)
             timings["stereo"] += (time.perf_counter() - t) * 1e3
         # 3. P3P RANSAC + stereo refinement.
         t = time.perf_counter()
@@ -580,7 +538,7 @@ class StereoTracker:
             if not have_stereo:
                 # Keyframe: add the right-image measurements and refine the pose on (uL, uR, v).
                 t = time.perf_counter()
-                meas, _ = self._stereo_tracked(frame, pose, kept.pos, kept.px)
+                meas, _ = self.stereo.tracked(frame, pose, kept.pos, kept.px)
                 timings["stereo"] += (time.perf_counter() - t) * 1e3
                 t = time.perf_counter()
                 pose = refine_pose(
@@ -590,7 +548,10 @@ class StereoTracker:
                 meas[~(np.abs(res[:, 1]) < cfg.refine_threshold), 1] = np.nan
                 timings["ransac"] += (time.perf_counter() - t) * 1e3
             has_r = np.isfinite(meas[:, 1])
-            shift = 0.0 if recovering else self._calibrate(kept.ids[has_r], meas[has_r], pose)
+            a_from_b = invert_se3(self._poses.keyframe_pose) @ pose
+            shift = (
+                0.0 if recovering else self.stereo.calibrate(kept.ids[has_r], meas[has_r], a_from_b)
+            )
             if shift:
                 # The offset moved: this keyframe's measurements and the landmarks it measures
                 # in stereo take it now, so the motion from here on has the corrected scale.
@@ -664,20 +625,6 @@ class StereoTracker:
         update = self._movers.update(frame, self._prev_img, last, pose, outlier_pos, outlier_px)
         timings["movers"] = (time.perf_counter() - t) * 1e3
         return update.objects
-
-    def _stereo_tracked(
-        self,
-        frame: StereoFrame,
-        world_from_cam: FloatArray,
-        pos: FloatArray,
-        px: np.ndarray,
-    ) -> tuple[FloatArray, NDArray[np.bool_]]:
-        """(N, 3) stereo measurements of tracked points (NaN uR when unmatched) and validity."""
-        pc = transform_points(invert_se3(world_from_cam), pos)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            d0 = np.where(pc[:, 2] > 0, self.camera.fx * self.camera.baseline / pc[:, 2], np.nan)
-        sm = self._match_stereo(frame, px, d0)
-        return sm.measurements, sm.valid
 
     # ------------------------------------------------------------------ map interface
     def set_local_map(self, points: MapPoints) -> None:
