@@ -58,6 +58,7 @@ from vslam.viewer import (
     replay_viewer,
     tap_images,
 )
+from vslam.viewer.model import UNKNOWN_GREY
 from vslam.viewer.points import CURRENT_RGB, voxel_downsample
 from vslam.viewer.viser_adapter import pose_from_viser, viser_pose
 
@@ -303,6 +304,32 @@ def test_live_viewer_helper_wires_pipeline_and_images(live: LiveRun) -> None:
         assert viewer.stats().images == len(seq) == viewer.status().frames
         assert viewer.ground_truth_handle is not None
         assert viewer.current_camera_handle.image is not None
+
+
+def test_images_ahead_of_the_events_stay_with_their_frames(live: LiveRun) -> None:
+    """Images handed over frames before their events: the current image is the latest tracked
+    frame's, a keyframe's grey levels come from its own image, only the newest few are kept."""
+    seq = open_sequence(live.seq_dir)
+    cfg = ViewerConfig(port=0, image_buffer=4)
+    with SlamViewer(cfg, camera=seq.camera, start=False) as viewer:
+        for i in range(4):  # frame i is uniformly 10 * (i + 1)
+            viewer.on_frame_image(i, np.full((240, 320), 10 * (i + 1), np.uint8))
+        pose = np.eye(4)
+        ahead = np.array([[0.0, 0.0, 5.0]])  # on the optical axis, 5 m ahead
+        viewer.on_event(FrameTracked(1, 0.1, pose, "tracking", True, 100, 30.0))
+        viewer.on_event(KeyframeAdded(1, pose, 1, np.array([7]), ahead))
+        viewer.sync()
+        assert np.all(viewer.current_camera_handle.image == 20)
+        assert viewer.landmarks()[2].tolist() == [20]
+        for i in range(4, 8):  # frames 0-3 fall out of the buffer
+            viewer.on_frame_image(i, np.full((240, 320), 10 * (i + 1), np.uint8))
+        viewer.on_event(FrameTracked(2, 0.2, pose, "tracking", True, 100, 30.0))
+        viewer.on_event(KeyframeAdded(2, pose, 1, np.array([8]), ahead))
+        viewer.sync()
+        assert np.all(viewer.current_camera_handle.image == 80)  # frame 2's is gone: the newest
+        ids, _, grey = viewer.landmarks()
+        assert dict(zip(ids.tolist(), grey.tolist(), strict=True)) == {7: 20, 8: UNKNOWN_GREY}
+        assert viewer.stats().images == 8
 
 
 def test_on_event_never_waits_for_the_browser(live: LiveRun) -> None:

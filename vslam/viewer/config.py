@@ -30,6 +30,9 @@ class ViewerConfig(Config):
             the median keyframe spacing when the camera is unknown).
         point_size: point size, metres; None = frustum_scale / 10.
         thumbnail_width: width in pixels of the current-image thumbnail (0 disables it).
+        image_buffer: newest left images kept by frame index, so that a keyframe's grey levels
+            and the current image are those of their own frame when the frames are decoded
+            ahead of tracking (`PipelineConfig.prefetch_frames`); must exceed how far ahead.
         age_span: keyframes are coloured from "new" to "old" over this many keyframes.
         max_trajectory_points: the trajectory polyline is decimated to at most this many points.
         show_points, show_frustums, show_ground_truth, follow_camera: initial panel toggles.
@@ -45,6 +48,7 @@ class ViewerConfig(Config):
     frustum_scale: float | None = None
     point_size: float | None = None
     thumbnail_width: int = 320
+    image_buffer: int = 16
     age_span: int = 30
     max_trajectory_points: int = 20_000
     show_points: bool = True
@@ -56,6 +60,8 @@ class ViewerConfig(Config):
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
             raise ConfigError(f"port must be in 0..65535, got {self.port}")
+        if self.image_buffer < 1:
+            raise ConfigError(f"image_buffer must be >= 1 image, got {self.image_buffer}")
         if self.max_points < 1:
             raise ConfigError(f"max_points must be >= 1, got {self.max_points}")
         if self.rate_hz <= 0 or self.points_rate_hz <= 0:

@@ -1,7 +1,7 @@
 """`SlamViewer`: a viser scene of a live or finished run, updated without slowing tracking.
 
 Threads: the pipeline calls `on_event` / `on_frame_image`, which only append to a list (or
-replace the latest image) under a lock and return. A background publisher wakes `rate_hz`
+keep the image by frame index) under a lock and return. A background publisher wakes `rate_hz`
 times a second, folds everything received into a `MapModel` and pushes one batched scene
 update (`server.atomic()`) describing the latest state; states in between are never sent.
 What is drawn and how is `vslam.viewer.scene.SceneDrawer`; this module holds the threads, the
@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -24,7 +25,7 @@ from numpy.typing import NDArray
 
 from vslam.frontend.movers import MovingObject
 from vslam.geometry.camera import PinholeCamera, StereoCamera
-from vslam.pipeline.events import Event, KeyframeAdded
+from vslam.pipeline.events import Event, FrameTracked, KeyframeAdded
 from vslam.types import FloatArray
 from vslam.viewer.config import COLOR_MODES, ViewerConfig
 from vslam.viewer.model import MapModel, RunStatus
@@ -105,10 +106,12 @@ class SlamViewer:
         self._inbox_lock = threading.Lock()
         # Events (with the left image of a new keyframe) and model operations, in arrival order.
         self._inbox: list[tuple[Event, NDArray[np.uint8] | None] | Callable[[MapModel], None]] = []
-        self._image: tuple[int, NDArray[np.uint8]] | None = None
+        # The newest left images by frame index: {index: (arrival number, (H, W) uint8)}.
+        self._images: OrderedDict[int, tuple[int, NDArray[np.uint8]]] = OrderedDict()
         self._image_seq = 0
+        self._tracked: int | None = None  # frame index of the latest FrameTracked
         self._events = 0
-        self._images = 0
+        self._images_received = 0
         self._max_call_s = 0.0
         # Scene state (guarded by _publish_lock).
         self._publish_lock = threading.RLock()
@@ -153,20 +156,30 @@ class SlamViewer:
             return
         with self._inbox_lock:
             image = None
-            if isinstance(event, KeyframeAdded) and self._image is not None:
-                if self._image[0] == event.index:
-                    image = self._image[1]
+            if isinstance(event, FrameTracked):
+                self._tracked = event.index
+            elif isinstance(event, KeyframeAdded):
+                kept = self._images.get(event.index)
+                image = None if kept is None else kept[1]
             self._inbox.append((event, image))
             self._events += 1
             self._max_call_s = max(self._max_call_s, time.perf_counter() - t0)
 
     def on_frame_image(self, index: int, left: NDArray[np.uint8]) -> None:
-        """Latest left image (H, W) uint8 of frame `index` (only the newest one is kept)."""
+        """Left image (H, W) uint8 of frame `index`, handed over when the frame is read.
+
+        The newest `config.image_buffer` images are kept by frame index (a reference each):
+        a source that decodes ahead of tracking hands images over before the frame's events,
+        and a keyframe's grey levels must come from its own image.
+        """
         t0 = time.perf_counter()
         with self._inbox_lock:
-            self._image = (int(index), left)
             self._image_seq += 1
-            self._images += 1
+            self._images[int(index)] = (self._image_seq, left)
+            self._images.move_to_end(int(index))
+            while len(self._images) > self.config.image_buffer:
+                self._images.popitem(last=False)
+            self._images_received += 1
             self._max_call_s = max(self._max_call_s, time.perf_counter() - t0)
 
     def attach(self, pipeline: Any) -> Callable[[], None]:
@@ -258,7 +271,7 @@ class SlamViewer:
 
     def stats(self) -> ViewerStats:
         with self._inbox_lock:
-            events, images, max_us = self._events, self._images, 1e6 * self._max_call_s
+            events, images, max_us = self._events, self._images_received, 1e6 * self._max_call_s
         with self._publish_lock:
             return ViewerStats(
                 events=events,
@@ -419,11 +432,25 @@ class SlamViewer:
             except Exception:  # keep serving; a drawing bug must not kill the viewer
                 log.exception("viewer update failed")
 
+    def _current_image(self) -> tuple[tuple[int, NDArray[np.uint8]] | None, int]:
+        """((frame index, left image) to show, its arrival number); caller holds _inbox_lock.
+
+        The image of the latest tracked frame, else (a replay has images and no events, and
+        a frame's image may be gone or not yet come) the newest one received.
+        """
+        if not self._images:
+            return None, 0
+        index = self._tracked
+        if index is None or index not in self._images:
+            index = next(reversed(self._images))
+        seq, left = self._images[index]
+        return (index, left), seq
+
     def _drain(self) -> tuple[bool, tuple[int, NDArray[np.uint8]] | None, int]:
-        """Fold the inbox into the model; (anything folded, latest image, its sequence no.)."""
+        """Fold the inbox into the model; (anything folded, image to show, its arrival no.)."""
         with self._inbox_lock:
             items, self._inbox = self._inbox, []
-            image, image_seq = self._image, self._image_seq
+            image, image_seq = self._current_image()
         for item in items:
             if isinstance(item, tuple):
                 self._model.apply(*item)
