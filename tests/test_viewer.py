@@ -90,7 +90,9 @@ def live(seq_dir: Path) -> Iterator[LiveRun]:
     seq = open_sequence(seq_dir)
     viewer = SlamViewer(ViewerConfig(port=0), camera=seq.camera)
     viewer.set_ground_truth(seq.groundtruth)
-    pipeline = Pipeline(seq.camera, PipelineConfig.preset("synthetic"))
+    # Frames decoded ahead of tracking: images reach the viewer before their frames' events.
+    config = PipelineConfig.preset("synthetic").with_(prefetch_frames=3)
+    pipeline = Pipeline(seq.camera, config)
     events: list[Event] = []
     pipeline.subscribe(events.append)
     viewer.attach(pipeline)

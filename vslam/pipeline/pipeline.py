@@ -35,6 +35,7 @@ from vslam.pipeline.events import (
 from vslam.pipeline.loops import LoopConfig, LoopDetector, PlaceHit
 from vslam.pipeline.mapping import Mapper, Revision, keyframe_record
 from vslam.pipeline.movers import MoverReports
+from vslam.pipeline.prefetch import Prefetcher
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
@@ -57,6 +58,8 @@ class PipelineConfig(Config):
             and pushed to the front end and the event subscribers (bounded cost per update).
         final_iterations: extra iSAM2 iterations when the run finishes.
         loops: place recognition, loop closure and relocalisation.
+        prefetch_frames: frames `run` decodes ahead in a reader thread (0: decode in the
+            calling thread); the time tracking still waits for a frame is the "decode" timing.
         localize_only: track in a reused map (`Pipeline(start_map=...)`) without adding
             keyframes to it.
     """
@@ -68,10 +71,13 @@ class PipelineConfig(Config):
     final_iterations: int = 3
     loops: LoopConfig = field(default_factory=LoopConfig)
     localize_only: bool = False
+    prefetch_frames: int = 3
 
     def __post_init__(self) -> None:
         if self.revise_window < 1:
             raise ConfigError(f"revise_window must be >= 1 keyframe, got {self.revise_window}")
+        if self.prefetch_frames < 0:
+            raise ConfigError(f"prefetch_frames must be >= 0, got {self.prefetch_frames}")
         if self.final_iterations < 0:
             raise ConfigError(f"final_iterations must be >= 0, got {self.final_iterations}")
 
@@ -500,26 +506,32 @@ class Pipeline:
         t0 = time.perf_counter()
         complete = True
         decode_s = 0.0
-        it = iter(iterator)
+        depth = self.config.prefetch_frames
+        reader = Prefetcher(iterator, depth) if depth > 0 else None
+        it = iter(reader if reader is not None else iterator)
         done = 0
-        while True:
-            if should_stop is not None and should_stop():
-                complete = False
-                break
-            td = time.perf_counter()
-            try:
-                frame = next(it)
-            except StopIteration:
-                break
-            decode_s += time.perf_counter() - td
-            self.process(frame)
-            done += 1
+        try:
+            while True:
+                if should_stop is not None and should_stop():
+                    complete = False
+                    break
+                td = time.perf_counter()
+                try:
+                    frame = next(it)
+                except StopIteration:
+                    break
+                decode_s += time.perf_counter() - td
+                self.process(frame)
+                done += 1
+                if bar is not None:
+                    bar.update(1)
+                if on_frame is not None:
+                    on_frame(done, total)
+        finally:
+            if reader is not None:
+                reader.close()
             if bar is not None:
-                bar.update(1)
-            if on_frame is not None:
-                on_frame(done, total)
-        if bar is not None:
-            bar.close()
+                bar.close()
         self._timings["decode"] = 1e3 * decode_s
         if complete and not self._kf_poses:
             need = self.config.frontend.min_init_landmarks
