@@ -21,7 +21,7 @@ from vslam.frontend import (
     refine_pose,
     track_features,
 )
-from vslam.frontend.features import cell_index
+from vslam.frontend.features import cell_index, fast_corners
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.se3 import exp_se3, invert_se3, make_se3, pose_error, transform_points
 
@@ -154,6 +154,25 @@ def test_binning_spreads_features() -> None:
     assert both.max() <= 5
     dist = np.linalg.norm(g.keypoints[:, None] - existing[None], axis=2)
     assert dist.min() >= 6.0
+
+
+def test_masked_corners_are_the_whole_image_corners_in_the_mask() -> None:
+    # FAST runs on the mask's bounding box only; it must find what the whole image finds there,
+    # for masks in the interior, on the border and in a corner of the image.
+    img = textured(W, H, seed=4)
+    all_pts, all_resp = fast_corners(img, 10)
+    for x, y, w, h in ((100, 60, 80, 50), (0, 0, 40, 30), (W - 25, H - 20, 25, 20), (5, 3, 3, 2)):
+        mask = np.zeros((H, W), np.uint8)
+        cv2.ellipse(mask, (x + w // 2, y + h // 2), (w // 2, h // 2), 0, 0, 360, 255, -1)
+        inside = mask[all_pts[:, 1].astype(int), all_pts[:, 0].astype(int)] > 0
+        pts, resp = fast_corners(img, 10, mask)
+        assert inside.sum() > 0 or (w, h) == (3, 2)
+        want = np.lexsort((all_pts[inside, 1], all_pts[inside, 0]))
+        got = np.lexsort((pts[:, 1], pts[:, 0]))
+        assert np.array_equal(pts[got], all_pts[inside][want])
+        assert np.array_equal(resp[got], all_resp[inside][want])
+    empty = fast_corners(img, 10, np.zeros((H, W), np.uint8))
+    assert empty[0].shape == (0, 2) and empty[1].shape == (0,)
 
 
 def test_detect_on_degenerate_images() -> None:

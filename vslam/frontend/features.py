@@ -18,6 +18,10 @@ from numpy.typing import NDArray
 from vslam.frontend.config import FrontendConfig
 from vslam.types import FloatArray
 
+#: Pixels around a mask's bounding box that FAST reads: 3 px of its circle and 1 of the 3x3
+#: suppression are needed; twice that is kept.
+_FAST_MARGIN = 8
+
 _NEIGHBOURS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
 
 
@@ -56,10 +60,25 @@ def fast_corners(
         (N, 2) float32 positions and (N,) float32 scores.
     """
     detector = cv2.FastFeatureDetector_create(int(threshold), True)
+    x0 = y0 = 0
+    if mask is not None:
+        # OpenCV runs FAST over the whole image and filters by the mask after: detect in the
+        # mask's bounding box only. A corner's score reads 3 px around it and the 3x3
+        # suppression its neighbours' scores, so a margin of _FAST_MARGIN px (clipped at the
+        # image border, as the whole image is) finds exactly the same corners.
+        x, y, w, h = cv2.boundingRect(mask)
+        if w == 0 or h == 0:
+            return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
+        x0, y0 = max(x - _FAST_MARGIN, 0), max(y - _FAST_MARGIN, 0)
+        x1 = min(x + w + _FAST_MARGIN, image.shape[1])
+        y1 = min(y + h + _FAST_MARGIN, image.shape[0])
+        image, mask = image[y0:y1, x0:x1], mask[y0:y1, x0:x1]
     kps = detector.detect(image, mask)
     if not kps:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
     pts = cv2.KeyPoint_convert(kps).astype(np.float32).reshape(-1, 2)
+    if x0 or y0:
+        pts += np.array([x0, y0], np.float32)
     resp = np.fromiter((k.response for k in kps), np.float32, len(kps))
     return pts, resp
 

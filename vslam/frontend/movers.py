@@ -571,29 +571,57 @@ class MoverDetector:
         )
 
     # ---------------------------------------------------------------- image regions
-    def _labels(self, shape: tuple[int, ...]) -> NDArray[np.int32]:
-        """(H, W) int32: 1 + object id inside the hull of each object's points, 0 elsewhere."""
-        labels = np.zeros(shape[:2], np.int32)
+    def _box(
+        self, shape: tuple[int, ...], objects: list[int], pad: int = 0
+    ) -> tuple[int, int, int, int] | None:
+        """(x0, y0, x1, y1) image box holding the (rounded) pixels of `objects`' points, `pad`
+        px around them, clipped to the image (None: no points)."""
+        px = self._pts.px[np.isin(self._pts.obj, objects)]
+        if len(px) == 0:
+            return None
+        lo = np.floor(px.min(axis=0)).astype(int) - pad
+        hi = np.ceil(px.max(axis=0)).astype(int) + pad + 1
+        x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+        x1, y1 = min(int(hi[0]), shape[1]), min(int(hi[1]), shape[0])
+        return None if x1 <= x0 or y1 <= y0 else (x0, y0, x1, y1)
+
+    def _labels(self, box: tuple[int, int, int, int]) -> NDArray[np.int32]:
+        """(y1 - y0, x1 - x0) int32 over `box`: 1 + object id inside the hull of each object's
+        points (a later object's hull over an earlier one's), 0 elsewhere."""
+        x0, y0, x1, y1 = box
+        labels = np.zeros((y1 - y0, x1 - x0), np.int32)
         for oid in np.unique(self._pts.obj).tolist():
             px = self._pts.px[self._pts.obj == oid]
-            hull = cv2.convexHull(np.rint(px).astype(np.int32))
+            hull = cv2.convexHull(np.rint(px).astype(np.int32) - np.array([x0, y0], np.int32))
             cv2.fillConvexPoly(labels, hull, oid + 1)
         return labels
 
     def _draw_region(self, shape: tuple[int, ...]) -> None:
-        """`region`: the hulls of the confirmed objects' points, dilated by `mask_margin`."""
-        region = np.zeros(shape[:2], np.uint8)
-        for oid in np.unique(self._pts.obj).tolist():
-            if self._tracks[oid].hits < self.cfg.min_hits:
-                continue
-            px = self._pts.px[self._pts.obj == oid]
-            cv2.fillConvexPoly(region, cv2.convexHull(np.rint(px).astype(np.int32)), 255)
-        if not region.any():
+        """`region`: the hulls of the confirmed objects' points, dilated by `mask_margin`.
+
+        Drawn and dilated in the box of those points (padded by the dilation), which gives the
+        same image as over the whole one.
+        """
+        confirmed = [
+            oid
+            for oid in np.unique(self._pts.obj).tolist()
+            if self._tracks[oid].hits >= self.cfg.min_hits
+        ]
+        k = 2 * int(np.ceil(self.cfg.mask_margin)) + 1 if self.cfg.mask_margin > 0 else 0
+        box = self._box(shape, confirmed, k) if confirmed else None
+        if box is None:
             self.region = None
             return
-        if self.cfg.mask_margin > 0:
-            k = 2 * int(np.ceil(self.cfg.mask_margin)) + 1
-            region = cv2.dilate(region, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        x0, y0, x1, y1 = box
+        local = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        for oid in confirmed:
+            px = self._pts.px[self._pts.obj == oid]
+            hull = cv2.convexHull(np.rint(px).astype(np.int32) - np.array([x0, y0], np.int32))
+            cv2.fillConvexPoly(local, hull, 255)
+        if k:
+            local = cv2.dilate(local, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        region = np.zeros(shape[:2], np.uint8)
+        region[y0:y1, x0:x1] = local
         self.region = region
 
     def _replenish(self, frame: StereoFrame, world_from_cam: FloatArray) -> None:
@@ -605,20 +633,25 @@ class MoverDetector:
         short = ids[counts < self.cfg.target_points]
         if short.size == 0:
             return
-        labels = self._labels(frame.left.shape)
+        box = self._box(frame.left.shape, ids.tolist())
+        if box is None:
+            return
+        x0, y0, x1, y1 = box
+        labels = self._labels(box)
         wanted = np.zeros(int(labels.max()) + 1, bool)
         wanted[short[short + 1 < len(wanted)] + 1] = True
         labels[~wanted[labels]] = 0
         if not labels.any():
             return
-        mask = np.where(labels > 0, 255, 0).astype(np.uint8)
+        mask = np.zeros(frame.left.shape[:2], np.uint8)
+        mask[y0:y1, x0:x1] = np.where(labels > 0, 255, 0)
         feats = detect_features(frame.left, self.config, existing=pts.px, mask=mask)
         if len(feats) == 0:
             return
         px = feats.keypoints
         lab = labels[
-            np.clip(np.rint(px[:, 1]).astype(int), 0, labels.shape[0] - 1),
-            np.clip(np.rint(px[:, 0]).astype(int), 0, labels.shape[1] - 1),
+            np.clip(np.rint(px[:, 1]).astype(int) - y0, 0, labels.shape[0] - 1),
+            np.clip(np.rint(px[:, 0]).astype(int) - x0, 0, labels.shape[1] - 1),
         ]
         obj = lab.astype(np.int64) - 1
         sm = match_stereo(frame.left, frame.right, px, self.config)
