@@ -120,7 +120,7 @@ def main() -> None:
             saved[f"{clip}.{key}"] = val
             if f"{clip}.{key}" in ref:
                 old = ref[f"{clip}.{key}"]
-                same = old.shape == val.shape and np.allclose(old, val, equal_nan=True, atol=1e-9)
+                same = old.shape == val.shape and np.array_equal(old, val, equal_nan=True)
                 diff = "" if same or old.shape != val.shape else f" max {np.nanmax(abs(old - val))}"
                 report(f"{clip}.same_{key}", f"{same}{diff}")
         if prof is not None:

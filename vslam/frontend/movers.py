@@ -195,10 +195,22 @@ class MoverDetector:
             :class:`MoverUpdate`.
         """
         cam_from_world = invert_se3(world_from_cam)
-        # 1. Both point sets with world positions in the previous and this frame.
-        own = self._track_own(frame, prev_img, world_from_prev, cam_from_world)
-        cand = self._measure_candidates(frame, world_from_prev, cam_from_world, cand_world, cand_px)
-        n_own = len(own[0])
+        # 1. Both point sets with world positions in the previous and this frame (one stereo
+        # match for both: each point is matched on its own, one call builds the pyramids once).
+        xp_own, pc_own, px_own, tracked = self._track_own(
+            frame, prev_img, world_from_prev, cam_from_world
+        )
+        xp_cand = np.asarray(cand_world, dtype=np.float64).reshape(-1, 3)
+        px_cand = np.asarray(cand_px, dtype=np.float32).reshape(-1, 2)
+        n_own = len(xp_own)
+        depth = np.concatenate([pc_own[:, 2], transform_points(cam_from_world, xp_cand)[:, 2]])
+        meas_all, valid = self._stereo(frame, np.concatenate([px_own, px_cand]), depth, 2)
+        own = self._own_points(
+            xp_own, tracked, meas_all[:n_own], valid[:n_own], world_from_prev, world_from_cam
+        )
+        cand = self._measure_candidates(
+            world_from_prev, world_from_cam, xp_cand, meas_all[n_own:], valid[n_own:]
+        )
         xp = np.concatenate([own[0], cand[0]])
         xc = np.concatenate([own[1], cand[1]])
         cov = np.concatenate([own[2], cand[2]])
@@ -439,13 +451,17 @@ class MoverDetector:
         prev_img: NDArray[np.uint8],
         world_from_prev: FloatArray,
         cam_from_world: FloatArray,
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.int64], NDArray]:
-        """KLT + stereo of the detector's points: (xp, xc, cov, meas, obj, ok)."""
+    ) -> tuple[FloatArray, FloatArray, NDArray[np.float32], NDArray[np.bool_]]:
+        """KLT of the detector's points, the initial flow from each object's last motion.
+
+        Returns their (M, 3) world positions in the previous frame, (M, 3) predicted positions
+        in this camera's frame, (M, 2) pixels tracked into this image and (M,) KLT success.
+        """
         pts = self._pts
         n = len(pts.obj)
         if n == 0 or prev_img.shape != frame.left.shape:
             z3 = np.zeros((0, 3))
-            return z3, z3, np.zeros((0, 3, 3)), z3, np.zeros(0, np.int64), np.zeros(0, bool)
+            return z3, z3, np.zeros((0, 2), np.float32), np.zeros(0, bool)
         xp = transform_points(world_from_prev, pts.cam)
         pred = xp.copy()
         for oid, track in self._tracks.items():
@@ -454,37 +470,48 @@ class MoverDetector:
         pc = transform_points(cam_from_world, pred)
         guess = self.camera.left.project(pc).astype(np.float32)
         cur, ok = track_features(prev_img, frame.left, pts.px, self.config, guess)
-        meas, valid = self._stereo(frame, cur, pc[:, 2], 2)
-        ok &= valid
-        xc = transform_points(invert_se3(cam_from_world), self.camera.triangulate(meas))
+        return xp, pc, cur, ok
+
+    def _own_points(
+        self,
+        xp: FloatArray,
+        tracked: NDArray[np.bool_],
+        meas: FloatArray,
+        valid: NDArray[np.bool_],
+        world_from_prev: FloatArray,
+        world_from_cam: FloatArray,
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.int64], NDArray]:
+        """The detector's points from their KLT success and stereo (M, 3) `meas` (`valid`):
+        (xp, xc, cov, meas, obj, ok)."""
+        pts = self._pts
+        ok = tracked & valid
+        xc = transform_points(world_from_cam, self.camera.triangulate(meas))
         ok &= np.isfinite(xc).all(axis=1)
         cov = self._world_cov(pts.meas, world_from_prev)
-        cov += self._world_cov(np.where(ok[:, None], meas, pts.meas), invert_se3(cam_from_world))
+        cov += self._world_cov(np.where(ok[:, None], meas, pts.meas), world_from_cam)
         return xp, np.where(ok[:, None], xc, xp), cov, meas, pts.obj.copy(), ok
 
     def _measure_candidates(
         self,
-        frame: StereoFrame,
         world_from_prev: FloatArray,
-        cam_from_world: FloatArray,
-        cand_world: FloatArray,
-        cand_px: FloatArray,
+        world_from_cam: FloatArray,
+        xp: FloatArray,
+        meas: FloatArray,
+        ok: NDArray[np.bool_],
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
-        """Stereo of the ego outliers: (xp, xc, cov, meas, ok)."""
-        xp = np.asarray(cand_world, dtype=np.float64).reshape(-1, 3)
-        px = np.asarray(cand_px, dtype=np.float32).reshape(-1, 2)
+        """The ego outliers (world positions (N, 3) `xp` as of the previous frame) from their
+        stereo (N, 3) `meas` (`ok`) in this one: (xp, xc, cov, meas, ok)."""
         if len(xp) == 0:
             z3 = np.zeros((0, 3))
             return z3, z3, np.zeros((0, 3, 3)), z3, np.zeros(0, bool)
         prev_cam = transform_points(invert_se3(world_from_prev), xp)
         meas_prev = self.camera.project(prev_cam)
-        meas, ok = self._stereo(frame, px, transform_points(cam_from_world, xp)[:, 2], 2)
-        xc = transform_points(invert_se3(cam_from_world), self.camera.triangulate(meas))
-        ok &= np.isfinite(xc).all(axis=1) & np.isfinite(meas_prev).all(axis=1)
+        xc = transform_points(world_from_cam, self.camera.triangulate(meas))
+        ok = ok & np.isfinite(xc).all(axis=1) & np.isfinite(meas_prev).all(axis=1)
         ok &= prev_cam[:, 2] > self.config.min_landmark_depth
         meas_prev = np.where(ok[:, None], meas_prev, meas)
         cov = self._world_cov(np.where(ok[:, None], meas_prev, 0.0), world_from_prev)
-        cov += self._world_cov(np.where(ok[:, None], meas, 0.0), invert_se3(cam_from_world))
+        cov += self._world_cov(np.where(ok[:, None], meas, 0.0), world_from_cam)
         cov[~ok] = np.eye(3)
         return xp, np.where(ok[:, None], xc, xp), cov, np.where(ok[:, None], meas, 0.0), ok
 
