@@ -968,6 +968,23 @@ def test_landmark_keys_never_collide() -> None:
     assert keys.generation(0) == 100 and keys.generation(1) == 0
 
 
+def test_keys_decode_as_gtsam_symbols_do() -> None:
+    from vslam.backend.graph import MAX_LANDMARK_ID, LandmarkKeys, is_pose_key, keyframe_of
+
+    keys = LandmarkKeys()
+    for index in (0, 1, 12345, MAX_LANDMARK_ID - 1):
+        for char in "xlm":
+            key = gtsam.symbol(char, index)
+            assert is_pose_key(key) == (char == "x")
+            if char == "x":
+                assert keyframe_of(key) == index
+        assert keys.key(index) == gtsam.symbol("l", index)
+        assert keys.landmark_id(gtsam.symbol("l", index)) == index
+        assert keys.landmark_id(gtsam.symbol("x", index)) is None
+    renewed = keys.renew(7)
+    assert keys.key(7) == renewed and keys.landmark_id(gtsam.symbol("l", 7)) is None
+
+
 def test_reports_are_bounded_and_stats_count_the_whole_run() -> None:
     scene = circle_scene(3, 20)
     backend = Isam2Backend(scene.camera, BackendConfig())

@@ -34,7 +34,9 @@ _LONE_RECHECK_SOLVES = 5
 _RETEST_MOVE_M = 0.25
 _RETEST_MOVE_RAD = 0.05
 
-Queued = tuple[int, int, gtsam.NonlinearFactor]  # (solve count when added, slot, factor)
+# (solve count when queued, slot, factor): queued when the solve added it or when read from its
+# slot for a test again.
+Queued = tuple[int, int, gtsam.NonlinearFactor]
 
 
 class OutlierCuller:
@@ -239,24 +241,30 @@ class OutlierCuller:
             return bool(solver_graph.exists(slot) and solver_graph.at(slot).equals(factor, 1e-12))
 
         start = len(self.removals)
+        now = self.solves if self.solver.fixed_lag is None else None
         dropped = sum(self.drop_landmark(lid) for lid in drop)
         for chi2_test, recheck, entries in (
             (False, False, fresh),
             (True, False, due),
             (True, True, rechecks),
         ):
-            for _, slot, factor in entries:
+            for queued_at, slot, factor in entries:
                 stereo = isinstance(factor, gtsam.GenericStereoFactor3D)
                 limit = cfg.outlier_chi2_stereo if stereo else cfg.outlier_chi2_mono
                 if chi2_test and limit is None:
                     continue
                 pose_key, point_key = factor.keys()
                 lid = book.id_of(point_key)
-                if lid is None or not (
+                if lid is None:
+                    continue  # dropped meanwhile
+                # An entry queued at this solve was just added to, or read from, its slot; in
+                # full smoothing nothing removed it since (fixed lag may have marginalised it).
+                current = queued_at == now
+                if not current and not (
                     self.solver.exists(pose_key) and self.solver.exists(point_key)
                 ):
                     continue  # marginalised or dropped meanwhile
-                if chi2_test and not in_slot(slot, factor):
+                if chi2_test and not current and not in_slot(slot, factor):
                     continue  # no longer in that slot
                 if not estimates.exists(pose_key):
                     estimates.insert(pose_key, self.solver.pose(pose_key))

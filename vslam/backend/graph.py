@@ -13,7 +13,7 @@ import re
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import L, M, X
+from gtsam.symbol_shorthand import M, X
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -27,16 +27,20 @@ _POSE_CHR = ord("x")
 # Landmark ids are GTSAM symbol indices: 56 bits.
 MAX_LANDMARK_ID = 1 << 56
 _FIRST_CHR = ord("l")  # a landmark's first variable; "m" for the later ones
+# A GTSAM symbol key is (character << 56) | index: decoded here with integer arithmetic, which is
+# several times cheaper than a gtsam.Symbol per key on the paths that test every measurement.
+_CHR_SHIFT = 56
+_INDEX_MASK = MAX_LANDMARK_ID - 1
 
 
 def is_pose_key(key: int) -> bool:
     """Whether `key` is a keyframe pose X(k)."""
-    return gtsam.Symbol(key).chr() == _POSE_CHR
+    return key >> _CHR_SHIFT == _POSE_CHR
 
 
 def keyframe_of(key: int) -> int:
     """The keyframe id k of a pose key X(k)."""
-    return int(gtsam.Symbol(key).index())
+    return key & _INDEX_MASK
 
 
 class LandmarkKeys:
@@ -56,7 +60,8 @@ class LandmarkKeys:
 
     def key(self, landmark_id: int) -> int:
         """The current variable key of `landmark_id` (ids are >= 0)."""
-        return self._renewed.get(landmark_id, L(landmark_id))
+        renewed = self._renewed.get(landmark_id)
+        return _FIRST_CHR << _CHR_SHIFT | landmark_id if renewed is None else renewed
 
     def renew(self, landmark_id: int) -> int:
         """Retire the landmark's current variable and return a new key for it."""
@@ -76,9 +81,8 @@ class LandmarkKeys:
 
     def landmark_id(self, key: int) -> int | None:
         """The landmark whose current variable is `key`; None for a retired or unknown key."""
-        symbol = gtsam.Symbol(key)
-        if symbol.chr() == _FIRST_CHR:
-            lid = int(symbol.index())
+        if key >> _CHR_SHIFT == _FIRST_CHR:
+            lid = key & _INDEX_MASK
             return None if lid in self._renewed else lid
         return self._id_of_renewed.get(key)
 

@@ -234,17 +234,20 @@ class LandmarkStager:
         new = unique & ~existing & good
         if new.any():
             tri = stereo.triangulate(safe[new]) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
-            for j, i in enumerate(np.flatnonzero(new).tolist()):
-                guess = guesses.get(id_list[i])
-                if guess is None:
-                    continue
+            rows = np.flatnonzero(new)
+            with_guess = [j for j, i in enumerate(rows.tolist()) if id_list[i] in guesses]
+            if with_guess:
                 # The caller's guess replaces the triangulation only where it fits the
                 # measurement: one far off would stay there, as its only measurement is kept.
-                p = R @ guess + t
-                if p[2] > MIN_DEPTH:
-                    err = np.abs(stereo.project(p[None])[0] - safe[i]).max()
-                    if err <= cfg.max_init_reprojection:
-                        tri[j] = guess
+                which = np.asarray(with_guess)
+                guess = np.array([guesses[id_list[i]] for i in rows[which].tolist()])
+                p = guess @ R.T + t
+                ahead = p[:, 2] > MIN_DEPTH
+                with np.errstate(invalid="ignore"):
+                    predicted = stereo.project(np.where(ahead[:, None], p, 1.0))
+                    err = np.abs(predicted - safe[rows[which]]).max(axis=1)
+                fits = ahead & (err <= cfg.max_init_reprojection)
+                tri[which[fits]] = guess[fits]
             positions[new] = tri
         with np.errstate(invalid="ignore"):
             p_cam = positions @ R.T + t
