@@ -12,6 +12,7 @@ from collections import deque
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
+from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from vslam.backend.config import BackendConfig
@@ -25,6 +26,9 @@ from vslam.backend.graph import (
 from vslam.backend.keyframes import KeyframeBook
 from vslam.backend.landmarks import MIN_DEPTH, LandmarkBook
 from vslam.backend.solver import Solver
+from vslam.geometry.gtsam_adapter import matrix_from_pose3
+from vslam.geometry.se3 import invert_se3
+from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
 
@@ -242,18 +246,24 @@ class OutlierCuller:
 
         start = len(self.removals)
         now = self.solves if self.solver.fixed_lag is None else None
+        fresh_keys = [tuple(factor.keys()) for _, _, factor in fresh]
+        points: dict[int, FloatArray] = {}
+        ahead = self._in_front(fresh_keys, [e[0] == now for e in fresh], points)
+        in_estimates: set[int] = set()
         dropped = sum(self.drop_landmark(lid) for lid in drop)
         for chi2_test, recheck, entries in (
             (False, False, fresh),
             (True, False, due),
             (True, True, rechecks),
         ):
-            for queued_at, slot, factor in entries:
+            for i, (queued_at, slot, factor) in enumerate(entries):
                 stereo = isinstance(factor, gtsam.GenericStereoFactor3D)
                 limit = cfg.outlier_chi2_stereo if stereo else cfg.outlier_chi2_mono
                 if chi2_test and limit is None:
                     continue
-                pose_key, point_key = factor.keys()
+                if not chi2_test and ahead[i]:
+                    continue  # in front of the camera: nothing to remove
+                pose_key, point_key = fresh_keys[i] if not chi2_test else factor.keys()
                 lid = book.id_of(point_key)
                 if lid is None:
                     continue  # dropped meanwhile
@@ -266,18 +276,19 @@ class OutlierCuller:
                     continue  # marginalised or dropped meanwhile
                 if chi2_test and not current and not in_slot(slot, factor):
                     continue  # no longer in that slot
-                if not estimates.exists(pose_key):
-                    estimates.insert(pose_key, self.solver.pose(pose_key))
-                if not estimates.exists(point_key):
-                    estimates.insert(point_key, self.solver.point(point_key))
                 if chi2_test:
+                    if pose_key not in in_estimates:
+                        estimates.insert(pose_key, self.solver.pose(pose_key))
+                        in_estimates.add(pose_key)
+                    if point_key not in in_estimates:
+                        point = points.get(point_key)
+                        if point is None:
+                            point = self.solver.point(point_key)
+                        estimates.insert(point_key, gtsam.Point3(point))
+                        in_estimates.add(point_key)
                     if self.fits(factor, estimates):
                         if stereo and not recheck and book.stereo_count.get(lid, 0) <= 1:
                             self._recheck.append((self.solves, slot, factor))
-                        continue
-                else:
-                    pose = estimates.atPose3(pose_key)
-                    if pose.transformTo(estimates.atPoint3(point_key))[2] > MIN_DEPTH:
                         continue
                 n_stereo = book.stereo_count.get(lid, 0)
                 n_mono = book.mono_count.get(lid, 0)
@@ -304,6 +315,33 @@ class OutlierCuller:
         new = self.removals[start:]
         if new and self._may_cut_keyframes_loose(solver_graph, new):
             self._tie_loose_keyframes(solver_graph)
+
+    def _in_front(
+        self, keys: list[tuple[int, ...]], current: list[bool], points: dict[int, FloatArray]
+    ) -> NDArray[np.bool_]:
+        """(E,) whether each measurement's landmark is more than `MIN_DEPTH` in front of its
+        keyframe at the current estimate (False where either variable left the solver), for
+        the E measurements of `keys` (pose key, point key) at once. `current` (E,) marks those
+        queued at this solve in full smoothing, whose variables exist; the points fetched are
+        added to `points` (key -> (3,) world position, metres)."""
+        out = np.zeros(len(keys), dtype=bool)
+        rows, poses = [], {}
+        for i, (pose_key, point_key) in enumerate(keys):
+            if not current[i] and not (
+                self.solver.exists(pose_key) and self.solver.exists(point_key)
+            ):
+                continue
+            if pose_key not in poses:
+                poses[pose_key] = invert_se3(matrix_from_pose3(self.solver.pose(pose_key)))
+            if point_key not in points:
+                points[point_key] = self.solver.point(point_key)
+            rows.append(i)
+        if rows:
+            cam_from_world = np.array([poses[keys[i][0]] for i in rows])  # (R, 4, 4)
+            world = np.array([points[keys[i][1]] for i in rows])  # (R, 3)
+            depth = np.einsum("rj,rj->r", cam_from_world[:, 2, :3], world) + cam_from_world[:, 2, 3]
+            out[rows] = depth > MIN_DEPTH
+        return out
 
     def drop_landmark(self, lid: int) -> bool:
         """Remove every factor on landmark `lid` at the next solve (GTSAM then removes the
