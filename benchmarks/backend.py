@@ -3,7 +3,8 @@
 Prints one `name = value` summary line per figure. Not a test: nothing here asserts timings.
 
     python benchmarks/backend.py [--sizes 50 100 200 400] [--spacing-deg 3.6]
-        [--view-angle-deg 30] [--open-path-sizes 200] [--skip-batch-above 400]
+        [--view-angle-deg 30] [--open-path-sizes 200] [--open-path-variants revisits no_revisits]
+        [--skip-batch-above 400]
         [--only circle|open_path|fixed_lag|real|real_variants]
 """
 
@@ -15,6 +16,7 @@ import resource
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import gtsam
@@ -35,6 +37,8 @@ from vslam.synthetic import (
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 log = logging.getLogger("bench.backend")
+# A landmark sighted again this many keyframes after its previous sighting: the path came back.
+REVISIT_GAP = 50
 
 
 def summary(name: str, value: float, unit: str = "") -> None:
@@ -108,6 +112,40 @@ def kitti00_path_scene(num_keyframes: int, what: str) -> Scene | None:
     return trajectory_scene(poses, pixel_noise=1.0, seed=0)
 
 
+def revisit_keyframes(scene: Scene, gap: int = REVISIT_GAP) -> set[int]:
+    """Keyframes that see a landmark again `gap` or more keyframes after its previous sighting:
+    the path came back (KITTI 00 revisits its streets), and the landmarks shared with the earlier
+    pass close a loop."""
+    last_seen: dict[int, int] = {}
+    out: set[int] = set()
+    for k, obs in enumerate(scene.frames):
+        for lid in obs.landmark_ids.tolist():
+            if k - last_seen.get(lid, k) >= gap:
+                out.add(k)
+            last_seen[lid] = k
+    return out
+
+
+def without_revisits(scene: Scene, gap: int = REVISIT_GAP) -> Scene:
+    """The scene as a front end without place recognition sees it: a landmark sighted again
+    `gap` or more keyframes after its previous sighting gets a new id (its position is copied),
+    so the path has no loop and every landmark is seen over one short stretch."""
+    landmarks = list(scene.landmarks)
+    current: dict[int, int] = {}  # scene landmark -> id in the new scene
+    last_seen: dict[int, int] = {}
+    frames = []
+    for k, obs in enumerate(scene.frames):
+        ids = obs.landmark_ids.copy()
+        for i, lid in enumerate(obs.landmark_ids.tolist()):
+            if lid in last_seen and k - last_seen[lid] >= gap:
+                current[lid] = len(landmarks)
+                landmarks.append(scene.landmarks[lid])
+            last_seen[lid] = k
+            ids[i] = current.get(lid, lid)
+        frames.append(replace(obs, landmark_ids=ids))
+    return replace(scene, landmarks=np.array(landmarks), frames=frames)
+
+
 def odometry_guesses(scene: Scene) -> Callable[[int, Isam2Backend], np.ndarray]:
     """Pose guesses as a front end gives them: the back end's previous estimate composed with a
     noisy relative motion (0.001 rad, 0.02 m per keyframe)."""
@@ -122,15 +160,19 @@ def odometry_guesses(scene: Scene) -> Callable[[int, Isam2Backend], np.ndarray]:
     return guess
 
 
-def isam2_vs_batch_open_path(n: int, run_batch: bool) -> None:
-    """The same comparison along KITTI 00's real path (full smoothing, no window): exploration
-    with no loop, where each landmark is seen over a short stretch of the path."""
+def isam2_vs_batch_open_path(n: int, run_batch: bool, revisits: bool = True) -> None:
+    """The same comparison along KITTI 00's real path (full smoothing, no window), where each
+    landmark is seen over a short stretch of the path. Beyond keyframe ~430 the path comes back
+    to streets it drove (`revisit_keyframes`): with `revisits` the landmarks seen again close
+    loops there; without, they get new ids (`without_revisits`) and the path stays open."""
     scene = kitti00_path_scene(n, "open_path")
-    if scene is not None:
-        print_covisibility(scene, f"{n},kitti00_path")
-        compare_incremental_and_batch(
-            scene, f"{n},kitti00_path", run_batch, odometry_guesses(scene)
-        )
+    if scene is None:
+        return
+    tag = f"{n},kitti00_path" if revisits else f"{n},kitti00_path_no_revisits"
+    if not revisits:
+        scene = without_revisits(scene)
+    print_covisibility(scene, tag)
+    compare_incremental_and_batch(scene, tag, run_batch, odometry_guesses(scene))
 
 
 def compare_incremental_and_batch(
@@ -163,17 +205,18 @@ def compare_incremental_and_batch(
     summary(f"isam2_ms_per_update@{tag}", 1e3 * isam_total / n, "ms")
     summary(f"isam2_ms_last_update@{tag}", 1e3 * per_update[-1], "ms")
     summary(f"isam2_mean_pose_error@{tag}", isam_err, "m")
+    print_update_costs(backend, scene, tag, 1e3 * np.asarray(per_update))
+    by_pose = factors_by_keyframe(backend)
+    lin = backend.linearization_point()
     if not run_batch:
+        # Re-solving after every keyframe is out of reach; one warm-started re-solve at a few
+        # sizes gives the batch figure at the same sizes.
+        for k in sample_keyframes(n):
+            ms, iterations = batch_resolve_at(by_pose, lin, guesses, k)
+            summary(f"batch_ms_per_solve_at{k}@{tag}", ms, "ms")
+            summary(f"batch_lm_iterations_at{k}@{tag}", iterations)
         return
     # Batch: the same factors, re-solved from scratch (warm-started) after every keyframe.
-    graph_all = backend.factor_graph()
-    by_pose: dict[int, list[gtsam.NonlinearFactor]] = {}
-    for i in range(graph_all.size()):
-        f = graph_all.at(i)
-        keys = f.keys()
-        pose_keys = [gtsam.Symbol(k).index() for k in keys if gtsam.Symbol(k).chr() == ord("x")]
-        by_pose.setdefault(max(pose_keys) if pose_keys else 0, []).append(f)
-    lin = backend.linearization_point()
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     params = gtsam.LevenbergMarquardtParams()
@@ -221,6 +264,101 @@ def compare_incremental_and_batch(
     summary(f"batch_ms_per_lm_iteration_last10@{tag}", lm_iteration_ms, "ms")
     summary(f"isam2_update_over_lm_iteration_last10@{tag}", isam_last10_ms / lm_iteration_ms)
     summary(f"isam2_vs_batch_ratio_last10@{tag}", batch_last10_ms / isam_last10_ms)
+
+
+def sample_keyframes(n: int) -> list[int]:
+    """The keyframes at which per-update costs are compared: 100 and 1000, where the run has
+    them (10 either side), else its last."""
+    ks = [k for k in (100, 1000) if k + 10 < n]
+    return ks or [n - 1]
+
+
+def window_mean(values: np.ndarray, k: int, half: int = 10) -> float:
+    """Mean of `values` over keyframes k - half .. k + half."""
+    return float(np.mean(values[max(0, k - half) : k + half + 1]))
+
+
+def print_update_costs(backend: Isam2Backend, scene: Scene, tag: str, ms: np.ndarray) -> None:
+    """The distribution of per-update milliseconds `ms` (N,): p50, p95, max, the mean around
+    keyframes 100 and 1000 and their ratio (iSAM2's promise: cost that does not grow with the
+    map), the share of the updates that close loops on revisited streets, and the largest
+    updates with what iSAM2 did in them."""
+    summary(f"isam2_update_ms_p50@{tag}", float(np.percentile(ms, 50)), "ms")
+    summary(f"isam2_update_ms_p95@{tag}", float(np.percentile(ms, 95)), "ms")
+    summary(f"isam2_update_ms_max@{tag}", float(ms.max()), "ms")
+    ks = sample_keyframes(len(ms))
+    for k in ks:
+        summary(f"isam2_ms_per_update_around{k}@{tag}", window_mean(ms, k), "ms")
+    if len(ks) == 2:
+        ratio = window_mean(ms, ks[1]) / window_mean(ms, ks[0])
+        summary(f"isam2_ratio_around{ks[1]}_vs_{ks[0]}@{tag}", ratio, "(target <= 2)")
+    revisits = revisit_keyframes(scene)
+    loop = np.array([k in revisits for k in range(len(ms))])
+    summary(f"isam2_revisit_updates@{tag}", int(loop.sum()))
+    summary(f"isam2_revisit_share_of_time@{tag}", float(ms[loop].sum() / ms.sum()))
+    if (~loop).any():
+        summary(f"isam2_update_ms_p95_open@{tag}", float(np.percentile(ms[~loop], 95)), "ms")
+        summary(f"isam2_update_ms_max_open@{tag}", float(ms[~loop].max()), "ms")
+    if loop.any():
+        summary(f"isam2_update_ms_mean_revisit@{tag}", float(ms[loop].mean()), "ms")
+    reports = {r.keyframe_ids[0]: r for r in backend.reports if r.keyframe_ids}
+    for k in np.argsort(ms)[::-1][:5].tolist():
+        r = reports.get(k)
+        what = (
+            f", {r.variables_relinearized} relinearised, {r.variables_reeliminated} "
+            f"re-eliminated of {r.cliques} cliques"
+            if r is not None
+            else ""
+        )
+        print(
+            f"largest_update@{tag} = keyframe {k}: {ms[k]:.0f} ms{what}"
+            f"{', revisit' if k in revisits else ''}",
+            flush=True,
+        )
+
+
+def factors_by_keyframe(backend: Isam2Backend) -> dict[int, list[gtsam.NonlinearFactor]]:
+    """The back end's factors, grouped by the newest keyframe each involves."""
+    graph_all = backend.factor_graph()
+    by_pose: dict[int, list[gtsam.NonlinearFactor]] = {}
+    for i in range(graph_all.size()):
+        f = graph_all.at(i)
+        keys = f.keys()
+        pose_keys = [gtsam.Symbol(k).index() for k in keys if gtsam.Symbol(k).chr() == ord("x")]
+        by_pose.setdefault(max(pose_keys) if pose_keys else 0, []).append(f)
+    return by_pose
+
+
+def batch_resolve_at(
+    by_pose: dict[int, list[gtsam.NonlinearFactor]],
+    lin: gtsam.Values,
+    guesses: list[np.ndarray],
+    k: int,
+) -> tuple[float, int]:
+    """One batch LM re-solve when keyframe k arrives: the factors of keyframes 0..k, started
+    from iSAM2's final estimate with keyframe k at its guess (as the per-keyframe re-solve
+    starts it). Returns (milliseconds, LM iterations)."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for j in range(k + 1):
+        for f in by_pose.get(j, []):
+            graph.push_back(f)
+            for key in f.keys():
+                if values.exists(key):
+                    continue
+                sym = gtsam.Symbol(key)
+                if sym.chr() == ord("x"):
+                    pose = guesses[k] if sym.index() == k else matrix_from_pose3(lin.atPose3(key))
+                    values.insert(key, pose3_from_matrix(pose))
+                else:
+                    values.insert(key, lin.atPoint3(key))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(20)
+    params.setRelativeErrorTol(1e-5)
+    t = time.perf_counter()
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    optimizer.optimize()
+    return 1e3 * (time.perf_counter() - t), optimizer.iterations()
 
 
 def fixed_lag_scaling(num_keyframes: int, lag: int) -> None:
@@ -476,6 +614,14 @@ def main() -> int:
         default=[200],
         help="keyframes of the KITTI 00 open-path comparison (none to skip)",
     )
+    parser.add_argument(
+        "--open-path-variants",
+        nargs="+",
+        choices=["revisits", "no_revisits"],
+        default=["revisits"],
+        help="open path as driven (revisited streets close loops) and/or with the landmarks "
+        "seen again given new ids (no loop)",
+    )
     parser.add_argument("--fixed-lag-keyframes", type=int, default=1100)
     parser.add_argument("--lag", type=int, default=10)
     parser.add_argument(
@@ -496,7 +642,8 @@ def main() -> int:
             )
     if args.only in (None, "open_path"):
         for n in args.open_path_sizes:
-            isam2_vs_batch_open_path(n, run_batch=n <= args.skip_batch_above)
+            for variant in args.open_path_variants:
+                isam2_vs_batch_open_path(n, n <= args.skip_batch_above, variant == "revisits")
     if args.only in (None, "fixed_lag"):
         fixed_lag_scaling(args.fixed_lag_keyframes, args.lag)
     if args.only in (None, "real"):
