@@ -267,14 +267,13 @@ def compare_incremental_and_batch(
 
 
 def sample_keyframes(n: int) -> list[int]:
-    """The keyframes at which per-update costs are compared: 100 and 1000, where the run has
-    them (10 either side), else its last."""
-    ks = [k for k in (100, 1000) if k + 10 < n]
-    return ks or [n - 1]
+    """The keyframes at which per-update costs are compared: 100 (when the run goes 10 beyond
+    it) and 1000, or the last keyframe of a shorter run."""
+    return ([100] if n > 110 else []) + [min(1000, n - 1)]
 
 
 def window_mean(values: np.ndarray, k: int, half: int = 10) -> float:
-    """Mean of `values` over keyframes k - half .. k + half."""
+    """Mean of `values` over keyframes k - half .. k + half (those the run has)."""
     return float(np.mean(values[max(0, k - half) : k + half + 1]))
 
 
