@@ -43,6 +43,7 @@ CameraModel = Literal[
 SLAM_ONLY_OPTIONS: tuple[str, ...] = (
     "preset",
     "backend",
+    "sync_backend",
     "keyframes",
     "max_frames",
     "map_job_id",
@@ -83,6 +84,12 @@ class RunOptions(BaseModel):
         None, description="Pipeline preset; default: chosen from the layout like `vslam run`."
     )
     backend: bool = Field(True, description="Run the iSAM2 back end (False: visual odometry).")
+    sync_backend: bool = Field(
+        False,
+        description="Map every keyframe before the next frame, in the run's own process "
+        "(deterministic, slower); by default the back end runs in its own process beside "
+        "tracking, like `vslam run` without --sync-backend.",
+    )
     keyframes: KeyframeOptions = Field(default_factory=KeyframeOptions)
 
 
@@ -197,7 +204,7 @@ def pipeline_config(options: dict[str, Any], preset: str) -> PipelineConfig:
     """
     from vslam.pipeline import PipelineConfig
 
-    config = PipelineConfig.preset(preset)
+    config = PipelineConfig.preset(preset).with_(parallel=not options.get("sync_backend", False))
     if not options.get("backend", True):
         config = config.with_(use_backend=False)
     overrides = {

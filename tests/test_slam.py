@@ -21,8 +21,8 @@ from vslam.synthetic.variants import SequenceVariant, blackout, there_and_back
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_sequences" / "synthetic_circle"
 
 
-def _config(preset: str = "kitti", loops: bool = True) -> PipelineConfig:
-    cfg = PipelineConfig.preset(preset)
+def _config(preset: str = "kitti", loops: bool = True, parallel: bool = False) -> PipelineConfig:
+    cfg = PipelineConfig.preset(preset).with_(parallel=parallel)
     return cfg.with_(loops=cfg.loops.with_(enabled=loops, relocalize=loops))
 
 
@@ -54,11 +54,21 @@ def _rotation_deg(R: np.ndarray) -> float:
     return float(np.degrees(rotation_angle(R)))
 
 
-def test_there_and_back_closes_loops_on_the_way_back_only(kitti) -> None:
+@pytest.fixture(scope="module")
+def there_and_back_open(kitti) -> PipelineResult:
+    return _run(there_and_back(kitti), _config(loops=False))[0]
+
+
+@pytest.mark.parametrize("parallel", [False, True], ids=["sync", "parallel"])
+def test_there_and_back_closes_loops_on_the_way_back_only(
+    kitti, there_and_back_open, parallel: bool
+) -> None:
+    """In both back-end modes: in parallel mode the loop is closed in the back-end process
+    and its corrections reach tracking later."""
     seq = there_and_back(kitti)
     gt = seq.groundtruth
-    closed, events = _run(seq, _config(loops=True))
-    open_, _ = _run(seq, _config(loops=False))
+    closed, events = _run(seq, _config(loops=True, parallel=parallel))
+    open_ = there_and_back_open
     loops = [e for e in events if isinstance(e, LoopClosed)]
     assert loops, "no loop closed on the way back"
     assert all(seq.is_return[e.query_index] for e in loops), "a loop on the forward pass"
@@ -84,10 +94,13 @@ def test_forward_only_sequences_close_no_loop(kitti_run) -> None:
     assert not [e for e in events if isinstance(e, LoopClosed)]
 
 
-def test_blackout_relocalizes_on_the_first_good_frame_in_the_same_map(kitti) -> None:
+@pytest.mark.parametrize("parallel", [False, True], ids=["sync", "parallel"])
+def test_blackout_relocalizes_on_the_first_good_frame_in_the_same_map(
+    kitti, parallel: bool
+) -> None:
     start, count = 25, 5
     seq = blackout(kitti, start, count)
-    result, events = _run(seq, _config())
+    result, events = _run(seq, _config(parallel=parallel))
     first_good = start + count
     relocs = [e for e in events if isinstance(e, Relocalized)]
     assert [e.index for e in relocs] == [first_good]
@@ -111,10 +124,15 @@ def test_second_run_from_frame_10_reports_poses_in_the_first_runs_frame(
     save_map(path, first, config=_config())
     later = SequenceVariant(kitti, "from10", np.arange(10, len(kitti)), kitti.timestamps[10:])
     by_frame = {int(f): i for i, f in enumerate(first.frame_indices.tolist())}
-    for localize_only, tolerance in ((False, 0.1), (True, 0.3)):
+    # Growing the map runs in both back-end modes (localise-only has no back-end updates).
+    for localize_only, tolerance, parallel in (
+        (False, 0.1, False),
+        (False, 0.1, True),
+        (True, 0.3, False),
+    ):
         slam_map = load_slam_map(path, kitti.camera).slam_map
         saved_keyframes = len(slam_map)
-        cfg = _config().with_(localize_only=localize_only)
+        cfg = _config(parallel=parallel).with_(localize_only=localize_only)
         second, events = _run(later, cfg, start_map=slam_map)
         assert len(second.frame_indices) == len(later)  # the first frame is localised at once
         src = later.source_index[second.frame_indices]

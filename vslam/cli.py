@@ -75,6 +75,14 @@ def run(
     no_backend: Annotated[
         bool, typer.Option("--no-backend", help="Visual odometry only (no iSAM2).")
     ] = False,
+    sync_backend: Annotated[
+        bool,
+        typer.Option(
+            "--sync-backend",
+            help="Map every keyframe before the next frame, in this process (deterministic; "
+            "slower). By default the back end runs in its own process beside tracking.",
+        ),
+    ] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
     view: Annotated[
@@ -133,6 +141,7 @@ def run(
         config = PipelineConfig.preset(name)
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    config = config.with_(parallel=not sync_backend)
     if no_backend:
         config = config.with_(use_backend=False)
     if localize_only:

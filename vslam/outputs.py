@@ -45,10 +45,11 @@ def build_summary(
 ) -> dict[str, Any]:
     """JSON-ready run summary; ATE/RPE/drift when ground truth (N, 4, 4) is given.
 
-    `stereo_calibration` is the disparity offset the front end estimated and applied (px).
-    With the `records` a `RunRecorder` collected during the run, the summary also has `loops`
-    (one entry per loop closure), `relocalization` and `moving_objects` (see
-    `RunRecorder.summary`).
+    `stereo_calibration` is the disparity offset the front end estimated and applied (px);
+    `realtime` is the back-end mode with per-frame latency, back-end lag and update costs
+    (`RealtimeStats.record`). With the `records` a `RunRecorder` collected during the run, the
+    summary also has `loops` (one entry per loop closure), `relocalization` and
+    `moving_objects` (see `RunRecorder.summary`).
     """
     summary: dict[str, Any] = {
         "complete": result.complete,
@@ -60,6 +61,7 @@ def build_summary(
         "fps": round(float(result.fps), 3),
         "timings_ms_per_frame": {k: round(float(v), 3) for k, v in result.timings_ms.items()},
         "stereo_calibration": result.stereo_calibration,
+        "realtime": result.realtime,
     }
     if records is not None:
         summary.update(records.summary())

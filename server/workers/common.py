@@ -86,9 +86,11 @@ def event_payload(event: object) -> dict[str, Any] | None:
     """JSON-ready dict of a pipeline event (None for events not forwarded).
 
     Its `type`: pose (FrameTracked), keyframe, map, lost, loop_closed, relocalized,
-    relocalization_failed, moving_objects (see the README's "Service" section for every field).
+    relocalization_failed, moving_objects, backend_restarted (see the README's "Service"
+    section for every field).
     """
     from vslam.pipeline import (
+        BackendRestarted,
         FrameTracked,
         KeyframeAdded,
         LoopClosed,
@@ -160,6 +162,14 @@ def event_payload(event: object) -> dict[str, Any] | None:
         }
     if isinstance(event, MovingObjects):
         return {"type": "moving_objects", **moving_objects_record(event)}
+    if isinstance(event, BackendRestarted):
+        return {
+            "type": "backend_restarted",
+            "index": int(event.index),
+            "reason": event.reason,
+            "keyframes": int(event.keyframes),
+            "restarts": int(event.restarts),
+        }
     return None
 
 

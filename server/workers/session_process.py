@@ -9,11 +9,15 @@ import time
 import traceback
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from server.workers.common import event_payload, init_process, next_message
+
+if TYPE_CHECKING:
+    from vslam.geometry.camera import StereoCamera
+    from vslam.pipeline import Pipeline
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +30,7 @@ FORWARDED = (
     "relocalized",
     "relocalization_failed",
     "moving_objects",
+    "backend_restarted",
 )
 
 
@@ -84,7 +89,6 @@ def session_worker_main(
     parent = os.getppid()
     try:
         from server.options import Calibration, pipeline_config
-        from vslam.frames import StereoFrame
         from vslam.pipeline import Pipeline
 
         camera = Calibration(**calibration).camera()
@@ -95,6 +99,22 @@ def session_worker_main(
     events: list[dict[str, Any]] = []
     pipeline.subscribe(lambda ev: events.append(event_payload(ev) or {}))
     conn.send(("ready", os.getpid()))
+    try:
+        _serve(conn, parent, pipeline, camera, events)
+    finally:
+        pipeline.close()  # the back-end process, in parallel mode
+
+
+def _serve(
+    conn: Connection,
+    parent: int,
+    pipeline: Pipeline,
+    camera: StereoCamera,
+    events: list[dict[str, Any]],
+) -> None:
+    """Answer frame and snapshot messages until told to stop or the parent goes away."""
+    from vslam.frames import StereoFrame
+
     processed = 0
     keyframes = 0
     landmarks = 0

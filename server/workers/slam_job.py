@@ -159,7 +159,10 @@ def run_slam_job(
             except ParentGone:  # the event bus would swallow it; should_stop ends the run
                 gone.append(True)
 
+        frames_done = [0]
+
         def on_frame(done: int, _total: int) -> None:
+            frames_done[0] = done
             send(
                 {
                     "type": "progress",
@@ -183,6 +186,8 @@ def run_slam_job(
         )
         if gone:
             raise ParentGone
+        # The back end's last corrections (loops, keyframes) can come after the last frame.
+        on_frame(frames_done[0], total)
         if viewer is not None and result.complete:
             shown = _show_result(viewer, result)
         fields = {

@@ -1,6 +1,7 @@
 """The online pipeline: front end, keyframes, iSAM2 back end, map, events."""
 
 from vslam.pipeline.events import (
+    BackendRestarted,
     Event,
     EventBus,
     FrameTracked,
@@ -21,6 +22,7 @@ from vslam.pipeline.pipeline import (
 )
 
 __all__ = [
+    "BackendRestarted",
     "Event",
     "EventBus",
     "FrameTracked",

@@ -149,6 +149,22 @@ class RelocalizationFailed:
 
 
 @dataclass(frozen=True)
+class BackendRestarted:
+    """The back-end process died and was restarted from the map (parallel mode).
+
+    Attributes:
+        index: frame index at which tracking noticed. reason: how it died (signal, exit code).
+        keyframes: keyframes the new back end was seeded with.
+        restarts: restarts so far in this run.
+    """
+
+    index: int
+    reason: str
+    keyframes: int
+    restarts: int
+
+
+@dataclass(frozen=True)
 class MovingObjects:
     """Independently moving objects the front end tracked in a frame (their points are kept
     out of the map), or objects that left it.
@@ -179,6 +195,7 @@ Event = (
     | Relocalized
     | RelocalizationFailed
     | MovingObjects
+    | BackendRestarted
 )
 Subscriber = Callable[[Event], None]
 

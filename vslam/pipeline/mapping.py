@@ -10,19 +10,20 @@ the tracker.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from vslam.backend import Isam2Backend, UpdateReport
-from vslam.frontend import FrameResult
 from vslam.map import MapKeyframe, MapPoints, SlamMap
+from vslam.pipeline.messages import Correction
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Mapper", "Revision", "keyframe_record"]
+__all__ = ["KeyframeLike", "Mapper", "Revision", "StagedKeyframe", "keyframe_record"]
 
 
 @dataclass
@@ -35,6 +36,8 @@ class Revision:
         rejected: (R,) int64 landmarks of this keyframe the back end refused.
         accepted: measurements the back end took for this keyframe (all, without back end).
         report: the back end's update report (None without back end).
+        accepted_per_keyframe: `accepted` split by keyframe, for an update of several.
+        dropped: (D,) landmarks asked about that the back end no longer holds.
     """
 
     keyframe_poses: dict[int, FloatArray]
@@ -42,9 +45,39 @@ class Revision:
     rejected: NDArray[np.int64]
     accepted: int
     report: UpdateReport | None = None
+    accepted_per_keyframe: list[int] = field(default_factory=list)
+    dropped: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
-def keyframe_record(result: FrameResult, time_offset: float = 0.0) -> MapKeyframe:
+class KeyframeLike(Protocol):
+    """What mapping reads of a keyframe: a `FrameResult` or a `KeyframeMessage`."""
+
+    index: int
+    timestamp: float
+    world_from_cam: FloatArray | None
+    status: str
+    observation_ids: NDArray[np.int64]
+    observations: FloatArray
+    observation_descriptors: NDArray[np.uint8]
+    mono_ids: NDArray[np.int64]
+    mono_uv: FloatArray
+    mono_descriptors: NDArray[np.uint8]
+    new_landmark_ids: NDArray[np.int64]
+    new_landmark_positions: FloatArray
+    previous_keyframe_from_cam: FloatArray | None
+
+
+@dataclass
+class StagedKeyframe:
+    """A keyframe handed to the back end, waiting for `Mapper.commit`: its map record, its new
+    landmarks {id: (3,) world metres} and the measurements the back end accepted."""
+
+    record: MapKeyframe
+    new: dict[int, FloatArray]
+    accepted: int
+
+
+def keyframe_record(result: KeyframeLike, time_offset: float = 0.0) -> MapKeyframe:
     """The map's record of a keyframe result: stereo then monocular observations, at the
     map's time (the frame's timestamp plus `time_offset` seconds)."""
     assert result.world_from_cam is not None
@@ -71,6 +104,9 @@ class Mapper:
         slam_map: the map to grow (e.g. a saved map being reused); a new one by default.
         revise_window: most recent keyframes read back after each update.
         local_keyframes: covisible keyframes whose landmarks form the local map.
+        mirror: without `backend`, the map mirrors one that mapping keeps in another process:
+            every landmark is worth finding again unless a correction said the back end no
+            longer holds it (see `absorb`).
     """
 
     def __init__(
@@ -79,8 +115,11 @@ class Mapper:
         slam_map: SlamMap | None = None,
         revise_window: int = 10,
         local_keyframes: int = 10,
+        mirror: bool = False,
     ) -> None:
         self.backend = backend
+        self.mirror = mirror
+        self.dropped: set[int] = set()
         self.map = slam_map if slam_map is not None else SlamMap()
         self.revise_window = revise_window
         self.local_keyframes = local_keyframes
@@ -91,16 +130,21 @@ class Mapper:
         # keep their first triangulation, drifted with the odometry that made it.
         self._saved_landmarks = frozenset(self.map.landmarks.position)
 
-    def add_keyframe(self, result: FrameResult, active_ids: NDArray[np.int64]) -> Revision:
+    def add_keyframe(self, result: KeyframeLike, active_ids: NDArray[np.int64]) -> Revision:
         """Map a keyframe; `active_ids` (A,) are the tracker's active landmarks whose revised
         positions it wants back."""
+        return self.commit([self.stage_keyframe(result)], active_ids)
+
+    def stage_keyframe(self, result: KeyframeLike) -> StagedKeyframe:
+        """Hand a keyframe to the back end without solving (`commit` solves), or, without back
+        end, record it in the map."""
         record = keyframe_record(result, self.time_offset)
         new_ids = result.new_landmark_ids.tolist()
         new = dict(zip(new_ids, result.new_landmark_positions, strict=True))
         backend = self.backend
         if backend is None:
             self.map.add_keyframe(record, new)
-            return Revision({}, {}, np.zeros(0, np.int64), record.num_observations)
+            return StagedKeyframe(record, new, record.num_observations)
         odometry = None
         if (
             result.status in ("reinitialized", "lost")
@@ -118,16 +162,36 @@ class Mapper:
             timestamp=record.timestamp,
             odometry=odometry,
         )
+        return StagedKeyframe(record, new, accepted)
+
+    def commit(self, staged: list[StagedKeyframe], active_ids: NDArray[np.int64]) -> Revision:
+        """One back-end update for the staged keyframes; the map takes the revised poses and
+        positions of the recent keyframes and of `active_ids` (A,) plus the keyframes' own
+        landmarks."""
+        accepted = [s.accepted for s in staged]
+        backend = self.backend
+        if backend is None:
+            none = np.zeros(0, np.int64)
+            return Revision({}, {}, none, sum(accepted), accepted_per_keyframe=accepted)
         report = backend.update()
         revised = backend.recent_poses(self.revise_window)
-        positions = backend.landmark_positions(np.union1d(active_ids, record.landmark_ids))
+        asked = np.union1d(
+            np.asarray(active_ids, dtype=np.int64),
+            np.concatenate([s.record.landmark_ids for s in staged]),
+        )
+        positions = backend.landmark_positions(asked)
+        new = {i: p for s in staged for i, p in s.new.items()}
         rejected = np.array([i for i in new if i not in positions], dtype=np.int64)
-        self.map.add_keyframe(record, {i: p for i, p in new.items() if i in positions})
+        for s in staged:
+            self.map.add_keyframe(s.record, {i: p for i, p in s.new.items() if i in positions})
         self.map.set_poses(revised)
         if positions:
             ids = np.fromiter(positions, np.int64, count=len(positions))
             self.map.set_landmarks(ids, np.array(list(positions.values())))
-        return Revision(revised, positions, rejected, accepted, report)
+        dropped = np.array([i for i in asked.tolist() if i not in positions], dtype=np.int64)
+        return Revision(
+            revised, positions, rejected, sum(accepted), report, accepted, dropped=dropped
+        )
 
     def local_map(self, reference: int, exclude: NDArray[np.int64]) -> MapPoints:
         """Landmarks the keyframe after `reference` should search for: those of `reference`'s
@@ -137,7 +201,10 @@ class Mapper:
         if len(points) == 0:
             return points
         if self.backend is None:
-            keep = np.array([i in self._saved_landmarks for i in points.ids.tolist()], bool)
+            if self.mirror:
+                keep = np.array([i not in self.dropped for i in points.ids.tolist()], bool)
+            else:
+                keep = np.array([i in self._saved_landmarks for i in points.ids.tolist()], bool)
             return MapPoints(points.ids[keep], points.positions[keep], points.descriptors[keep])
         current = self.backend.landmark_positions(points.ids)
         keep = np.array([i in current for i in points.ids.tolist()], dtype=bool)
@@ -147,12 +214,29 @@ class Mapper:
         positions = np.array([current[i] for i in ids.tolist()])
         return MapPoints(ids, positions, points.descriptors[keep])
 
-    def seed_backend(self) -> None:
-        """Put a reused map's keyframes and landmarks into the back end (when it is on), in
-        their saved order, so that new keyframes can observe them and close loops with them."""
+    def absorb(self, correction: Correction) -> None:
+        """Mirror mode: write a correction from mapping into this map (poses, positions, refused
+        and culled landmarks, a loop's fused landmarks)."""
+        if correction.loop is not None:
+            for duplicate, kept in correction.loop.pairs.tolist():
+                self.map.fuse(duplicate, kept)
+        self.map.set_poses(correction.pose_dict)
+        self.map.set_landmarks(correction.landmark_ids, correction.landmarks)
+        if len(correction.rejected):
+            self.map.remove_landmarks(correction.rejected.tolist())
+        self.dropped.update(correction.dropped.tolist())
+
+    def start_after_map(self) -> None:
+        """This run's keyframes come after the map's in time (the back end's clock must not go
+        back): set `time_offset` past the map's last keyframe."""
         if self.map.keyframes:
             last = max(kf.timestamp for kf in self.map.keyframes.values())
             self.time_offset = last + 1.0
+
+    def seed_backend(self) -> None:
+        """Put a reused map's keyframes and landmarks into the back end (when it is on), in
+        their saved order, so that new keyframes can observe them and close loops with them."""
+        self.start_after_map()
         backend = self.backend
         if backend is None:
             return

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+import weakref
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -12,7 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from vslam.backend import BackendConfig, Isam2Backend
+from vslam.backend import BackendConfig
 from vslam.config import Config, ConfigError, lookup_preset
 from vslam.frames import StereoFrame, StereoSequence
 from vslam.frontend import FrameResult, FrontendConfig, StereoTracker
@@ -20,8 +21,9 @@ from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import invert_se3
 from vslam.io.errors import SequenceError
 from vslam.map import MapPoints, SlamMap
-from vslam.pipeline.closing import close_loop
+from vslam.pipeline.backend_process import BackendProcess
 from vslam.pipeline.events import (
+    BackendRestarted,
     EventBus,
     FrameTracked,
     KeyframeAdded,
@@ -32,10 +34,13 @@ from vslam.pipeline.events import (
     Subscriber,
     TrackingLost,
 )
-from vslam.pipeline.loops import LoopConfig, LoopDetector, PlaceHit
-from vslam.pipeline.mapping import Mapper, Revision, keyframe_record
+from vslam.pipeline.loops import LoopConfig, LoopDetector
+from vslam.pipeline.mapping import Mapper, keyframe_record
+from vslam.pipeline.mapping_worker import MappingWorker
+from vslam.pipeline.messages import Correction, KeyframeMessage, MapState
 from vslam.pipeline.movers import MoverReports
 from vslam.pipeline.prefetch import Prefetcher
+from vslam.pipeline.realtime import RealtimeStats
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
@@ -62,6 +67,10 @@ class PipelineConfig(Config):
             calling thread); the time tracking still waits for a frame is the "decode" timing.
         localize_only: track in a reused map (`Pipeline(start_map=...)`) without adding
             keyframes to it.
+        parallel: run the back end in its own process beside tracking (real time: tracking
+            never waits for an update, and applies each correction when it arrives). False is
+            sync mode: every keyframe is mapped before the next frame, deterministically.
+            Visual odometry and localise-only runs are always sync (no back-end updates).
     """
 
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
@@ -72,6 +81,7 @@ class PipelineConfig(Config):
     loops: LoopConfig = field(default_factory=LoopConfig)
     localize_only: bool = False
     prefetch_frames: int = 3
+    parallel: bool = False
 
     def __post_init__(self) -> None:
         if self.revise_window < 1:
@@ -148,6 +158,8 @@ class PipelineResult:
             the final poses and positions, for saving and reuse; None when not kept.
         stereo_calibration: the front end's disparity-offset estimate at the end of the run
             (`DisparityOffsetEstimator.record`).
+        realtime: the back-end mode, per-frame latency, back-end lag and update costs
+            (`RealtimeStats.record`).
     """
 
     camera: StereoCamera
@@ -169,6 +181,7 @@ class PipelineResult:
     uninitialized_frames: list[int] = field(default_factory=list)
     slam_map: SlamMap | None = field(default=None, repr=False)
     stereo_calibration: dict[str, Any] = field(default_factory=dict)
+    realtime: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = len(self.timestamps)
@@ -205,37 +218,49 @@ class Pipeline:
             raise ConfigError("localize_only needs a map to localise in (start_map)")
         self.events = EventBus()
         self.tracker = StereoTracker(camera, self.config.frontend)
-        self.backend = (
-            Isam2Backend(camera, self.config.backend) if self.config.use_backend else None
-        )
+        cfg = self.config
+        loops = cfg.loops
+        if start_map is not None and not loops.relocalize:
+            raise ConfigError("a start map needs relocalisation on (loops.relocalize)")
+        self.parallel = cfg.parallel and cfg.use_backend and not cfg.localize_only
+        self.remote: BackendProcess | None = None
+        self.worker: MappingWorker | None = None
+        if self.parallel:
+            # Tracking keeps a mirror of the map (local maps, relocalisation); the back end
+            # and loop closing run in their own process on its twin.
+            self.mapper = Mapper(
+                None, start_map, cfg.revise_window, cfg.frontend.local_map.keyframes, mirror=True
+            )
+            self.mapper.start_after_map()
+            self.backend = None
+            self.detector: LoopDetector | None = None
+            if loops.relocalize:
+                self.detector = LoopDetector(camera, self.mapper.map, loops, cfg.frontend)
+            self.remote = BackendProcess(
+                camera,
+                cfg,
+                start_map,
+                lambda: self.mapper.map,
+                on_restart=self._backend_restarted,
+            )
+            self._finalizer = weakref.finalize(self, self.remote.close)
+        else:
+            self.worker = MappingWorker(camera, cfg, start_map, seed=start_map is not None)
+            self.mapper = self.worker.mapper
+            self.backend = self.worker.backend
+            self.detector = self.worker.detector
         self._frames: list[_FrameRecord] = []
         self._kf_poses: dict[int, FloatArray] = {}  # latest pose of each keyframe
         self._kf_obs: dict[int, tuple[NDArray[np.int64], FloatArray]] = {}
         self._landmark_color: dict[int, int] = {}
-        self.mapper = Mapper(
-            self.backend,
-            start_map,
-            self.config.revise_window,
-            self.config.frontend.local_map.keyframes,
-        )
-        loops = self.config.loops
-        # Loops are closed in the full-smoothing back end; the fixed-lag window has
-        # marginalised the old landmarks a loop would re-observe.
-        self._close_loops = loops.enabled and self.backend is not None
-        if self._close_loops and self.backend is not None and self.backend.fixed_lag:
-            log.info("fixed-lag back end: loop closure is off (relocalisation stays on)")
-            self._close_loops = False
-        self.detector: LoopDetector | None = None
-        if loops.enabled or loops.relocalize:
-            self.detector = LoopDetector(camera, self.mapper.map, loops, self.config.frontend)
+        self._new_landmarks: dict[int, tuple[NDArray[np.int64], FloatArray]] = {}
+        self._revision = 0  # newest correction applied
+        self._current_index = 0  # frame being processed
         if loops.relocalize and self.detector is not None:
             self.tracker.relocalizer = self._localize
             self.tracker.max_relocalize_frames = loops.max_relocalize_frames
         self._index_offset = 0
         if start_map is not None:
-            if self.detector is None or not loops.relocalize:
-                raise ConfigError("a start map needs relocalisation on (loops.relocalize)")
-            self.mapper.seed_backend()
             self.tracker.reserve_ids(self.mapper.next_landmark_id())
             # Keyframe ids are frame indices; this run's come after the saved map's.
             self._index_offset = max(start_map.keyframes, default=-1) + 1
@@ -243,9 +268,10 @@ class Pipeline:
             self.tracker.must_relocalize = True
         self._lost_since: int | None = None
         self._movers = MoverReports()
-        self._mapped_offset = 0.0  # disparity offset of the back end's stereo measurements
         self.loops: list[LoopClosed] = []
         self.relocalizations: list[Relocalized] = []
+        self.restarts: list[BackendRestarted] = []
+        self.realtime = RealtimeStats("parallel" if self.parallel else "sync")
         self._timings: dict[str, float] = {}
         self._t_start: float | None = None
         self._processing_s = 0.0
@@ -275,6 +301,10 @@ class Pipeline:
         if self._t_start is None:
             self._t_start = time.perf_counter()
         t0 = time.perf_counter()
+        if self.remote is not None:
+            self._current_index = frame.index
+            for correction in self.remote.poll():
+                self._apply(correction)
         attempts_before = self.tracker.relocalize_attempts
         result = self.tracker.process(frame)
         for stage, ms in result.timings_ms.items():
@@ -284,7 +314,7 @@ class Pipeline:
             self._frames.append(
                 _FrameRecord(result.index, result.timestamp, result.status, -1, None)
             )
-            self._processing_s += time.perf_counter() - t0
+            self._frame_done(t0)
             self._emit_tracked(result, None)
             return result
         if result.is_keyframe:
@@ -303,11 +333,17 @@ class Pipeline:
         self._frames.append(
             _FrameRecord(result.index, result.timestamp, result.status, kf, kf_from_cam)
         )
-        self._processing_s += time.perf_counter() - t0
+        self._frame_done(t0)
         self._emit_tracked(result, self._kf_poses[kf] @ kf_from_cam)
         if result.status == "lost":
             self.events.emit(TrackingLost(result.index, result.timestamp, "too few inliers"))
         return result
+
+    def _frame_done(self, t0: float) -> None:
+        """Count a frame's processing time and the back end's lag after it."""
+        dt = time.perf_counter() - t0
+        self._processing_s += dt
+        self.realtime.frame(1e3 * dt, self.remote.waiting if self.remote is not None else 0)
 
     def _emit_tracked(self, result: FrameResult, world_from_cam: FloatArray | None) -> None:
         n = len(self._frames)
@@ -340,40 +376,58 @@ class Pipeline:
             self._landmark_color.setdefault(lid, g)
 
     def _keyframe(self, frame: StereoFrame, result: FrameResult) -> None:
-        """Map a keyframe, apply the back end's revision, give the tracker its local map."""
+        """Map a keyframe, apply the corrections that came back, give the tracker its local
+        map."""
         assert result.world_from_cam is not None
-        self._kf_poses[result.index] = result.world_from_cam.copy()
-        self._kf_obs[result.index] = (result.observation_ids, result.observations)
+        index = result.index
+        self._kf_poses[index] = result.world_from_cam.copy()
+        self._kf_obs[index] = (result.observation_ids, result.observations)
         self._remember_colors(frame, result)
+        self._new_landmarks[index] = (result.new_landmark_ids, result.new_landmark_positions)
+        reference = result.previous_keyframe_index
+        message = KeyframeMessage.from_result(
+            result,
+            self.tracker.landmark_ids,
+            reference,
+            self._kf_poses.get(reference),
+            self._revision,
+        )
         t_be = time.perf_counter()
-        self._recalibrate(result.disparity_offset)
-        revision = self.mapper.add_keyframe(result, self.tracker.landmark_ids)
-        if self.backend is not None:
-            self._timings["backend"] = self._timings.get("backend", 0.0) + 1e3 * (
-                time.perf_counter() - t_be
-            )
-            self._apply(result, revision)
-        if self.detector is not None:
-            t_loop = time.perf_counter()
-            keyframe = self.mapper.map.keyframes[result.index]
-            if self._close_loops:
-                hit = self.detector.detect_loop(keyframe)
-                if hit is not None:
-                    self._close_loop(result, hit)
-            else:
+        if self.remote is not None:
+            self.mapper.add_keyframe(result, self.tracker.landmark_ids)  # the mirror
+            if self.detector is not None:
+                keyframe = self.mapper.map.keyframes[index]
                 self.detector.places.add(keyframe.id, keyframe.descriptors)
-            self._timings["loops"] = self._timings.get("loops", 0.0) + 1e3 * (
-                time.perf_counter() - t_loop
-            )
-        self.tracker.set_local_map(self.mapper.local_map(result.index, self.tracker.landmark_ids))
+            self.remote.submit(message)
+            corrections = self.remote.poll()
+            self._time("backend", t_be)
+        else:
+            assert self.worker is not None
+            loops_before = self.worker.loop_ms
+            corrections = self.worker.handle([message])
+            if self.backend is not None:
+                self._timings["backend"] = self._timings.get("backend", 0.0) + (
+                    1e3 * (time.perf_counter() - t_be) - (self.worker.loop_ms - loops_before)
+                )
+            if self.detector is not None:
+                loops_ms = self.worker.loop_ms - loops_before
+                self._timings["loops"] = self._timings.get("loops", 0.0) + loops_ms
+        if self.backend is not None or self.remote is not None:  # VO has nothing to revise
+            for correction in corrections:
+                self._apply(correction)
+        self.tracker.set_local_map(self.mapper.local_map(index, self.tracker.landmark_ids))
 
-    def _recalibrate(self, offset: float) -> None:
-        """The front end's disparity offset moved: while the map is small, the back end's
-        earlier stereo measurements take the new offset too."""
-        shift, self._mapped_offset = offset - self._mapped_offset, offset
-        window = self.config.frontend.disparity.backfill_keyframes
-        if shift and self.backend is not None and self.backend.num_keyframes <= window:
-            self.backend.shift_disparities(shift)
+    def _time(self, stage: str, since: float) -> None:
+        self._timings[stage] = self._timings.get(stage, 0.0) + 1e3 * (time.perf_counter() - since)
+
+    def _backend_restarted(self, reason: str, keyframes: int) -> None:
+        """The back-end process died and runs again from the mirror map."""
+        self._new_landmarks.clear()  # the keyframes they wait for are in the seed
+        event = BackendRestarted(
+            self._current_index - self._index_offset, reason, keyframes, len(self.restarts) + 1
+        )
+        self.restarts.append(event)
+        self.events.emit(event)
 
     def _localized_keyframe(self, result: FrameResult) -> None:
         """Localise-only mode: the map does not grow; the tracker searches the map's
@@ -438,44 +492,49 @@ class Pipeline:
         if result.status == "lost" and self._lost_since is None:
             self._lost_since = result.index
 
-    def _close_loop(self, result: FrameResult, hit: PlaceHit) -> None:
-        """Close a verified loop and push the corrections to the tracker and subscribers."""
-        assert self.backend is not None
-        closure = close_loop(self.backend, self.mapper.map, hit, self.config.loops.sigmas)
-        moved = {
-            k: p for k, p in closure.poses.items() if not np.allclose(p, self._kf_poses.get(k, p))
-        }
-        self._kf_poses.update(closure.poses)
-        self.tracker.relabel_landmarks(hit.pairs)
-        self.tracker.update_map(closure.poses, (closure.landmark_ids, closure.landmarks))
-        event = closure.event(result.index, hit, moved)
-        self.loops.append(event)
-        self.events.emit(event)
-        self.events.emit(
-            MapUpdated(closure.poses, closure.landmark_ids, closure.landmarks, closure.update_ms)
-        )
-
-    def _apply(self, result: FrameResult, revision: Revision) -> None:
-        """Push a back-end revision to the tracker and the subscribers."""
-        assert result.world_from_cam is not None
-        revised, positions = revision.keyframe_poses, revision.landmarks
-        self._kf_poses.update(revised)
-        if len(revision.rejected):
-            self.tracker.remove_landmarks(revision.rejected)
-        self.tracker.update_map(revised, positions)
-        ids = np.fromiter(positions.keys(), dtype=np.int64, count=len(positions))
-        pts = np.array(list(positions.values()), dtype=np.float64).reshape(-1, 3)
-        self.events.emit(
-            KeyframeAdded(
-                result.index,
-                revised.get(result.index, result.world_from_cam),
-                revision.accepted,
-                result.new_landmark_ids,
-                result.new_landmark_positions,
+    def _apply(self, correction: Correction) -> None:
+        """Push a correction from mapping to the tracker, the mirror map and the subscribers."""
+        self._revision = max(self._revision, correction.revision)
+        revised = correction.pose_dict
+        ids, pts = correction.landmark_ids, correction.landmarks
+        if self.remote is not None:
+            self.mapper.absorb(correction)
+        loop = correction.loop
+        if loop is not None:
+            moved = {
+                k: p for k, p in revised.items() if not np.allclose(p, self._kf_poses.get(k, p))
+            }
+            self._kf_poses.update(revised)
+            self.tracker.relabel_landmarks(loop.pairs)
+            self.tracker.update_map(revised, (ids, pts))
+            event = LoopClosed(
+                loop.query,
+                loop.match,
+                loop.inliers,
+                loop.fused,
+                loop.correction_m,
+                loop.correction_deg,
+                moved,
+                loop.update_ms,
+                loop.method,
             )
-        )
-        update_ms = revision.report.duration_ms if revision.report is not None else 0.0
-        self.events.emit(MapUpdated(revised, ids, pts, update_ms))
+            self.loops.append(event)
+            self.events.emit(event)
+            self.events.emit(MapUpdated(revised, ids, pts, loop.update_ms))
+            return
+        self._kf_poses.update(revised)
+        if len(correction.rejected):
+            self.tracker.remove_landmarks(correction.rejected)
+        self.tracker.update_map(revised, (ids, pts))
+        for kf, accepted in zip(
+            correction.keyframes.tolist(), correction.accepted.tolist(), strict=True
+        ):
+            none = (np.zeros(0, np.int64), np.zeros((0, 3)))
+            new_ids, new_pts = self._new_landmarks.pop(kf, none)
+            pose = revised.get(kf, self._kf_poses[kf])
+            self.events.emit(KeyframeAdded(kf, pose, accepted, new_ids, new_pts))
+        if self.backend is not None or self.remote is not None:
+            self.events.emit(MapUpdated(revised, ids, pts, correction.update_ms))
 
     # ------------------------------------------------------------------ whole runs
     def run(
@@ -495,7 +554,20 @@ class Pipeline:
 
         Raises:
             NoMapError: the whole input was processed and no frame could start a map.
+        The back-end process (parallel mode) is stopped at the end.
         """
+        try:
+            return self._run(frames, progress, should_stop, on_frame)
+        finally:
+            self.close()
+
+    def _run(
+        self,
+        frames: StereoSequence | Iterable[StereoFrame],
+        progress: bool,
+        should_stop: Callable[[], bool] | None,
+        on_frame: Callable[[int, int], None] | None,
+    ) -> PipelineResult:
         total = len(frames) if hasattr(frames, "__len__") else -1  # type: ignore[arg-type]
         iterator: Iterable[StereoFrame] = frames
         bar = None
@@ -553,17 +625,11 @@ class Pipeline:
             the result; before any frame started the map it has no rows (every frame processed
             so far is in `uninitialized_frames`).
         """
-        if self.backend is not None and self.config.final_iterations and complete:
-            self.backend.optimize_more(self.config.final_iterations)
+        iterations = self.config.final_iterations if complete else 0
+        state = self._map_state(iterations)
         kf_poses = dict(self._kf_poses)
-        kf_poses.update(self.mapper.final_poses())
-        if self.backend is not None:
-            ids, pts = self.backend.landmarks()
-            self.mapper.map.set_landmarks(ids, pts)
-        else:
-            positions = self.mapper.map.landmarks.position
-            ids = np.array(sorted(positions), dtype=np.int64)
-            pts = np.array([positions[i] for i in ids.tolist()]).reshape(-1, 3)
+        kf_poses.update(state.pose_dict)
+        ids, pts = state.landmark_ids, state.landmarks
         posed = [rec for rec in self._frames if rec.kf_from_cam is not None]
         n = len(posed)
         poses = np.empty((n, 4, 4))
@@ -598,7 +664,32 @@ class Pipeline:
             uninitialized_frames=[r.index - off for r in self._frames if r.kf_from_cam is None],
             slam_map=self.mapper.map,
             stereo_calibration=self.tracker.disparity.record(),
+            realtime=self.realtime.record(state, len(self.restarts)),
         )
+
+    def _map_state(self, iterations: int) -> MapState:
+        """The whole map from mapping, after `iterations` extra back-end iterations; in parallel
+        mode this waits for the back end to take every keyframe sent (and writes the mirror)."""
+        if self.worker is not None:
+            return self.worker.state(iterations if self.backend is not None else 0)
+        assert self.remote is not None
+        corrections, state = self.remote.state(iterations)
+        for correction in corrections:
+            self._apply(correction)
+        self.mapper.map.set_poses(state.pose_dict)
+        self.mapper.map.set_landmarks(state.landmark_ids, state.landmarks)
+        return state
+
+    def close(self) -> None:
+        """Stop the back-end process (parallel mode; idempotent). `run` closes by itself."""
+        if self.remote is not None:
+            self._finalizer()
+
+    def __enter__(self) -> Pipeline:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def run_sequence(
