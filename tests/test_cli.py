@@ -220,6 +220,9 @@ def test_run_writes_every_output(run_out: Path, seq_dir: Path) -> None:
     assert summary["fps"] > 0
     assert summary["layout"] == "folder" and summary["preset"] == "synthetic"
     assert summary["backend"] is True
+    assert summary["realtime"]["backend_mode"] == "parallel"  # the CLI's default
+    assert summary["realtime"]["backend_restarts"] == 0
+    assert summary["realtime"]["latency_ms"]["p95"] > 0
     calibration = summary["stereo_calibration"]  # a rendered rig: exact, nothing to correct
     assert calibration["enabled"] is True and abs(calibration["disparity_offset_px"]) < 0.2
     rmse = summary["evaluation"]["ate"]["rmse_m"]
@@ -240,6 +243,24 @@ def test_run_writes_every_output(run_out: Path, seq_dir: Path) -> None:
     assert colors is not None and colors.shape == points.shape and colors.dtype == np.uint8
     assert np.array_equal(colors[:, 0], colors[:, 1]) and np.array_equal(colors[:, 0], colors[:, 2])
     assert len(np.unique(colors[:, 0])) > 10  # real grey levels, not a constant fill
+
+
+def test_run_with_the_sync_backend(run_out: Path, seq_dir: Path, tmp_path: Path) -> None:
+    """--sync-backend maps every keyframe before the next frame: the same map, deterministic."""
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out in outs:
+        result = invoke("run", seq_dir, "--out", out, "--no-progress", "--sync-backend")
+        assert result.exit_code == 0, result.output
+    a, b = (load_summary(out) for out in outs)
+    assert a["realtime"]["backend_mode"] == "sync"
+    assert a["realtime"]["backend_lag_keyframes"]["max"] == 0
+    assert a["realtime"]["backend_updates"] == a["keyframes"]
+    np.testing.assert_array_equal(
+        read_tum(outs[0] / "trajectory_tum.txt").poses,
+        read_tum(outs[1] / "trajectory_tum.txt").poses,
+    )
+    parallel = load_summary(run_out)["evaluation"]["ate"]["rmse_m"]
+    assert a["evaluation"]["ate"]["rmse_m"] <= ATE_TOL_M and parallel <= ATE_TOL_M
 
 
 def test_run_without_backend(seq_dir: Path, tmp_path: Path) -> None:

@@ -241,6 +241,9 @@ def test_kitti_job_events_results_and_accuracy(client: httpx.Client, server, tmp
     assert summary["frames"] == 51 and summary["complete"] is True
     assert summary["evaluation"]["ate"]["rmse_m"] <= KITTI_ATE_TOL_M
     assert summary["layout"] == "kitti" and summary["sequence"] == "kitti_seqA.zip"
+    # A job runs the back end in its own process unless the options say sync_backend.
+    assert summary["realtime"]["backend_mode"] == "parallel"
+    assert summary["realtime"]["backend_updates"] >= 1
 
     ply = client.get(f"{base}/map.ply")
     assert ply.status_code == 200
@@ -765,6 +768,14 @@ def test_job_options_are_applied(client: httpx.Client, synthetic_zip: bytes) -> 
     assert job["options"] == {"max_frames": 12, "backend": False, "preset": "default"}
     summary = client.get(f"/v1/jobs/{job['id']}/summary").json()
     assert summary["frames"] == 12 and summary["backend"] is False
+    options = {"max_frames": 12, "sync_backend": True, "preset": "default"}
+    r = submit(client, synthetic_zip, options)
+    assert r.status_code == 202, r.text
+    job = wait_state(client, r.json()["id"], TERMINAL)
+    assert job["state"] == "succeeded" and job["options"] == options, job
+    summary = client.get(f"/v1/jobs/{job['id']}/summary").json()
+    assert summary["realtime"]["backend_mode"] == "sync"
+    assert summary["realtime"]["backend_updates"] == summary["keyframes"]
 
 
 def test_map_file_records_the_config_the_job_ran_with(

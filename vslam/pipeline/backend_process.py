@@ -41,6 +41,7 @@ from vslam.pipeline.messages import (
     Correction,
     KeyframeMessage,
     MapState,
+    Ready,
     StartMessage,
     StateRequest,
     StopMessage,
@@ -94,6 +95,8 @@ class BackendProcess:
         self.covered = 0  # keyframes the received corrections covered
         self.disparity_offset = 0.0
         self._closed = False
+        self._early: list[Any] = []  # arrived during wait_ready
+        self.ready = False  # the current process has built its back end
         self._launch(start_map, seeded=start_map is not None)
 
     # ------------------------------------------------------------------ process
@@ -102,6 +105,7 @@ class BackendProcess:
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])  # the same vslam as ours
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        self.ready = False
         self._proc = subprocess.Popen(
             [sys.executable, "-c", _CHILD, str(theirs.fileno())],
             pass_fds=(theirs.fileno(),),
@@ -140,7 +144,8 @@ class BackendProcess:
     def poll(self) -> list[Correction]:
         """The corrections that have arrived (oldest first), without waiting. A dead back end
         is restarted from the map mirror first."""
-        out: list[Correction] = []
+        out: list[Correction] = self._early
+        self._early = []
         try:
             while self._conn.poll(0):
                 out.append(self._take(self._conn.recv()))
@@ -160,7 +165,8 @@ class BackendProcess:
             BackendProcessError: mapping failed, or gave no answer within `timeout_s`.
         """
         self._outbox.put(StateRequest(iterations))
-        out: list[Correction] = []
+        out: list[Correction] = [c for c in self._early if isinstance(c, Correction)]
+        self._early = []
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             try:
@@ -168,7 +174,8 @@ class BackendProcess:
                     item = self._take(self._conn.recv())
                     if isinstance(item, MapState):
                         return out, item
-                    out.append(item)
+                    if isinstance(item, Correction):
+                        out.append(item)
                     continue
             except _DEAD:
                 pass
@@ -177,7 +184,26 @@ class BackendProcess:
                 self._outbox.put(StateRequest(iterations))
         raise BackendProcessError(f"the back end gave no map within {timeout_s:.0f} s")
 
+    def wait_ready(self, timeout_s: float = 120.0) -> bool:
+        """Wait until the back end is built (Python and GTSAM imported, a seed map loaded);
+        False if it is not within `timeout_s`. Corrections that arrive meanwhile are kept for
+        the next `poll`."""
+        deadline = time.monotonic() + timeout_s
+        while not self.ready and time.monotonic() < deadline:
+            try:
+                if self._conn.poll(0.05):
+                    self._early.append(self._take(self._conn.recv()))
+                    continue
+            except _DEAD:
+                pass
+            if self._proc.poll() is not None:
+                self._restart()
+        return self.ready
+
     def _take(self, item: Any) -> Any:
+        if isinstance(item, Ready):
+            self.ready = True
+            return item
         if isinstance(item, WorkerFailed):
             self.close()
             raise BackendProcessError(
@@ -252,6 +278,7 @@ def serve(conn: Connection) -> None:
         parallel=True,
         disparity_offset=start.disparity_offset,
     )
+    conn.send(Ready(os.getpid()))
     pending: deque[Any] = deque()
     while True:
         if not pending:

@@ -24,6 +24,7 @@ __all__ = [
     "KeyframeMessage",
     "LoopReport",
     "MapState",
+    "Ready",
     "StartMessage",
     "StateRequest",
     "StopMessage",
@@ -222,6 +223,13 @@ class StartMessage:
     start_map: dict[str, np.ndarray] | None
     seeded: bool
     disparity_offset: float = 0.0
+
+
+@dataclass
+class Ready:
+    """A mapping process built its back end (and seeded it) and takes keyframes now."""
+
+    pid: int
 
 
 @dataclass

@@ -680,6 +680,11 @@ class Pipeline:
         self.mapper.map.set_landmarks(state.landmark_ids, state.landmarks)
         return state
 
+    def wait_ready(self, timeout_s: float = 120.0) -> bool:
+        """Parallel mode: wait until the back-end process has started (about 1-3 s of imports;
+        frames processed before then are mapped when it is up). True at once in sync mode."""
+        return self.remote.wait_ready(timeout_s) if self.remote is not None else True
+
     def close(self) -> None:
         """Stop the back-end process (parallel mode; idempotent). `run` closes by itself."""
         if self.remote is not None:

@@ -1,0 +1,152 @@
+"""Real-time benchmark: the back end in its own process (parallel mode) against sync mode.
+
+For kitti_seqA, kitti_raw_0001 (real, with traffic) and the street rendered along KITTI 00's
+ground truth (`RenderConfig.preset("kitti00")`, cached under `--cache`), each run with the
+`kitti` preset (unless `--preset`) in sync mode, in parallel mode and as visual odometry, and
+prints one `name[clip,mode] = value unit` line per figure:
+
+- `tracking_fps`: frames / wall time from the first frame to the last frame's pose (what a
+  camera streaming at that rate sees; decoding included);
+- `run_fps`: frames / wall time of the whole `Pipeline.run`, which also waits for the back end
+  to take its last keyframes and runs the final iterations;
+- `latency_ms_p50` / `_p95` / `_max`: wall time of each frame's `Pipeline.process`;
+- `backend_lag_kf_mean` / `_p95` / `_max`: keyframes sent to the back end and not yet revised,
+  after every frame;
+- `backend_updates`, `keyframes_per_update_mean`, `update_ms_p50` / `_p95`;
+- `ate_m` (after an SE(3) alignment) and, for parallel mode, `ate_ratio_to_sync`.
+
+The back-end process is started and waited for before the clock starts (as a live camera would
+give it time). Each configuration runs `--repeats` times; fps is the best run, the rest comes
+from the first. Not a test: nothing here asserts.
+
+    python benchmarks/realtime.py [--only seqA,raw0001,render00] [--repeats 2] [--frames 0:601]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vslam.eval import ate
+from vslam.frames import StereoSequence
+from vslam.io import open_sequence
+from vslam.pipeline.pipeline import Pipeline, PipelineConfig, PipelineResult
+from vslam.synthetic.render import RenderConfig, cached_sequence
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+log = logging.getLogger("bench.realtime")
+SUMMARY: list[str] = []
+
+
+def report(name: str, value: float | int | str, unit: str = "", summary: bool = False) -> None:
+    text = value if isinstance(value, str) else f"{value:.4g}"
+    line = f"{name} = {text}{(' ' + unit) if unit else ''}"
+    print(line, flush=True)
+    if summary:
+        SUMMARY.append(line)
+
+
+def timed_run(seq: StereoSequence, config: PipelineConfig) -> tuple[PipelineResult, float, float]:
+    """One run; returns the result, tracking fps and whole-run fps."""
+    pipeline = Pipeline(seq.camera, config)
+    if not pipeline.wait_ready():
+        raise RuntimeError("the back-end process did not start")
+    last = [0.0]
+
+    def on_frame(done: int, total: int) -> None:
+        last[0] = time.perf_counter()
+
+    t0 = time.perf_counter()
+    result = pipeline.run(seq, on_frame=on_frame)
+    wall = time.perf_counter() - t0
+    n = len(result.timestamps) + len(result.uninitialized_frames)
+    return result, n / (last[0] - t0), n / wall
+
+
+def bench(tag: str, seq: StereoSequence, preset: str, repeats: int) -> None:
+    base = PipelineConfig.preset(preset)
+    modes = {
+        "sync": base.with_(parallel=False),
+        "parallel": base.with_(parallel=True),
+        "vo": base.with_(use_backend=False),
+    }
+    gt = seq.groundtruth
+    ates: dict[str, float] = {}
+    for mode, config in modes.items():
+        runs = [timed_run(seq, config) for _ in range(repeats)]
+        result = runs[0][0]
+        key = f"[{tag},{mode}]"
+        tracking = [r[1] for r in runs]
+        report(f"tracking_fps{key}", max(tracking), "fps", summary=True)
+        if repeats > 1:
+            report(f"tracking_fps_median{key}", statistics.median(tracking), "fps")
+        report(f"run_fps{key}", max(r[2] for r in runs), "fps", summary=True)
+        rt = result.realtime
+        for q in ("p50", "p95", "max"):
+            report(f"latency_ms_{q}{key}", rt["latency_ms"][q], "ms", summary=q != "max")
+        if mode != "vo":
+            for q in ("mean", "p95", "max"):
+                lag = rt["backend_lag_keyframes"][q]
+                report(f"backend_lag_kf_{q}{key}", lag, "keyframes", summary=q != "p95")
+            report(f"backend_updates{key}", rt["backend_updates"], "")
+            report(f"keyframes_per_update_mean{key}", rt["keyframes_per_update"]["mean"], "")
+            report(f"update_ms_p50{key}", rt["update_ms"]["p50"], "ms")
+            report(f"update_ms_p95{key}", rt["update_ms"]["p95"], "ms")
+            report(f"backend_restarts{key}", rt["backend_restarts"], "")
+        report(f"keyframes{key}", len(result.keyframe_indices), "")
+        stages = " ".join(f"{k}={v:.1f}" for k, v in sorted(result.timings_ms.items()))
+        report(f"stage_ms_per_frame{key}", stages)
+        if gt is not None:
+            ates[mode] = ate(result.world_from_cam, gt[result.frame_indices], "se3").rmse
+            report(f"ate_m{key}", ates[mode], "m", summary=True)
+    if "sync" in ates and "parallel" in ates:
+        report(f"ate_ratio_to_sync[{tag},parallel]", ates["parallel"] / ates["sync"], "", True)
+
+
+def main() -> int:
+    logging.basicConfig(level=logging.WARNING)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--only", default="seqA,raw0001,render00")
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--preset", default="kitti")
+    parser.add_argument("--frames", default=None, help="render00 frames A:B (default: preset's)")
+    cache = Path(tempfile.gettempdir()) / "roadsdata" / "cache"
+    parser.add_argument("--cache", type=Path, default=cache)
+    args = parser.parse_args()
+    only = set(args.only.split(","))
+    clips = {"seqA": DATA / "kitti_seqA", "raw0001": DATA / "kitti_raw_0001"}
+    for tag, path in clips.items():
+        if tag not in only:
+            continue
+        if not path.exists():
+            print(f"{tag}: skipped ({path} not present)")
+            continue
+        bench(tag, open_sequence(path), args.preset, args.repeats)
+    if "render00" in only:
+        config = RenderConfig.preset("kitti00")
+        if args.frames is not None:
+            a, b = (int(x) for x in args.frames.split(":"))
+            config = config.with_(first_frame=a, num_frames=b - a)
+        if config.poses_file is None or not Path(config.poses_file).exists():
+            print("render00: skipped (KITTI 00 poses not present)")
+        else:
+            seq = open_sequence(cached_sequence(config, args.cache, progress=True))
+            bench("render00", seq, args.preset, args.repeats)
+    print("\n# summary")
+    for line in SUMMARY:
+        print(line)
+    print(f"# cores: {len(os.sched_getaffinity(0))}, numpy {np.__version__}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
