@@ -492,6 +492,24 @@ class Pipeline:
         if result.status == "lost" and self._lost_since is None:
             self._lost_since = result.index
 
+    def _rebase_later(self, revised: dict[int, FloatArray]) -> dict[int, FloatArray]:
+        """Parallel mode: keyframes newer than the newest revised one (sent, not yet mapped)
+        move with it, as the tracker moves them (`PoseHistory.correct`), so the frames attached
+        to them keep their place. Returns those keyframes' new poses."""
+        known = [k for k in revised if k in self._kf_poses]
+        if not known:
+            return {}
+        ref = max(known)
+        delta = revised[ref] @ invert_se3(self._kf_poses[ref])
+        moved: dict[int, FloatArray] = {}
+        for kf in reversed(self._kf_poses):  # keyframes were added in frame order
+            if kf <= ref:
+                break
+            if kf not in revised:
+                moved[kf] = delta @ self._kf_poses[kf]
+        self._kf_poses.update(moved)
+        return moved
+
     def _apply(self, correction: Correction) -> None:
         """Push a correction from mapping to the tracker, the mirror map and the subscribers."""
         self._revision = max(self._revision, correction.revision)
@@ -499,6 +517,7 @@ class Pipeline:
         ids, pts = correction.landmark_ids, correction.landmarks
         if self.remote is not None:
             self.mapper.absorb(correction)
+            self.mapper.map.set_poses(self._rebase_later(revised))
         loop = correction.loop
         if loop is not None:
             moved = {
