@@ -96,6 +96,12 @@ def session_worker_main(
     except Exception as exc:
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
+    # In parallel mode the back end starts in a process of its own: the session is ready when
+    # it is (1-3 s of imports), so that the first frames' keyframes are mapped while they stream.
+    if not pipeline.wait_ready():
+        pipeline.close()
+        conn.send(("error", "the back-end process did not start"))
+        return
     events: list[dict[str, Any]] = []
     pipeline.subscribe(lambda ev: events.append(event_payload(ev) or {}))
     conn.send(("ready", os.getpid()))
