@@ -71,11 +71,13 @@ def test_parallel_run_gives_the_sync_map(seq: StereoSequence) -> None:
     assert err_par <= ATE_TOL_M, err_par
     assert err_par <= 1.5 * err_sync + 0.002, (err_par, err_sync)
 
-    # Every keyframe came back from the back end, in order, with its map update.
+    # Every keyframe is announced with its frame, in order, and revised by the back end later.
     added = [e for e in events if isinstance(e, KeyframeAdded)]
     assert [e.index for e in added] == result.keyframe_indices.tolist()
     updates = [e for e in events if isinstance(e, MapUpdated)]
     assert updates and all(u.update_ms > 0 for u in updates)
+    revised = set().union(*(u.keyframe_poses for u in updates))
+    assert set(result.keyframe_indices.tolist()) <= revised
     rt = result.realtime
     assert rt["backend_mode"] == "parallel" and sync.realtime["backend_mode"] == "sync"
     assert rt["backend_updates"] == len(updates) >= 1

@@ -40,11 +40,15 @@ class FrameTracked:
 
 @dataclass(frozen=True)
 class KeyframeAdded:
-    """A keyframe entered the back end.
+    """A keyframe entered the map.
+
+    In sync mode it comes after the back end's update, with the optimised pose and the
+    measurements the back end took; in parallel mode as soon as the keyframe is sent to the back
+    end, with the front end's pose and every measurement sent (revisions follow as `MapUpdated`).
 
     Attributes:
         index: frame index of the keyframe.
-        world_from_cam: (4, 4) float64 optimised pose.
+        world_from_cam: (4, 4) float64 pose (see above).
         num_observations: measurements added for it.
         new_landmark_ids: (M,) int64. new_landmark_positions: (M, 3) float64, metres, world.
     """

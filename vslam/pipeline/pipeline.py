@@ -383,7 +383,8 @@ class Pipeline:
         self._kf_poses[index] = result.world_from_cam.copy()
         self._kf_obs[index] = (result.observation_ids, result.observations)
         self._remember_colors(frame, result)
-        self._new_landmarks[index] = (result.new_landmark_ids, result.new_landmark_positions)
+        if self.remote is None:
+            self._new_landmarks[index] = (result.new_landmark_ids, result.new_landmark_positions)
         reference = result.previous_keyframe_index
         message = KeyframeMessage.from_result(
             result,
@@ -399,6 +400,18 @@ class Pipeline:
                 keyframe = self.mapper.map.keyframes[index]
                 self.detector.places.add(keyframe.id, keyframe.descriptors)
             self.remote.submit(message)
+            # The keyframe is in the map now, at the front end's pose (the back end's revision
+            # follows as a MapUpdated): viewers and sessions see it with its own frame.
+            observations = len(result.observation_ids) + len(result.mono_ids)
+            self.events.emit(
+                KeyframeAdded(
+                    index,
+                    result.world_from_cam.copy(),
+                    observations,
+                    result.new_landmark_ids,
+                    result.new_landmark_positions,
+                )
+            )
             corrections = self.remote.poll()
             self._time("backend", t_be)
         else:
@@ -422,7 +435,6 @@ class Pipeline:
 
     def _backend_restarted(self, reason: str, keyframes: int) -> None:
         """The back-end process died and runs again from the mirror map."""
-        self._new_landmarks.clear()  # the keyframes they wait for are in the seed
         event = BackendRestarted(
             self._current_index - self._index_offset, reason, keyframes, len(self.restarts) + 1
         )
@@ -545,13 +557,13 @@ class Pipeline:
         if len(correction.rejected):
             self.tracker.remove_landmarks(correction.rejected)
         self.tracker.update_map(revised, (ids, pts))
-        for kf, accepted in zip(
-            correction.keyframes.tolist(), correction.accepted.tolist(), strict=True
-        ):
-            none = (np.zeros(0, np.int64), np.zeros((0, 3)))
-            new_ids, new_pts = self._new_landmarks.pop(kf, none)
-            pose = revised.get(kf, self._kf_poses[kf])
-            self.events.emit(KeyframeAdded(kf, pose, accepted, new_ids, new_pts))
+        if self.remote is None:  # sync mode: the keyframe and its revision come together
+            for kf, accepted in zip(
+                correction.keyframes.tolist(), correction.accepted.tolist(), strict=True
+            ):
+                new_ids, new_pts = self._new_landmarks.pop(kf)
+                pose = revised.get(kf, self._kf_poses[kf])
+                self.events.emit(KeyframeAdded(kf, pose, accepted, new_ids, new_pts))
         if self.backend is not None or self.remote is not None:
             self.events.emit(MapUpdated(revised, ids, pts, correction.update_ms))
 
