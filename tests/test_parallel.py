@@ -6,6 +6,7 @@ Everything is real: the rendered images, the tracker, GTSAM in a real child proc
 
 from __future__ import annotations
 
+import gc
 import io
 import os
 import pickle
@@ -230,3 +231,17 @@ def test_sync_and_parallel_are_one_config_switch(seq: StereoSequence) -> None:
     # Visual odometry has no back end to run apart.
     vo = Pipeline(seq.camera, cfg.with_(parallel=True, use_backend=False))
     assert vo.remote is None and not vo.parallel
+
+
+def test_a_dropped_pipeline_stops_its_back_end(
+    seq: StereoSequence, frames: list[StereoFrame]
+) -> None:
+    """A pipeline left without close() (a live user who forgot it) does not leak its process."""
+    pipeline = Pipeline(seq.camera, _config())
+    for frame in frames[:5]:
+        pipeline.process(frame)
+    assert pipeline.remote is not None
+    pid = pipeline.remote.pid
+    del pipeline
+    gc.collect()
+    assert _dead(pid), "the back-end process outlived its pipeline"

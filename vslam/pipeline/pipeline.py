@@ -236,12 +236,18 @@ class Pipeline:
             self.detector: LoopDetector | None = None
             if loops.relocalize:
                 self.detector = LoopDetector(camera, self.mapper.map, loops, cfg.frontend)
+            # The process holds this pipeline weakly: a pipeline dropped without close() is
+            # collected, and its finaliser stops the process.
+            mirror = self.mapper.map
+            restarted = weakref.WeakMethod(self._backend_restarted)
+
+            def on_restart(reason: str, keyframes: int) -> None:
+                callback = restarted()
+                if callback is not None:
+                    callback(reason, keyframes)
+
             self.remote = BackendProcess(
-                camera,
-                cfg,
-                start_map,
-                lambda: self.mapper.map,
-                on_restart=self._backend_restarted,
+                camera, cfg, start_map, lambda: mirror, on_restart=on_restart
             )
             self._finalizer = weakref.finalize(self, self.remote.close)
         else:
