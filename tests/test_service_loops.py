@@ -139,7 +139,11 @@ def test_there_and_back_session_streams_its_loop(
         "width": left.width,
         "height": left.height,
     }
-    r = client.post("/v1/sessions", json={"calibration": calibration, "preset": "kitti"})
+    # Sync back end: every loop is closed before its frame's reply. In parallel mode (the
+    # default) a loop closed in the back-end process reaches the stream with a later frame, so
+    # the last loops of a finite clip could come after its last frame.
+    body = {"calibration": calibration, "preset": "kitti", "sync_backend": True}
+    r = client.post("/v1/sessions", json=body)
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
     loops: list[dict] = []
