@@ -174,7 +174,9 @@ class Mapper:
             none = np.zeros(0, np.int64)
             return Revision({}, {}, none, sum(accepted), accepted_per_keyframe=accepted)
         report = backend.update()
-        revised = backend.recent_poses(self.revise_window)
+        # Every keyframe of the update comes back, also when more of them than the window
+        # went in together.
+        revised = backend.recent_poses(max(self.revise_window, len(staged)))
         asked = np.union1d(
             np.asarray(active_ids, dtype=np.int64),
             np.concatenate([s.record.landmark_ids for s in staged]),
