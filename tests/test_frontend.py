@@ -294,6 +294,24 @@ def test_refine_pose_converges_from_perturbation() -> None:
     assert dt < 1e-8 and dr < 1e-9
 
 
+def test_refine_pose_ignores_unusable_rows() -> None:
+    # Rows behind the camera, with NaN positions or NaN pixels weigh nothing; monocular rows
+    # (NaN uR) count with (uL, v) only.
+    truth, pw, meas, _ = _pnp_problem(5, outlier_frac=0.0)
+    meas = meas.copy()
+    meas[::4, 1] = np.nan
+    start = exp_se3([0.01, -0.01, 0.02, 0.2, -0.1, 0.3]) @ truth
+    clean = refine_pose(start, pw, meas, CAM, iterations=6)
+    behind = transform_points(truth, np.array([[0.5, 0.2, -4.0], [1.0, -0.3, -10.0]]))
+    bad_pw = np.concatenate([pw, behind, np.full((2, 3), np.nan), pw[:2]])
+    bad_meas = np.concatenate([meas, meas[:2], meas[:2], np.full((2, 3), np.nan)])
+    noisy = refine_pose(start, bad_pw, bad_meas, CAM, iterations=6)
+    assert np.isfinite(noisy).all()
+    assert np.allclose(noisy, clean, atol=1e-9)
+    dt, dr = pose_error(clean, truth)
+    assert dt < 1e-8 and dr < 1e-6  # arccos near 1 resolves ~3e-8 rad
+
+
 # ----------------------------------------------------------------------------- keyframes
 def test_keyframe_policy_triggers() -> None:
     pol = KeyframePolicy(

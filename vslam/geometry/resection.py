@@ -7,13 +7,16 @@ before it enters iSAM2.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from vslam.geometry.camera import StereoCamera
-from vslam.geometry.se3 import exp_se3, invert_se3
+from vslam.geometry.se3 import invert_se3
 from vslam.types import FloatArray
 
 __all__ = ["measurement_errors", "refine_pose", "stereo_residuals"]
+
+_UNIT_Z = np.array([0.0, 0.0, 1.0])
 
 
 def stereo_residuals(
@@ -88,54 +91,58 @@ def refine_pose(
     T = invert_se3(world_from_cam)
     c = stereo.left
     fx, fy = c.fx, c.fy
-    has_r = np.isfinite(meas[:, 1])
+    mono = ~np.isfinite(meas[:, 1])
+    # J is filled as (6, 3, N) (contiguous rows) and used as the (6, 3N) J^T of (uL, uR, v).
+    jt = np.empty((6, 3, pts.shape[0]))
+    jt[4, :2] = 0.0
+    jt[3, 2] = 0.0
     for _ in range(max(0, iterations)):
         res, pc = stereo_residuals(T, pts, meas, stereo)
         front = np.isfinite(res).all(axis=1)
         if front.sum() < 3:
             break
-        r = res[front]
-        p = pc[front]
-        x, y, z = p[:, 0], p[:, 1], p[:, 2]
-        iz = 1.0 / z
+        # Rows behind the camera (or unmeasured) weigh nothing: zero residual and weight.
+        r = np.where(front[:, None], res, 0.0)
+        pc = np.where(front[:, None], pc, _UNIT_Z)
+        x, y = pc[:, 0], pc[:, 1]
+        iz = 1.0 / pc[:, 2]
         xz, yz = x * iz, y * iz
         xrz = xz - stereo.baseline * iz
-        n = p.shape[0]
         # Analytic Jacobian of (uL, uR, v) w.r.t. the left perturbation xi = (omega, nu).
-        J = np.empty((n, 3, 6))
-        J[:, 0, 0] = -fx * xz * yz
-        J[:, 0, 1] = fx * (1.0 + xz * xz)
-        J[:, 0, 2] = -fx * yz
-        J[:, 0, 3] = fx * iz
-        J[:, 0, 4] = 0.0
-        J[:, 0, 5] = -fx * xz * iz
-        J[:, 1, 0] = -fx * xrz * yz
-        J[:, 1, 1] = fx * (1.0 + xrz * xz)
-        J[:, 1, 2] = -fx * yz
-        J[:, 1, 3] = fx * iz
-        J[:, 1, 4] = 0.0
-        J[:, 1, 5] = -fx * xrz * iz
-        J[:, 2, 0] = -fy * (1.0 + yz * yz)
-        J[:, 2, 1] = fy * xz * yz
-        J[:, 2, 2] = fy * xz
-        J[:, 2, 3] = 0.0
-        J[:, 2, 4] = fy * iz
-        J[:, 2, 5] = -fy * yz * iz
-        a = np.abs(r)
+        fx_yz = fx * yz
+        jt[0, 0] = -fx * xz * yz
+        jt[1, 0] = fx * (1.0 + xz * xz)
+        jt[2, 0] = -fx_yz
+        jt[3, 0] = fx * iz
+        jt[5, 0] = -fx * xz * iz
+        jt[0, 1] = -fx * xrz * yz
+        jt[1, 1] = fx * (1.0 + xrz * xz)
+        jt[2, 1] = -fx_yz
+        jt[3, 1] = jt[3, 0]
+        jt[5, 1] = -fx * xrz * iz
+        jt[0, 2] = -fy * (1.0 + yz * yz)
+        jt[1, 2] = fy * xz * yz
+        jt[2, 2] = fy * xz
+        jt[4, 2] = fy * iz
+        jt[5, 2] = -fy * yz * iz
+        a = np.abs(r.T)  # (3, N)
         w = np.where(a <= huber_delta, 1.0, huber_delta / np.maximum(a, 1e-12))
-        w[~has_r[front], 1] = 0.0
-        Jf = J.reshape(-1, 6)
-        wf = w.reshape(-1)
-        Jw = Jf * wf[:, None]
-        H = Jw.T @ Jf
-        g = Jw.T @ r.reshape(-1)
+        w[1, mono] = 0.0
+        w[:, ~front] = 0.0
+        jf = jt.reshape(6, -1)
+        jw = jf * w.reshape(-1)
+        H = jw @ jf.T
+        g = jw @ r.T.reshape(-1)
         try:
             delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
             break
         if not np.isfinite(delta).all():
             break
-        T = exp_se3(delta) @ T
+        dT = np.eye(4)
+        dT[:3, :3] = cv2.Rodrigues(delta[:3])[0]
+        dT[:3, 3] = delta[3:]
+        T = dT @ T
         if np.linalg.norm(delta[:3]) < 1e-7 and np.linalg.norm(delta[3:]) < 1e-6:
             break
     return invert_se3(T)
