@@ -228,23 +228,26 @@ def motion_ransac(
     if n < max(3, min_points):
         return none
     cands: list[FloatArray] = list(hypotheses or [])
-    tree = cKDTree(dst)
     seeds = rng.integers(0, n, size=iterations)
-    neigh = tree.query_ball_point(dst[seeds], r=sample_radius)
-    samples = []
-    for s, nb in zip(seeds.tolist(), neigh, strict=True):
-        if len(nb) < 3:
-            continue
-        pick = rng.choice(len(nb), size=2, replace=False)
-        a, b = nb[pick[0]], nb[pick[1]]
-        if s not in (a, b):
-            samples.append((s, a, b))
-    if samples:
-        idx = np.asarray(samples)
-        p = src[idx]
-        area = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
-        idx = idx[area > 1e-4]  # (nearly) collinear samples leave a rotation free
-    if samples and len(idx):
+    # Two distinct random members of each seed's neighbourhood (which holds the seed itself);
+    # a sample that drew the seed is dropped. The r-th member of a row is where the row's
+    # running count passes r.
+    near = ((dst[seeds][:, None] - dst[None]) ** 2).sum(axis=2) <= sample_radius**2
+    counts = near.sum(axis=1)
+    u = rng.random((iterations, 2))
+    first = (u[:, 0] * counts).astype(np.int64)
+    second = (u[:, 1] * (counts - 1)).astype(np.int64)
+    second += second >= first
+    running = np.cumsum(near, axis=1)
+    a = (running <= first[:, None]).sum(axis=1)
+    b = (running <= second[:, None]).sum(axis=1)
+    use = (counts >= 3) & (a != seeds) & (b != seeds)
+    idx = np.stack([seeds[use], a[use], b[use]], axis=1)
+    p = src[idx]
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    cross = e1[:, [1, 2, 0]] * e2[:, [2, 0, 1]] - e1[:, [2, 0, 1]] * e2[:, [1, 2, 0]]
+    idx = idx[(cross**2).sum(axis=1) > 1e-8]  # (nearly) collinear samples leave a rotation free
+    if len(idx):
         cands.extend(fit_rigid(src[idx], dst[idx], weights[idx]))
         w = weights[idx] / weights[idx].sum(axis=1, keepdims=True)
         shift = np.einsum("kn,kni->ki", w, dst[idx] - src[idx])
