@@ -3,16 +3,21 @@ to noisy stereo measurements frame after frame, with exact ego poses."""
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from vslam.config import ConfigError
+from vslam.frontend import StereoTracker, track_features
 from vslam.frontend.config import FrontendConfig, MoverConfig
 from vslam.frontend.mover_motion import cluster_points, fit_rigid, motion_ransac
 from vslam.frontend.movers import MoverDetector
 from vslam.geometry.se3 import exp_se3, invert_se3, make_se3, transform_points
+from vslam.io import open_sequence
+from vslam.synthetic.render import RenderConfig, write_sequence
 from vslam.synthetic.scenes import kitti_like_camera
 
 DT = 0.1
@@ -243,3 +248,37 @@ def test_a_stopped_object_is_retired_and_takes_no_static_points() -> None:
         assert not upd.candidate_is_mover[len(box) :].any(), f"frame {k}: static points taken"
         ids.append([o.object_id for o in upd.objects])
     assert ids[3] and not any(ids[8:]), ids
+
+
+def test_own_points_tracked_by_the_caller_give_the_same_update(tmp_path: Path) -> None:
+    # The tracker KLT-tracks the detector's points in its own call (`own_guess`, `own_flow`);
+    # from the same initial guesses that is exactly what the detector tracks on its own.
+    config = RenderConfig(num_frames=16, turns=0.1, movers=2, mover_speed=1.5, seed=3)
+    seq = open_sequence(write_sequence(config.resized(320, 240), tmp_path / "s"))
+    tracker = StereoTracker(seq.camera, FrontendConfig.synthetic())
+    checked = 0
+    for frame in seq:
+        detector = tracker._movers
+        assert detector is not None
+        prev_img, last = tracker._prev_img, tracker.world_from_cam
+        snapshot = copy.deepcopy(detector)
+        result = tracker.process(frame)
+        if len(snapshot._pts.obj) == 0 or result.status != "tracking" or last is None:
+            continue
+        assert prev_img is not None
+        pose = result.world_from_cam
+        a, b = copy.deepcopy(snapshot), copy.deepcopy(snapshot)
+        px, guess = a.own_guess(last, pose)
+        assert px.shape == guess.shape == (len(snapshot._pts.obj), 2)
+        flow = track_features(prev_img, frame.left, px, tracker.config, guess)
+        none = np.zeros((0, 3)), np.zeros((0, 2))
+        got = a.update(frame, prev_img, last, pose, *none, own_flow=flow)
+        want = b.update(frame, prev_img, last, pose, *none)
+        assert [(o.object_id, o.num_points) for o in got.objects] == [
+            (o.object_id, o.num_points) for o in want.objects
+        ]
+        for o, p in zip(got.objects, want.objects, strict=True):
+            assert np.array_equal(o.points, p.points)
+        assert np.array_equal(a._pts.px, b._pts.px)
+        checked += 1
+    assert checked >= 3

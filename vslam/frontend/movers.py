@@ -173,6 +173,22 @@ class MoverDetector:
         self._pts = _Points.empty()
         self.region = None
 
+    def own_guess(
+        self, world_from_prev: FloatArray, world_from_cam: FloatArray
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """The detector's points to track into the next image, for a caller that tracks them
+        with its own (one KLT call for both; see `update`'s `own_flow`).
+
+        Args:
+            world_from_prev: (4, 4) ego pose of the last image.
+            world_from_cam: (4, 4) ego pose expected for the next one.
+        Returns:
+            (M, 2) float32 pixels in the last image and (M, 2) float32 initial guesses in the
+            next (each object's last motion; NaN behind the camera).
+        """
+        _, pc = self._predict_own(world_from_prev, invert_se3(world_from_cam))
+        return self._pts.px, self.camera.left.project(pc).astype(np.float32)
+
     def update(
         self,
         frame: StereoFrame,
@@ -181,6 +197,7 @@ class MoverDetector:
         world_from_cam: FloatArray,
         cand_world: FloatArray,
         cand_px: FloatArray,
+        own_flow: tuple[NDArray[np.float32], NDArray[np.bool_]] | None = None,
     ) -> MoverUpdate:
         """Detect and track movers in `frame`.
 
@@ -191,6 +208,8 @@ class MoverDetector:
             cand_world: (N, 3) world positions (as of the previous frame) of the ego RANSAC's
                 outliers, metres.
             cand_px: (N, 2) their left-image pixels in this frame.
+            own_flow: the detector's points (`own_guess`) already KLT-tracked into `frame`:
+                (M, 2) float32 pixels and (M,) bool success; None: tracked here.
         Returns:
             :class:`MoverUpdate`.
         """
@@ -198,7 +217,7 @@ class MoverDetector:
         # 1. Both point sets with world positions in the previous and this frame (one stereo
         # match for both: each point is matched on its own, one call builds the pyramids once).
         xp_own, pc_own, px_own, tracked = self._track_own(
-            frame, prev_img, world_from_prev, cam_from_world
+            frame, prev_img, world_from_prev, cam_from_world, own_flow
         )
         xp_cand = np.asarray(cand_world, dtype=np.float64).reshape(-1, 3)
         px_cand = np.asarray(cand_px, dtype=np.float32).reshape(-1, 2)
@@ -445,31 +464,42 @@ class MoverDetector:
     def _corrected(self, meas: FloatArray) -> FloatArray:
         return meas if self.correct is None else self.correct(meas)
 
+    def _predict_own(
+        self, world_from_prev: FloatArray, cam_from_world: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """The detector's (M, 3) world positions in the last frame and (M, 3) positions in the
+        camera frame of `cam_from_world` after each object's last motion."""
+        pts = self._pts
+        xp = transform_points(world_from_prev, pts.cam)
+        pred = xp.copy()
+        for oid, track in self._tracks.items():
+            sel = pts.obj == oid
+            pred[sel] = apply_motion(track.motion, xp[sel])
+        return xp, transform_points(cam_from_world, pred)
+
     def _track_own(
         self,
         frame: StereoFrame,
         prev_img: NDArray[np.uint8],
         world_from_prev: FloatArray,
         cam_from_world: FloatArray,
+        own_flow: tuple[NDArray[np.float32], NDArray[np.bool_]] | None,
     ) -> tuple[FloatArray, FloatArray, NDArray[np.float32], NDArray[np.bool_]]:
-        """KLT of the detector's points, the initial flow from each object's last motion.
+        """KLT of the detector's points (unless `own_flow` has them), the initial flow from
+        each object's last motion.
 
         Returns their (M, 3) world positions in the previous frame, (M, 3) predicted positions
         in this camera's frame, (M, 2) pixels tracked into this image and (M,) KLT success.
         """
-        pts = self._pts
-        n = len(pts.obj)
+        n = len(self._pts.obj)
         if n == 0 or prev_img.shape != frame.left.shape:
             z3 = np.zeros((0, 3))
             return z3, z3, np.zeros((0, 2), np.float32), np.zeros(0, bool)
-        xp = transform_points(world_from_prev, pts.cam)
-        pred = xp.copy()
-        for oid, track in self._tracks.items():
-            sel = pts.obj == oid
-            pred[sel] = apply_motion(track.motion, xp[sel])
-        pc = transform_points(cam_from_world, pred)
+        xp, pc = self._predict_own(world_from_prev, cam_from_world)
+        if own_flow is not None and len(own_flow[0]) == n:
+            return xp, pc, own_flow[0], own_flow[1]
         guess = self.camera.left.project(pc).astype(np.float32)
-        cur, ok = track_features(prev_img, frame.left, pts.px, self.config, guess)
+        cur, ok = track_features(prev_img, frame.left, self._pts.px, self.config, guess)
         return xp, pc, cur, ok
 
     def _own_points(

@@ -344,14 +344,17 @@ class StereoTracker:
         new_meas: FloatArray,
         active: NDArray[np.int64],
         timings: dict[str, float],
+        desc: NDArray[np.uint8] | None = None,
     ) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-        """Descriptors of a keyframe's new corners; relabel those that re-find local-map
-        landmarks (not in `active`) with the landmark's id and map position, in place.
+        """Descriptors of a keyframe's new corners (computed unless `desc` has them); relabel
+        those that re-find local-map landmarks (not in `active`) with the landmark's id and
+        map position, in place.
 
         Returns the (M, 32) descriptors and the (M,) mask of re-found rows.
         """
         t = time.perf_counter()
-        desc = self._describer.compute(frame.left, new_lm.px)
+        if desc is None:
+            desc = self._describer.compute(frame.left, new_lm.px)
         refound = refind_landmarks(
             self._local_map,
             active,
@@ -483,9 +486,16 @@ class StereoTracker:
             guess, visible = predict_pixels(cam.left, predicted, lm.pos, margin=1.0)
             vis_idx = np.flatnonzero(visible)
             guess, levels = guess[vis_idx], cfg.klt_levels
-        cur_px, ok = track_features(
-            self._prev_img, frame.left, lm.px[vis_idx], cfg, guess, levels=levels
-        )
+        prev_px = lm.px[vis_idx]
+        own = None
+        last = self._poses.last
+        if self._movers is not None and not (wide or recovering) and last is not None:
+            # The mover detector's points go in the same KLT call (one pyramid per image).
+            own = self._movers.own_guess(last, predicted)
+            prev_px, guess = np.concatenate([prev_px, own[0]]), np.concatenate([guess, own[1]])
+        cur_px, ok = track_features(self._prev_img, frame.left, prev_px, cfg, guess, levels=levels)
+        own_flow = None if own is None else (cur_px[vis_idx.size :], ok[vis_idx.size :])
+        cur_px, ok = cur_px[: vis_idx.size], ok[: vis_idx.size]
         trk = vis_idx[ok]
         cur_px = cur_px[ok]
         timings["track"] += (time.perf_counter() - t) * 1e3
@@ -520,7 +530,9 @@ class StereoTracker:
         kept.px = cur_px[inl].astype(np.float32)
         meas = meas[inl]
         num_inliers = int(inl.sum())
-        movers = self._detect_movers(frame, pose, pos[~inl], cur_px[~inl], recovering, timings)
+        movers = self._detect_movers(
+            frame, pose, pos[~inl], cur_px[~inl], recovering, timings, own_flow
+        )
         if movers is not None:
             # Landmarks in a mover's image region are not tracked as static ones any more.
             off = ~self._movers.inside_region(kept.px) if self._movers is not None else None
@@ -561,8 +573,15 @@ class StereoTracker:
                 kept.fuse(meas, has_r, pose, cam, cfg.min_landmark_depth)
             free = self._movers.free_mask() if self._movers is not None else None
             new_lm, new_meas = self._triangulate_new(frame, pose, kept.px, timings, free)
-            new_desc, refound = self._refind(frame, pose, new_lm, new_meas, kept.ids, timings)
-            kept_desc = self._describer.compute(frame.left, kept.px)
+            # One descriptor call for the tracked and the new corners (ORB blurs the image
+            # for each call; a corner's descriptor does not depend on the others).
+            t = time.perf_counter()
+            desc = self._describer.compute(frame.left, np.concatenate([kept.px, new_lm.px]))
+            kept_desc = desc[: len(kept)]
+            timings["local_map"] = timings.get("local_map", 0.0) + (time.perf_counter() - t) * 1e3
+            new_desc, refound = self._refind(
+                frame, pose, new_lm, new_meas, kept.ids, timings, desc[len(kept) :]
+            )
             result_kwargs = dict(
                 disparity_offset=self.disparity.offset,
                 observation_ids=np.concatenate([kept.ids[has_r], new_lm.ids]),
@@ -613,8 +632,10 @@ class StereoTracker:
         outlier_px: np.ndarray,
         recovering: bool,
         timings: dict[str, float],
+        own_flow: tuple[NDArray[np.float32], NDArray[np.bool_]] | None = None,
     ) -> tuple[MovingObject, ...] | None:
-        """Moving objects in `frame` from the ego RANSAC's outliers (None: detection is off)."""
+        """Moving objects in `frame` from the ego RANSAC's outliers (None: detection is off);
+        `own_flow`: the detector's own points as tracked with the landmarks."""
         if self._movers is None:
             return None
         last = self._poses.last
@@ -622,7 +643,9 @@ class StereoTracker:
             self._movers.reset()  # the last pose is a guess and the last image is older
             return ()
         t = time.perf_counter()
-        update = self._movers.update(frame, self._prev_img, last, pose, outlier_pos, outlier_px)
+        update = self._movers.update(
+            frame, self._prev_img, last, pose, outlier_pos, outlier_px, own_flow
+        )
         timings["movers"] = (time.perf_counter() - t) * 1e3
         return update.objects
 
