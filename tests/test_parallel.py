@@ -60,6 +60,9 @@ def test_parallel_run_gives_the_sync_map(seq: StereoSequence) -> None:
     pipeline = Pipeline(seq.camera, _config(True))
     assert pipeline.remote is not None
     pid = pipeline.remote.pid
+    assert pipeline.wait_ready()
+    # Tracking first: the back end runs at a lower priority (PipelineConfig.backend_nice).
+    assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, os.getpriority(os.PRIO_PROCESS, 0) + 10)
     events: list[object] = []
     pipeline.subscribe(events.append)
     result = pipeline.run(seq)

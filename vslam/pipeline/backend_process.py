@@ -269,10 +269,14 @@ def serve(conn: Connection) -> None:
 
     start = conn.recv()
     assert isinstance(start, StartMessage)
+    if start.config.backend_nice:
+        os.nice(
+            start.config.backend_nice
+        )  # tracking first: the back end takes the CPU tracking leaves
     slam_map = decode_slam_map(start.start_map, "the seed map") if start.start_map else None
     worker = MappingWorker(
         start.camera,
-        start.config,  # type: ignore[arg-type]
+        start.config,
         slam_map,
         seed=start.seeded,
         parallel=True,

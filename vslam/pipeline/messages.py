@@ -11,6 +11,7 @@ to a few tens of kilobytes per keyframe (observations, not images).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,6 +19,9 @@ from numpy.typing import NDArray
 from vslam.frontend import FrameResult
 from vslam.geometry.camera import StereoCamera
 from vslam.types import FloatArray
+
+if TYPE_CHECKING:
+    from vslam.pipeline.pipeline import PipelineConfig
 
 __all__ = [
     "Correction",
@@ -219,7 +223,7 @@ class StartMessage:
     the disparity offset (px) a seeded map's measurements already carry."""
 
     camera: StereoCamera
-    config: object
+    config: PipelineConfig
     start_map: dict[str, np.ndarray] | None
     seeded: bool
     disparity_offset: float = 0.0

@@ -71,6 +71,10 @@ class PipelineConfig(Config):
             never waits for an update, and applies each correction when it arrives). False is
             sync mode: every keyframe is mapped before the next frame, deterministically.
             Visual odometry and localise-only runs are always sync (no back-end updates).
+        backend_nice: parallel mode: the back-end process's niceness increment (0-19). On a
+            machine with fewer free cores than the two processes want, tracking keeps the CPU
+            it needs for the frame rate and the back end lags by more keyframes, which it then
+            maps in fewer, larger updates.
     """
 
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
@@ -82,12 +86,15 @@ class PipelineConfig(Config):
     localize_only: bool = False
     prefetch_frames: int = 3
     parallel: bool = False
+    backend_nice: int = 10
 
     def __post_init__(self) -> None:
         if self.revise_window < 1:
             raise ConfigError(f"revise_window must be >= 1 keyframe, got {self.revise_window}")
         if self.prefetch_frames < 0:
             raise ConfigError(f"prefetch_frames must be >= 0, got {self.prefetch_frames}")
+        if not 0 <= self.backend_nice <= 19:
+            raise ConfigError(f"backend_nice must be in 0..19, got {self.backend_nice}")
         if self.final_iterations < 0:
             raise ConfigError(f"final_iterations must be >= 0, got {self.final_iterations}")
 
