@@ -7,6 +7,7 @@ import copy
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -14,6 +15,7 @@ from vslam.config import ConfigError
 from vslam.frontend import StereoTracker, track_features
 from vslam.frontend.config import FrontendConfig, MoverConfig
 from vslam.frontend.mover_motion import cluster_points, fit_rigid, motion_ransac
+from vslam.frontend.mover_regions import hull_region, pixels_in
 from vslam.frontend.movers import MoverDetector
 from vslam.geometry.se3 import exp_se3, invert_se3, make_se3, transform_points
 from vslam.io import open_sequence
@@ -282,3 +284,31 @@ def test_own_points_tracked_by_the_caller_give_the_same_update(tmp_path: Path) -
         assert np.array_equal(a._pts.px, b._pts.px)
         checked += 1
     assert checked >= 3
+
+
+def test_hull_region_drawn_in_a_box_is_the_whole_image_drawing() -> None:
+    # The region is drawn and dilated in the box of the points only; it must equal drawing the
+    # hulls over the whole image and dilating that, also for hulls at the image border.
+    rng = np.random.default_rng(7)
+    shape = (120, 200)
+    for trial in range(20):
+        centres = rng.uniform([0, 0], [200, 120], (3, 2))
+        px = np.concatenate([c + rng.normal(0, 8, (10, 2)) for c in centres])
+        px = np.clip(px, 0, [199, 119]).astype(np.float32)
+        obj = np.repeat(np.arange(3), 10)
+        objects = [0, 2] if trial % 2 else [1]
+        margin = float(trial % 4) * 2.5
+        want = np.zeros(shape, np.uint8)
+        for oid in objects:
+            hull = cv2.convexHull(np.rint(px[obj == oid]).astype(np.int32))
+            cv2.fillConvexPoly(want, hull, 255)
+        if margin > 0:
+            k = 2 * int(np.ceil(margin)) + 1
+            want = cv2.dilate(want, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        got = hull_region(px, obj, objects, shape, margin)
+        assert got is not None and np.array_equal(got, want)
+        assert np.array_equal(
+            pixels_in(got, px),
+            want[np.rint(px[:, 1]).astype(int), np.rint(px[:, 0]).astype(int)] > 0,
+        )
+    assert hull_region(px, obj, [], shape, 3.0) is None

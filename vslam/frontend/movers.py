@@ -44,6 +44,7 @@ from vslam.frontend.mover_motion import (
     rotate_covariance,
     stereo_covariance,
 )
+from vslam.frontend.mover_regions import hull_labels, hull_region, pixels_box, pixels_in
 from vslam.frontend.stereo import match_stereo
 from vslam.frontend.tracking import track_features
 from vslam.geometry.camera import StereoCamera
@@ -434,13 +435,7 @@ class MoverDetector:
 
     def inside_region(self, px: np.ndarray) -> NDArray[np.bool_]:
         """(N,) bool: (N, 2) pixels that fall in the objects' image region of the last frame."""
-        pts = np.asarray(px, dtype=np.float64).reshape(-1, 2)
-        if self.region is None or len(pts) == 0:
-            return np.zeros(len(pts), bool)
-        h, w = self.region.shape
-        u = np.clip(np.rint(pts[:, 0]).astype(np.int64), 0, w - 1)
-        v = np.clip(np.rint(pts[:, 1]).astype(np.int64), 0, h - 1)
-        return self.region[v, u] > 0
+        return pixels_in(self.region, px)
 
     def free_mask(self) -> NDArray[np.uint8] | None:
         """(H, W) uint8, 255 where new landmarks may be made (None: everywhere)."""
@@ -628,58 +623,15 @@ class MoverDetector:
         )
 
     # ---------------------------------------------------------------- image regions
-    def _box(
-        self, shape: tuple[int, ...], objects: list[int], pad: int = 0
-    ) -> tuple[int, int, int, int] | None:
-        """(x0, y0, x1, y1) image box holding the (rounded) pixels of `objects`' points, `pad`
-        px around them, clipped to the image (None: no points)."""
-        px = self._pts.px[np.isin(self._pts.obj, objects)]
-        if len(px) == 0:
-            return None
-        lo = np.floor(px.min(axis=0)).astype(int) - pad
-        hi = np.ceil(px.max(axis=0)).astype(int) + pad + 1
-        x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
-        x1, y1 = min(int(hi[0]), shape[1]), min(int(hi[1]), shape[0])
-        return None if x1 <= x0 or y1 <= y0 else (x0, y0, x1, y1)
-
-    def _labels(self, box: tuple[int, int, int, int]) -> NDArray[np.int32]:
-        """(y1 - y0, x1 - x0) int32 over `box`: 1 + object id inside the hull of each object's
-        points (a later object's hull over an earlier one's), 0 elsewhere."""
-        x0, y0, x1, y1 = box
-        labels = np.zeros((y1 - y0, x1 - x0), np.int32)
-        for oid in np.unique(self._pts.obj).tolist():
-            px = self._pts.px[self._pts.obj == oid]
-            hull = cv2.convexHull(np.rint(px).astype(np.int32) - np.array([x0, y0], np.int32))
-            cv2.fillConvexPoly(labels, hull, oid + 1)
-        return labels
-
     def _draw_region(self, shape: tuple[int, ...]) -> None:
-        """`region`: the hulls of the confirmed objects' points, dilated by `mask_margin`.
-
-        Drawn and dilated in the box of those points (padded by the dilation), which gives the
-        same image as over the whole one.
-        """
+        """`region`: the hulls of the confirmed objects' points, dilated by `mask_margin`."""
+        pts = self._pts
         confirmed = [
             oid
-            for oid in np.unique(self._pts.obj).tolist()
+            for oid in np.unique(pts.obj).tolist()
             if self._tracks[oid].hits >= self.cfg.min_hits
         ]
-        k = 2 * int(np.ceil(self.cfg.mask_margin)) + 1 if self.cfg.mask_margin > 0 else 0
-        box = self._box(shape, confirmed, k) if confirmed else None
-        if box is None:
-            self.region = None
-            return
-        x0, y0, x1, y1 = box
-        local = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        for oid in confirmed:
-            px = self._pts.px[self._pts.obj == oid]
-            hull = cv2.convexHull(np.rint(px).astype(np.int32) - np.array([x0, y0], np.int32))
-            cv2.fillConvexPoly(local, hull, 255)
-        if k:
-            local = cv2.dilate(local, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-        region = np.zeros(shape[:2], np.uint8)
-        region[y0:y1, x0:x1] = local
-        self.region = region
+        self.region = hull_region(pts.px, pts.obj, confirmed, shape, self.cfg.mask_margin)
 
     def _replenish(self, frame: StereoFrame, world_from_cam: FloatArray) -> None:
         """New corners in the hull of objects short of points (checked by motion next frame)."""
@@ -690,11 +642,11 @@ class MoverDetector:
         short = ids[counts < self.cfg.target_points]
         if short.size == 0:
             return
-        box = self._box(frame.left.shape, ids.tolist())
+        box = pixels_box(pts.px, frame.left.shape)
         if box is None:
             return
         x0, y0, x1, y1 = box
-        labels = self._labels(box)
+        labels = hull_labels(pts.px, pts.obj, box)
         wanted = np.zeros(int(labels.max()) + 1, bool)
         wanted[short[short + 1 < len(wanted)] + 1] = True
         labels[~wanted[labels]] = 0
