@@ -6,6 +6,7 @@ Everything is real: the rendered images, the tracker, GTSAM in a real child proc
 
 from __future__ import annotations
 
+import copy
 import gc
 import io
 import os
@@ -22,8 +23,10 @@ from vslam.io import open_sequence
 from vslam.pipeline import BackendRestarted, Pipeline, PipelineConfig
 from vslam.pipeline.backend_process import BackendProcess, BackendProcessError
 from vslam.pipeline.events import KeyframeAdded, MapUpdated
+from vslam.pipeline.mapping_worker import MappingWorker
 from vslam.pipeline.messages import Correction, KeyframeMessage, MapState
 from vslam.synthetic.render import RenderConfig, write_sequence
+from vslam.synthetic.variants import disparity_offset
 
 RENDER = RenderConfig(num_frames=60, turns=0.5, seed=0).resized(320, 240)
 ATE_TOL_M = 0.01 * RENDER.radius
@@ -248,3 +251,39 @@ def test_a_dropped_pipeline_stops_its_back_end(
     del pipeline
     gc.collect()
     assert _dead(pid), "the back-end process outlived its pipeline"
+
+
+def test_a_batch_with_a_new_disparity_offset_maps_as_one_keyframe_at_a_time(
+    seq: StereoSequence,
+) -> None:
+    """Keyframes that queued up while the front end's disparity offset moved: the ones staged
+    before the change are mapped before the back end re-expresses its factors, so the batch
+    ends where feeding them one at a time ends."""
+    shifted = disparity_offset(seq, -1.0)
+    pipeline = Pipeline(seq.camera, _config(False))
+    assert pipeline.worker is not None
+    sent: list[KeyframeMessage] = []
+    handle = pipeline.worker.handle
+
+    def spy(messages: list[KeyframeMessage], waiting: int = 0) -> list[Correction]:
+        sent.extend(copy.deepcopy(messages))
+        return handle(messages, waiting)
+
+    pipeline.worker.handle = spy  # type: ignore[method-assign]
+    pipeline.run(shifted)
+    offsets = [m.disparity_offset for m in sent[:10]]
+    assert offsets[0] == 0.0 and len(set(offsets)) > 1, offsets  # it moved early
+
+    def final(batches: list[list[KeyframeMessage]]) -> np.ndarray:
+        worker = MappingWorker(seq.camera, _config(), parallel=True)
+        for batch in batches:
+            worker.handle(copy.deepcopy(batch))
+        state = worker.state(3)
+        return state.poses[np.argsort(state.pose_ids)]
+
+    one_by_one = final([[m] for m in sent])
+    together = final([sent[:12], sent[12:]])
+    gt = seq.groundtruth[sorted(m.index for m in sent)]
+    assert ate(one_by_one, gt).rmse <= ATE_TOL_M
+    assert ate(together, gt).rmse <= ATE_TOL_M
+    np.testing.assert_allclose(together[:, :3, 3], one_by_one[:, :3, 3], atol=0.01)

@@ -22,7 +22,7 @@ from vslam.geometry.se3 import invert_se3
 from vslam.map import SlamMap
 from vslam.pipeline.closing import close_loop
 from vslam.pipeline.loops import LoopDetector, PlaceHit
-from vslam.pipeline.mapping import Mapper, Revision
+from vslam.pipeline.mapping import Mapper, Revision, StagedKeyframe
 from vslam.pipeline.messages import Correction, KeyframeMessage, LoopReport, MapState
 from vslam.pipeline.messages import poses_to_arrays as _arrays
 
@@ -87,7 +87,8 @@ class MappingWorker:
 
     # ------------------------------------------------------------------ keyframes
     def handle(self, messages: list[KeyframeMessage], waiting: int = 0) -> list[Correction]:
-        """Map these keyframes (in order) in one back-end update, then look for loops at each.
+        """Map these keyframes (in order) in one back-end update (one more wherever the disparity
+        offset changes among them), then look for loops at each.
 
         Args:
             messages: keyframes from tracking, oldest first.
@@ -97,18 +98,21 @@ class MappingWorker:
         """
         if not messages:
             return []
-        t0 = time.perf_counter()
         messages = [self._prepare(m) for m in messages]
-        staged = []
+        out: list[Correction] = []
+        group: list[KeyframeMessage] = []
+        staged: list[StagedKeyframe] = []
+        t0 = time.perf_counter()
         for message in messages:
+            if staged and self._will_shift(message.disparity_offset):
+                # A new disparity offset re-expresses the factors in the solver only: the
+                # keyframes staged so far carry the old one, so they are mapped first.
+                out.append(self._commit(group, staged, t0, waiting))
+                group, staged, t0 = [], [], time.perf_counter()
             self._recalibrate(message.disparity_offset)
             staged.append(self.mapper.stage_keyframe(message))
-        revision = self.mapper.commit(staged, messages[-1].active_ids)
-        ms = 1e3 * (time.perf_counter() - t0)
-        if self.backend is not None:
-            self.update_ms.append(ms)
-            self.keyframes_per_update.append(len(messages))
-        out = [self._correction(messages, revision, ms, waiting)]
+            group.append(message)
+        out.append(self._commit(group, staged, t0, waiting))
         if self.detector is not None:
             t_loops = time.perf_counter()
             for message in messages:
@@ -121,6 +125,30 @@ class MappingWorker:
                     out.append(self._close(hit, waiting))
             self.loop_ms += 1e3 * (time.perf_counter() - t_loops)
         return out
+
+    def _commit(
+        self,
+        messages: list[KeyframeMessage],
+        staged: list[StagedKeyframe],
+        t0: float,
+        waiting: int,
+    ) -> Correction:
+        """One back-end update for the staged keyframes, as a correction."""
+        revision = self.mapper.commit(staged, messages[-1].active_ids)
+        ms = 1e3 * (time.perf_counter() - t0)
+        if self.backend is not None:
+            self.update_ms.append(ms)
+            self.keyframes_per_update.append(len(messages))
+        return self._correction(messages, revision, ms, waiting)
+
+    def _will_shift(self, offset: float) -> bool:
+        """`_recalibrate(offset)` would re-express the back end's stereo factors."""
+        window = self.config.frontend.disparity.backfill_keyframes
+        return (
+            offset != self._mapped_offset
+            and self.backend is not None
+            and self.backend.num_keyframes <= window
+        )
 
     def _prepare(self, message: KeyframeMessage) -> KeyframeMessage:
         """Parallel mode: rename fused landmarks, re-base onto corrections tracking missed."""
@@ -165,10 +193,11 @@ class MappingWorker:
     def _recalibrate(self, offset: float) -> None:
         """The front end's disparity offset moved: while the map is small, the back end's
         earlier stereo measurements take the new offset too."""
-        shift, self._mapped_offset = offset - self._mapped_offset, offset
-        window = self.config.frontend.disparity.backfill_keyframes
-        if shift and self.backend is not None and self.backend.num_keyframes <= window:
+        shift = offset - self._mapped_offset
+        if self._will_shift(offset):
+            assert self.backend is not None
             self.backend.shift_disparities(shift)
+        self._mapped_offset = offset
 
     def _correction(
         self, messages: list[KeyframeMessage], revision: Revision, ms: float, waiting: int
