@@ -81,6 +81,7 @@ class MappingWorker:
         self.revision = 0
         self._mapped_offset = disparity_offset  # px in the back end's stereo measurements
         self._alias: dict[int, int] = {}  # fused duplicate id -> kept id
+        self._refused: set[int] = set()  # new landmarks the back end refused (parallel mode)
         self.update_ms: list[float] = []
         self.keyframes_per_update: list[int] = []
         self.loop_ms = 0.0  # total time in loop detection and closing
@@ -135,6 +136,8 @@ class MappingWorker:
     ) -> Correction:
         """One back-end update for the staged keyframes, as a correction."""
         revision = self.mapper.commit(staged, messages[-1].active_ids)
+        if self.parallel:
+            self._refused.update(revision.rejected.tolist())
         ms = 1e3 * (time.perf_counter() - t0)
         if self.backend is not None:
             self.update_ms.append(ms)
@@ -151,10 +154,11 @@ class MappingWorker:
         )
 
     def _prepare(self, message: KeyframeMessage) -> KeyframeMessage:
-        """Parallel mode: rename fused landmarks, re-base onto corrections tracking missed."""
+        """Parallel mode: rename fused landmarks, drop refused ones, re-base onto corrections
+        tracking missed."""
         if not self.parallel:
             return message
-        if self._alias:
+        if self._alias or self._refused:
             message.observation_ids, keep = self._renamed(message.observation_ids)
             message.observations = message.observations[keep]
             message.observation_descriptors = message.observation_descriptors[keep]
@@ -178,12 +182,16 @@ class MappingWorker:
     def _renamed(
         self, ids: NDArray[np.int64], taken: NDArray[np.int64] | None = None
     ) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
-        """Ids with fused duplicates replaced by the kept id, and which rows to keep (a row whose
-        new id is already observed, here or in `taken`, is dropped)."""
+        """Ids with fused duplicates replaced by the kept id, and which rows to keep. A row whose
+        new id is already observed, here or in `taken`, is dropped, and so is a landmark the back
+        end refused at its creation: tracking drops it when the correction reaches it (as in
+        sync mode, before its next keyframe), and until then it must not be created afresh from
+        a later keyframe's sighting."""
         alias = self._alias
         new = np.array([alias.get(i, i) for i in ids.tolist()], dtype=np.int64)
         keep = np.ones(len(new), dtype=bool)
         seen = set(taken.tolist()) if taken is not None else set()
+        seen |= self._refused
         for row, lid in enumerate(new.tolist()):
             if lid in seen:
                 keep[row] = False
