@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from vslam.backend import Isam2Backend, UpdateReport
+from vslam.frontend import FrameResult
 from vslam.map import MapKeyframe, MapPoints, SlamMap
-from vslam.pipeline.messages import Correction
+from vslam.pipeline.messages import Correction, KeyframeMessage
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
@@ -49,22 +49,8 @@ class Revision:
     dropped: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
-class KeyframeLike(Protocol):
-    """What mapping reads of a keyframe: a `FrameResult` or a `KeyframeMessage`."""
-
-    index: int
-    timestamp: float
-    world_from_cam: FloatArray | None
-    status: str
-    observation_ids: NDArray[np.int64]
-    observations: FloatArray
-    observation_descriptors: NDArray[np.uint8]
-    mono_ids: NDArray[np.int64]
-    mono_uv: FloatArray
-    mono_descriptors: NDArray[np.uint8]
-    new_landmark_ids: NDArray[np.int64]
-    new_landmark_positions: FloatArray
-    previous_keyframe_from_cam: FloatArray | None
+KeyframeLike = FrameResult | KeyframeMessage
+"""What mapping reads of a keyframe (the two share those field names)."""
 
 
 @dataclass
