@@ -49,7 +49,7 @@ from vslam.pipeline.messages import (
 )
 
 if TYPE_CHECKING:
-    from vslam.pipeline.pipeline import PipelineConfig
+    from vslam.pipeline.config import PipelineConfig
 
 log = logging.getLogger(__name__)
 

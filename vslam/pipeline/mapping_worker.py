@@ -27,7 +27,7 @@ from vslam.pipeline.messages import Correction, KeyframeMessage, LoopReport, Map
 from vslam.pipeline.messages import poses_to_arrays as _arrays
 
 if TYPE_CHECKING:
-    from vslam.pipeline.pipeline import PipelineConfig
+    from vslam.pipeline.config import PipelineConfig
 
 log = logging.getLogger(__name__)
 

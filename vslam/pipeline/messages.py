@@ -21,7 +21,7 @@ from vslam.geometry.camera import StereoCamera
 from vslam.types import FloatArray
 
 if TYPE_CHECKING:
-    from vslam.pipeline.pipeline import PipelineConfig
+    from vslam.pipeline.config import PipelineConfig
 
 __all__ = [
     "Correction",

@@ -7,21 +7,20 @@ import logging
 import time
 import weakref
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from vslam.backend import BackendConfig
-from vslam.config import Config, ConfigError, lookup_preset
+from vslam.config import ConfigError
 from vslam.frames import StereoFrame, StereoSequence
-from vslam.frontend import FrameResult, FrontendConfig, StereoTracker
+from vslam.frontend import FrameResult, StereoTracker
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import invert_se3
 from vslam.io.errors import SequenceError
 from vslam.map import MapPoints, SlamMap
 from vslam.pipeline.backend_process import BackendProcess
+from vslam.pipeline.config import PRESETS, PipelineConfig
 from vslam.pipeline.events import (
     BackendRestarted,
     EventBus,
@@ -34,98 +33,24 @@ from vslam.pipeline.events import (
     Subscriber,
     TrackingLost,
 )
-from vslam.pipeline.loops import LoopConfig, LoopDetector
+from vslam.pipeline.loops import LoopDetector
 from vslam.pipeline.mapping import Mapper, keyframe_record
 from vslam.pipeline.mapping_worker import MappingWorker
 from vslam.pipeline.messages import Correction, KeyframeMessage, MapState
 from vslam.pipeline.movers import MoverReports
 from vslam.pipeline.prefetch import Prefetcher
 from vslam.pipeline.realtime import RealtimeStats
+from vslam.pipeline.result import PipelineResult
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)
+
+__all__ = ["PRESETS", "NoMapError", "Pipeline", "PipelineConfig", "PipelineResult", "run_sequence"]
 
 
 class NoMapError(SequenceError):
     """No frame of a whole run could start a map (every one was black, over-exposed, textureless
     or otherwise unusable), so the run has no pose to report."""
-
-
-@dataclass(frozen=True)
-class PipelineConfig(Config):
-    """Front end, back end and how they are glued.
-
-    Attributes:
-        frontend: front-end parameters.
-        backend: iSAM2 parameters.
-        use_backend: run iSAM2 on keyframes (False = visual odometry only).
-        revise_window: after each back-end update, this many most recent keyframes are read back
-            and pushed to the front end and the event subscribers (bounded cost per update).
-        final_iterations: extra iSAM2 iterations when the run finishes.
-        loops: place recognition, loop closure and relocalisation.
-        prefetch_frames: frames `run` decodes ahead in a reader thread (0: decode in the
-            calling thread); the time tracking still waits for a frame is the "decode" timing.
-        localize_only: track in a reused map (`Pipeline(start_map=...)`) without adding
-            keyframes to it.
-        parallel: run the back end in its own process beside tracking (real time: tracking
-            never waits for an update, and applies each correction when it arrives). False is
-            sync mode: every keyframe is mapped before the next frame, deterministically.
-            Visual odometry and localise-only runs are always sync (no back-end updates).
-        backend_nice: parallel mode: the back-end process's niceness increment (0-19). On a
-            machine with fewer free cores than the two processes want, tracking keeps the CPU
-            it needs for the frame rate and the back end lags by more keyframes, which it then
-            maps in fewer, larger updates.
-    """
-
-    frontend: FrontendConfig = field(default_factory=FrontendConfig)
-    backend: BackendConfig = field(default_factory=BackendConfig)
-    use_backend: bool = True
-    revise_window: int = 10
-    final_iterations: int = 3
-    loops: LoopConfig = field(default_factory=LoopConfig)
-    localize_only: bool = False
-    prefetch_frames: int = 3
-    parallel: bool = False
-    backend_nice: int = 10
-
-    def __post_init__(self) -> None:
-        if self.revise_window < 1:
-            raise ConfigError(f"revise_window must be >= 1 keyframe, got {self.revise_window}")
-        if self.prefetch_frames < 0:
-            raise ConfigError(f"prefetch_frames must be >= 0, got {self.prefetch_frames}")
-        if not 0 <= self.backend_nice <= 19:
-            raise ConfigError(f"backend_nice must be in 0..19, got {self.backend_nice}")
-        if self.final_iterations < 0:
-            raise ConfigError(f"final_iterations must be >= 0, got {self.final_iterations}")
-
-    @classmethod
-    def preset(cls, name: str) -> PipelineConfig:
-        """The named preset: a key of :data:`PRESETS` ('kitti', 'kitti_accurate', 'euroc', ...).
-
-        'kitti' is tuned for real time on KITTI; 'kitti_accurate' detects more features and
-        keyframes at a higher cost per frame (README's benchmarks compare the two).
-
-        Raises:
-            ConfigError: `name` is not a preset.
-        """
-        return lookup_preset(PRESETS, name, "pipeline")
-
-
-def _preset(frontend: str, backend: str) -> Callable[[], PipelineConfig]:
-    """A factory for the pipeline preset made of those front-end and back-end presets."""
-    return lambda: PipelineConfig(
-        frontend=FrontendConfig.preset(frontend), backend=BackendConfig.preset(backend)
-    )
-
-
-PRESETS: dict[str, Callable[[], PipelineConfig]] = {
-    "kitti": _preset("kitti_fast", "kitti"),
-    "kitti_accurate": _preset("kitti", "default"),
-    "euroc": _preset("euroc", "euroc"),
-    "synthetic": _preset("synthetic", "default"),
-    "default": _preset("default", "default"),
-}
-"""Preset name -> factory returning the :class:`PipelineConfig`."""
 
 
 @dataclass
@@ -135,72 +60,6 @@ class _FrameRecord:
     status: str
     keyframe: int  # frame index of the reference keyframe (-1: not initialised, no pose)
     kf_from_cam: FloatArray | None  # (4, 4) pose relative to that keyframe
-
-
-@dataclass
-class PipelineResult:
-    """Everything a run produced.
-
-    The N rows are the frames with a pose: every processed frame from the one that started the
-    map on. Frames before it could not start a map and have no pose; they are only listed in
-    `uninitialized_frames`.
-
-    Attributes:
-        camera: the stereo calibration used.
-        timestamps: (N,) seconds of every frame with a pose.
-        world_from_cam: (N, 4, 4) final pose of those frames (keyframes optimised, the others
-            attached to their keyframe).
-        keyframe_indices: (K,) rows (into the per-frame arrays) of the keyframes.
-        landmark_ids: (L,) int64; landmarks: (L, 3) float64 metres, world frame.
-        landmark_colors: (L,) uint8 grey level of each landmark in the image it was created in.
-        statuses: per-frame tracking status.
-        lost_frames: indices of frames where tracking was lost.
-        timings_ms: mean per-stage milliseconds per frame.
-        fps: frames per second over the whole run (decoding included when run() read the images).
-        complete: False if the run was stopped before the end of the sequence.
-        frame_indices: (N,) int64 frame index (`StereoFrame.index`) of every row; empty when
-            built without it, then filled with 0..N-1.
-        uninitialized_frames: indices of the frames before the map started (no pose).
-        slam_map: the persistent map (keyframes with descriptors, landmarks, covisibility) with
-            the final poses and positions, for saving and reuse; None when not kept.
-        stereo_calibration: the front end's disparity-offset estimate at the end of the run
-            (`DisparityOffsetEstimator.record`).
-        realtime: the back-end mode, per-frame latency, back-end lag and update costs
-            (`RealtimeStats.record`).
-    """
-
-    camera: StereoCamera
-    timestamps: FloatArray
-    world_from_cam: FloatArray
-    keyframe_indices: NDArray[np.int64]
-    landmark_ids: NDArray[np.int64]
-    landmarks: FloatArray
-    landmark_colors: NDArray[np.uint8]
-    statuses: list[str]
-    lost_frames: list[int]
-    timings_ms: dict[str, float]
-    fps: float
-    complete: bool = True
-    keyframe_observations: dict[int, tuple[NDArray[np.int64], FloatArray]] = field(
-        default_factory=dict, repr=False
-    )
-    frame_indices: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
-    uninitialized_frames: list[int] = field(default_factory=list)
-    slam_map: SlamMap | None = field(default=None, repr=False)
-    stereo_calibration: dict[str, Any] = field(default_factory=dict)
-    realtime: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        n = len(self.timestamps)
-        if len(self.frame_indices) == 0 and n:
-            self.frame_indices = np.arange(n, dtype=np.int64)
-        if len(self.frame_indices) != n:
-            raise ValueError(f"{len(self.frame_indices)} frame indices for {n} frames")
-
-    @property
-    def keyframe_poses(self) -> FloatArray:
-        """(K, 4, 4) world_from_cam of the keyframes."""
-        return self.world_from_cam[self.keyframe_indices]
 
 
 class Pipeline:
