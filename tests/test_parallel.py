@@ -265,9 +265,9 @@ def test_a_batch_with_a_new_disparity_offset_maps_as_one_keyframe_at_a_time(
     sent: list[KeyframeMessage] = []
     handle = pipeline.worker.handle
 
-    def spy(messages: list[KeyframeMessage], waiting: int = 0) -> list[Correction]:
+    def spy(messages: list[KeyframeMessage]) -> list[Correction]:
         sent.extend(copy.deepcopy(messages))
-        return handle(messages, waiting)
+        return handle(messages)
 
     pipeline.worker.handle = spy  # type: ignore[method-assign]
     pipeline.run(shifted)

@@ -293,8 +293,7 @@ def serve(conn: Connection) -> None:
         while pending and isinstance(pending[0], KeyframeMessage):
             batch.append(pending.popleft())
         if batch:
-            waiting = sum(isinstance(m, KeyframeMessage) for m in pending)
-            for correction in worker.handle(batch, waiting):
+            for correction in worker.handle(batch):
                 conn.send(correction)
             continue
         message = pending.popleft()

@@ -87,13 +87,12 @@ class MappingWorker:
         self.loop_ms = 0.0  # total time in loop detection and closing
 
     # ------------------------------------------------------------------ keyframes
-    def handle(self, messages: list[KeyframeMessage], waiting: int = 0) -> list[Correction]:
+    def handle(self, messages: list[KeyframeMessage]) -> list[Correction]:
         """Map these keyframes (in order) in one back-end update (one more wherever the disparity
         offset changes among them), then look for loops at each.
 
         Args:
             messages: keyframes from tracking, oldest first.
-            waiting: keyframes still queued behind these (reported in the correction).
         Returns:
             the update's correction, then one correction per loop closed.
         """
@@ -108,12 +107,12 @@ class MappingWorker:
             if staged and self._will_shift(message.disparity_offset):
                 # A new disparity offset re-expresses the factors in the solver only: the
                 # keyframes staged so far carry the old one, so they are mapped first.
-                out.append(self._commit(group, staged, t0, waiting))
+                out.append(self._commit(group, staged, t0))
                 group, staged, t0 = [], [], time.perf_counter()
             self._recalibrate(message.disparity_offset)
             staged.append(self.mapper.stage_keyframe(message))
             group.append(message)
-        out.append(self._commit(group, staged, t0, waiting))
+        out.append(self._commit(group, staged, t0))
         if self.detector is not None:
             t_loops = time.perf_counter()
             for message in messages:
@@ -123,7 +122,7 @@ class MappingWorker:
                     continue
                 hit = self.detector.detect_loop(keyframe)
                 if hit is not None:
-                    out.append(self._close(hit, waiting))
+                    out.append(self._close(hit))
             self.loop_ms += 1e3 * (time.perf_counter() - t_loops)
         return out
 
@@ -132,7 +131,6 @@ class MappingWorker:
         messages: list[KeyframeMessage],
         staged: list[StagedKeyframe],
         t0: float,
-        waiting: int,
     ) -> Correction:
         """One back-end update for the staged keyframes, as a correction."""
         revision = self.mapper.commit(staged, messages[-1].active_ids)
@@ -142,7 +140,7 @@ class MappingWorker:
         if self.backend is not None:
             self.update_ms.append(ms)
             self.keyframes_per_update.append(len(messages))
-        return self._correction(messages, revision, ms, waiting)
+        return self._correction(messages, revision, ms)
 
     def _will_shift(self, offset: float) -> bool:
         """`_recalibrate(offset)` would re-express the back end's stereo factors."""
@@ -208,7 +206,7 @@ class MappingWorker:
         self._mapped_offset = offset
 
     def _correction(
-        self, messages: list[KeyframeMessage], revision: Revision, ms: float, waiting: int
+        self, messages: list[KeyframeMessage], revision: Revision, ms: float
     ) -> Correction:
         self.revision += 1
         pose_ids, poses = _arrays(revision.keyframe_poses)
@@ -224,10 +222,9 @@ class MappingWorker:
             rejected=revision.rejected,
             dropped=revision.dropped,
             update_ms=revision.report.duration_ms if revision.report is not None else ms,
-            waiting=waiting,
         )
 
-    def _close(self, hit: PlaceHit, waiting: int) -> Correction:
+    def _close(self, hit: PlaceHit) -> Correction:
         """Close a verified loop: every keyframe pose and landmark position comes back."""
         assert self.backend is not None
         closure = close_loop(self.backend, self.mapper.map, hit, self.config.loops.sigmas)
@@ -246,7 +243,6 @@ class MappingWorker:
             landmark_ids=closure.landmark_ids,
             landmarks=closure.landmarks,
             update_ms=closure.update_ms,
-            waiting=waiting,
             loop=LoopReport(
                 query=hit.query,
                 match=hit.match,
@@ -275,7 +271,6 @@ class MappingWorker:
             pts = np.array([positions[i] for i in ids.tolist()]).reshape(-1, 3)
         pose_ids, stacked = _arrays(poses)
         return MapState(
-            self.revision,
             pose_ids,
             stacked,
             ids,

@@ -68,7 +68,6 @@ class KeyframeMessage:
         reference_world_from_cam: (4, 4) that keyframe's pose as tracking knew it. Mapping
             re-bases the pose and the new landmarks by how far it has since moved the reference,
             so a keyframe made before a correction reached tracking joins the corrected map.
-        revision: the newest correction tracking had applied when it made this keyframe.
     """
 
     index: int
@@ -88,7 +87,6 @@ class KeyframeMessage:
     active_ids: NDArray[np.int64]
     reference: int = -1
     reference_world_from_cam: FloatArray | None = None
-    revision: int = 0
 
     @classmethod
     def from_result(
@@ -97,7 +95,6 @@ class KeyframeMessage:
         active_ids: NDArray[np.int64],
         reference: int = -1,
         reference_world_from_cam: FloatArray | None = None,
-        revision: int = 0,
     ) -> KeyframeMessage:
         """The message for a keyframe result (its arrays are shared, not copied)."""
         assert result.world_from_cam is not None
@@ -119,7 +116,6 @@ class KeyframeMessage:
             active_ids=np.asarray(active_ids, dtype=np.int64),
             reference=reference,
             reference_world_from_cam=reference_world_from_cam,
-            revision=revision,
         )
 
 
@@ -158,7 +154,6 @@ class Correction:
         rejected: (R,) new landmarks of these keyframes the back end refused.
         dropped: (D,) landmarks asked about that the back end no longer holds (culled).
         update_ms: wall time of the update in mapping, milliseconds.
-        waiting: keyframes still waiting for mapping when this correction was made.
         loop: the loop this correction closed, if any.
     """
 
@@ -172,7 +167,6 @@ class Correction:
     rejected: NDArray[np.int64] = field(default_factory=_ids)
     dropped: NDArray[np.int64] = field(default_factory=_ids)
     update_ms: float = 0.0
-    waiting: int = 0
     loop: LoopReport | None = None
 
     @property
@@ -186,14 +180,12 @@ class MapState:
     """The whole map as mapping holds it (for the end of a run, or a snapshot).
 
     Attributes:
-        revision: the newest correction included.
         pose_ids: (K,) and poses: (K, 4, 4) every keyframe's latest world_from_cam.
         landmark_ids: (L,) and landmarks: (L, 3) every landmark mapping holds, world metres.
         update_ms: (U,) wall time of every back-end update so far, milliseconds.
         keyframes_per_update: (U,) keyframes each of those updates added.
     """
 
-    revision: int
     pose_ids: NDArray[np.int64]
     poses: FloatArray
     landmark_ids: NDArray[np.int64]

@@ -126,7 +126,6 @@ class Pipeline:
         self._kf_obs: dict[int, tuple[NDArray[np.int64], FloatArray]] = {}
         self._landmark_color: dict[int, int] = {}
         self._new_landmarks: dict[int, tuple[NDArray[np.int64], FloatArray]] = {}
-        self._revision = 0  # newest correction applied
         self._current_index = 0  # frame being processed
         if loops.relocalize and self.detector is not None:
             self.tracker.relocalizer = self._localize
@@ -263,7 +262,6 @@ class Pipeline:
             self.tracker.landmark_ids,
             reference,
             self._kf_poses.get(reference),
-            self._revision,
         )
         t_be = time.perf_counter()
         if self.remote is not None:
@@ -396,7 +394,6 @@ class Pipeline:
 
     def _apply(self, correction: Correction) -> None:
         """Push a correction from mapping to the tracker, the mirror map and the subscribers."""
-        self._revision = max(self._revision, correction.revision)
         revised = correction.pose_dict
         ids, pts = correction.landmark_ids, correction.landmarks
         if self.remote is not None:
