@@ -173,7 +173,6 @@ def _refine(
     src: FloatArray,
     dst: FloatArray,
     cov_inv: FloatArray,
-    weights: FloatArray,
     gate: float,
     min_points: int,
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
@@ -263,7 +262,7 @@ def motion_ransac(
     best = int(np.argmax((m2 < gate).sum(axis=1)))
     if (m2[best] < gate).sum() * n / len(sub) < min_points:
         return none
-    motion, inl = _refine(stack[best], src, dst, cov_inv, weights, gate, min_points)
+    motion, inl = _refine(stack[best], src, dst, cov_inv, gate, min_points)
     if inl.sum() < min_points:
         return none
     return motion, inl
