@@ -31,7 +31,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from vslam.eval import ate, path_length
+from vslam.eval import ate, endpoint_drift, path_length
 from vslam.frames import StereoSequence
 from vslam.geometry.se3 import rotation_angle
 from vslam.io import open_sequence
@@ -73,13 +73,6 @@ def run(
     return result, pipeline, time.perf_counter() - t0
 
 
-def endpoint_error(est: np.ndarray, gt: np.ndarray) -> float:
-    """Metres between the last frame's position relative to the first, estimated and true."""
-    rel_est = np.linalg.inv(est[0]) @ est[-1]
-    rel_gt = np.linalg.inv(gt[0]) @ gt[-1]
-    return float(np.linalg.norm(rel_est[:3, 3] - rel_gt[:3, 3]))
-
-
 def rotation_deg(R: np.ndarray) -> float:
     return float(np.degrees(rotation_angle(R)))
 
@@ -98,7 +91,7 @@ def there_and_back_kitti() -> None:
         result, pipeline, wall = run(seq, config_for("kitti", loops))
         g = gt[result.frame_indices]
         a = ate(result.world_from_cam, g, "se3")
-        end = endpoint_error(result.world_from_cam, g)
+        end = endpoint_drift(result.world_from_cam, g).error_m
         report(f"tab_ate_se3{key}", a.rmse, "m")
         report(f"tab_endpoint_error{key}", end, "m (last frame relative to the first; <= 0.05)")
         report(f"tab_fps{key}", len(result.statuses) / wall)
@@ -162,7 +155,7 @@ def rendered_loop(cache: Path) -> None:
         g = gt[result.frame_indices]
         a = ate(result.world_from_cam, g, "se3")
         ates[loops] = a.rmse
-        end = endpoint_error(result.world_from_cam, g)
+        end = endpoint_drift(result.world_from_cam, g).error_m
         report(f"loop_ate{key}", a.rmse, "m")
         report(f"loop_ate_pct_path{key}", 100 * a.rmse / length, "% (target <= 0.2)")
         report(f"loop_endpoint_error{key}", end, "m (last frame relative to the first)")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import require_data
 
-from vslam.eval import ate
+from vslam.eval import ate, endpoint_drift
 from vslam.geometry.se3 import rotation_angle
 from vslam.io import open_sequence
 from vslam.map.reuse import load_slam_map
@@ -43,17 +43,6 @@ def kitti_run(kitti) -> tuple[PipelineResult, list[Event]]:
     return _run(kitti, _config())
 
 
-def _endpoint_error(est: np.ndarray, gt: np.ndarray) -> float:
-    """Metres between the last pose relative to the first, estimated and true."""
-    rel_est = np.linalg.inv(est[0]) @ est[-1]
-    rel_gt = np.linalg.inv(gt[0]) @ gt[-1]
-    return float(np.linalg.norm(rel_est[:3, 3] - rel_gt[:3, 3]))
-
-
-def _rotation_deg(R: np.ndarray) -> float:
-    return float(np.degrees(rotation_angle(R)))
-
-
 @pytest.fixture(scope="module")
 def there_and_back_open(kitti) -> PipelineResult:
     return _run(there_and_back(kitti), _config(loops=False))[0]
@@ -74,8 +63,8 @@ def test_there_and_back_closes_loops_on_the_way_back_only(
     assert all(seq.is_return[e.query_index] for e in loops), "a loop on the forward pass"
     assert all(not seq.is_return[e.match_index] for e in loops)
     assert all(e.num_inliers >= 30 and e.method in ("isam2", "pose_graph") for e in loops)
-    end_closed = _endpoint_error(closed.world_from_cam, gt[closed.frame_indices])
-    end_open = _endpoint_error(open_.world_from_cam, gt[open_.frame_indices])
+    end_closed = endpoint_drift(closed.world_from_cam, gt[closed.frame_indices]).error_m
+    end_open = endpoint_drift(open_.world_from_cam, gt[open_.frame_indices]).error_m
     # Back at the start: with the loops the end is where the run began, without it has drifted.
     assert end_closed < 0.05 and end_closed < end_open
     a_closed = ate(closed.world_from_cam, gt[closed.frame_indices]).rmse
@@ -111,7 +100,7 @@ def test_blackout_relocalizes_on_the_first_good_frame_in_the_same_map(
     rel_est = np.linalg.inv(est[rows[before]]) @ est[rows[first_good]]
     rel_gt = np.linalg.inv(gt[before]) @ gt[first_good]
     assert np.linalg.norm(rel_est[:3, 3] - rel_gt[:3, 3]) < 0.1
-    assert _rotation_deg(rel_est[:3, :3].T @ rel_gt[:3, :3]) < 0.5
+    assert np.degrees(rotation_angle(rel_est[:3, :3].T @ rel_gt[:3, :3])) < 0.5
     summary_statuses = set(result.statuses[rows[start] : rows[first_good]])
     assert summary_statuses == {"lost"}
 
