@@ -203,6 +203,20 @@ def submit(client: httpx.Client, data: bytes, options: dict | None = None, name:
     return client.post("/v1/jobs", files=files, data=form)
 
 
+#: Options for a job of the long sequence that a test must catch while it runs (cancel, delete,
+#: kill, live events): the back end in-process, so tracking waits for it (~15 fps, as before the
+#: parallel back end), which leaves seconds, not a fraction of one, between its first frame and
+#: its last.
+LONG_OPTIONS = {"sync_backend": True}
+
+
+def submit_long(
+    client: httpx.Client, data: bytes, options: dict | None = None, name: str = "s.zip"
+):
+    """`submit` with LONG_OPTIONS merged under `options`."""
+    return submit(client, data, {**LONG_OPTIONS, **(options or {})}, name)
+
+
 def get_job(client: httpx.Client, job_id: str) -> dict:
     r = client.get(f"/v1/jobs/{job_id}")
     assert r.status_code == 200, r.text

@@ -36,6 +36,7 @@ from service_helpers import (
     long_zip_fixture,  # noqa: F401 (fixtures)
     pid_alive,
     submit,
+    submit_long,
     synthetic_dir_fixture,  # noqa: F401
     synthetic_zip_fixture,  # noqa: F401
     wait_for,
@@ -278,7 +279,7 @@ def test_kitti_job_events_results_and_accuracy(client: httpx.Client, server, tmp
 def test_two_jobs_run_at_once_and_the_api_stays_responsive(
     client: httpx.Client, server: ServiceProcess, long_zip: bytes
 ) -> None:
-    ids = [submit(client, long_zip, name=f"long{i}.zip").json()["id"] for i in range(2)]
+    ids = [submit_long(client, long_zip, name=f"long{i}.zip").json()["id"] for i in range(2)]
     both = wait_for(
         lambda: all(get_job(client, i)["state"] == "running" for i in ids),
         120,
@@ -313,7 +314,7 @@ def test_two_jobs_run_at_once_and_the_api_stays_responsive(
 def test_cancel_queued_and_running_jobs_and_delete(
     client: httpx.Client, server: ServiceProcess, long_zip: bytes
 ) -> None:
-    a, b, c = (submit(client, long_zip, name=f"c{i}.zip").json()["id"] for i in range(3))
+    a, b, c = (submit_long(client, long_zip, name=f"c{i}.zip").json()["id"] for i in range(3))
     wait_running(client, a)
     wait_running(client, b)
     assert get_job(client, c)["state"] == "queued"  # two workers, both busy
@@ -351,7 +352,7 @@ def test_cancel_queued_and_running_jobs_and_delete(
 def test_a_crashed_worker_fails_its_job_and_is_replaced(
     client: httpx.Client, server: ServiceProcess, long_zip: bytes, synthetic_zip: bytes
 ) -> None:
-    job_id = submit(client, long_zip, name="crash.zip").json()["id"]
+    job_id = submit_long(client, long_zip, name="crash.zip").json()["id"]
     wait_running(client, job_id)
     workers = child_pids(server.proc.pid)
     assert len(workers) == 2
@@ -385,7 +386,7 @@ def test_a_running_job_has_a_live_viewer(
 ) -> None:
     """A running SLAM job's viewer is served live by its worker and closed when the job ends
     (succeeded or canceled); a succeeded job then gets the viewer of its results."""
-    a, b, c = (submit(client, long_zip, name=f"live{i}.zip").json()["id"] for i in range(3))
+    a, b, c = (submit_long(client, long_zip, name=f"live{i}.zip").json()["id"] for i in range(3))
     wait_running(client, a)
     wait_running(client, b)
     assert get_job(client, c)["state"] == "queued"  # two workers, both busy
@@ -433,7 +434,7 @@ def test_the_live_viewer_can_be_turned_off(tmp_path: Path, long_zip: bytes) -> N
     svc = ServiceProcess(tmp_path / "data", token=None, workers=1, env=env).start()
     try:
         with svc.client(trust_env=False) as client:
-            job_id = submit(client, long_zip, name="no-live.zip").json()["id"]
+            job_id = submit_long(client, long_zip, name="no-live.zip").json()["id"]
             wait_running(client, job_id)
             r = client.get(f"/v1/jobs/{job_id}/viewer")
             assert r.status_code == 409 and r.json()["code"] == "live_viewer_disabled", r.text
@@ -456,7 +457,7 @@ def test_restart_mid_job(tmp_path: Path, long_zip: bytes, synthetic_zip: bytes) 
     try:
         with svc.client(trust_env=False) as client:
             assert client.get("/v1/jobs").status_code == 200  # auth off: no token needed
-            running = submit(client, long_zip, name="running.zip").json()["id"]
+            running = submit_long(client, long_zip, name="running.zip").json()["id"]
             queued = submit(client, synthetic_zip, name="queued.zip").json()["id"]
             wait_running(client, running)
             assert get_job(client, queued)["state"] == "queued"
@@ -475,7 +476,7 @@ def test_restart_mid_job(tmp_path: Path, long_zip: bytes, synthetic_zip: bytes) 
             assert client.get(f"/v1/jobs/{running}/trajectory").status_code == 200
 
             # A clean stop (SIGTERM) re-queues the running job too.
-            again = submit(client, long_zip, name="again.zip").json()["id"]
+            again = submit_long(client, long_zip, name="again.zip").json()["id"]
             wait_running(client, again)
         assert svc.stop() in CLEAN_EXIT
         svc.start()
@@ -485,7 +486,7 @@ def test_restart_mid_job(tmp_path: Path, long_zip: bytes, synthetic_zip: bytes) 
             assert not list((svc.data_dir / "jobs" / again).glob(".work-*"))
 
             # Without re-queueing, an interrupted job fails with the reason of the stop.
-            crashed = submit(client, long_zip, name="crashed.zip").json()["id"]
+            crashed = submit_long(client, long_zip, name="crashed.zip").json()["id"]
             wait_running(client, crashed)
         svc.extra_env["VSLAM_REQUEUE_INTERRUPTED"] = "0"
         svc.kill()
@@ -494,7 +495,7 @@ def test_restart_mid_job(tmp_path: Path, long_zip: bytes, synthetic_zip: bytes) 
             job = get_job(client, crashed)
             assert job["state"] == "failed"
             assert job["error"] == "server restarted while the job was running"
-            stopped = submit(client, long_zip, name="stopped.zip").json()["id"]
+            stopped = submit_long(client, long_zip, name="stopped.zip").json()["id"]
             wait_running(client, stopped)
         assert svc.stop() in CLEAN_EXIT
         svc.start()

@@ -22,6 +22,7 @@ from service_helpers import (
     get_job,
     long_zip_fixture,  # noqa: F401 (fixtures)
     submit,
+    submit_long,
     synthetic_dir_fixture,  # noqa: F401
     synthetic_zip_fixture,  # noqa: F401
     wait_for,
@@ -74,7 +75,7 @@ def test_the_queue_limit_holds_under_concurrent_uploads(
     svc = ServiceProcess(tmp_path / "data", token=TOKEN, workers=1, env=env).start()
     try:
         with svc.client(trust_env=False) as client:
-            busy = submit(client, long_zip)
+            busy = submit_long(client, long_zip)
             assert busy.status_code == 202, busy.text
             wait_running(client, busy.json()["id"])
 
@@ -113,7 +114,7 @@ def test_a_job_out_of_attempts_fails_and_leaves_no_folder(tmp_path: Path, long_z
     svc = ServiceProcess(tmp_path / "data", token=None, workers=1, env=env).start()
     try:
         with svc.client(trust_env=False) as client:
-            job_id = submit(client, long_zip).json()["id"]
+            job_id = submit_long(client, long_zip).json()["id"]
             wait_running(client, job_id)
         svc.kill()
         svc.start()
@@ -139,8 +140,8 @@ def test_canceled_and_failed_jobs_leave_no_folder(tmp_path: Path, long_zip: byte
     svc = ServiceProcess(tmp_path / "data", token=None, workers=1, env=env).start()
     try:
         with svc.client(trust_env=False) as client:
-            running = submit(client, long_zip).json()["id"]
-            queued = submit(client, long_zip).json()["id"]
+            running = submit_long(client, long_zip).json()["id"]
+            queued = submit_long(client, long_zip).json()["id"]
             wait_running(client, running)
             assert client.post(f"/v1/jobs/{queued}/cancel").status_code == 200
             assert not _job_folder(svc, queued).exists()
@@ -149,7 +150,7 @@ def test_canceled_and_failed_jobs_leave_no_folder(tmp_path: Path, long_zip: byte
             assert wait_state(client, running, {"canceled"}, timeout=60)
             wait_for(lambda: not _job_folder(svc, running).exists(), 10, "the folder to go")
 
-            crashed = submit(client, long_zip).json()["id"]
+            crashed = submit_long(client, long_zip).json()["id"]
             wait_running(client, crashed)
             for pid in child_pids(svc.proc.pid):
                 os.kill(pid, signal.SIGKILL)

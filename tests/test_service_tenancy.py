@@ -24,6 +24,7 @@ from service_helpers import (
     get_job,
     ping_pong_sequence,
     submit,
+    submit_long,
     wait_for,
     wait_running,
     wait_state,
@@ -413,7 +414,7 @@ def test_a_running_job_and_its_live_viewer_stay_private(
     tenants: Tenants, long_zip: bytes, alice_job: dict
 ) -> None:
     alice = tenants["alice"]
-    job_id = submit(alice, long_zip, name="long.zip").json()["id"]
+    job_id = submit_long(alice, long_zip, name="long.zip").json()["id"]
     wait_running(alice, job_id)
 
     def live_url() -> str | None:
