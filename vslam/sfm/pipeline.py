@@ -43,14 +43,13 @@ from vslam.export.colmap_adapter import (
 from vslam.io import write_kitti, write_ply, write_tum
 from vslam.io.atomic import atomic_write
 from vslam.io.base import find_images
+from vslam.sfm.matching import MATCHING_MODES, Matching, match_features
 
 log = logging.getLogger(__name__)
 
-Matching = Literal["sequential", "exhaustive"]
 ProgressCallback = Callable[[str, float], None]
 StopCallback = Callable[[], bool]
 
-MATCHING_MODES: tuple[str, ...] = ("sequential", "exhaustive")
 #: Camera models pycolmap can estimate (COLMAP names).
 CAMERA_MODELS: tuple[str, ...] = tuple(
     name for name in pycolmap.CameraModelId.__members__ if name != "INVALID"
@@ -295,7 +294,15 @@ def run_sfm(
                 timings["extract"] = time.perf_counter() - t0
                 if not stop.poll():
                     t0 = time.perf_counter()
-                    _match(db, matching, options, report, stop)
+                    report("match", 0.0)
+                    summary["matching_stats"] = match_features(
+                        db,
+                        matching,
+                        overlap=int(options["sequential_overlap"]),
+                        num_threads=int(options["num_threads"]),
+                        token=stop.token,
+                    )
+                    report("match", 1.0)
                     timings["match"] = time.perf_counter() - t0
                 if not stop.poll():
                     t0 = time.perf_counter()
@@ -395,28 +402,6 @@ def _unread_reason(path: Path, camera_mode: str) -> str:
             "camera's (camera_mode 'single'; use 'auto' for mixed sizes)"
         )
     return "not imported by pycolmap"
-
-
-def _match(
-    db: Path, matching: str, options: dict[str, Any], report: _Progress, stop: _StopWatcher
-) -> None:
-    report("match", 0.0)
-    match_opts = pycolmap.FeatureMatchingOptions()
-    match_opts.num_threads = int(options["num_threads"])
-    if matching == "sequential":
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = int(options["sequential_overlap"])
-        pycolmap.match_sequential(
-            str(db),
-            matching_options=match_opts,
-            pairing_options=pairing,
-            cancellation_token=stop.token,
-        )
-    else:
-        pycolmap.match_exhaustive(
-            str(db), matching_options=match_opts, cancellation_token=stop.token
-        )
-    report("match", 1.0)
 
 
 def _map(
