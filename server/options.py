@@ -52,7 +52,7 @@ SLAM_ONLY_OPTIONS: tuple[str, ...] = (
 SFM_ONLY_OPTIONS: tuple[str, ...] = ("matching", "camera_model", "max_image_size")
 #: run_sfm's defaults for the SfM options a job leaves unset.
 SFM_DEFAULTS: dict[str, Any] = {
-    "matching": "sequential",
+    "matching": "hybrid",
     "camera_model": "SIMPLE_RADIAL",
     "max_image_size": 1600,
 }
@@ -121,9 +121,10 @@ class JobOptions(RunOptions):
         description="With a start map (`map` file or `map_job_id`): track in it without adding "
         "keyframes.",
     )
-    matching: Literal["sequential", "exhaustive"] | None = Field(
+    matching: Literal["hybrid", "sequential", "retrieval", "exhaustive"] | None = Field(
         None,
-        description="SfM: 'sequential' (ordered captures, default) or 'exhaustive' (all pairs).",
+        description="SfM pairs: 'hybrid' (default: the next images plus the most similar by "
+        "retrieval), 'sequential' (the next images), 'retrieval' or 'exhaustive' (all pairs).",
     )
     camera_model: CameraModel | None = Field(
         None, description="SfM: COLMAP camera model to estimate (default SIMPLE_RADIAL)."

@@ -1,4 +1,4 @@
-"""`vslam sfm IMAGES_DIR --out DIR [--camera-model ...] [--matching sequential|exhaustive]`."""
+"""`vslam sfm IMAGES_DIR --out DIR [--camera-model ...] [--matching hybrid|...|exhaustive]`."""
 
 from __future__ import annotations
 
@@ -17,8 +17,12 @@ def sfm(
         str, typer.Option(help="COLMAP camera model: SIMPLE_RADIAL, PINHOLE, OPENCV, ...")
     ] = "SIMPLE_RADIAL",
     matching: Annotated[
-        str, typer.Option(help="sequential (ordered captures) | exhaustive (every pair)")
-    ] = "sequential",
+        str,
+        typer.Option(
+            help="hybrid (next images plus the most similar by retrieval) | sequential (next "
+            "images only) | retrieval | exhaustive (every pair)"
+        ),
+    ] = "hybrid",
     max_image_size: Annotated[
         int, typer.Option(min=100, help="Longer image side for feature extraction, px.")
     ] = 1600,
@@ -46,7 +50,7 @@ def sfm(
 
     setup_logging(verbose)
     if matching not in MATCHING_MODES:
-        raise fail(f"--matching must be sequential or exhaustive, got {matching!r}")
+        raise fail(f"--matching must be one of {', '.join(MATCHING_MODES)}, got {matching!r}")
     if camera_model not in CAMERA_MODELS:
         raise fail(f"--camera-model must be one of {', '.join(CAMERA_MODELS)}")
     if camera_mode not in CAMERA_MODES:

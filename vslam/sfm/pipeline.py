@@ -184,7 +184,7 @@ def run_sfm(
     images_dir: str | Path,
     out_dir: str | Path,
     *,
-    matching: Matching = "sequential",
+    matching: Matching = "hybrid",
     camera_model: str = "SIMPLE_RADIAL",
     progress: ProgressCallback | None = None,
     should_stop: StopCallback | None = None,
@@ -192,6 +192,7 @@ def run_sfm(
     max_image_size: int = 1600,
     max_num_features: int = 8192,
     sequential_overlap: int = 10,
+    retrieval_images: int = 5,
     init_max_forward_motion: float = 0.95,
     init_min_tri_angle_deg: float = 16.0,
     num_threads: int = -1,
@@ -204,8 +205,10 @@ def run_sfm(
     Args:
         images_dir: folder of images (searched recursively; JPEG, PNG, ...).
         out_dir: output folder (created). Earlier outputs of `run_sfm` there are removed first.
-        matching: "sequential" (ordered captures; each image against the next
-            `sequential_overlap` ones, quadratic steps beyond) or "exhaustive" (every pair).
+        matching: which pairs are matched (see `vslam.sfm.matching`): "hybrid" (each image
+            against the next `sequential_overlap` ones plus its `retrieval_images` most similar
+            by vocabulary-tree retrieval), "sequential" (the overlap only), "retrieval" or
+            "exhaustive" (every pair).
         camera_model: COLMAP camera model to estimate (see `CAMERA_MODELS`).
         progress: called as `progress(stage, overall_fraction)` with stage one of "extract",
             "match", "map", "write", "done"; fractions grow monotonically to 1.0. During
@@ -218,6 +221,8 @@ def run_sfm(
         max_image_size: images are downscaled so their longer side is at most this (px) for
             feature extraction (keypoints are reported at full resolution).
         max_num_features: SIFT features per image.
+        sequential_overlap: "hybrid", "sequential": images ahead each image is matched with.
+        retrieval_images: "hybrid", "retrieval": most similar images each image is matched with.
         init_max_forward_motion, init_min_tri_angle_deg: the incremental mapper's tests of its
             first image pair (COLMAP's defaults): the largest forward component of their unit
             baseline, and the smallest median triangulation angle (degrees; halved twice when
@@ -238,7 +243,7 @@ def run_sfm(
     """
     t_start = time.perf_counter()
     if matching not in MATCHING_MODES:
-        raise SfmError(f"matching must be 'sequential' or 'exhaustive', got {matching!r}")
+        raise SfmError(f"matching must be one of {', '.join(MATCHING_MODES)}, got {matching!r}")
     if camera_model not in CAMERA_MODELS:
         raise SfmError(f"unknown camera model {camera_model!r}; choose one of {CAMERA_MODELS}")
     if camera_mode not in CAMERA_MODES:
@@ -265,6 +270,7 @@ def run_sfm(
         "max_image_size": max_image_size,
         "max_num_features": max_num_features,
         "sequential_overlap": sequential_overlap,
+        "retrieval_images": retrieval_images,
         "init_max_forward_motion": init_max_forward_motion,
         "init_min_tri_angle_deg": init_min_tri_angle_deg,
         "num_threads": num_threads,
@@ -301,6 +307,8 @@ def run_sfm(
                         overlap=int(options["sequential_overlap"]),
                         num_threads=int(options["num_threads"]),
                         token=stop.token,
+                        retrieval_images=int(options["retrieval_images"]),
+                        seed=seed,
                     )
                     report("match", 1.0)
                     timings["match"] = time.perf_counter() - t0
