@@ -1,91 +1,281 @@
-"""SfM on lund_door (12 photos, COLMAP reference): time per stage, registration, accuracy.
+"""SfM against ground-truth cameras: every Strecha scene and lund_door, vslam and plain pycolmap.
 
-    .venv/bin/python benchmarks/sfm.py [--matching sequential exhaustive] [--max-image-size 1600]
+    .venv/bin/python benchmarks/sfm.py [--scenes fountain-P11 castle-P30 lund_door]
+        [--mappers incremental global] [--skip-plain] [--growth] [--json out.json]
 
-Prints, for each matching mode: wall time per stage, registered images, mean reprojection error
-and camera-centre error after a Sim(3) alignment to the reference (absolute and in % of the
-scene extent: the 1-99 percentile bounding-box diagonal of the reference points).
+For each scene (../shared/data/strecha/* with gt_cameras, lund_door with its COLMAP reference):
+
+- **plain pycolmap**, run directly in the same process: SIFT at 1,600 px with 8,192 features,
+  exhaustive matching, one shared SIMPLE_RADIAL camera, incremental mapping; then global
+  mapping (GLOMAP) on the same matches (its map time only);
+- **vslam sfm** (`vslam.sfm.run_sfm` with its defaults) with each mapper, with the intrinsics
+  estimated and, where the ground truth has them (Strecha), known and kept fixed.
+
+Each row prints registered / total images, wall time per stage, the total as a ratio to plain
+pycolmap's, and the camera errors after a Sim(3) of the centres onto the ground truth: mean and
+max centre error (ground-truth units: metres for Strecha) and in % of the camera extent (the
+diagonal of the ground-truth centres' bounding box), and the mean / max rotation error.
+
+`--growth` times the matching stage alone on 11, 30, 53 and every available image (the Strecha
+scenes, lund_door and the left images of the KITTI clips): exhaustive against hybrid pairs.
+Exhaustive matching above `--exhaustive-max-images` is extrapolated from its measured time per
+pair (marked "est.").
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
+import shutil
 import tempfile
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pycolmap
 
-from vslam.eval import umeyama
-from vslam.export.colmap_adapter import read_model
+from vslam.eval.sfm_gt import (
+    GroundTruthCameras,
+    camera_accuracy,
+    model_accuracy,
+    read_colmap_cameras,
+    read_strecha_cameras,
+)
+from vslam.export.colmap_adapter import from_reconstruction
 from vslam.sfm import run_sfm
+from vslam.sfm.matching import match_features
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "lund_door"
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+PLAIN_SIZE, PLAIN_FEATURES = 1600, 8192
+
+log = logging.getLogger("benchmarks.sfm")
 
 
-def centre_errors(est_dir: Path, ref_dir: Path) -> tuple[np.ndarray, float, float]:
-    """(per-image centre errors after Sim(3), scene extent, camera extent), reference units."""
-    ref = read_model(ref_dir)
-    est = read_model(est_dir)
-    names = [n for n in est.image_names if n in ref.image_names]
-    ref_c = np.array([ref.camera_centers[ref.image_names.index(n)] for n in names])
-    est_c = np.array([est.camera_centers[est.image_names.index(n)] for n in names])
-    R, t, s = umeyama(est_c, ref_c, with_scale=True)
-    errors = np.linalg.norm(s * est_c @ R.T + t - ref_c, axis=1)
-    lo, hi = np.percentile(ref.points, [1, 99], axis=0)
-    return errors, float(np.linalg.norm(hi - lo)), float(np.linalg.norm(np.ptp(ref_c, axis=0)))
+def scenes(names: list[str] | None) -> dict[str, tuple[Path, GroundTruthCameras]]:
+    """Scene name -> (image folder, ground truth) for every scene found (or the ones named)."""
+    found: dict[str, tuple[Path, GroundTruthCameras]] = {}
+    for folder in sorted((DATA / "strecha").glob("*/gt_cameras")):
+        found[folder.parent.name] = (folder.parent / "images", read_strecha_cameras(folder))
+    lund = DATA / "lund_door"
+    if (lund / "colmap_ground_truth").is_dir():
+        found["lund_door"] = (lund / "images", read_colmap_cameras(lund / "colmap_ground_truth"))
+    if names:
+        missing = sorted(set(names) - set(found))
+        if missing:
+            raise SystemExit(f"scenes not found under {DATA}: {', '.join(missing)}")
+        found = {n: found[n] for n in names}
+    if not found:
+        raise SystemExit(f"no scenes under {DATA}")
+    return found
+
+
+def known_params(gt: GroundTruthCameras) -> tuple[float, float, float, float] | None:
+    """(fx, fy, cx, cy) when the ground truth has one K for every image, else None."""
+    if gt.K is None or not np.allclose(gt.K, gt.K[0], rtol=1e-6, atol=1e-6):
+        return None
+    K = gt.K[0]
+    return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+
+
+def plain_pycolmap(images: Path, work: Path, gt: GroundTruthCameras) -> list[dict[str, Any]]:
+    """pycolmap used plainly (COLMAP's defaults): incremental, then global on the same matches."""
+    db = work / "plain.db"
+    times: dict[str, float] = {}
+    pycolmap.set_random_seed(0)
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "SIMPLE_RADIAL"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = PLAIN_SIZE
+    extraction.sift.max_num_features = PLAIN_FEATURES
+    t0 = time.perf_counter()
+    pycolmap.extract_features(
+        str(db),
+        str(images),
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=extraction,
+    )
+    times["extract"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pycolmap.match_exhaustive(str(db))
+    times["match"] = time.perf_counter() - t0
+    rows = []
+    for mapper in ("incremental", "global"):
+        out = work / f"plain-{mapper}"
+        out.mkdir()
+        t0 = time.perf_counter()
+        if mapper == "incremental":
+            opts = pycolmap.IncrementalPipelineOptions()
+            opts.random_seed = 0
+            recs = pycolmap.incremental_mapping(str(db), str(images), str(out), options=opts)
+        else:
+            gopts = pycolmap.GlobalPipelineOptions()
+            gopts.random_seed = 0
+            recs = pycolmap.global_mapping(str(db), str(images), str(out), options=gopts)
+        t_map = time.perf_counter() - t0
+        stage = {**times, "map": t_map} if mapper == "incremental" else {"map": t_map}
+        row: dict[str, Any] = {"config": f"plain pycolmap, {mapper}", "times": stage}
+        if recs:
+            best = max(recs.values(), key=lambda r: r.num_reg_images())
+            model = from_reconstruction(best)
+            row["registered"] = int(best.num_reg_images())
+            row["accuracy"] = camera_accuracy(
+                model.image_names, model.world_from_cam, gt, model.points
+            ).as_dict()
+        else:
+            row["registered"] = 0
+        rows.append(row)
+    rows[0]["times"]["total"] = sum(rows[0]["times"].values())
+    return rows
+
+
+def vslam_sfm(
+    images: Path, work: Path, gt: GroundTruthCameras, mapper: str, known: tuple | None
+) -> dict[str, Any]:
+    """`run_sfm` with its defaults, this mapper and (when given) known fixed intrinsics."""
+    out = work / f"vslam-{mapper}-{'known' if known else 'estimated'}"
+    kwargs: dict[str, Any] = {"mapper": mapper}
+    if known is not None:
+        kwargs.update(camera_params=known, intrinsics="fixed")
+    summary = run_sfm(images, out, **kwargs)
+    row: dict[str, Any] = {
+        "config": f"vslam, {mapper}, intrinsics {'known' if known else 'estimated'}",
+        "times": dict(summary["timings_s"]),
+        "registered": summary["registered_images"],
+        "pairs": (summary.get("matching_stats") or {}).get("pairs_matched"),
+    }
+    if summary["registered_images"] >= 3:
+        row["accuracy"] = model_accuracy(out / "sparse" / "0", gt).as_dict()
+    return row
+
+
+def print_row(row: dict[str, Any], total_images: int, plain_total: float | None) -> None:
+    t = row["times"]
+    stages = " ".join(f"{k} {t[k]:.1f}" for k in ("extract", "match", "map") if k in t)
+    total = t.get("total")
+    ratio = f" = {total / plain_total:.2f}x plain" if total and plain_total else ""
+    line = f"  {row['config']:<42} {row['registered']}/{total_images}  {stages}"
+    line += f"  total {total:.1f} s{ratio}" if total else ""
+    if row.get("pairs") is not None:
+        line += f"  ({row['pairs']} pairs)"
+    print(line)
+    a = row.get("accuracy")
+    if a:
+        print(
+            f"  {'':<42} centres mean {1000 * a['mean_centre_error']:.1f} mm "
+            f"({a['mean_centre_error_pct']:.3f} %), max {1000 * a['max_centre_error']:.1f} mm "
+            f"({a['max_centre_error_pct']:.3f} %); rotation mean "
+            f"{a['mean_rotation_error_deg']:.3f} deg, max {a['max_rotation_error_deg']:.3f} deg"
+        )
+
+
+def growth(sets: dict[str, list[Path]], exhaustive_max: int) -> list[dict[str, Any]]:
+    """Matching time of exhaustive and hybrid pairs on growing image sets."""
+    rows = []
+    for label, folders in sets.items():
+        with tempfile.TemporaryDirectory(prefix="sfm-growth-") as tmp:
+            root = Path(tmp) / "images"
+            root.mkdir()
+            for folder in folders:
+                (root / f"{folder.parent.name}-{folder.name}").symlink_to(folder.resolve())
+            names = [
+                str(p.relative_to(root)) for p in sorted(root.glob("*/*")) if p.suffix != ".txt"
+            ]
+            db = Path(tmp) / "features.db"
+            extraction = pycolmap.FeatureExtractionOptions()
+            extraction.max_image_size = 1600
+            extraction.sift.first_octave = 0
+            t0 = time.perf_counter()
+            pycolmap.extract_features(
+                str(db),
+                str(root),
+                image_names=names,
+                camera_mode=pycolmap.CameraMode.AUTO,
+                extraction_options=extraction,
+            )
+            t_extract = time.perf_counter() - t0
+            row: dict[str, Any] = {"set": label, "images": len(names), "extract_s": t_extract}
+            token = pycolmap.CancellationToken()
+            for mode in ("hybrid", "exhaustive"):
+                copy = Path(tmp) / f"{mode}.db"
+                shutil.copy(db, copy)
+                pairs_all = len(names) * (len(names) - 1) // 2
+                if mode == "exhaustive" and len(names) > exhaustive_max:
+                    per_pair = rows[-1]["exhaustive_s"] / rows[-1]["exhaustive_pairs"]
+                    row.update(exhaustive_s=per_pair * pairs_all, exhaustive_pairs=pairs_all)
+                    row["exhaustive_estimated"] = True
+                    continue
+                stats = match_features(copy, mode, overlap=10, num_threads=-1, token=token)
+                row[f"{mode}_s"] = stats["time_s"]
+                row[f"{mode}_pairs"] = stats["pairs_matched"]
+        est = " est." if row.get("exhaustive_estimated") else ""
+        print(
+            f"  {label:<34} {row['images']:>4} images: hybrid {row['hybrid_s']:7.1f} s "
+            f"({row['hybrid_pairs']} pairs), exhaustive {row['exhaustive_s']:7.1f} s{est} "
+            f"({row['exhaustive_pairs']} pairs): {row['exhaustive_s'] / row['hybrid_s']:.1f}x"
+        )
+        rows.append(row)
+    return rows
+
+
+def growth_sets() -> dict[str, list[Path]]:
+    strecha = [DATA / "strecha" / n / "images" for n in ("fountain-P11", "castle-P30")]
+    lund = [DATA / "lund_door" / "images"]
+    kitti = [DATA / "kitti_seqA" / "image_l", DATA / "kitti_raw_0001" / "image_00" / "data"]
+    sets = {
+        "fountain-P11": strecha[:1],
+        "castle-P30": strecha[1:],
+        "Strecha + lund_door": strecha + lund,
+        "all (+ KITTI left images)": strecha + lund + kitti,
+    }
+    return {k: v for k, v in sets.items() if all(f.is_dir() for f in v)}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--matching", nargs="+", default=["sequential", "exhaustive"])
-    parser.add_argument("--max-image-size", type=int, default=1600)
-    parser.add_argument("--max-features", type=int, default=8192)
+    parser.add_argument("--scenes", nargs="+", help="scene names (default: all found)")
+    parser.add_argument("--mappers", nargs="+", default=["incremental", "global"])
+    parser.add_argument("--skip-plain", action="store_true", help="no plain pycolmap rows")
+    parser.add_argument("--skip-scenes", action="store_true", help="only --growth")
+    parser.add_argument("--growth", action="store_true", help="matching time on growing sets")
+    parser.add_argument("--exhaustive-max-images", type=int, default=60)
+    parser.add_argument("--json", type=Path, help="write every figure to this file")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    if not (DATA / "images").is_dir():
-        raise SystemExit(f"{DATA} is missing")
-    print(
-        f"lund_door: 12 images 1296x1936, {os.cpu_count()} cores, max image size "
-        f"{args.max_image_size}, {args.max_features} SIFT features"
-    )
-    for matching in args.matching:
-        with tempfile.TemporaryDirectory() as tmp:
-            s = run_sfm(
-                DATA / "images",
-                Path(tmp),
-                matching=matching,
-                max_image_size=args.max_image_size,
-                max_num_features=args.max_features,
-            )
-            t = s["timings_s"]
-            print(
-                f"\n[{matching}] {s['status']}: {s['registered_images']}/{s['total_images']} "
-                f"registered, {s.get('points3D', 0)} points, {s.get('observations', 0)} "
-                f"observations"
-            )
-            print(
-                f"  time: extract {t.get('extract', 0):.1f} s, match {t.get('match', 0):.1f} s, "
-                f"map {t.get('map', 0):.1f} s, total {t['total']:.1f} s"
-            )
-            if not s["registered_images"]:
-                continue
-            print(
-                f"  mean reprojection error {s['mean_reprojection_error_px']:.3f} px, "
-                f"mean track length {s['mean_track_length']:.2f}"
-            )
-            errors, extent, cam_extent = centre_errors(
-                Path(tmp) / "sparse" / "0", DATA / "colmap_ground_truth"
-            )
-            print(
-                f"  camera centres after Sim(3): max {errors.max():.4f}, mean "
-                f"{errors.mean():.4f} (reference units) = {100 * errors.max() / extent:.4f} % "
-                f"of the scene extent {extent:.2f} ({100 * errors.max() / cam_extent:.4f} % of "
-                f"the camera extent {cam_extent:.2f})"
-            )
-            cam = s["cameras"][0]
-            print(f"  camera {cam['model']} {cam['params']}")
+    pycolmap.logging.minloglevel = 2
+    report: dict[str, Any] = {"cores": os.cpu_count(), "scenes": {}}
+    print(f"SfM against ground truth, {os.cpu_count()} cores")
+    for name, (images, gt) in ({} if args.skip_scenes else scenes(args.scenes)).items():
+        total = len(gt.names)
+        print(f"\n{name}: {total} images, camera extent {_camera_extent(gt):.2f}")
+        rows: list[dict[str, Any]] = []
+        with tempfile.TemporaryDirectory(prefix=f"sfm-{name}-") as tmp:
+            plain_total = None
+            if not args.skip_plain:
+                plain = plain_pycolmap(images, Path(tmp), gt)
+                plain_total = plain[0]["times"]["total"]
+                rows += plain
+                for row in plain:
+                    print_row(row, total, plain_total)
+            known = known_params(gt)
+            for mapper in args.mappers:
+                for k in (None, known) if known else (None,):
+                    row = vslam_sfm(images, Path(tmp), gt, mapper, k)
+                    rows.append(row)
+                    print_row(row, total, plain_total)
+        report["scenes"][name] = rows
+    if args.growth:
+        print("\nmatching time as the set grows (first_octave 0 features, 1,600 px):")
+        report["growth"] = growth(growth_sets(), args.exhaustive_max_images)
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+
+
+def _camera_extent(gt: GroundTruthCameras) -> float:
+    return float(np.linalg.norm(np.ptp(gt.centres, axis=0)))
 
 
 if __name__ == "__main__":

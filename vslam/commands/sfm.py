@@ -27,6 +27,15 @@ def sfm(
         int, typer.Option(min=100, help="Longer image side for feature extraction, px.")
     ] = 1600,
     max_features: Annotated[int, typer.Option(min=100, help="SIFT features per image.")] = 8192,
+    first_octave: Annotated[
+        int,
+        typer.Option(
+            min=-1,
+            max=1,
+            help="SIFT's first octave: 0 at the image's size, -1 at twice it (COLMAP's default; "
+            "finer features, about 4x slower extraction).",
+        ),
+    ] = 0,
     camera_mode: Annotated[
         str,
         typer.Option(
@@ -76,6 +85,7 @@ def sfm(
             camera_mode=camera_mode,  # type: ignore[arg-type]
             max_image_size=max_image_size,
             max_num_features=max_features,
+            first_octave=first_octave,
             model_format=model_format,  # type: ignore[arg-type]
             seed=seed,
         )

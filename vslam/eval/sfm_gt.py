@@ -53,7 +53,8 @@ def read_strecha_cameras(folder: str | Path) -> GroundTruthCameras:
     """Read a Strecha `gt_cameras` folder: one `NAME.camera` file per image NAME.
 
     Each file has 9 lines: K (3 rows), the distortion (one row), R (3 rows, the camera-to-world
-    rotation), the camera centre in the world (metres) and the image width and height.
+    rotation), the camera centre in the world (metres) and the image width and height. R is
+    replaced by the nearest rotation (it is printed to 6 digits).
 
     Raises:
         GroundTruthError: the folder is missing or empty, or a file is malformed.
@@ -77,8 +78,9 @@ def read_strecha_cameras(folder: str | Path) -> GroundTruthCameras:
             raise GroundTruthError(f"{path}: expected K 3x3, R 3x3 and a centre of 3 numbers")
         if abs(np.linalg.det(R) - 1.0) > 1e-3:
             raise GroundTruthError(f"{path}: R is not a rotation (det {np.linalg.det(R):.4f})")
+        u, _, vt = np.linalg.svd(R)  # the files round R to 6 digits: the nearest rotation
         pose = np.eye(4)
-        pose[:3, :3], pose[:3, 3] = R, C
+        pose[:3, :3], pose[:3, 3] = u @ vt, C
         names.append(path.name[: -len(STRECHA_SUFFIX)])
         poses.append(pose)
         Ks.append(K)
@@ -114,17 +116,18 @@ class CameraAccuracy:
         centre_errors: (N,) camera-centre errors in ground-truth units (metres for Strecha).
         rotation_errors_deg: (N,) angle of R_gt^T R_est after the alignment's rotation, degrees.
         scale: the alignment's scale (ground-truth units per reconstruction unit).
-        scene_extent: the 1-99 percentile bounding-box diagonal of the reconstruction's points
+        camera_extent: the bounding-box diagonal of the ground-truth centres compared: the
+            scene extent errors are given in % of (it depends on the ground truth only).
+        points_extent: the 1-99 percentile bounding-box diagonal of the reconstruction's points
             mapped into the ground-truth frame (ground-truth units); NaN without points.
-        camera_extent: the bounding-box diagonal of the ground-truth centres compared.
     """
 
     names: list[str]
     centre_errors: FloatArray
     rotation_errors_deg: FloatArray
     scale: float
-    scene_extent: float
     camera_extent: float
+    points_extent: float
 
     @property
     def mean_error(self) -> float:
@@ -136,15 +139,16 @@ class CameraAccuracy:
 
     @property
     def mean_error_pct(self) -> float:
-        """Mean centre error in % of the scene extent."""
-        return 100.0 * self.mean_error / self.scene_extent
+        """Mean centre error in % of the camera extent."""
+        return 100.0 * self.mean_error / self.camera_extent
 
     @property
     def max_error_pct(self) -> float:
-        return 100.0 * self.max_error / self.scene_extent
+        """Largest centre error in % of the camera extent."""
+        return 100.0 * self.max_error / self.camera_extent
 
     def as_dict(self) -> dict[str, float | int]:
-        """Plain figures for JSON and printing (metres or ground-truth units, degrees, %)."""
+        """Plain figures for JSON and printing (ground-truth units, degrees, %)."""
         return {
             "compared": len(self.names),
             "mean_centre_error": self.mean_error,
@@ -153,8 +157,8 @@ class CameraAccuracy:
             "max_centre_error_pct": self.max_error_pct,
             "mean_rotation_error_deg": float(np.mean(self.rotation_errors_deg)),
             "max_rotation_error_deg": float(np.max(self.rotation_errors_deg)),
-            "scene_extent": self.scene_extent,
             "camera_extent": self.camera_extent,
+            "points_extent": self.points_extent,
         }
 
 
@@ -197,8 +201,8 @@ def camera_accuracy(
         centre_errors=errors,
         rotation_errors_deg=np.degrees(np.arccos(cos)),
         scale=float(s),
-        scene_extent=extent,
         camera_extent=float(np.linalg.norm(np.ptp(gt_c, axis=0))),
+        points_extent=extent,
     )
 
 

@@ -129,7 +129,7 @@ def match_features(
         if matching == "hybrid":
             pairing.loop_detection = True
             pairing.loop_detection_period = 1
-            pairing.loop_detection_num_images = int(retrieval_images)
+            pairing.loop_detection_num_images = int(retrieval_images) + 1  # it retrieves itself
             pairing.vocab_tree_path = vocab_path
         pycolmap.match_sequential(
             str(db), matching_options=match_opts, pairing_options=pairing, cancellation_token=token

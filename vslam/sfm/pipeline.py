@@ -191,6 +191,7 @@ def run_sfm(
     camera_mode: Literal["auto", "single", "per_image"] = "auto",
     max_image_size: int = 1600,
     max_num_features: int = 8192,
+    first_octave: int = 0,
     sequential_overlap: int = 10,
     retrieval_images: int = 5,
     init_max_forward_motion: float = 0.95,
@@ -221,6 +222,9 @@ def run_sfm(
         max_image_size: images are downscaled so their longer side is at most this (px) for
             feature extraction (keypoints are reported at full resolution).
         max_num_features: SIFT features per image.
+        first_octave: SIFT's first pyramid octave: 0 starts at the (downscaled) image, -1 at
+            twice its size (COLMAP's default: finer, smaller features, at about 4x the time of
+            extraction and more matches to verify and map).
         sequential_overlap: "hybrid", "sequential": images ahead each image is matched with.
         retrieval_images: "hybrid", "retrieval": most similar images each image is matched with.
         init_max_forward_motion, init_min_tri_angle_deg: the incremental mapper's tests of its
@@ -248,6 +252,8 @@ def run_sfm(
         raise SfmError(f"unknown camera model {camera_model!r}; choose one of {CAMERA_MODELS}")
     if camera_mode not in CAMERA_MODES:
         raise SfmError(f"camera_mode must be one of {list(CAMERA_MODES)}, got {camera_mode!r}")
+    if first_octave not in (-1, 0, 1):
+        raise SfmError(f"first_octave must be -1, 0 or 1, got {first_octave!r}")
     if model_format not in ("binary", "text", "both"):
         raise SfmError(f"model_format must be binary, text or both, got {model_format!r}")
     if not 0.0 < init_max_forward_motion <= 1.0 or not 0.0 < init_min_tri_angle_deg < 90.0:
@@ -269,6 +275,7 @@ def run_sfm(
         "camera_mode": camera_mode,
         "max_image_size": max_image_size,
         "max_num_features": max_num_features,
+        "first_octave": first_octave,
         "sequential_overlap": sequential_overlap,
         "retrieval_images": retrieval_images,
         "init_max_forward_motion": init_max_forward_motion,
@@ -380,6 +387,7 @@ def _extract(
     extraction.max_image_size = int(options["max_image_size"])
     extraction.num_threads = int(options["num_threads"])
     extraction.sift.max_num_features = int(options["max_num_features"])
+    extraction.sift.first_octave = int(options["first_octave"])
     threads = options["num_threads"] if options["num_threads"] > 0 else (os.cpu_count() or 1)
     batch = max(1, int(threads))
     for start in range(0, len(todo), batch):
