@@ -49,11 +49,22 @@ SLAM_ONLY_OPTIONS: tuple[str, ...] = (
     "map_job_id",
     "localize_only",
 )
-SFM_ONLY_OPTIONS: tuple[str, ...] = ("matching", "camera_model", "max_image_size")
-#: run_sfm's defaults for the SfM options a job leaves unset.
+SFM_ONLY_OPTIONS: tuple[str, ...] = (
+    "matching",
+    "mapper",
+    "camera_model",
+    "camera_params",
+    "intrinsics",
+    "max_image_size",
+)
+#: run_sfm's defaults for the SfM options a job leaves unset (camera_model None: SIMPLE_RADIAL,
+#: or PINHOLE with camera_params; intrinsics None: fixed with camera_params).
 SFM_DEFAULTS: dict[str, Any] = {
     "matching": "hybrid",
-    "camera_model": "SIMPLE_RADIAL",
+    "mapper": "incremental",
+    "camera_model": None,
+    "camera_params": None,
+    "intrinsics": None,
     "max_image_size": 1600,
 }
 
@@ -98,8 +109,8 @@ class JobOptions(RunOptions):
 
     `mode` "slam" (default): the zip is a stereo sequence; `preset`, `backend`, `keyframes`,
     `max_frames`, `map_job_id` and `localize_only` apply. `mode` "sfm": the zip is a set of
-    monocular images reconstructed by structure from motion (pycolmap); `matching`,
-    `camera_model` and `max_image_size` apply.
+    monocular images reconstructed by structure from motion (pycolmap); `matching`, `mapper`,
+    `camera_model`, `camera_params`, `intrinsics` and `max_image_size` apply.
 
     A SLAM job starts from a saved map when the form carries a `map` file (a `map.npz` of
     `vslam run`) or when `map_job_id` names an earlier succeeded SLAM job of the same tenant
@@ -126,8 +137,24 @@ class JobOptions(RunOptions):
         description="SfM pairs: 'hybrid' (default: the next images plus the most similar by "
         "retrieval), 'sequential' (the next images), 'retrieval' or 'exhaustive' (all pairs).",
     )
+    mapper: Literal["incremental", "global"] | None = Field(
+        None,
+        description="SfM: 'incremental' (COLMAP's mapper, default) or 'global' (GLOMAP: "
+        "progress only at its start and end, a cancel is seen when it returns).",
+    )
     camera_model: CameraModel | None = Field(
-        None, description="SfM: COLMAP camera model to estimate (default SIMPLE_RADIAL)."
+        None,
+        description="SfM: COLMAP camera model (default SIMPLE_RADIAL; PINHOLE with camera_params).",
+    )
+    camera_params: list[float] | None = Field(
+        None,
+        description="SfM: known intrinsics [fx, fy, cx, cy] in pixels of the uploaded images, "
+        "for the one camera they all come from.",
+    )
+    intrinsics: Literal["fixed", "refine"] | None = Field(
+        None,
+        description="SfM, with camera_params: 'fixed' (default; never refined) or 'refine' "
+        "(focal length and distortion refined).",
     )
     max_image_size: int | None = Field(
         None,
@@ -145,6 +172,13 @@ class JobOptions(RunOptions):
             raise ValueError(
                 f"{', '.join(given)} only apply to mode '{other}', not to mode '{self.mode}'"
             )
+        if self.intrinsics is not None and self.camera_params is None:
+            raise ValueError("intrinsics applies to known camera_params; none were given")
+        if self.camera_params is not None:
+            from vslam.io.intrinsics import check_camera_params, check_known_model
+
+            params = check_camera_params(self.camera_params)
+            check_known_model(self.camera_model or "PINHOLE", params)
         return self
 
 
@@ -184,7 +218,7 @@ class SessionCreate(RunOptions):
 
 
 def sfm_options(options: dict[str, Any]) -> dict[str, Any]:
-    """run_sfm's `matching`, `camera_model` and `max_image_size` from a JobOptions dict."""
+    """run_sfm's keyword arguments (the keys of `SFM_DEFAULTS`) from a JobOptions dict."""
     return {k: options.get(k) or default for k, default in SFM_DEFAULTS.items()}
 
 

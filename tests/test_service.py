@@ -1063,6 +1063,26 @@ def test_sfm_job_registers_every_image(client: httpx.Client, server, tmp_path: P
 
 
 @pytest.mark.data
+@pytest.mark.slow
+def test_sfm_job_with_the_global_mapper(client: httpx.Client, server: ServiceProcess) -> None:
+    """mapper "global" (GLOMAP) in a job: every image registered, the summary says so; progress
+    reaches the end although GLOMAP reports none while it runs."""
+    images = _lund_images(SFM_IMAGES)
+    options = {**SFM_OPTIONS, "max_image_size": 640, "mapper": "global"}
+    r = submit(client, _sfm_zip({p.name: p.read_bytes() for p in images}), options)
+    assert r.status_code == 202, r.text
+    assert r.json()["options"] == options
+    events = _job_events(server, r.json()["id"])
+    assert events[-1]["job"]["state"] == "succeeded", events[-1]
+    assert [e["fraction"] for e in events if e["type"] == "progress"][-1] == 1.0
+    summary = client.get(f"/v1/jobs/{r.json()['id']}/summary").json()
+    assert summary["registered_images"] == summary["total_images"] == SFM_IMAGES
+    assert summary["mapper"] == "global" and summary["timings_s"]["map"] > 0
+    assert summary["camera"]["mode"] == "single" and summary["camera"]["num_cameras"] == 1
+    assert summary["camera"]["source"] == "estimated"
+
+
+@pytest.mark.data
 def test_sfm_uploads_are_validated_before_queueing(
     client: httpx.Client, server: ServiceProcess
 ) -> None:
@@ -1086,6 +1106,25 @@ def test_sfm_uploads_are_validated_before_queueing(
          422, "bad_options", ["max_image_size"]),
         (_sfm_zip({"a.jpg": first, "../evil.txt": b"owned"}), SFM_OPTIONS, 400, "unsafe_path",
          ["points outside the archive"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}), {"mode": "sfm", "mapper": "magic"},
+         422, "bad_options", ["mapper", "'incremental' or 'global'"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}), {"mapper": "global"},
+         422, "bad_options", ["mapper only apply to mode 'sfm'"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}),
+         {"mode": "sfm", "camera_params": [-1.0, 1000.0, 648.0, 968.0]},
+         422, "bad_options", ["focal lengths must be > 0 px, got fx=-1"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}),
+         {"mode": "sfm", "camera_params": [1000.0, 1000.0, 648.0]},
+         422, "bad_options", ["camera params must be 4 numbers fx,fy,cx,cy, got 3"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}),
+         {"mode": "sfm", "camera_params": [1000.0, 1000.0, 5000.0, 968.0]},
+         422, "bad_options", ["principal point (5000, 968) lies outside the 1296x1936 image"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}),
+         {"mode": "sfm", "camera_params": [1000.0, 1010.0, 648.0, 968.0],
+          "camera_model": "SIMPLE_RADIAL"},
+         422, "bad_options", ["SIMPLE_RADIAL has one focal length"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}), {"mode": "sfm", "intrinsics": "fixed"},
+         422, "bad_options", ["intrinsics applies to known camera_params"]),
     ]  # fmt: skip
     before = {j["id"] for j in client.get("/v1/jobs", params={"limit": 500}).json()["items"]}
     for data, options, status, code, fragments in cases:

@@ -83,6 +83,21 @@ def test_lund_door_registers_every_image(lund_run: dict) -> None:
     assert summary["unregistered_images"] == []
     assert summary["mean_reprojection_error_px"] < MAX_MEAN_REPROJECTION_PX
     assert "12/12 images registered" in lund_run["stdout"]
+    # one camera (same size, EXIF make, model and focal length) shared by all, as estimated
+    assert (
+        "incremental mapper; 1 camera(s) (single), SIMPLE_RADIAL, intrinsics estimated"
+        in (lund_run["stdout"])
+    )
+    camera = summary["camera"]
+    assert camera["mode_requested"] == "auto" and camera["mode"] == "single"
+    assert camera["num_cameras"] == 1 and len(summary["cameras"]) == 1
+    assert camera["groups"] == [
+        {"images": 12, "camera": "1296x1936 NIKON CORPORATION NIKON D60 29 mm"}
+    ]
+    assert camera["source"] == "estimated" and camera["intrinsics"] == "estimated"
+    assert camera["given_params"] is None and camera["final_params"] == [
+        summary["cameras"][0]["params"]
+    ]
     log.info(
         "lund_door SfM: %.1f s wall, stages %s, %d points, mean reprojection %.3f px",
         lund_run["seconds"],

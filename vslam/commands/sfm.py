@@ -1,4 +1,5 @@
-"""`vslam sfm IMAGES_DIR --out DIR [--camera-model ...] [--matching hybrid|...|exhaustive]`."""
+"""`vslam sfm IMAGES_DIR --out DIR [--matching hybrid|...|exhaustive] [--mapper incremental|global]
+[--camera-params fx,fy,cx,cy | --camera-file K.txt] [--intrinsics fixed|refine]`."""
 
 from __future__ import annotations
 
@@ -14,8 +15,12 @@ def sfm(
     images_dir: Annotated[Path, typer.Argument(help="Folder of images (searched recursively).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
     camera_model: Annotated[
-        str, typer.Option(help="COLMAP camera model: SIMPLE_RADIAL, PINHOLE, OPENCV, ...")
-    ] = "SIMPLE_RADIAL",
+        str | None,
+        typer.Option(
+            help="COLMAP camera model: SIMPLE_RADIAL, PINHOLE, OPENCV, ... (default "
+            "SIMPLE_RADIAL; PINHOLE with known intrinsics)."
+        ),
+    ] = None,
     matching: Annotated[
         str,
         typer.Option(
@@ -23,6 +28,24 @@ def sfm(
             "images only) | retrieval | exhaustive (every pair)"
         ),
     ] = "hybrid",
+    mapper: Annotated[
+        str, typer.Option(help="incremental (COLMAP) | global (GLOMAP: no progress while it runs)")
+    ] = "incremental",
+    camera_params: Annotated[
+        str | None,
+        typer.Option(help="Known intrinsics fx,fy,cx,cy in pixels (one camera for all images)."),
+    ] = None,
+    camera_file: Annotated[
+        Path | None,
+        typer.Option(help="Known intrinsics as a 3x3 K matrix text file (3 rows of 3 numbers)."),
+    ] = None,
+    intrinsics: Annotated[
+        str | None,
+        typer.Option(
+            help="With known intrinsics: fixed (default; never refined) | refine (focal length "
+            "and distortion refined)."
+        ),
+    ] = None,
     max_image_size: Annotated[
         int, typer.Option(min=100, help="Longer image side for feature extraction, px.")
     ] = 1600,
@@ -39,8 +62,8 @@ def sfm(
     camera_mode: Annotated[
         str,
         typer.Option(
-            help="auto (share a camera between images of equal size and EXIF focal length) | "
-            "single | per_image"
+            help="auto (one shared camera for images of one size and EXIF camera; one per "
+            "group otherwise) | single | per_image"
         ),
     ] = "auto",
     model_format: Annotated[
@@ -55,15 +78,35 @@ def sfm(
     Writes trajectory_tum.txt, trajectory_kitti.txt, map.ply, the COLMAP model (OUT/sparse/0)
     and summary.json to OUT. Exits with status 3 when not every image registered.
     """
-    from vslam.sfm import CAMERA_MODELS, CAMERA_MODES, MATCHING_MODES, SfmError, run_sfm
+    from vslam.io.intrinsics import IntrinsicsError, parse_camera_params, read_k_file
+    from vslam.sfm import (
+        CAMERA_MODELS,
+        CAMERA_MODES,
+        MATCHING_MODES,
+        SfmError,
+        run_sfm,
+    )
 
     setup_logging(verbose)
     if matching not in MATCHING_MODES:
         raise fail(f"--matching must be one of {', '.join(MATCHING_MODES)}, got {matching!r}")
-    if camera_model not in CAMERA_MODELS:
+    if camera_model is not None and camera_model not in CAMERA_MODELS:
         raise fail(f"--camera-model must be one of {', '.join(CAMERA_MODELS)}")
     if camera_mode not in CAMERA_MODES:
         raise fail(f"--camera-mode must be one of {', '.join(CAMERA_MODES)}")
+    if camera_params is not None and camera_file is not None:
+        raise fail("give --camera-params or --camera-file, not both")
+    try:
+        known = (
+            parse_camera_params(camera_params)
+            if camera_params is not None
+            else read_k_file(camera_file)
+            if camera_file is not None
+            else None
+        )
+    except IntrinsicsError as exc:
+        flag = "--camera-params" if camera_params is not None else "--camera-file"
+        raise fail(f"{flag}: {exc}") from None
     bar = None
     callback = None
     if progress:
@@ -80,7 +123,10 @@ def sfm(
             images_dir,
             out,
             matching=matching,  # type: ignore[arg-type]
+            mapper=mapper,  # type: ignore[arg-type]
             camera_model=camera_model,
+            camera_params=known,
+            intrinsics=intrinsics,  # type: ignore[arg-type]
             progress=callback,
             camera_mode=camera_mode,  # type: ignore[arg-type]
             max_image_size=max_image_size,
@@ -101,6 +147,11 @@ def sfm(
         f"{summary['status']}: {summary['registered_images']}/{summary['total_images']} images "
         f"registered, {summary.get('points3D', 0)} points, mean reprojection error "
         f"{'n/a' if err is None else f'{err:.3f} px'}, {summary['timings_s']['total']:.1f} s"
+    )
+    cam = summary["camera"]
+    typer.echo(
+        f"{summary['mapper']} mapper; {cam['num_cameras']} camera(s) ({cam['mode']}), "
+        f"{cam['model']}, intrinsics {cam['intrinsics']}"
     )
     if not summary["complete"]:
         typer.echo(f"warning: {summary['message']}", err=True)

@@ -97,6 +97,8 @@ def _prepare_upload(
             names = validate_images(root)
         except SequenceError as exc:
             raise ApiError(422, "invalid_images", relative_message(str(exc), dest)) from None
+        if options.camera_params is not None:
+            check_known_camera(root, names, options.camera_params)
         return {
             "layout": "images",
             "preset": None,
@@ -126,6 +128,34 @@ def _prepare_upload(
         "sequence_path": str(root.relative_to(staging)),
         "extracted": extracted,
     }
+
+
+def check_known_camera(root: Path, names: list[str], params: list[float]) -> None:
+    """422 unless the SfM images come from one camera (size and EXIF, as `run_sfm`'s "auto"
+    camera mode groups them) whose image contains the principal point of `params`."""
+    from vslam.io.intrinsics import (
+        IntrinsicsError,
+        check_camera_params,
+        describe_camera,
+        group_images,
+    )
+
+    groups, keys = group_images(root, names)
+    if len(groups) > 1:
+        found = "; ".join(
+            f"{len(g)} x {describe_camera(k)}" for g, k in zip(groups, keys, strict=True)
+        )
+        raise ApiError(
+            422,
+            "bad_options",
+            f"invalid options: camera_params describe one camera, but the images come from "
+            f"{len(groups)} cameras ({found})",
+        )
+    width, height = keys[0][:2] if keys[0] else (None, None)
+    try:
+        check_camera_params(params, width, height)
+    except IntrinsicsError as exc:
+        raise ApiError(422, "bad_options", f"invalid options: camera_params: {exc}") from None
 
 
 _UPLOAD_BODY = {
