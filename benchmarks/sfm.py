@@ -9,7 +9,8 @@ For each scene (../shared/data/strecha/* with gt_cameras, lund_door with its COL
   exhaustive matching, one shared SIMPLE_RADIAL camera, incremental mapping; then global
   mapping (GLOMAP) on the same matches (its map time only);
 - **vslam sfm** (`vslam.sfm.run_sfm` with its defaults) with each mapper, with the intrinsics
-  estimated and, where the ground truth has them (Strecha), known and kept fixed.
+  estimated, estimated with the principal point refined and, where the ground truth has them
+  (Strecha), known and kept fixed.
 
 Each row prints registered / total images, wall time per stage, the total as a ratio to plain
 pycolmap's, and the camera errors after a Sim(3) of the centres onto the ground truth: mean and
@@ -132,20 +133,28 @@ def plain_pycolmap(images: Path, work: Path, gt: GroundTruthCameras) -> list[dic
     return rows
 
 
+#: vslam rows per mapper: intrinsics estimated (the defaults), estimated with the principal point
+#: refined, and known (the ground truth's K, kept fixed; Strecha only).
+VARIANTS: tuple[str, ...] = ("estimated", "estimated + principal point", "known, fixed")
+
+
 def vslam_sfm(
-    images: Path, work: Path, gt: GroundTruthCameras, mapper: str, known: tuple | None
+    images: Path, work: Path, gt: GroundTruthCameras, mapper: str, variant: str
 ) -> dict[str, Any]:
-    """`run_sfm` with its defaults, this mapper and (when given) known fixed intrinsics."""
-    out = work / f"vslam-{mapper}-{'known' if known else 'estimated'}"
+    """`run_sfm` with its defaults, this mapper and this intrinsics variant."""
+    out = work / f"vslam-{mapper}-{VARIANTS.index(variant)}"
     kwargs: dict[str, Any] = {"mapper": mapper}
-    if known is not None:
-        kwargs.update(camera_params=known, intrinsics="fixed")
+    if variant == "estimated + principal point":
+        kwargs["refine_principal_point"] = True
+    elif variant == "known, fixed":
+        kwargs.update(camera_params=known_params(gt), intrinsics="fixed")
     summary = run_sfm(images, out, **kwargs)
     row: dict[str, Any] = {
-        "config": f"vslam, {mapper}, intrinsics {'known' if known else 'estimated'}",
+        "config": f"vslam, {mapper}, intrinsics {variant}",
         "times": dict(summary["timings_s"]),
         "registered": summary["registered_images"],
         "pairs": (summary.get("matching_stats") or {}).get("pairs_matched"),
+        "camera": summary["cameras"][0]["params"] if summary.get("cameras") else None,
     }
     if summary["registered_images"] >= 3:
         row["accuracy"] = model_accuracy(out / "sparse" / "0", gt).as_dict()
@@ -157,7 +166,7 @@ def print_row(row: dict[str, Any], total_images: int, plain_total: float | None)
     stages = " ".join(f"{k} {t[k]:.1f}" for k in ("extract", "match", "map") if k in t)
     total = t.get("total")
     ratio = f" = {total / plain_total:.2f}x plain" if total and plain_total else ""
-    line = f"  {row['config']:<42} {row['registered']}/{total_images}  {stages}"
+    line = f"  {row['config']:<58} {row['registered']}/{total_images}  {stages}"
     line += f"  total {total:.1f} s{ratio}" if total else ""
     if row.get("pairs") is not None:
         line += f"  ({row['pairs']} pairs)"
@@ -165,7 +174,7 @@ def print_row(row: dict[str, Any], total_images: int, plain_total: float | None)
     a = row.get("accuracy")
     if a:
         print(
-            f"  {'':<42} centres mean {1000 * a['mean_centre_error']:.1f} mm "
+            f"  {'':<58} centres mean {1000 * a['mean_centre_error']:.1f} mm "
             f"({a['mean_centre_error_pct']:.3f} %), max {1000 * a['max_centre_error']:.1f} mm "
             f"({a['max_centre_error_pct']:.3f} %); rotation mean "
             f"{a['mean_rotation_error_deg']:.3f} deg, max {a['max_rotation_error_deg']:.3f} deg"
@@ -260,10 +269,10 @@ def main() -> None:
                 rows += plain
                 for row in plain:
                     print_row(row, total, plain_total)
-            known = known_params(gt)
+            variants = VARIANTS if known_params(gt) else VARIANTS[:2]
             for mapper in args.mappers:
-                for k in (None, known) if known else (None,):
-                    row = vslam_sfm(images, Path(tmp), gt, mapper, k)
+                for variant in variants:
+                    row = vslam_sfm(images, Path(tmp), gt, mapper, variant)
                     rows.append(row)
                     print_row(row, total, plain_total)
         report["scenes"][name] = rows

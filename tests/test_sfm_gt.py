@@ -7,6 +7,7 @@ must choose the pairs they promise (linear growth, loop pairs found by retrieval
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -142,3 +143,33 @@ def test_unknown_matching_mode_is_an_error(fountain_db: Path) -> None:
         match_features(
             fountain_db, "random", overlap=1, num_threads=1, token=pycolmap.CancellationToken()
         )
+
+
+@pytest.mark.slow
+def test_refining_the_principal_point_finds_the_calibrated_one(
+    fountain: Path, tmp_path: Path
+) -> None:
+    """`--refine-principal-point`: COLMAP's image-centre start moves to the calibrated point."""
+    from typer.testing import CliRunner
+
+    from vslam.cli import app
+
+    out = tmp_path / "pp"
+    args = ["sfm", str(fountain / "images"), "--out", str(out), "--no-progress"]
+    res = CliRunner().invoke(app, [*args, "--max-image-size", "800", "--refine-principal-point"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((out / "summary.json").read_text())
+    camera = summary["camera"]
+    assert summary["registered_images"] == 11 and camera["refine_principal_point"] is True
+    gt = read_strecha_cameras(fountain / "gt_cameras")
+    calibrated = gt.K[0, :2, 2]
+    centre = np.array([1536, 1024]) / 2
+    found = np.array(summary["cameras"][0]["params"][1:3])  # SIMPLE_RADIAL: f, cx, cy, k
+    # it leaves the centre (8-9 px from the calibrated point) and ends nearer that point
+    assert np.linalg.norm(found - calibrated) < 0.6 * np.linalg.norm(centre - calibrated)
+    # contradicting fixed known intrinsics is refused with a precise message
+    k = ",".join(str(v) for v in (1379.74, 1382.08, 760.095, 503.155))
+    bad = CliRunner().invoke(
+        app, [*args, "--camera-params", k, "--refine-principal-point"], catch_exceptions=False
+    )
+    assert bad.exit_code != 0 and "contradicts fixed known intrinsics" in bad.output

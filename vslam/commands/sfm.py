@@ -46,6 +46,14 @@ def sfm(
             "and distortion refined)."
         ),
     ] = None,
+    refine_principal_point: Annotated[
+        bool,
+        typer.Option(
+            "--refine-principal-point",
+            help="Also refine the principal point (COLMAP keeps it at the image centre); for one "
+            "camera shared by many varied views.",
+        ),
+    ] = False,
     max_image_size: Annotated[
         int, typer.Option(min=100, help="Longer image side for feature extraction, px.")
     ] = 1600,
@@ -127,6 +135,7 @@ def sfm(
             camera_model=camera_model,
             camera_params=known,
             intrinsics=intrinsics,  # type: ignore[arg-type]
+            refine_principal_point=refine_principal_point,
             progress=callback,
             camera_mode=camera_mode,  # type: ignore[arg-type]
             max_image_size=max_image_size,

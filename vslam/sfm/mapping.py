@@ -4,7 +4,8 @@ Both read the feature database (keypoints, verified two-view geometries) and ret
 reconstructions by index. `fixed_intrinsics` keeps every camera's focal length, principal point
 and extra (distortion) parameters as the database has them, in every bundle adjustment and in
 the incremental mapper's image registration; otherwise both mappers refine focal length and
-extra parameters and keep the principal point (COLMAP's defaults: it is poorly constrained).
+extra parameters and keep the principal point (COLMAP's defaults: it is poorly constrained)
+unless `refine_principal_point` asks for it.
 
 Progress and cancellation: the incremental mapper reports every registered image and takes
 pycolmap's CancellationToken. `pycolmap.global_mapping` has neither callbacks nor a token, so
@@ -37,6 +38,8 @@ class MapperSettings:
         num_threads: pycolmap threads (-1: all cores).
         seed: random seed of the mapper and all its sub-stages (repeatable runs).
         fixed_intrinsics: do not refine camera intrinsics (known calibration).
+        refine_principal_point: also refine the principal point (both mappers' bundle
+            adjustments); ignored with `fixed_intrinsics`.
         init_max_forward_motion, init_min_tri_angle_deg: the incremental mapper's initial-pair
             tests (see `run_sfm`); the global mapper has no initial pair.
     """
@@ -44,6 +47,7 @@ class MapperSettings:
     num_threads: int = -1
     seed: int = 0
     fixed_intrinsics: bool = False
+    refine_principal_point: bool = False
     init_max_forward_motion: float = 0.95
     init_min_tri_angle_deg: float = 16.0
 
@@ -103,6 +107,8 @@ def _incremental(
         opts.ba_refine_extra_params = False
         opts.mapper.abs_pose_refine_focal_length = False
         opts.mapper.abs_pose_refine_extra_params = False
+    elif settings.refine_principal_point:
+        opts.ba_refine_principal_point = True
     registered = [0]
 
     def on_initial_pair() -> None:
@@ -147,5 +153,7 @@ def _global(
         m.bundle_adjustment.refine_focal_length = False
         m.bundle_adjustment.refine_principal_point = False
         m.bundle_adjustment.refine_extra_params = False
+    elif settings.refine_principal_point:
+        m.bundle_adjustment.refine_principal_point = True
     log.info("global mapping (GLOMAP): no progress until it returns")
     return pycolmap.global_mapping(str(db), str(root), str(work), options=opts)

@@ -140,6 +140,7 @@ def run_sfm(
     camera_mode: CameraMode = "auto",
     camera_params: Sequence[float] | None = None,
     intrinsics: Intrinsics | None = None,
+    refine_principal_point: bool = False,
     progress: ProgressCallback | None = None,
     should_stop: StopCallback | None = None,
     max_image_size: int = 1600,
@@ -177,6 +178,10 @@ def run_sfm(
         intrinsics: with `camera_params`: "fixed" (default: no bundle adjustment refines the
             focal length, principal point or distortion) or "refine" (focal length and
             distortion refined from the known start, principal point kept).
+        refine_principal_point: bundle adjustment also refines the principal point (COLMAP
+            keeps it at the image centre, or at the known value). Well constrained only when
+            one camera is shared by many images with varied views; a principal point off the
+            centre then no longer tilts every camera. Not with fixed intrinsics.
         progress: called as `progress(stage, overall_fraction)` with stage one of "extract",
             "match", "map", "write", "done"; fractions grow monotonically to 1.0. During
             incremental mapping it is driven by pycolmap's image-registration callbacks.
@@ -226,6 +231,11 @@ def run_sfm(
     known = None if camera_params is None else tuple(float(v) for v in camera_params)
     model_name = camera_model or ("SIMPLE_RADIAL" if known is None else "PINHOLE")
     fixed = known is not None and (intrinsics or "fixed") == "fixed"
+    if fixed and refine_principal_point:
+        raise SfmError(
+            "refine_principal_point contradicts fixed known intrinsics; use intrinsics "
+            "'refine' to refine them from the known start"
+        )
     root = Path(images_dir)
     names = list_images(root)
     if len(names) < 2:
@@ -266,6 +276,7 @@ def run_sfm(
         raise SfmError(str(exc)) from None
     camera = plan.summary()
     camera["intrinsics"] = "estimated" if known is None else "fixed" if fixed else "refined"
+    camera["refine_principal_point"] = bool(refine_principal_point)
     summary["camera"] = camera
     out.mkdir(parents=True, exist_ok=True)
     remove_stale(out)
@@ -308,6 +319,7 @@ def run_sfm(
                             num_threads=num_threads,
                             seed=seed,
                             fixed_intrinsics=fixed,
+                            refine_principal_point=bool(refine_principal_point),
                             init_max_forward_motion=init_max_forward_motion,
                             init_min_tri_angle_deg=init_min_tri_angle_deg,
                         ),
