@@ -21,6 +21,7 @@ from typer.testing import CliRunner
 
 from vslam.cli import app
 from vslam.eval.sfm_gt import model_accuracy, read_strecha_cameras
+from vslam.export.colmap_adapter import read_model
 from vslam.io.intrinsics import IntrinsicsError, parse_camera_params, read_k_file
 from vslam.sfm import SfmError, run_sfm
 from vslam.synthetic.render import RenderConfig, write_sequence
@@ -115,6 +116,28 @@ def test_incremental_mapper_refines_known_intrinsics(
     np.testing.assert_allclose(final[:2], given[:2], rtol=MAX_REFINED_CHANGE)  # ... a little
     np.testing.assert_array_equal(final[2:], given[2:])  # the principal point is kept
     assert _accuracy(out, fountain) < MAX_MEAN_ERROR_PCT
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_global_mapper_repeats_with_one_thread(fountain: Path, tmp_path: Path) -> None:
+    """Seeded: two single-threaded global runs give the same cameras, bit for bit."""
+    runs = []
+    for i in range(2):
+        summary = run_sfm(
+            fountain / "images",
+            tmp_path / str(i),
+            mapper="global",
+            max_image_size=320,
+            num_threads=1,
+            seed=7,
+        )
+        assert summary["registered_images"] == 11
+        model = read_model(tmp_path / str(i) / "sparse" / "0")
+        runs.append((model.image_names, model.world_from_cam, summary["camera"]["final_params"]))
+    assert runs[0][0] == runs[1][0]
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    assert runs[0][2] == runs[1][2]
 
 
 # ----------------------------------------------------------------------------- camera modes

@@ -11,6 +11,9 @@ Progress and cancellation: the incremental mapper reports every registered image
 pycolmap's CancellationToken. `pycolmap.global_mapping` has neither callbacks nor a token, so
 its progress is reported at its start and end, a stop is polled just before it and a stop
 requested during it is seen when it returns.
+
+Both mappers and all their sub-stages get the run's seed: a run with one thread repeats bit for
+bit; with several, pycolmap's parallel stages make runs differ slightly.
 """
 
 from __future__ import annotations
