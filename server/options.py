@@ -55,6 +55,7 @@ SFM_ONLY_OPTIONS: tuple[str, ...] = (
     "camera_model",
     "camera_params",
     "intrinsics",
+    "refine_principal_point",
     "max_image_size",
 )
 #: run_sfm's defaults for the SfM options a job leaves unset (camera_model None: SIMPLE_RADIAL,
@@ -65,6 +66,7 @@ SFM_DEFAULTS: dict[str, Any] = {
     "camera_model": None,
     "camera_params": None,
     "intrinsics": None,
+    "refine_principal_point": False,
     "max_image_size": 1600,
 }
 
@@ -156,6 +158,11 @@ class JobOptions(RunOptions):
         description="SfM, with camera_params: 'fixed' (default; never refined) or 'refine' "
         "(focal length and distortion refined).",
     )
+    refine_principal_point: bool | None = Field(
+        None,
+        description="SfM: also refine the principal point (kept at the image centre, or at the "
+        "known value, by default); not with fixed known intrinsics.",
+    )
     max_image_size: int | None = Field(
         None,
         ge=64,
@@ -174,6 +181,14 @@ class JobOptions(RunOptions):
             )
         if self.intrinsics is not None and self.camera_params is None:
             raise ValueError("intrinsics applies to known camera_params; none were given")
+        if (
+            self.refine_principal_point
+            and self.camera_params is not None
+            and (self.intrinsics or "fixed") == "fixed"
+        ):
+            raise ValueError(
+                "refine_principal_point contradicts fixed known intrinsics; use intrinsics 'refine'"
+            )
         if self.camera_params is not None:
             from vslam.io.intrinsics import check_camera_params, check_known_model
 

@@ -1068,7 +1068,12 @@ def test_sfm_job_with_the_global_mapper(client: httpx.Client, server: ServicePro
     """mapper "global" (GLOMAP) in a job: every image registered, the summary says so; progress
     reaches the end although GLOMAP reports none while it runs."""
     images = _lund_images(SFM_IMAGES)
-    options = {**SFM_OPTIONS, "max_image_size": 640, "mapper": "global"}
+    options = {
+        **SFM_OPTIONS,
+        "max_image_size": 640,
+        "mapper": "global",
+        "refine_principal_point": True,
+    }
     r = submit(client, _sfm_zip({p.name: p.read_bytes() for p in images}), options)
     assert r.status_code == 202, r.text
     assert r.json()["options"] == options
@@ -1080,6 +1085,7 @@ def test_sfm_job_with_the_global_mapper(client: httpx.Client, server: ServicePro
     assert summary["mapper"] == "global" and summary["timings_s"]["map"] > 0
     assert summary["camera"]["mode"] == "single" and summary["camera"]["num_cameras"] == 1
     assert summary["camera"]["source"] == "estimated"
+    assert summary["camera"]["refine_principal_point"] is True
 
 
 @pytest.mark.data
@@ -1125,6 +1131,12 @@ def test_sfm_uploads_are_validated_before_queueing(
          422, "bad_options", ["SIMPLE_RADIAL has one focal length"]),
         (_sfm_zip({"a.jpg": first, "b.jpg": second}), {"mode": "sfm", "intrinsics": "fixed"},
          422, "bad_options", ["intrinsics applies to known camera_params"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}),
+         {"mode": "sfm", "camera_params": [1000.0, 1000.0, 648.0, 968.0],
+          "refine_principal_point": True},
+         422, "bad_options", ["refine_principal_point contradicts fixed known intrinsics"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": second}), {"refine_principal_point": True},
+         422, "bad_options", ["refine_principal_point only apply to mode 'sfm'"]),
     ]  # fmt: skip
     before = {j["id"] for j in client.get("/v1/jobs", params={"limit": 500}).json()["items"]}
     for data, options, status, code, fragments in cases:
