@@ -1095,6 +1095,8 @@ def test_sfm_uploads_are_validated_before_queueing(
     """Too few images, a corrupt image, wrong options: 422 naming the file or the option."""
     first, second = (p.read_bytes() for p in _lund_images(2))
     corrupt = b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"garbage" * 100
+    small = cv2.imencode(".jpg", cv2.resize(cv2.imdecode(np.frombuffer(second, np.uint8), 1),
+                                             (648, 968)))[1].tobytes()  # fmt: skip
     cases = [
         (_sfm_zip({"only/DSC_0001.JPG": first}), SFM_OPTIONS, 422, "invalid_images",
          ["at least 2 images", "holds 1 (DSC_0001.JPG)"]),
@@ -1137,6 +1139,10 @@ def test_sfm_uploads_are_validated_before_queueing(
          422, "bad_options", ["refine_principal_point contradicts fixed known intrinsics"]),
         (_sfm_zip({"a.jpg": first, "b.jpg": second}), {"refine_principal_point": True},
          422, "bad_options", ["refine_principal_point only apply to mode 'sfm'"]),
+        (_sfm_zip({"a.jpg": first, "b.jpg": small}),
+         {"mode": "sfm", "camera_params": [1000.0, 1000.0, 648.0, 968.0]}, 422, "bad_options",
+         ["images come from 2 cameras (1 x 1296x1936 NIKON CORPORATION NIKON D60 29 mm; "
+          "1 x 648x968)"]),
     ]  # fmt: skip
     before = {j["id"] for j in client.get("/v1/jobs", params={"limit": 500}).json()["items"]}
     for data, options, status, code, fragments in cases:

@@ -87,21 +87,9 @@ def sfm(
     and summary.json to OUT. Exits with status 3 when not every image registered.
     """
     from vslam.io.intrinsics import IntrinsicsError, parse_camera_params, read_k_file
-    from vslam.sfm import (
-        CAMERA_MODELS,
-        CAMERA_MODES,
-        MATCHING_MODES,
-        SfmError,
-        run_sfm,
-    )
+    from vslam.sfm import SfmError, run_sfm
 
     setup_logging(verbose)
-    if matching not in MATCHING_MODES:
-        raise fail(f"--matching must be one of {', '.join(MATCHING_MODES)}, got {matching!r}")
-    if camera_model is not None and camera_model not in CAMERA_MODELS:
-        raise fail(f"--camera-model must be one of {', '.join(CAMERA_MODELS)}")
-    if camera_mode not in CAMERA_MODES:
-        raise fail(f"--camera-mode must be one of {', '.join(CAMERA_MODES)}")
     if camera_params is not None and camera_file is not None:
         raise fail("give --camera-params or --camera-file, not both")
     try:
