@@ -161,7 +161,9 @@ def vslam_sfm(
     return row
 
 
-def print_row(row: dict[str, Any], total_images: int, plain_total: float | None) -> None:
+def print_row(
+    row: dict[str, Any], total_images: int, plain_total: float | None, metric: bool
+) -> None:
     t = row["times"]
     stages = " ".join(f"{k} {t[k]:.1f}" for k in ("extract", "match", "map") if k in t)
     total = t.get("total")
@@ -173,9 +175,10 @@ def print_row(row: dict[str, Any], total_images: int, plain_total: float | None)
     print(line)
     a = row.get("accuracy")
     if a:
+        unit, k = ("mm", 1000.0) if metric else ("x 1e-3 units", 1000.0)
         print(
-            f"  {'':<58} centres mean {1000 * a['mean_centre_error']:.1f} mm "
-            f"({a['mean_centre_error_pct']:.3f} %), max {1000 * a['max_centre_error']:.1f} mm "
+            f"  {'':<58} centres mean {k * a['mean_centre_error']:.1f} {unit} "
+            f"({a['mean_centre_error_pct']:.3f} %), max {k * a['max_centre_error']:.1f} {unit} "
             f"({a['max_centre_error_pct']:.3f} %); rotation mean "
             f"{a['mean_rotation_error_deg']:.3f} deg, max {a['max_rotation_error_deg']:.3f} deg"
         )
@@ -268,13 +271,13 @@ def main() -> None:
                 plain_total = plain[0]["times"]["total"]
                 rows += plain
                 for row in plain:
-                    print_row(row, total, plain_total)
+                    print_row(row, total, plain_total, gt.metric)
             variants = VARIANTS if known_params(gt) else VARIANTS[:2]
             for mapper in args.mappers:
                 for variant in variants:
                     row = vslam_sfm(images, Path(tmp), gt, mapper, variant)
                     rows.append(row)
-                    print_row(row, total, plain_total)
+                    print_row(row, total, plain_total, gt.metric)
         report["scenes"][name] = rows
     if args.growth:
         print("\nmatching time as the set grows (first_octave 0 features, 1,600 px):")

@@ -36,12 +36,14 @@ class GroundTruthCameras:
             Strecha, the reference model's units for a COLMAP model).
         K: (N, 3, 3) intrinsics in pixels, or None when the source has none per image.
         sizes: (N, 2) image width and height in pixels, or None.
+        metric: the poses are in metres (Strecha); else in a reference model's own units.
     """
 
     names: list[str]
     world_from_cam: FloatArray
     K: FloatArray | None = None
     sizes: np.ndarray | None = None
+    metric: bool = True
 
     @property
     def centres(self) -> FloatArray:
@@ -93,7 +95,9 @@ def read_colmap_cameras(folder: str | Path) -> GroundTruthCameras:
     from vslam.export.colmap_adapter import read_model
 
     model = read_model(folder)
-    return GroundTruthCameras(list(model.image_names), np.asarray(model.world_from_cam))
+    return GroundTruthCameras(
+        list(model.image_names), np.asarray(model.world_from_cam), metric=False
+    )
 
 
 def scene_extent(points: FloatArray) -> float:
