@@ -173,3 +173,15 @@ def test_refining_the_principal_point_finds_the_calibrated_one(
         app, [*args, "--camera-params", k, "--refine-principal-point"], catch_exceptions=False
     )
     assert bad.exit_code != 0 and "contradicts fixed known intrinsics" in bad.output
+
+
+def test_image_names_with_spaces_are_matched(fountain: Path, tmp_path: Path) -> None:
+    """A pair list separates names by spaces; such names take pycolmap's own pairing."""
+    images = tmp_path / "with spaces"
+    images.mkdir()
+    for i in range(4):
+        shutil.copy(fountain / "images" / f"000{i}.jpg", images / f"view {i}.jpg")
+    summary = run_sfm(images, tmp_path / "out", max_image_size=320, max_num_features=1024)
+    stats = summary["matching_stats"]
+    assert stats["mode"] == "hybrid" and stats["pairs_matched"] >= 3
+    assert summary["registered_images"] >= 3

@@ -37,7 +37,7 @@ SIFT_DIM, EMBEDDING_BITS = 128, 64
 #: views apart, few enough that training stays a small part of matching.
 DESCRIPTORS_PER_WORD, MIN_WORDS, MAX_WORDS = 30, 64, 1024
 #: Training descriptors in all (sampled evenly from every image).
-MAX_TRAINING_DESCRIPTORS = 40_000
+MAX_TRAINING_DESCRIPTORS = 20_000
 
 
 def build_vocabulary(
@@ -85,6 +85,69 @@ def build_vocabulary(
     }
 
 
+def choose_pairs(
+    db: Path,
+    matching: str,
+    overlap: int,
+    retrieval_images: int,
+    vocab_path: Path,
+    num_threads: int,
+) -> list[tuple[str, str]]:
+    """The image-name pairs a non-exhaustive mode matches, each once, from COLMAP's pair
+    generators (sequential with loop detection for "hybrid", vocabulary tree for "retrieval")."""
+    with pycolmap.Database.open(str(db)) as database:
+        names = {im.image_id: str(im.name) for im in database.read_all_images()}
+        if matching == "retrieval":
+            options = pycolmap.VocabTreePairingOptions()
+            options.vocab_tree_path = vocab_path
+            options.num_images = int(retrieval_images) + 1  # the query image retrieves itself
+            options.num_threads = int(num_threads)
+            generator = pycolmap.VocabTreePairGenerator(options, database)
+        else:
+            options = pycolmap.SequentialPairingOptions()
+            options.overlap = int(overlap)
+            options.num_threads = int(num_threads)
+            if matching == "hybrid":
+                options.loop_detection = True
+                options.loop_detection_period = 1
+                options.loop_detection_num_images = int(retrieval_images) + 1  # and itself
+                options.vocab_tree_path = vocab_path
+            generator = pycolmap.SequentialPairGenerator(options, database)
+        ids = {(min(a, b), max(a, b)) for a, b in generator.all_pairs() if a != b}
+    return sorted((names[a], names[b]) for a, b in ids)
+
+
+def _match_unlisted(
+    db: Path,
+    matching: str,
+    overlap: int,
+    retrieval_images: int,
+    vocab_path: Path,
+    match_opts: pycolmap.FeatureMatchingOptions,
+    token: pycolmap.CancellationToken,
+) -> None:
+    """The same pairs as `choose_pairs`, matched by pycolmap's pairing entry points (image by
+    image: slower, but with no list file, for image names with spaces)."""
+    if matching == "retrieval":
+        vocab = pycolmap.VocabTreePairingOptions()
+        vocab.vocab_tree_path = vocab_path
+        vocab.num_images = int(retrieval_images) + 1
+        pycolmap.match_vocabtree(
+            str(db), matching_options=match_opts, pairing_options=vocab, cancellation_token=token
+        )
+        return
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = int(overlap)
+    if matching == "hybrid":
+        pairing.loop_detection = True
+        pairing.loop_detection_period = 1
+        pairing.loop_detection_num_images = int(retrieval_images) + 1
+        pairing.vocab_tree_path = vocab_path
+    pycolmap.match_sequential(
+        str(db), matching_options=match_opts, pairing_options=pairing, cancellation_token=token
+    )
+
+
 def match_features(
     db: Path,
     matching: str,
@@ -121,29 +184,31 @@ def match_features(
     if matching in RETRIEVAL_MODES:
         stats["vocabulary"] = build_vocabulary(db, vocab_path, seed=seed, num_threads=num_threads)
         stats["retrieval_images"] = int(retrieval_images)
-    if matching in ("hybrid", "sequential"):
+    if matching != "retrieval":
         stats["overlap"] = int(overlap)
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = int(overlap)
-        pairing.num_threads = int(num_threads)
-        if matching == "hybrid":
-            pairing.loop_detection = True
-            pairing.loop_detection_period = 1
-            pairing.loop_detection_num_images = int(retrieval_images) + 1  # it retrieves itself
-            pairing.vocab_tree_path = vocab_path
-        pycolmap.match_sequential(
-            str(db), matching_options=match_opts, pairing_options=pairing, cancellation_token=token
-        )
-    elif matching == "retrieval":
-        pairing = pycolmap.VocabTreePairingOptions()
-        pairing.vocab_tree_path = vocab_path
-        pairing.num_images = int(retrieval_images) + 1  # the query image retrieves itself
-        pairing.num_threads = int(num_threads)
-        pycolmap.match_vocabtree(
-            str(db), matching_options=match_opts, pairing_options=pairing, cancellation_token=token
-        )
-    else:
+    if matching == "exhaustive":
         pycolmap.match_exhaustive(str(db), matching_options=match_opts, cancellation_token=token)
+    else:
+        pairs = choose_pairs(db, matching, overlap, retrieval_images, vocab_path, num_threads)
+        pair_file = vocab_path.with_name("pairs.txt")
+        if any(any(c.isspace() for c in a + b) for a, b in pairs):
+            # a pair list separates names by spaces: let pycolmap's own pairing run instead
+            _match_unlisted(db, matching, overlap, retrieval_images, vocab_path, match_opts, token)
+        else:
+            pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+            imported = pycolmap.ImportedPairingOptions()
+            imported.match_list_path = pair_file
+            # one call over the whole list: pycolmap matches it in large parallel blocks,
+            # about twice as fast per pair as the image-by-image batches of match_sequential
+            try:
+                pycolmap.match_image_pairs(
+                    str(db),
+                    matching_options=match_opts,
+                    pairing_options=imported,
+                    cancellation_token=token,
+                )
+            finally:
+                pair_file.unlink(missing_ok=True)
     vocab_path.unlink(missing_ok=True)
     with pycolmap.Database.open(str(db)) as database:
         stats["pairs_matched"] = int(database.num_matched_image_pairs())
