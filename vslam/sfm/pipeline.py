@@ -208,8 +208,9 @@ def run_sfm(
         the summary (also written to out_dir/summary.json): `status` ("complete", "incomplete",
         "failed", "cancelled"), `complete` (every image registered), `registered_images`,
         `total_images`, `unregistered_images`, `mean_reprojection_error_px`, counts, `mapper`,
-        `camera` (mode used, number of cameras, source, intrinsics, given and final params),
-        timings (s) and the files written.
+        `camera` (mode used, number of cameras, source, intrinsics, given and final params,
+        `refine_principal_point`), `matching_stats` (mode, pairs matched and verified, time,
+        vocabulary), timings (s) and the files written.
     Raises:
         SfmError: missing folder, fewer than 2 images, an unknown option, an initial-pair test
             out of range, absurd camera params (non-finite, focal <= 0, principal point outside
