@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 
 Matching = Literal["hybrid", "sequential", "retrieval", "exhaustive"]
 MATCHING_MODES: tuple[str, ...] = ("hybrid", "sequential", "retrieval", "exhaustive")
+#: The pairing options of the non-exhaustive modes.
+PairingOptions = pycolmap.SequentialPairingOptions | pycolmap.VocabTreePairingOptions
 #: Modes that need a vocabulary tree.
 RETRIEVAL_MODES: tuple[str, ...] = ("hybrid", "retrieval")
 #: SIFT descriptors are 128 bytes; the tree's Hamming embedding has COLMAP's 64 bits.
@@ -85,67 +87,57 @@ def build_vocabulary(
     }
 
 
-def choose_pairs(
-    db: Path,
-    matching: str,
-    overlap: int,
-    retrieval_images: int,
-    vocab_path: Path,
-    num_threads: int,
-) -> list[tuple[str, str]]:
-    """The image-name pairs a non-exhaustive mode matches, each once, from COLMAP's pair
-    generators (sequential with loop detection for "hybrid", vocabulary tree for "retrieval")."""
+def _pairing_options(
+    matching: str, overlap: int, retrieval_images: int, vocab_path: Path, num_threads: int
+) -> PairingOptions:
+    """COLMAP's pairing options for a non-exhaustive mode: vocabulary-tree retrieval for
+    "retrieval", sequential pairing (with loop detection by retrieval for "hybrid") otherwise."""
+    if matching == "retrieval":
+        vocab = pycolmap.VocabTreePairingOptions()
+        vocab.vocab_tree_path = vocab_path
+        vocab.num_images = int(retrieval_images) + 1  # the query image retrieves itself
+        vocab.num_threads = int(num_threads)
+        return vocab
+    options = pycolmap.SequentialPairingOptions()
+    options.overlap = int(overlap)
+    options.num_threads = int(num_threads)
+    if matching == "hybrid":
+        options.loop_detection = True
+        options.loop_detection_period = 1
+        options.loop_detection_num_images = int(retrieval_images) + 1  # and itself
+        options.vocab_tree_path = vocab_path
+    return options
+
+
+def choose_pairs(db: Path, options: PairingOptions) -> list[tuple[str, str]]:
+    """The image-name pairs `options` (from `_pairing_options`) choose, each once, from COLMAP's
+    pair generators."""
+    retrieval = isinstance(options, pycolmap.VocabTreePairingOptions)
     with pycolmap.Database.open(str(db)) as database:
         names = {im.image_id: str(im.name) for im in database.read_all_images()}
-        if matching == "retrieval":
-            options = pycolmap.VocabTreePairingOptions()
-            options.vocab_tree_path = vocab_path
-            options.num_images = int(retrieval_images) + 1  # the query image retrieves itself
-            options.num_threads = int(num_threads)
-            generator = pycolmap.VocabTreePairGenerator(options, database)
-        else:
-            options = pycolmap.SequentialPairingOptions()
-            options.overlap = int(overlap)
-            options.num_threads = int(num_threads)
-            if matching == "hybrid":
-                options.loop_detection = True
-                options.loop_detection_period = 1
-                options.loop_detection_num_images = int(retrieval_images) + 1  # and itself
-                options.vocab_tree_path = vocab_path
-            generator = pycolmap.SequentialPairGenerator(options, database)
+        generator = (
+            pycolmap.VocabTreePairGenerator(options, database)
+            if retrieval
+            else pycolmap.SequentialPairGenerator(options, database)
+        )
         ids = {(min(a, b), max(a, b)) for a, b in generator.all_pairs() if a != b}
     return sorted((names[a], names[b]) for a, b in ids)
 
 
 def _match_unlisted(
     db: Path,
-    matching: str,
-    overlap: int,
-    retrieval_images: int,
-    vocab_path: Path,
+    options: PairingOptions,
     match_opts: pycolmap.FeatureMatchingOptions,
     token: pycolmap.CancellationToken,
 ) -> None:
     """The same pairs as `choose_pairs`, matched by pycolmap's pairing entry points (image by
     image: slower, but with no list file, for image names with spaces)."""
-    if matching == "retrieval":
-        vocab = pycolmap.VocabTreePairingOptions()
-        vocab.vocab_tree_path = vocab_path
-        vocab.num_images = int(retrieval_images) + 1
-        pycolmap.match_vocabtree(
-            str(db), matching_options=match_opts, pairing_options=vocab, cancellation_token=token
-        )
-        return
-    pairing = pycolmap.SequentialPairingOptions()
-    pairing.overlap = int(overlap)
-    if matching == "hybrid":
-        pairing.loop_detection = True
-        pairing.loop_detection_period = 1
-        pairing.loop_detection_num_images = int(retrieval_images) + 1
-        pairing.vocab_tree_path = vocab_path
-    pycolmap.match_sequential(
-        str(db), matching_options=match_opts, pairing_options=pairing, cancellation_token=token
+    match = (
+        pycolmap.match_vocabtree
+        if isinstance(options, pycolmap.VocabTreePairingOptions)
+        else pycolmap.match_sequential
     )
+    match(str(db), matching_options=match_opts, pairing_options=options, cancellation_token=token)
 
 
 def match_features(
@@ -184,16 +176,17 @@ def match_features(
     if matching in RETRIEVAL_MODES:
         stats["vocabulary"] = build_vocabulary(db, vocab_path, seed=seed, num_threads=num_threads)
         stats["retrieval_images"] = int(retrieval_images)
-    if matching != "retrieval":
+    if matching in ("hybrid", "sequential"):
         stats["overlap"] = int(overlap)
     if matching == "exhaustive":
         pycolmap.match_exhaustive(str(db), matching_options=match_opts, cancellation_token=token)
     else:
-        pairs = choose_pairs(db, matching, overlap, retrieval_images, vocab_path, num_threads)
+        options = _pairing_options(matching, overlap, retrieval_images, vocab_path, num_threads)
+        pairs = choose_pairs(db, options)
         pair_file = vocab_path.with_name("pairs.txt")
         if any(any(c.isspace() for c in a + b) for a, b in pairs):
             # a pair list separates names by spaces: let pycolmap's own pairing run instead
-            _match_unlisted(db, matching, overlap, retrieval_images, vocab_path, match_opts, token)
+            _match_unlisted(db, options, match_opts, token)
         else:
             pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
             imported = pycolmap.ImportedPairingOptions()
