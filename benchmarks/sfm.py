@@ -262,7 +262,7 @@ def main() -> None:
     print(f"SfM against ground truth, {os.cpu_count()} cores")
     for name, (images, gt) in ({} if args.skip_scenes else scenes(args.scenes)).items():
         total = len(gt.names)
-        print(f"\n{name}: {total} images, camera extent {_camera_extent(gt):.2f}")
+        print(f"\n{name}: {total} images, camera extent {gt.camera_extent:.2f}")
         rows: list[dict[str, Any]] = []
         with tempfile.TemporaryDirectory(prefix=f"sfm-{name}-") as tmp:
             plain_total = None
@@ -284,10 +284,6 @@ def main() -> None:
         report["growth"] = growth(growth_sets(), args.exhaustive_max_images)
     if args.json:
         args.json.write_text(json.dumps(report, indent=2) + "\n")
-
-
-def _camera_extent(gt: GroundTruthCameras) -> float:
-    return float(np.linalg.norm(np.ptp(gt.centres, axis=0)))
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from conftest import require_data
 from typer.testing import CliRunner
 
 from vslam.cli import app
-from vslam.eval import umeyama
+from vslam.eval.sfm_gt import model_accuracy, read_colmap_cameras, scene_extent
 from vslam.export.colmap_adapter import read_model
 from vslam.io import read_ply, read_tum
 from vslam.sfm import STAGES, SfmError, list_images, run_sfm
@@ -110,16 +110,13 @@ def test_lund_door_registers_every_image(lund_run: dict) -> None:
 @pytest.mark.data
 @pytest.mark.slow
 def test_lund_door_matches_the_reference(lund_run: dict, lund_door: Path) -> None:
-    ref = read_model(lund_door / "colmap_ground_truth")
-    est = read_model(lund_run["out"] / "sparse" / "0")
-    assert sorted(est.image_names) == sorted(ref.image_names)
-    ref_c = np.array([ref.camera_centers[ref.image_names.index(n)] for n in est.image_names])
-    R, t, s = umeyama(est.camera_centers, ref_c, with_scale=True)
-    aligned = s * est.camera_centers @ R.T + t
-    errors = np.linalg.norm(aligned - ref_c, axis=1)
-    lo, hi = np.percentile(ref.points, [1, 99], axis=0)
-    extent = float(np.linalg.norm(hi - lo))  # the scene: robust bounding-box diagonal of points
-    camera_extent = float(np.linalg.norm(ref_c.max(axis=0) - ref_c.min(axis=0)))
+    ref = read_colmap_cameras(lund_door / "colmap_ground_truth")
+    acc = model_accuracy(lund_run["out"] / "sparse" / "0", ref)
+    assert sorted(acc.names) == sorted(ref.names)
+    errors = acc.centre_errors
+    # the scene: robust bounding-box diagonal of the reference points
+    extent = scene_extent(read_model(lund_door / "colmap_ground_truth").points)
+    camera_extent = acc.camera_extent
     assert errors.max() < MAX_CENTRE_ERROR_FRACTION * extent
     assert errors.max() < MAX_CENTRE_ERROR_FRACTION * camera_extent  # stricter, also holds
     log.info(

@@ -50,6 +50,16 @@ class GroundTruthCameras:
         """(N, 3) camera centres in the world frame."""
         return self.world_from_cam[:, :3, 3]
 
+    @property
+    def camera_extent(self) -> float:
+        """The bounding-box diagonal of all the centres (ground-truth units)."""
+        return centre_extent(self.centres)
+
+
+def centre_extent(centres: FloatArray) -> float:
+    """The bounding-box diagonal of (N, 3) camera centres, in their units."""
+    return float(np.linalg.norm(np.ptp(np.asarray(centres, dtype=np.float64), axis=0)))
+
 
 def read_strecha_cameras(folder: str | Path) -> GroundTruthCameras:
     """Read a Strecha `gt_cameras` folder: one `NAME.camera` file per image NAME.
@@ -205,7 +215,7 @@ def camera_accuracy(
         centre_errors=errors,
         rotation_errors_deg=np.degrees(np.arccos(cos)),
         scale=float(s),
-        camera_extent=float(np.linalg.norm(np.ptp(gt_c, axis=0))),
+        camera_extent=centre_extent(gt_c),
         points_extent=extent,
     )
 
