@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 from server.workers.common import event_payload
 from vslam.cli import app
 from vslam.frontend import FrameResult
-from vslam.frontend.movers import MovingObject
+from vslam.frontend.mover_tracks import MovingObject
 from vslam.io import open_sequence
 from vslam.outputs import OUTPUT_FILES, write_outputs
 from vslam.pipeline import MovingObjects, Pipeline, PipelineConfig

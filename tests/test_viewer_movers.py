@@ -20,7 +20,7 @@ from viewer_helpers import (  # noqa: F401 (fixture)
     viewer_page,
 )
 
-from vslam.frontend.movers import MovingObject
+from vslam.frontend.mover_tracks import MovingObject
 from vslam.io import open_sequence
 from vslam.outputs import write_outputs
 from vslam.pipeline import Event, FrameTracked, MovingObjects, Pipeline, PipelineConfig

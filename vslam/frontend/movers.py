@@ -26,7 +26,6 @@ where the tracker makes no landmark.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -45,6 +44,7 @@ from vslam.frontend.mover_motion import (
     stereo_covariance,
 )
 from vslam.frontend.mover_regions import hull_labels, hull_region, pixels_box, pixels_in
+from vslam.frontend.mover_tracks import MoverPoints, MoverTrack, MoverUpdate, MovingObject
 from vslam.frontend.stereo import match_stereo
 from vslam.frontend.tracking import track_features
 from vslam.geometry.camera import StereoCamera
@@ -52,90 +52,6 @@ from vslam.geometry.se3 import invert_se3, transform_points
 from vslam.types import FloatArray
 
 __all__ = ["MoverDetector", "MoverUpdate", "MovingObject"]
-
-
-@dataclass(frozen=True)
-class MovingObject:
-    """One independently moving rigid object in one frame.
-
-    Attributes:
-        object_id: id of the object's track, stable over frames and never reused in a run.
-        centroid: (3,) float64 centroid of its points in the world frame, metres.
-        extent: (3,) float64 size of the axis-aligned box of its points in the world frame
-            (x, y, z; from the 5th to the 95th percentile of each), metres.
-        velocity: (3,) float64 velocity of the centroid in the world frame, m/s (zeros on the
-            first frame of a track).
-        num_points: points that support the object's motion in this frame.
-        points: (num_points, 3) float64 those points in the world frame, metres.
-        pixels: (num_points, 2) float64 their left-image (u, v), pixels.
-        age: frames since the track started (0 on its first frame).
-    """
-
-    object_id: int
-    centroid: FloatArray
-    extent: FloatArray
-    velocity: FloatArray
-    num_points: int
-    points: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
-    pixels: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
-    age: int = 0
-
-    def as_dict(self) -> dict[str, object]:
-        """A JSON-ready summary (no per-point arrays): id, centroid, extent, velocity, counts."""
-        return {
-            "id": int(self.object_id),
-            "centroid": [float(v) for v in self.centroid],
-            "extent": [float(v) for v in self.extent],
-            "velocity": [float(v) for v in self.velocity],
-            "num_points": int(self.num_points),
-            "age": int(self.age),
-        }
-
-
-@dataclass
-class _Track:
-    """A tracked object: `motion` (4, 4) moves world points from one frame to the next."""
-
-    object_id: int
-    first_frame: int
-    motion: FloatArray
-    velocity: FloatArray
-    centroid: FloatArray
-    lo: FloatArray  # (3,) world AABB corners of its last points
-    hi: FloatArray
-    last_time: float
-    hits: int = 0
-    missed: int = 0
-
-
-@dataclass
-class _Points:
-    """The detector's own points: pixel in the last image, stereo measurement and camera-frame
-    position there, and the object each belongs to."""
-
-    px: NDArray[np.float32]  # (M, 2)
-    meas: FloatArray  # (M, 3) (uL, uR, v)
-    cam: FloatArray  # (M, 3) metres, camera frame of the last image
-    obj: NDArray[np.int64]  # (M,)
-
-    @classmethod
-    def empty(cls) -> _Points:
-        return cls(
-            np.zeros((0, 2), np.float32), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
-        )
-
-
-@dataclass(frozen=True)
-class MoverUpdate:
-    """What one frame's detection gives the tracker.
-
-    Attributes:
-        objects: the reported objects (tracks with at least `min_hits` frames of support).
-        candidate_is_mover: (N,) bool per candidate passed in, True if it joined an object.
-    """
-
-    objects: tuple[MovingObject, ...]
-    candidate_is_mover: NDArray[np.bool_]
 
 
 class MoverDetector:
@@ -160,8 +76,8 @@ class MoverDetector:
         self.correct = correct
         self.config = config
         self.cfg: MoverConfig = config.movers
-        self._tracks: dict[int, _Track] = {}
-        self._pts = _Points.empty()
+        self._tracks: dict[int, MoverTrack] = {}
+        self._pts = MoverPoints.empty()
         self._next_id = 0
         self._last_time: float | None = None
         self._owner: dict[int, int] = {}  # point id -> object, for `detect`
@@ -171,7 +87,7 @@ class MoverDetector:
     # ---------------------------------------------------------------- public
     def reset(self) -> None:
         """Forget the tracked points (a new map segment); tracks miss until they retire."""
-        self._pts = _Points.empty()
+        self._pts = MoverPoints.empty()
         self.region = None
 
     def own_guess(
@@ -241,7 +157,7 @@ class MoverDetector:
             frame.index, float(frame.timestamp), xp, xc, cov, meas, prev_obj, ok
         )
         keep = assigned >= 0
-        self._pts = _Points(
+        self._pts = MoverPoints(
             meas[keep, 0:3:2].astype(np.float32),
             meas[keep],
             transform_points(cam_from_world, xc[keep]),
@@ -567,7 +483,7 @@ class MoverDetector:
             return best
         oid = self._next_id
         self._next_id += 1
-        self._tracks[oid] = _Track(
+        self._tracks[oid] = MoverTrack(
             oid, index, np.eye(4), np.zeros(3), c, points.min(axis=0), points.max(axis=0), t
         )
         return oid
@@ -675,7 +591,7 @@ class MoverDetector:
             ok[sel] &= (pc[sel, 2] > z_obj.min() - margin) & (pc[sel, 2] < z_obj.max() + margin)
         if not ok.any():
             return
-        self._pts = _Points(
+        self._pts = MoverPoints(
             np.concatenate([pts.px, px[ok].astype(np.float32)]),
             np.concatenate([pts.meas, meas[ok]]),
             np.concatenate([pts.cam, pc[ok]]),

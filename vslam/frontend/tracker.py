@@ -34,7 +34,8 @@ from vslam.frontend.features import detect_features
 from vslam.frontend.keyframes import KeyframePolicy
 from vslam.frontend.landmark_table import LandmarkTable, stereo_weight
 from vslam.frontend.local_map import refind_landmarks
-from vslam.frontend.movers import MoverDetector, MovingObject
+from vslam.frontend.mover_tracks import MovingObject
+from vslam.frontend.movers import MoverDetector
 from vslam.frontend.pose import estimate_pose
 from vslam.frontend.pose_history import PoseHistory
 from vslam.frontend.result import FrameResult, Status

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from vslam.frontend.movers import MovingObject
+from vslam.frontend.mover_tracks import MovingObject
 from vslam.types import FloatArray
 
 log = logging.getLogger(__name__)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from vslam.frontend.movers import MovingObject
+from vslam.frontend.mover_tracks import MovingObject
 from vslam.frontend.result import FrameResult
 from vslam.pipeline.events import MovingObjects
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from vslam.frontend.movers import MovingObject
+from vslam.frontend.mover_tracks import MovingObject
 from vslam.geometry.camera import PinholeCamera
 from vslam.geometry.se3 import invert_se3
 from vslam.pipeline.events import (

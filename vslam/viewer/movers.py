@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import viser
 
-from vslam.frontend.movers import MovingObject
+from vslam.frontend.mover_tracks import MovingObject
 from vslam.viewer.model import MapModel
 from vslam.viewer.points import mover_color
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from vslam.frontend.movers import MovingObject
+from vslam.frontend.mover_tracks import MovingObject
 from vslam.geometry.camera import StereoCamera
 from vslam.io import SequenceError, nearest_timestamps, open_sequence, read_ply, read_tum
 from vslam.pipeline.movers import MOVING_OBJECTS_FILE, tracks_last_seen

@@ -23,7 +23,7 @@ import numpy as np
 import viser
 from numpy.typing import NDArray
 
-from vslam.frontend.movers import MovingObject
+from vslam.frontend.mover_tracks import MovingObject
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.pipeline.events import Event, FrameTracked, KeyframeAdded
 from vslam.types import FloatArray
