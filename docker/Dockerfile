@@ -17,7 +17,7 @@ WORKDIR /opt/vslam
 COPY pyproject.toml constraints.txt README.md ./
 COPY vslam ./vslam
 COPY server ./server
-RUN pip install -c constraints.txt . && rm -rf build
+RUN pip install -c constraints.txt ".[ray]" && rm -rf build
 
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin vslam \
     && mkdir -p /data \
