@@ -11,7 +11,7 @@ from typing import Annotated
 import typer
 
 from vslam.commands.common import fail, setup_logging
-from vslam.config import ConfigError, layout_preset
+from vslam.config import ConfigError
 
 app = typer.Typer(
     name="vslam",
@@ -116,45 +116,35 @@ def run(
 ) -> None:
     """Run stereo SLAM on SEQUENCE and write trajectories, map.ply and summary.json to OUT."""
     setup_logging(verbose)
-    from vslam.io import SequenceError, detect_layout, open_sequence
-    from vslam.map.reuse import load_slam_map
-    from vslam.mapio import MapFormatError, keyframe_frame_ids
-    from vslam.outputs import OUTPUT_FILES, write_outputs
-    from vslam.pipeline import Pipeline, PipelineConfig
-    from vslam.pipeline.records import RunRecorder
+    from vslam.io import SequenceError
+    from vslam.mapio import MapFormatError
+    from vslam.runs import OutputWriteError, RunOptions, clear_outputs, execute_run, open_run
 
     if localize_only and start_map is None:
         raise fail("--localize-only needs --map (the saved map to localise in)")
-    try:
-        layout = detect_layout(sequence)
-        seq = open_sequence(sequence, max_frames=max_frames)
-    except (SequenceError, FileNotFoundError, NotADirectoryError) as exc:
+    options = RunOptions(
+        preset=preset,
+        max_frames=max_frames,
+        backend=not no_backend,
+        sync_backend=sync_backend,
+        start_map=start_map,
+        localize_only=localize_only,
+    )
+    try:  # before anything is written: bad input leaves OUT as it was
+        opened = open_run(sequence, options)
+    except (
+        SequenceError,
+        FileNotFoundError,
+        NotADirectoryError,
+        MapFormatError,
+        ConfigError,
+    ) as exc:
         raise fail(str(exc)) from None
-    loaded = None
-    if start_map is not None:  # before anything is written: a bad map leaves OUT as it was
-        try:
-            loaded = load_slam_map(start_map, seq.camera)
-        except MapFormatError as exc:
-            raise fail(str(exc)) from None
-    name = preset or layout_preset(layout)
-    try:
-        config = PipelineConfig.preset(name)
-    except ConfigError as exc:
-        raise fail(str(exc)) from None
-    config = config.with_(parallel=not sync_backend)
-    if no_backend:
-        config = config.with_(use_backend=False)
-    if localize_only:
-        config = config.with_(localize_only=True)
     if out.exists() and not out.is_dir():
         raise fail(f"--out {out} exists and is not a folder")
-    # Results of an earlier run in OUT are removed first, so a failed run never leaves an old
-    # summary.json claiming to be complete.
-    for stale in OUTPUT_FILES:
-        (out / stale).unlink(missing_ok=True)
-    typer.echo(f"{sequence}: {layout} layout, {len(seq)} frames, preset {name}", err=True)
-    # What the map held before this run grows it.
-    start_record = None if loaded is None else loaded.record()
+    clear_outputs(out)
+    typer.echo(opened.describe(), err=True)
+    loaded = opened.start
     if loaded is not None:
         typer.echo(
             f"starting from map {loaded.path}: {len(loaded.slam_map)} keyframes, "
@@ -163,56 +153,24 @@ def run(
             err=True,
         )
     viewer = None
-    recorder = RunRecorder()
-    frames, subscribers = seq, (recorder,)
+    seq = opened.sequence
+    frames, subscribers = None, ()
     if view:
         from vslam.viewer import SlamViewer, ViewerConfig, tap_images
 
         viewer = SlamViewer(ViewerConfig(port=view_port), camera=seq.camera)
         viewer.set_ground_truth(seq.groundtruth)
-        frames, subscribers = tap_images(seq, viewer), (recorder, viewer.on_event)
+        frames, subscribers = tap_images(seq, viewer), (viewer.on_event,)
         typer.echo(f"viewer: {viewer.url}", err=True)
     try:
         try:
-            pipeline = (
-                Pipeline(seq.camera, config)
-                if loaded is None
-                else Pipeline(seq.camera, config, start_map=loaded.slam_map)
+            result, summary = execute_run(
+                opened, out, frames=frames, subscribers=subscribers, progress=progress
             )
-            for callback in subscribers:
-                pipeline.subscribe(callback)
-            result = pipeline.run(frames, progress=progress)
         except SequenceError as exc:
             raise fail(f"{exc} (no results written)") from None
-        extra = {
-            "sequence": str(sequence.resolve()),
-            "layout": layout,
-            "preset": name,
-            "backend": not no_backend,
-            "start_map": start_record,
-            "localize_only": localize_only,
-        }
-        try:
-            left_paths = getattr(seq, "left_paths", None)
-            image_names = (
-                [
-                    str(Path(left_paths[frame]).resolve().relative_to(sequence.resolve()))
-                    for frame in keyframe_frame_ids(result).tolist()
-                ]
-                if left_paths is not None
-                else None
-            )
-            summary = write_outputs(
-                result,
-                out,
-                groundtruth=seq.groundtruth,
-                extra=extra,
-                config=config,
-                image_names=image_names,
-                records=recorder,
-            )
-        except OSError as exc:
-            raise fail(f"cannot write results to {out}: {exc}") from None
+        except OutputWriteError as exc:
+            raise fail(str(exc)) from None
         typer.echo(_format_metrics(summary))
         typer.echo(f"wrote {out}/")
         if viewer is not None:
