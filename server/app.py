@@ -18,8 +18,8 @@ from server.api.errors import install_error_handlers
 from server.api.routes import health, jobs, sessions, viewers
 from server.db import JobStore
 from server.events import EventHub
-from server.jobs import JobManager
 from server.keys import Keyring, load_keyring
+from server.ray_jobs import make_job_manager
 from server.sessions import SessionManager
 from server.settings import Settings
 from server.uploads import remove_tree
@@ -48,7 +48,7 @@ def create_app(settings: Settings | None = None, keyring: Keyring | None = None)
         store = JobStore(settings.db_path)
         hub = EventHub()
         hub.bind(asyncio.get_running_loop())
-        manager = JobManager(settings, store, hub)
+        manager = make_job_manager(settings, store, hub)
         await asyncio.to_thread(manager.start)
         session_manager = SessionManager(settings)
         session_manager.start()

@@ -78,6 +78,11 @@ class _Slot:
     respawn_at: float = 0.0
     pid: int | None = None
     viewer: LiveViewer | None = None
+    # The Ray executor's (`server.ray_jobs`): the task's ObjectRef, whether it was
+    # force-canceled, and the node running it.
+    ref: Any = None
+    forced: bool = False
+    node: str | None = None
 
 
 def stop_process(proc: Any, wait_s: float, escalate_s: float) -> None:
@@ -116,17 +121,24 @@ class JobManager:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        self._recover()
+        for slot in self._slots:
+            self._spawn(slot)
+        self._start_dispatcher()
+        log.info("job manager started with %d worker process(es)", len(self._slots))
+
+    def _recover(self) -> None:
+        """At start-up: apply the restart policy to jobs left running, clean up after a crash."""
         recovered = self.store.recover(
             RESTARTED, self.settings.requeue_interrupted, self.settings.max_attempts
         )
         for job_id, state in recovered.items():
             log.warning("job %s was running when the server stopped: now %s", job_id, state)
         self._cleanup_stale()
-        for slot in self._slots:
-            self._spawn(slot)
+
+    def _start_dispatcher(self) -> None:
         self._thread = threading.Thread(target=self._run, name="vslam-dispatcher", daemon=True)
         self._thread.start()
-        log.info("job manager started with %d worker process(es)", len(self._slots))
 
     def _cleanup_stale(self) -> None:
         """Remove what a crash can leave: partial work folders, folders without a job record,
@@ -160,20 +172,8 @@ class JobManager:
             self._thread.join(timeout=10)
         with self._lock:
             busy = [s.process for s in self._slots if s.job_id is not None and s.process]
-            failed = []
+            failed = self._interrupt_running()
             for slot in self._slots:
-                if slot.job_id is not None:
-                    state = self.store.interrupt(
-                        slot.job_id,
-                        slot.attempt,
-                        STOPPED,
-                        self.settings.requeue_interrupted,
-                        self.settings.max_attempts,
-                    )
-                    log.warning("job %s interrupted by shutdown: now %s", slot.job_id, state)
-                    if state == db.FAILED:
-                        failed.append(slot.job_id)
-                    slot.job_id = None
                 if slot.conn is not None:
                     try:
                         slot.conn.send(("stop",))
@@ -203,6 +203,26 @@ class JobManager:
         except (BlockingIOError, OSError):
             pass
 
+    def _interrupt_running(self) -> list[str]:
+        """At a stop: write off every running job (re-queued or failed, by the restart policy);
+        returns the ids of those failed. The caller holds the lock."""
+        failed = []
+        for slot in self._slots:
+            if slot.job_id is None:
+                continue
+            state = self.store.interrupt(
+                slot.job_id,
+                slot.attempt,
+                STOPPED,
+                self.settings.requeue_interrupted,
+                self.settings.max_attempts,
+            )
+            log.warning("job %s interrupted by shutdown: now %s", slot.job_id, state)
+            if state == db.FAILED:
+                failed.append(slot.job_id)
+            slot.job_id = None
+        return failed
+
     # ------------------------------------------------------------------ API commands
     def workers_alive(self) -> int:
         with self._lock:
@@ -218,16 +238,21 @@ class JobManager:
             slot = self._slot_of(job_id)
             if slot is None:
                 return "not_active"
-            if slot.cancel_deadline is None and slot.conn is not None:
-                try:
-                    slot.conn.send(("cancel", job_id, slot.attempt))
-                except OSError:
-                    pass  # the worker is dying; _on_death settles the job
+            if slot.cancel_deadline is None:
+                self._request_cancel(slot)
                 slot.cancel_deadline = time.monotonic() + self.settings.cancel_grace_s
             self.store.request_cancel(job_id)
         self._publish_state(job_id)
         self.wake()
         return "requested"
+
+    def _request_cancel(self, slot: _Slot) -> None:
+        """Ask the worker running `slot`'s job to stop it (between frames)."""
+        if slot.conn is not None:
+            try:
+                slot.conn.send(("cancel", slot.job_id, slot.attempt))
+            except OSError:
+                pass  # the worker is dying; _on_death settles the job
 
     def abort(self, job_id: str) -> None:
         """Stop a job at once, whatever its state (before deleting it): kill its worker."""
@@ -327,11 +352,7 @@ class JobManager:
                     waitables.append(slot.process.sentinel)
         ready = wait(waitables, timeout=0.5)
         if self._wake_r in ready:
-            try:
-                while self._wake_r.recv(4096):
-                    pass
-            except (BlockingIOError, OSError):
-                pass
+            self._drain_wake()
         if self._stopping.is_set():
             return
         with self._lock:
@@ -358,6 +379,13 @@ class JobManager:
                     slot.process.kill()
                 self._flush_progress(slot)
             self._dispatch()
+
+    def _drain_wake(self) -> None:
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except (BlockingIOError, OSError):
+            pass
 
     def _drain(self, slot: _Slot) -> None:
         assert slot.conn is not None
@@ -433,6 +461,30 @@ class JobManager:
         if job is not None:
             self.hub.publish(job_id, {"type": "state", "job": job_out(job)})
 
+    def _task_for(self, job: dict[str, Any]) -> dict[str, Any]:
+        """What a worker needs to run `job` (see `server.workers.slam_job.run_slam_job`)."""
+        job_dir = self.job_dir(job["id"])
+        return {
+            "job_id": job["id"],
+            "attempt": job["attempt"],
+            "mode": job["mode"],
+            "frames_total": job["frames_total"],
+            "sequence": str(job_dir / job["sequence_path"]),
+            "extract_root": str(job_dir / "sequence"),
+            "work_dir": str(job_dir / f".work-{job['attempt']}"),
+            "results_dir": str(self.results_dir(job["id"])),
+            "options": job["options"],
+            "preset": job["preset"],
+            "layout": job["layout"],
+            "name": job["name"],
+            "start_map": (str(job_dir / START_MAP) if (job_dir / START_MAP).is_file() else None),
+            "live_viewer": (
+                {"host": self.settings.viewer_host}
+                if self.settings.live_viewer and job["mode"] == "slam"
+                else None
+            ),
+        }
+
     def _dispatch(self) -> None:
         for slot in self._slots:
             if not (slot.ready and slot.job_id is None and slot.conn is not None):
@@ -442,29 +494,7 @@ class JobManager:
             job = self.store.claim_next()
             if job is None:
                 return
-            job_dir = self.job_dir(job["id"])
-            task = {
-                "job_id": job["id"],
-                "attempt": job["attempt"],
-                "mode": job["mode"],
-                "frames_total": job["frames_total"],
-                "sequence": str(job_dir / job["sequence_path"]),
-                "extract_root": str(job_dir / "sequence"),
-                "work_dir": str(job_dir / f".work-{job['attempt']}"),
-                "results_dir": str(self.results_dir(job["id"])),
-                "options": job["options"],
-                "preset": job["preset"],
-                "layout": job["layout"],
-                "name": job["name"],
-                "start_map": (
-                    str(job_dir / START_MAP) if (job_dir / START_MAP).is_file() else None
-                ),
-                "live_viewer": (
-                    {"host": self.settings.viewer_host}
-                    if self.settings.live_viewer and job["mode"] == "slam"
-                    else None
-                ),
-            }
+            task = self._task_for(job)
             try:
                 slot.conn.send(("run", task))
             except OSError:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import ipaddress
 import os
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -87,6 +88,31 @@ class Settings(BaseSettings):
     max_jobs_per_worker: int = Field(
         50, ge=1, description="A worker process is recycled after this many jobs."
     )
+    # Where jobs run.
+    executor: Literal["local", "ray"] = Field(
+        "local",
+        description="local: the service's own worker processes; ray: every job is a task on "
+        "the Ray cluster at ray_address (`pip install 'vslam[ray]'`).",
+    )
+    ray_address: str = Field(
+        "auto", description="The Ray cluster to join: 'auto' (this node's) or the head's HOST:PORT."
+    )
+    ray_node_ip: str | None = Field(
+        None, description="This machine's Ray node IP, when Ray cannot tell it."
+    )
+    ray_num_cpus: float = Field(
+        1.0,
+        gt=0,
+        description="CPUs each job's Ray task declares (2 gives the parallel back end "
+        "its own core).",
+    )
+    ray_memory_mb: float = Field(2048.0, gt=0, description="Memory each job's Ray task declares.")
+    ray_max_jobs: int = Field(
+        0,
+        ge=0,
+        description="Jobs in flight on the cluster at once (0: the cluster's CPUs at start-up "
+        "over ray_num_cpus).",
+    )
     # Live sessions.
     max_sessions: int = Field(4, ge=0, description="Live sessions open at once (429 beyond).")
     session_queue_size: int = Field(
@@ -102,7 +128,7 @@ class Settings(BaseSettings):
     max_frame_mb: float = Field(32.0, gt=0, description="Largest WebSocket message (one pair).")
     log_level: str = Field("info")
 
-    @field_validator("api_token", "api_keys", "api_keys_file", mode="before")
+    @field_validator("api_token", "api_keys", "api_keys_file", "ray_node_ip", mode="before")
     @classmethod
     def _empty_is_none(cls, value: object) -> object:
         if value is None:

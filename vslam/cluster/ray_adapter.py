@@ -9,6 +9,7 @@ Ray is an optional extra (`pip install "vslam[ray]"`); nothing imports it until 
 from __future__ import annotations
 
 import logging
+import socket
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -49,6 +50,7 @@ def connect(address: str, node_ip: str | None = None) -> Any:
     ray = import_ray()
     if ray.is_initialized():
         return ray
+    _check_reachable(address)
     kwargs: dict[str, Any] = {
         "address": address,
         "namespace": NAMESPACE,
@@ -72,6 +74,30 @@ def connect(address: str, node_ip: str | None = None) -> Any:
         resources.get("CPU", 0.0),
     )
     return ray
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast when nothing listens at a HOST:PORT address (`ray.init` would retry for
+    minutes)."""
+    if address == "auto" or "://" in address:
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise RayUnavailable(f"Ray address {address!r} is not 'auto' or HOST:PORT")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise RayUnavailable(
+            f"no Ray cluster answers at {address}: {exc.strerror or exc} (start one with "
+            "`ray start --head`, or check VSLAM_RAY_ADDRESS)"
+        ) from None
+
+
+def current_node() -> tuple[str, str]:
+    """(IP, id) of the Ray node this process runs on."""
+    ray = import_ray()
+    return ray.util.get_node_ip_address(), ray.get_runtime_context().get_node_id()
 
 
 def shutdown() -> None:
@@ -102,6 +128,17 @@ def remote(fn: Callable[..., Any], num_cpus: float, memory_mb: float) -> Any:
     return ray.remote(
         num_cpus=num_cpus, memory=int(memory_mb * MiB), max_retries=0, retry_exceptions=False
     )(fn)
+
+
+def local_actor(cls: type, *args: Any) -> Any:
+    """An instance of `cls` as a Ray actor on this driver's node (when it has room), taking no
+    CPU: a mailbox next to the process that reads it."""
+    ray = import_ray()
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    node = ray.get_runtime_context().get_node_id()
+    strategy = NodeAffinitySchedulingStrategy(node_id=node, soft=True)
+    return ray.remote(num_cpus=0, scheduling_strategy=strategy)(cls).remote(*args)
 
 
 @dataclass(frozen=True)

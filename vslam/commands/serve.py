@@ -31,6 +31,17 @@ def register(app: typer.Typer) -> None:
         workers: Annotated[
             int | None, typer.Option(min=1, help="Job worker processes (default 2).")
         ] = None,
+        executor: Annotated[
+            str | None,
+            typer.Option(help="local | ray: where jobs run (default local, env VSLAM_EXECUTOR)."),
+        ] = None,
+        ray_address: Annotated[
+            str | None,
+            typer.Option(
+                help="With --executor ray: 'auto' or the Ray head's HOST:PORT (env "
+                "VSLAM_RAY_ADDRESS)."
+            ),
+        ] = None,
         insecure: Annotated[
             bool,
             typer.Option(
@@ -55,6 +66,8 @@ def register(app: typer.Typer) -> None:
                 "port": port,
                 "data_dir": data_dir,
                 "workers": workers,
+                "executor": executor,
+                "ray_address": ray_address,
                 "log_level": log_level,
             }.items()
             if v is not None
@@ -83,6 +96,13 @@ def register(app: typer.Typer) -> None:
             logging.getLogger("vslam.serve").warning(
                 "serving on %s WITHOUT authentication (--insecure)", settings.host
             )
+        if settings.executor == "ray":  # join the cluster now: a clear error, not a traceback
+            from vslam.cluster.ray_adapter import RayUnavailable, connect
+
+            try:
+                connect(settings.ray_address, settings.ray_node_ip)
+            except RayUnavailable as exc:
+                raise fail(str(exc)) from None
         import uvicorn
 
         from server.app import create_app

@@ -28,6 +28,7 @@ async def healthz(request: Request) -> dict[str, Any]:
         "status": "ok",
         "version": __version__,
         "workers_alive": ctx.jobs.workers_alive() if ctx else 0,
+        "executor": ctx.settings.executor if ctx else None,
     }
 
 
