@@ -1,20 +1,28 @@
-"""Service benchmark: job overhead and throughput vs `vslam run`, live-session latency.
+"""Service benchmark: job overhead and throughput vs `vslam run`, local executor vs Ray,
+live-session latency.
 
-Starts a real `vslam serve` (127.0.0.1, free port, temporary data folder) and measures, on the
-same sequence (kitti_seqA when ../shared/data is present, else the bundled synthetic sample):
+Starts a real `vslam serve` (127.0.0.1, free port, temporary data folder) once per executor
+(`--executors local,ray`; for ray, a real local Ray cluster of two nodes on loopback with as
+many CPUs in all as the local executor has workers) and measures, on the same sequence
+(kitti_seqA when ../shared/data is present, else the bundled synthetic sample):
 
 * `vslam run` wall time (a fresh process per run, like a job that pays its own start-up);
 * one job at a time: wall time from the start of the upload to `succeeded` (upload + full
   validation + queue + run + results), its parts, and the overhead ratio job / `vslam run`;
 * throughput: `--jobs` jobs submitted at once to `--workers` workers, jobs/min and frames/s,
   vs the same number of `vslam run`s one after the other;
-* a live session fed one pair at a time (send, wait for the pose): client round trip, the
-  server's latency and the pipeline's own time per frame (median, p95), then the same frames
-  sent as fast as possible (how many are dropped by backpressure).
+* small jobs (`--small-jobs` of the bundled sample's first `--small-frames` frames) submitted
+  at once: jobs/min, and the overhead per job: wall time from upload to `succeeded` minus the
+  job's own run time (one at a time, the first job apart: it may start a cold worker);
+* per figure, the ratio Ray / local measured in the same run;
+* (local executor only) a live session fed one pair at a time (send, wait for the pose):
+  client round trip, the server's latency and the pipeline's own time per frame (median,
+  p95), then the same frames sent as fast as possible (how many are dropped by backpressure).
 
 Prints `name = value unit` lines. Not a test: nothing here asserts timings.
 
     python benchmarks/service.py [--repeats 3] [--workers 2] [--jobs 4] [--sequence DIR]
+        [--executors local,ray] [--small-jobs 8] [--small-frames 10]
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import httpx
@@ -34,6 +43,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
+from ray_helpers import LocalRayCluster  # noqa: E402
 from service_helpers import ServiceProcess, zip_folder  # noqa: E402
 from websockets.sync.client import connect  # noqa: E402
 
@@ -45,7 +55,12 @@ KITTI_SEQ = ROOT.parent / "shared" / "data" / "kitti_seqA"
 SAMPLE = ROOT / "sample_sequences" / "synthetic_circle"
 
 
+FIGURES: dict[str, float] = {}
+
+
 def report(name: str, value: float | int | str, unit: str = "") -> None:
+    if isinstance(value, (int, float)):
+        FIGURES[name] = float(value)
     if isinstance(value, float):
         text = f"{value:.4g}"
     else:
@@ -77,25 +92,31 @@ def wait_done(client: httpx.Client, job_id: str, timeout: float = 600) -> dict:
     raise TimeoutError(job_id)
 
 
-def submit(client: httpx.Client, data: bytes, preset: str) -> str:
+def submit(client: httpx.Client, data: bytes, preset: str, **options: object) -> str:
     r = client.post(
         "/v1/jobs",
         files={"file": ("seq.zip", data, "application/zip")},
-        data={"options": json.dumps({"preset": preset})},
+        data={"options": json.dumps({"preset": preset, **options})},
     )
     r.raise_for_status()
     return r.json()["id"]
 
 
-def bench_jobs(svc: ServiceProcess, seq_dir: Path, preset: str, n_frames: int, args) -> None:
-    data = zip_folder(seq_dir)
-    report("upload_size", len(data) / 2**20, "MiB")
+def bench_baseline(seq_dir: Path, preset: str, n_frames: int, repeats: int) -> float:
+    """Median wall time of `vslam run` (a fresh process each) on the sequence."""
     with tempfile.TemporaryDirectory() as tmp:
-        runs = [vslam_run(seq_dir, Path(tmp) / f"run{i}", preset) for i in range(args.repeats)]
+        runs = [vslam_run(seq_dir, Path(tmp) / f"run{i}", preset) for i in range(repeats)]
     run_s = statistics.median(runs)
     report("vslam_run_wall_s", run_s, "s")
     report("vslam_run_fps", n_frames / run_s, "frames/s")
+    return run_s
 
+
+def bench_jobs(
+    svc: ServiceProcess, seq_dir: Path, preset: str, n_frames: int, run_s: float, args, tag: str
+) -> None:
+    data = zip_folder(seq_dir)
+    report(f"{tag}.upload_size", len(data) / 2**20, "MiB")
     with svc.client(trust_env=False) as client:
         walls, posts, runs_s, queued_s = [], [], [], []
         for _ in range(args.repeats):
@@ -107,24 +128,53 @@ def bench_jobs(svc: ServiceProcess, seq_dir: Path, preset: str, n_frames: int, a
             runs_s.append(job["timing"]["run_s"])
             queued_s.append(job["timing"]["queued_s"])
         wall = statistics.median(walls)
-        report("job_wall_s", wall, "s")
-        report("job_upload_and_validate_s", statistics.median(posts), "s")
-        report("job_queue_wait_s", statistics.median(queued_s), "s")
-        report("job_run_s", statistics.median(runs_s), "s")
-        report("job_fps", n_frames / wall, "frames/s")
-        report("job_overhead_ratio", wall / run_s, "x (job wall / vslam run wall)")
+        report(f"{tag}.job_wall_s", wall, "s")
+        report(f"{tag}.job_upload_and_validate_s", statistics.median(posts), "s")
+        report(f"{tag}.job_queue_wait_s", statistics.median(queued_s), "s")
+        report(f"{tag}.job_run_s", statistics.median(runs_s), "s")
+        report(f"{tag}.job_fps", n_frames / wall, "frames/s")
+        report(f"{tag}.job_overhead_ratio", wall / run_s, "x (job wall / vslam run wall)")
 
         t0 = time.perf_counter()
         ids = [submit(client, data, preset) for _ in range(args.jobs)]
         for job_id in ids:
             wait_done(client, job_id)
         batch = time.perf_counter() - t0
-        report("throughput_jobs", args.jobs)
-        report("throughput_workers", args.workers)
-        report("throughput_wall_s", batch, "s")
-        report("throughput_jobs_per_min", 60 * args.jobs / batch, "jobs/min")
-        report("throughput_fps", args.jobs * n_frames / batch, "frames/s")
-        report("throughput_vs_sequential_vslam_run", args.jobs * run_s / batch, "x")
+        report(f"{tag}.throughput_jobs", args.jobs)
+        report(f"{tag}.throughput_wall_s", batch, "s")
+        report(f"{tag}.throughput_jobs_per_min", 60 * args.jobs / batch, "jobs/min")
+        report(f"{tag}.throughput_fps", args.jobs * n_frames / batch, "frames/s")
+        report(f"{tag}.throughput_vs_sequential_vslam_run", args.jobs * run_s / batch, "x")
+        for job_id in ids:
+            client.delete(f"/v1/jobs/{job_id}")
+
+
+def bench_small_jobs(svc: ServiceProcess, args, tag: str) -> None:
+    """Overhead per job and throughput of many small jobs (the sample's first frames)."""
+    data = zip_folder(SAMPLE)
+    options = {"max_frames": args.small_frames}
+    preset = layout_preset(detect_layout(SAMPLE))
+    with svc.client(trust_env=False) as client:
+        overheads, runs = [], []
+        for i in range(args.repeats + 1):
+            t0 = time.perf_counter()
+            job = wait_done(client, submit(client, data, preset, **options))
+            wall = time.perf_counter() - t0
+            if i == 0:
+                report(f"{tag}.small_job_first_wall_s", wall, "s (may start a cold worker)")
+                continue
+            runs.append(job["timing"]["run_s"])
+            overheads.append(wall - job["timing"]["run_s"])
+        report(f"{tag}.small_job_run_s", statistics.median(runs), "s")
+        report(f"{tag}.small_job_overhead_s", statistics.median(overheads), "s (wall - run)")
+        t0 = time.perf_counter()
+        ids = [submit(client, data, preset, **options) for _ in range(args.small_jobs)]
+        for job_id in ids:
+            wait_done(client, job_id)
+        wall = time.perf_counter() - t0
+        report(f"{tag}.small_jobs", args.small_jobs)
+        report(f"{tag}.small_jobs_wall_s", wall, "s")
+        report(f"{tag}.small_jobs_per_min", 60 * args.small_jobs / wall, "jobs/min")
         for job_id in ids:
             client.delete(f"/v1/jobs/{job_id}")
 
@@ -203,6 +253,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--jobs", type=int, default=4)
     parser.add_argument("--sequence", type=Path, default=None)
+    parser.add_argument("--executors", default="local,ray", help="comma-separated: local, ray")
+    parser.add_argument("--small-jobs", type=int, default=8)
+    parser.add_argument("--small-frames", type=int, default=10)
+    parser.add_argument("--no-session", action="store_true", help="skip the live session")
     args = parser.parse_args()
     seq_dir = args.sequence or (KITTI_SEQ if KITTI_SEQ.exists() else SAMPLE)
     layout = detect_layout(seq_dir)
@@ -211,16 +265,47 @@ def main() -> None:
     print(f"# sequence {seq_dir} ({layout}, {n_frames} frames, preset {preset})", flush=True)
     report("sequence", seq_dir.name)
     report("frames", n_frames)
-    with tempfile.TemporaryDirectory(prefix="vslam-bench-") as tmp:
-        svc = ServiceProcess(Path(tmp) / "data", workers=args.workers)
-        t0 = time.perf_counter()
-        svc.start()
-        report("server_startup_s", time.perf_counter() - t0, "s (until /healthz, workers up)")
-        try:
-            bench_jobs(svc, seq_dir, preset, n_frames, args)
-            bench_session(svc, seq_dir, preset)
-        finally:
-            svc.stop()
+    report("workers", args.workers, "jobs at once (local workers; Ray CPUs in all)")
+    run_s = bench_baseline(seq_dir, preset, n_frames, args.repeats)
+    executors = [e.strip() for e in args.executors.split(",") if e.strip()]
+    for tag in executors:
+        with tempfile.TemporaryDirectory(prefix="vslam-bench-") as tmp, ExitStack() as stack:
+            env: dict[str, str] = {}
+            if tag == "ray":
+                # Two nodes with the local executor's CPUs between them; 1 CPU per job.
+                head = max(1, args.workers // 2)
+                cluster = LocalRayCluster(head_cpus=head, worker_cpus=args.workers - head)
+                t0 = time.perf_counter()
+                stack.enter_context(cluster)
+                report("ray.cluster_startup_s", time.perf_counter() - t0, "s (2 nodes)")
+                env = {
+                    **cluster.env,
+                    "VSLAM_EXECUTOR": "ray",
+                    "VSLAM_RAY_NUM_CPUS": "1",
+                    "VSLAM_RAY_MAX_JOBS": str(args.workers),
+                }
+            svc = ServiceProcess(Path(tmp) / "data", workers=args.workers, env=env)
+            t0 = time.perf_counter()
+            svc.start(timeout=180)
+            report(f"{tag}.server_startup_s", time.perf_counter() - t0, "s (until /healthz)")
+            try:
+                bench_jobs(svc, seq_dir, preset, n_frames, run_s, args, tag)
+                bench_small_jobs(svc, args, tag)
+                if tag == "local" and not args.no_session:
+                    bench_session(svc, seq_dir, preset)
+            finally:
+                svc.stop()
+    if {"local", "ray"} <= set(executors):
+        for name in (
+            "job_wall_s",
+            "small_job_overhead_s",
+            "small_jobs_per_min",
+            "throughput_jobs_per_min",
+        ):
+            ratio = FIGURES[f"ray.{name}"] / FIGURES[f"local.{name}"]
+            report(f"ray_vs_local.{name}", ratio, "x")
+        extra = FIGURES["ray.small_job_overhead_s"] - FIGURES["local.small_job_overhead_s"]
+        report("ray_minus_local.small_job_overhead_s", extra, "s per job")
 
 
 if __name__ == "__main__":

@@ -82,7 +82,7 @@ class _Slot:
     # force-canceled, and the node running it.
     ref: Any = None
     forced: bool = False
-    node: str | None = None
+    placement: dict[str, Any] | None = None
 
 
 def stop_process(proc: Any, wait_s: float, escalate_s: float) -> None:
@@ -275,6 +275,10 @@ class JobManager:
         with self._lock:
             slot = self._slot_of(job_id)
             return None if slot is None else slot.viewer
+
+    def placement(self, job_id: str) -> dict[str, Any] | None:
+        """The `placement` event of a running job (where it runs), when its executor sends one."""
+        return None
 
     def _slot_of(self, job_id: str) -> _Slot | None:
         return next((s for s in self._slots if s.job_id == job_id), None)

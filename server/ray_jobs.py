@@ -40,6 +40,8 @@ log = logging.getLogger(__name__)
 NO_LIVE_VIEWER = "jobs on the Ray executor run without a live viewer (the results' viewer works)"
 #: How long the dispatcher waits for the relay or a finished task's outcome.
 RAY_CALL_TIMEOUT_S = 60.0
+#: How often the slots follow the cluster's CPUs (`ray_max_jobs` 0).
+RESIZE_INTERVAL_S = 5.0
 
 
 class RayJobManager(JobManager):
@@ -51,6 +53,7 @@ class RayJobManager(JobManager):
         self._ray: Any = None
         self._relay: Any = None
         self._remote: Any = None
+        self._resized_at = 0.0
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -65,8 +68,8 @@ class RayJobManager(JobManager):
             run_ray_job, self.settings.ray_num_cpus, self.settings.ray_memory_mb
         )
         cpus = ray_adapter.cluster_cpus()
-        slots = self.settings.ray_max_jobs or max(1, int(cpus // self.settings.ray_num_cpus))
-        self._slots = [_Slot(i, ready=True) for i in range(slots)]
+        self._resize()
+        slots = len(self._slots)
         self._recover()
         self._start_dispatcher()
         log.info(
@@ -100,6 +103,21 @@ class RayJobManager(JobManager):
         self._wake_w.close()
         log.info("job manager stopped")
 
+    def _resize(self) -> None:
+        """Slots for `ray_max_jobs` jobs, or (0) for as many as the cluster's CPUs hold now:
+        nodes that join (or leave) change it; busy slots are never dropped."""
+        from vslam.cluster import ray_adapter
+
+        self._resized_at = time.monotonic()
+        want = self.settings.ray_max_jobs
+        if not want:
+            want = max(1, int(ray_adapter.cluster_cpus() // self.settings.ray_num_cpus))
+        with self._lock:
+            while len(self._slots) < want:
+                self._slots.append(_Slot(len(self._slots), ready=True))
+            while len(self._slots) > want and self._slots[-1].job_id is None:
+                self._slots.pop()
+
     def workers_alive(self) -> int:
         """Jobs that can run at once (0 once the cluster is left)."""
         return len(self._slots) if self._ray is not None and self._ray.is_initialized() else 0
@@ -108,6 +126,11 @@ class RayJobManager(JobManager):
     def _request_cancel(self, slot: _Slot) -> None:
         if slot.ref is not None:
             self._cancel(slot.ref, force=False)
+
+    def placement(self, job_id: str) -> dict[str, Any] | None:
+        with self._lock:
+            slot = self._slot_of(job_id)
+            return None if slot is None else slot.placement
 
     def abort(self, job_id: str) -> None:
         """Stop a job at once (before deleting it): force-cancel its task; nothing of it is
@@ -134,6 +157,8 @@ class RayJobManager(JobManager):
             self._drain_wake()
         if self._stopping.is_set():
             return
+        if time.monotonic() - self._resized_at > RESIZE_INTERVAL_S:
+            self._resize()
         with self._lock:
             refs = {s.ref: s for s in self._slots if s.ref is not None}
         done: list[Any] = []
@@ -173,16 +198,16 @@ class RayJobManager(JobManager):
             return  # stale (the job was written off)
         if message[0] == "placement":
             _, _, _, node_ip, node_id, pid = message
-            slot.node, slot.pid = str(node_id), int(pid)
             log.info("job %s runs on Ray node %s %s (pid %d)", job_id, node_ip, node_id, pid)
-            event = {
+            slot.pid = int(pid)
+            slot.placement = {
                 "type": "placement",
                 "executor": "ray",
-                "node_ip": node_ip,
-                "node_id": node_id,
-                "pid": pid,
+                "node_ip": str(node_ip),
+                "node_id": str(node_id),
+                "pid": int(pid),
             }
-            self.hub.publish(job_id, event)
+            self.hub.publish(job_id, slot.placement)
             return
         self._handle(slot, message)
 
@@ -238,7 +263,7 @@ class RayJobManager(JobManager):
     def _free(self, slot: _Slot) -> None:
         slot.job_id, slot.ref, slot.cancel_deadline, slot.pending = None, None, None, {}
         slot.aborting = slot.forced = False
-        slot.viewer, slot.node, slot.pid = None, None, None
+        slot.viewer, slot.placement, slot.pid = None, None, None
 
     def _publish_results(self, job_id: str, attempt: int, data: bytes) -> str | None:
         """Unpack a task's results.zip into the job's results folder (one rename, as a local

@@ -110,8 +110,8 @@ class Settings(BaseSettings):
     ray_max_jobs: int = Field(
         0,
         ge=0,
-        description="Jobs in flight on the cluster at once (0: the cluster's CPUs at start-up "
-        "over ray_num_cpus).",
+        description="Jobs in flight on the cluster at once (0: the cluster's CPUs over "
+        "ray_num_cpus, following nodes that join or leave).",
     )
     # Live sessions.
     max_sessions: int = Field(4, ge=0, description="Live sessions open at once (429 beyond).")

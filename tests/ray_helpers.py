@@ -98,11 +98,11 @@ class LocalRayCluster:
                 f"--temp-dir={self.temp_dir}",
             ]
         )
-        wait_for(lambda: self._nodes_alive() >= 1, timeout, "the Ray head node", interval=0.5)
+        wait_for(lambda: self.nodes_alive() >= 1, timeout, "the Ray head node", interval=0.5)
         for _ in range(self.worker_count):
             self.add_worker()
         wait_for(
-            lambda: self._nodes_alive() >= 1 + self.worker_count,
+            lambda: self.nodes_alive() >= 1 + self.worker_count,
             timeout,
             "the Ray worker node(s)",
             interval=0.5,
@@ -120,13 +120,12 @@ class LocalRayCluster:
         self.workers.append(proc)
         return proc
 
-    def _nodes_alive(self) -> int:
-        """Live nodes, as `ray list nodes` would say (here from the GCS via a short driver)."""
-        if self.head is not None and self.head.poll() is not None:
-            raise AssertionError(f"the Ray head exited with {self.head.returncode}:\n{self.log()}")
+    def query(self, expression: str) -> str | None:
+        """`print(expression)` in a short driver of this cluster (`ray` imported); its last
+        line of output, or None when it failed or timed out."""
         code = (
             f"import ray; ray.init(address={self.address!r}, _node_ip_address={NODE_IP!r}, "
-            "logging_level='error'); print(sum(1 for n in ray.nodes() if n['Alive']))"
+            f"logging_level='error'); print({expression})"
         )
         try:
             out = subprocess.run(
@@ -137,11 +136,24 @@ class LocalRayCluster:
                 timeout=60,
             )
         except subprocess.TimeoutExpired:
-            return 0
-        try:
-            return int(out.stdout.strip().splitlines()[-1])
-        except (ValueError, IndexError):
-            return 0
+            return None
+        lines = out.stdout.strip().splitlines()
+        return lines[-1] if out.returncode == 0 and lines else None
+
+    def nodes_alive(self) -> int:
+        """Live nodes, as the GCS says."""
+        if self.head is not None and self.head.poll() is not None:
+            raise AssertionError(f"the Ray head exited with {self.head.returncode}:\n{self.log()}")
+        count = self.query("sum(1 for n in ray.nodes() if n['Alive'])")
+        return int(count) if count is not None else 0
+
+    def head_node_id(self) -> str:
+        node = self.query(
+            "[n['NodeID'] for n in ray.nodes() "
+            "if n['Alive'] and n['Resources'].get('node:__internal_head__')][0]"
+        )
+        assert node, "no live head node"
+        return node
 
     def log(self) -> str:
         try:

@@ -114,8 +114,9 @@ def test_a_job_on_ray_gives_the_local_executors_results_and_events(
     for kind in ("pose", "keyframe", "map", "progress"):
         assert kinds[kind] == local_kinds[kind] > 0, (kind, kinds, local_kinds)
     placement = [e for e in ray_events if e["type"] == "placement"]
-    assert len(placement) == 1 and placement[0]["executor"] == "ray"
-    assert placement[0]["node_ip"] == "127.0.0.2" and placement[0]["pid"] > 0
+    assert placement and all(p == placement[0] for p in placement), placement  # may come twice
+    assert placement[0]["executor"] == "ray" and placement[0]["node_ip"] == "127.0.0.2"
+    assert placement[0]["pid"] > 0
     assert ray_events[-1]["type"] == "state" and ray_events[-1]["job"]["state"] == "succeeded"
 
 
@@ -171,6 +172,36 @@ def test_cancel_stops_a_running_ray_task_and_a_queued_job(
         assert wait_state(client, again, TERMINAL, timeout=30)["state"] == "canceled"
 
 
+def test_a_lost_node_re_queues_its_job_which_then_succeeds_on_the_other(
+    cluster: LocalRayCluster, ray_service: ServiceProcess, long_zip: bytes
+) -> None:
+    """The worker node is killed (its `ray start` process group, raylet and workers) while it
+    runs a job: the job is re-queued (attempt 2) and succeeds on the head; the node is then
+    started again for the tests after this one."""
+    with ray_service.client(trust_env=False) as client:
+        ids = [submit_long(client, long_zip).json()["id"] for _ in range(RAY_JOBS)]
+        placements: dict[str, dict] = {}
+        for job_id in ids:
+            with ws_connect(f"{ray_service.ws_url}/v1/jobs/{job_id}/events") as ws:
+                for event in ws_messages(ws, timeout=120):
+                    if event["type"] == "placement":
+                        placements[job_id] = event
+                        break
+            wait_running(client, job_id)
+        head_node = cluster.head_node_id()
+        on_worker = [j for j, p in placements.items() if p["node_id"] != head_node]
+        assert len(on_worker) == 1, placements  # one job per node: 1 CPU each
+        os.killpg(cluster.workers[0].pid, signal.SIGKILL)
+        cluster.workers[0].wait(timeout=30)
+        jobs = {j: wait_state(client, j, TERMINAL, timeout=240) for j in ids}
+        for job in jobs.values():
+            assert job["state"] == "succeeded", job
+        assert jobs[on_worker[0]]["attempt"] == 2, jobs[on_worker[0]]
+    cluster.workers.pop(0)
+    cluster.add_worker()
+    wait_for(lambda: cluster.nodes_alive() == 2, 120, "the worker node to rejoin", interval=1)
+
+
 def test_serve_with_an_unreachable_cluster_exits_with_a_clear_error(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("VSLAM_", "RAY_"))}
     env.update(VSLAM_EXECUTOR="ray", VSLAM_RAY_ADDRESS=f"127.0.0.2:{free_port()}")
@@ -190,3 +221,28 @@ def test_without_ray_installed_the_executor_says_what_to_install(
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
     with pytest.raises(ray_adapter.RayUnavailable, match=r"pip install 'vslam\[ray\]'"):
         ray_adapter.connect("auto")
+
+
+def test_the_compose_file_runs_the_api_beside_a_ray_head_and_workers() -> None:
+    import yaml
+
+    from server.settings import Settings
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "docker" / "compose.yaml").read_text()
+    services = yaml.safe_load(text)["services"]
+    assert {"ray-head", "ray-worker", "vslam"} <= set(services)
+    head = " ".join(services["ray-head"]["command"])
+    assert "ray start --head --block --port=6379" in head
+    assert "--address=ray-head:6379" in services["ray-worker"]["command"]
+    api = services["vslam"]
+    assert "ray start --address=ray-head:6379 --num-cpus=0" in " ".join(api["command"])
+    fields = set(Settings.model_fields)
+    for name in api["environment"]:
+        if name.startswith("VSLAM_") and name != "VSLAM_PUBLISH":
+            assert name.removeprefix("VSLAM_").lower() in fields, name
+    for service in ("ray-head", "ray-worker", "vslam"):
+        environment = services[service]["environment"]
+        assert environment["RAY_AUTH_MODE"] == "token", service
+        assert environment["RAY_AUTH_TOKEN"].startswith("${RAY_AUTH_TOKEN:?"), service
+    assert services["vslam"]["environment"]["VSLAM_EXECUTOR"].startswith("${VSLAM_EXECUTOR:-ray")

@@ -517,6 +517,9 @@ async def job_events(websocket: WebSocket, job_id: str) -> None:
         if job["state"] in db.TERMINAL:
             await websocket.close(1000)
             return
+        placement = ctx.jobs.placement(job_id)  # a late subscriber learns where it runs too
+        if placement is not None:
+            await websocket.send_json(placement)
         watcher = asyncio.create_task(_until_disconnect(websocket))
         while True:
             getter = asyncio.ensure_future(sub.queue.get())
