@@ -221,8 +221,9 @@ class RayJobManager(JobManager):
             out = self._ray.get(ref, timeout=RAY_CALL_TIMEOUT_S)
         except Exception as exc:
             failure = ray_adapter.task_failure(exc)
-            if failure is None:
-                raise
+            if failure is None:  # not Ray's: a bug of ours, failed loudly, the slot freed
+                log.exception("job %s: reading its Ray task's outcome failed", job_id)
+                failure = ray_adapter.TaskFailure("error", f"{type(exc).__name__}: {exc}")
             self._on_task_failure(slot, failure)
             return
         if slot.aborting or job_id is None:
