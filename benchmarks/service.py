@@ -248,6 +248,56 @@ def bench_session(svc: ServiceProcess, seq_dir: Path, preset: str) -> None:
                 report("session_burst_wall_s", burst_s, "s")
 
 
+def bench_api_node(seq_dir: Path, ray_cluster: LocalRayCluster | None) -> None:
+    """What the API node does for every job, alone: pack its inputs for the object store, write
+    progress to SQLite (synchronous=FULL, as the service), and carry events through the relay
+    actor (with a cluster)."""
+    from server.db import JobStore
+    from vslam.cluster.archive import pack_folder
+
+    t0 = time.perf_counter()
+    size = len(pack_folder(seq_dir))
+    pack_s = time.perf_counter() - t0
+    report("api.pack_inputs_mib_per_s", size / 2**20 / pack_s, "MiB/s (one thread)")
+    with tempfile.TemporaryDirectory() as tmp:
+        store = JobStore(Path(tmp) / "vslam.db")
+        fields = dict(layout="folder", preset="kitti", options={}, sequence_path="s")
+        store.create(
+            "j",
+            name="j.zip",
+            frames_total=1,
+            input_bytes=1,
+            input_files=1,
+            ignored_files=0,
+            **fields,
+        )
+        store.claim_next()
+        n = 300
+        t0 = time.perf_counter()
+        for i in range(n):
+            store.update_progress("j", 1, frames_done=i)
+        report("api.sqlite_progress_writes_per_s", n / (time.perf_counter() - t0), "commits/s")
+        store.close()
+    if ray_cluster is None:
+        return
+    from server.workers.ray_task import EventRelay
+    from vslam.cluster import ray_adapter
+
+    ray = ray_adapter.connect(ray_cluster.address, "127.0.0.2")
+    relay = ray_adapter.local_actor(EventRelay)
+    event = {"type": "pose", "index": 1, "world_from_cam": np.eye(4).tolist(), "fps": 30.0}
+    batch = [("event", "j", 1, event)] * 100
+    ray.get(relay.drain.remote())
+    t0 = time.perf_counter()
+    rounds = 50
+    for _ in range(rounds):
+        relay.push.remote(batch)
+        ray.get(relay.drain.remote())
+    rate = rounds * len(batch) / (time.perf_counter() - t0)
+    report("api.relay_events_per_s", rate, "events/s (batches of 100, pushed and drained)")
+    ray_adapter.shutdown()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
@@ -279,6 +329,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 stack.enter_context(cluster)
                 report("ray.cluster_startup_s", time.perf_counter() - t0, "s (2 nodes)")
+                bench_api_node(seq_dir, cluster)
                 env = {
                     **cluster.env,
                     "VSLAM_EXECUTOR": "ray",

@@ -203,3 +203,19 @@ def ray_worker_pids() -> list[int]:
         if args.startswith("ray::run_") and pid_alive(int(entry.name)):
             pids.append(int(entry.name))
     return pids
+
+
+def run_stubborn_job(
+    task: dict, inputs: bytes, start_map: bytes | None, relay: object, log_level: str = "info"
+) -> dict:
+    """A stand-in for `server.workers.ray_task.run_ray_job` that ignores `ray.cancel`'s
+    KeyboardInterrupt, as a job inside one long C++ call does: it reports where it runs, then
+    sleeps for two minutes."""
+    from vslam.cluster.ray_adapter import current_node
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    node_ip, node_id = current_node()
+    message = ("placement", task["job_id"], task["attempt"], node_ip, node_id, os.getpid())
+    relay.push.remote([message])  # type: ignore[attr-defined]
+    time.sleep(120)
+    return {"state": "succeeded", "error": None, "fields": {}, "results": None}

@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,6 +27,7 @@ from tests.service_helpers import (
     free_port,
     get_job,
     long_zip_fixture,  # noqa: F401
+    pid_alive,
     submit,
     submit_long,
     synthetic_dir_fixture,  # noqa: F401
@@ -246,3 +248,56 @@ def test_the_compose_file_runs_the_api_beside_a_ray_head_and_workers() -> None:
         assert environment["RAY_AUTH_MODE"] == "token", service
         assert environment["RAY_AUTH_TOKEN"].startswith("${RAY_AUTH_TOKEN:?"), service
     assert services["vslam"]["environment"]["VSLAM_EXECUTOR"].startswith("${VSLAM_EXECUTOR:-ray")
+
+
+def test_a_task_that_ignores_cancel_is_forced_after_the_grace_period(
+    cluster: LocalRayCluster, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The Ray job manager in this process, its job a task that ignores `ray.cancel`'s
+    interrupt: `ray.cancel(force=True)` kills it once `cancel_grace_s` has passed."""
+    from server.db import JobStore
+    from server.events import EventHub
+    from server.ray_jobs import RayJobManager
+    from server.settings import Settings
+    from tests.ray_helpers import run_stubborn_job
+    from vslam.cluster import ray_adapter
+
+    for name, value in cluster.env.items():
+        monkeypatch.setenv(name, value)
+    settings = Settings(
+        data_dir=tmp_path / "data", executor="ray", cancel_grace_s=1.0, ray_max_jobs=1
+    )
+    settings.jobs_dir.mkdir(parents=True)
+    store = JobStore(settings.db_path)
+    manager = RayJobManager(settings, store, EventHub())
+    manager.start()
+    try:
+        manager._remote = ray_adapter.remote(run_stubborn_job, 1, 100)
+        folder = settings.jobs_dir / "stubborn" / "sequence" / "seq"
+        folder.mkdir(parents=True)
+        (folder / "times.txt").write_text("0.0\n")
+        store.create(
+            "stubborn",
+            name="s.zip",
+            layout="folder",
+            preset="synthetic",
+            options={},
+            sequence_path="sequence/seq",
+            frames_total=1,
+            input_bytes=4,
+            input_files=1,
+            ignored_files=0,
+        )
+        manager.wake()
+        placement = wait_for(lambda: manager.placement("stubborn"), 60, "the task to start")
+        pid = placement["pid"]
+        t0 = time.monotonic()
+        assert manager.cancel("stubborn") == "requested"
+        wait_for(lambda: store.get("stubborn")["state"] == "canceled", 30, "the cancel")
+        waited = time.monotonic() - t0
+        assert waited >= settings.cancel_grace_s, waited  # the interrupt alone did not stop it
+        wait_for(lambda: not pid_alive(pid), 10, "the stubborn worker process to be killed")
+        assert manager.placement("stubborn") is None  # its slot is free
+    finally:
+        manager.stop()
+        store.close()
