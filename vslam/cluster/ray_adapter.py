@@ -9,6 +9,7 @@ Ray is an optional extra (`pip install "vslam[ray]"`); nothing imports it until 
 from __future__ import annotations
 
 import logging
+import os
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -118,6 +119,22 @@ def cluster_cpus() -> float:
 def alive_nodes() -> int:
     """Live nodes of the connected cluster."""
     return sum(1 for node in import_ray().nodes() if node.get("Alive"))
+
+
+def largest_node() -> tuple[float, float]:
+    """(CPUs, memory in MiB) of the biggest live node of the connected cluster: a task that
+    declares more than that can never be scheduled."""
+    nodes = [n.get("Resources", {}) for n in import_ray().nodes() if n.get("Alive")]
+    return (
+        max((float(r.get("CPU", 0.0)) for r in nodes), default=0.0),
+        max((float(r.get("memory", 0.0)) / MiB for r in nodes), default=0.0),
+    )
+
+
+def task_location() -> str:
+    """Where the calling Ray task runs: "ray node ID8 (IP) pid N" (call it inside a task)."""
+    ip, node_id = current_node()
+    return f"ray node {node_id[:8]} ({ip}) pid {os.getpid()}"
 
 
 def remote(fn: Callable[..., Any], num_cpus: float, memory_mb: float) -> Any:
