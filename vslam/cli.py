@@ -410,7 +410,7 @@ def demo(
     )
 
 
-# Commands that live in their own modules (service, viewer, exports, SfM): each module defines
+# Commands that live in their own modules (service, viewer, exports, SfM, batch): each defines
 # `register(app: typer.Typer) -> None`. A module that is not installed is skipped.
 COMMAND_MODULES = (
     "vslam.commands.serve",
@@ -419,6 +419,7 @@ COMMAND_MODULES = (
     "vslam.commands.export",
     "vslam.commands.sfm",
     "vslam.commands.variant",
+    "vslam.commands.batch",
 )
 
 

@@ -1,0 +1,309 @@
+"""Tests of `vslam batch` (vslam.commands.batch, vslam.cluster.batch): many rendered sequences
+on a real local process pool and on a real two-node local Ray cluster on loopback, real GTSAM.
+
+The local runs go through typer's CliRunner in this process (the pool's workers are real
+spawned processes); the Ray runs are `python -m vslam.cli batch` subprocesses, drivers of the
+cluster with its token. Ray must be importable here: these tests fail, never skip, without it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tests.ray_helpers import LocalRayCluster, ray_worker_pids
+from tests.service_helpers import RENDER, free_port, ping_pong_sequence, wait_for
+from vslam.cli import app
+from vslam.cluster.batch import COLUMNS
+from vslam.io import read_tum
+from vslam.outputs import OUTPUT_FILES
+from vslam.synthetic.render import write_sequence
+
+runner = CliRunner()
+#: Bad frame of the corrupt sequence: opens fine, fails mid-run.
+BAD_IMAGE = Path("left") / "000012.png"
+
+
+def invoke(*args: str | Path):
+    """`vslam ARGS...` in-process; exceptions other than SystemExit propagate."""
+    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def cli(*args: str | Path, env: dict[str, str] | None = None, timeout: float = 240):
+    """`python -m vslam.cli ARGS...` in a subprocess with `env` added to this environment."""
+    return subprocess.run(
+        [sys.executable, "-m", "vslam.cli", *(str(a) for a in args)],
+        env={**os.environ, **(env or {})},
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def poses(folder: Path) -> np.ndarray:
+    return read_tum(folder / "trajectory_tum.txt").poses
+
+
+def table(out: Path) -> tuple[list[dict], dict]:
+    """(summary.csv rows, summary.json document) of a batch folder; same columns, same rows."""
+    with (out / "summary.csv").open(newline="") as f:
+        reader = csv.DictReader(f)
+        assert tuple(reader.fieldnames or ()) == COLUMNS
+        rows = list(reader)
+    document = json.loads((out / "summary.json").read_text())
+    assert document["columns"] == list(COLUMNS)
+    assert [r["name"] for r in rows] == [r["name"] for r in document["rows"]]
+    for row, full in zip(rows, document["rows"], strict=True):
+        assert set(full) == set(COLUMNS)
+        assert row["status"] == full["status"] and row["ran_on"] == (full["ran_on"] or "")
+    return rows, document
+
+
+# ----------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def seqs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Two rendered 30-frame arcs ("a", "b", exact ground truth), a folder that is no sequence
+    and a copy of "a" with a garbage image mid-sequence ("corrupt")."""
+    root = tmp_path_factory.mktemp("batch")
+    a = write_sequence(RENDER, root / "a")
+    b = write_sequence(RENDER.with_(seed=7), root / "b")
+    broken = root / "broken"
+    broken.mkdir()
+    (broken / "notes.txt").write_text("not a sequence\n")
+    corrupt = shutil.copytree(a, root / "corrupt")
+    (corrupt / BAD_IMAGE).write_bytes(b"this is not a png file\x00\xff" * 8)
+    return {"a": a, "b": b, "broken": broken, "corrupt": corrupt}
+
+
+@pytest.fixture(scope="module")
+def local_batch(seqs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`vslam batch a b broken corrupt a --sync-backend` on a local pool of 2; its OUT."""
+    out = tmp_path_factory.mktemp("batch") / "local"
+    result = invoke(
+        "batch",
+        *(seqs[k] for k in ("a", "b", "broken", "corrupt", "a")),
+        "--out",
+        out,
+        "--sync-backend",
+        "--workers",
+        2,
+        "--no-progress",
+    )
+    assert result.exit_code == 1, result.output
+    assert "2 of 5 sequences failed: broken, corrupt" in result.stderr
+    assert "Traceback" not in result.output
+    for name in ("a", "a-2", "b", "broken", "corrupt"):
+        assert name in result.stdout  # the text table
+    return out
+
+
+@pytest.fixture(scope="module")
+def cluster() -> LocalRayCluster:
+    import ray  # noqa: F401  (the [ray] extra is installed wherever the tests run)
+
+    with LocalRayCluster() as running:
+        yield running
+
+
+# ----------------------------------------------------------------------------- local pool
+def test_local_batch_table_and_outputs(local_batch: Path, seqs: dict[str, Path]) -> None:
+    rows, document = table(local_batch)
+    assert [r["name"] for r in rows] == ["a", "b", "broken", "corrupt", "a-2"]
+    assert (document["sequences"], document["succeeded"], document["failed"]) == (5, 3, 2)
+    by_name = {r["name"]: r for r in document["rows"]}
+    for name in ("a", "b", "a-2"):
+        row = by_name[name]
+        summary = json.loads((local_batch / name / "summary.json").read_text())
+        assert row["status"] == "succeeded" and row["error"] is None
+        assert row["output"] == str(local_batch / name)
+        assert row["frames"] == summary["frames"] == RENDER.num_frames
+        assert row["keyframes"] == summary["keyframes"] >= 2
+        assert row["landmarks"] == summary["landmarks"] > 100
+        assert row["lost_frames"] == 0 and row["fps"] > 0 and row["wall_s"] > 0
+        assert row["ate_rmse_m"] == summary["evaluation"]["ate"]["rmse_m"] < 0.01 * RENDER.radius
+        assert row["rpe_trans_m"] == summary["evaluation"]["rpe_frames"]["trans_rmse_m"]
+        assert row["rpe_rot_deg"] == summary["evaluation"]["rpe_frames"]["rot_rmse_deg"]
+        assert row["ran_on"].startswith("local pid ")
+        assert int(row["ran_on"].split()[-1]) != os.getpid()  # a pool process, not this one
+        assert summary["complete"] is True and summary["realtime"]["backend_mode"] == "sync"
+        for file in OUTPUT_FILES:
+            assert (local_batch / name / file).is_file(), (name, file)
+    assert by_name["a"]["sequence"] == by_name["a-2"]["sequence"] == str(seqs["a"])
+    np.testing.assert_array_equal(poses(local_batch / "a"), poses(local_batch / "a-2"))
+    assert not np.array_equal(poses(local_batch / "a"), poses(local_batch / "b"))
+
+
+def test_local_batch_failed_rows_say_why(local_batch: Path, seqs: dict[str, Path]) -> None:
+    by_name = {r["name"]: r for r in table(local_batch)[1]["rows"]}
+    broken, corrupt = by_name["broken"], by_name["corrupt"]
+    assert broken["status"] == "failed" and "unrecognised sequence layout" in broken["error"]
+    assert str(seqs["broken"]) in broken["error"]
+    assert corrupt["status"] == "failed" and str(seqs["corrupt"] / BAD_IMAGE) in corrupt["error"]
+    for row in (broken, corrupt):
+        assert row["output"] is None and row["frames"] is None and row["ate_rmse_m"] is None
+        assert not (local_batch / row["name"]).exists() or not any(
+            (local_batch / row["name"]).iterdir()
+        ), "a failed sequence left results"
+
+
+def test_batch_sync_equals_vslam_run(
+    local_batch: Path, seqs: dict[str, Path], tmp_path: Path
+) -> None:
+    """The batch runs the code of `vslam run`: with the sync back end, the same trajectory."""
+    result = invoke("run", seqs["b"], "--out", tmp_path / "b", "--no-progress", "--sync-backend")
+    assert result.exit_code == 0, result.output
+    np.testing.assert_array_equal(poses(local_batch / "b"), poses(tmp_path / "b"))
+    run_summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    batch_summary = json.loads((local_batch / "b" / "summary.json").read_text())
+    assert batch_summary["sequence"] == run_summary["sequence"] == str(seqs["b"].resolve())
+
+
+def test_batch_default_backend_and_rerun_into_the_same_out(
+    seqs: dict[str, Path], tmp_path: Path
+) -> None:
+    """The default parallel back end runs inside pool workers; a second batch into the same
+    OUT replaces the table, and a sequence that now fails keeps none of its old results."""
+    out = tmp_path / "out"
+    result = invoke("batch", seqs["a"], "--out", out, "--max-frames", 12, "--no-progress")
+    assert result.exit_code == 0, result.output
+    rows, _ = table(out)
+    assert [(r["name"], r["status"], r["frames"]) for r in rows] == [("a", "succeeded", "12")]
+    assert json.loads((out / "a" / "summary.json").read_text())["realtime"]["backend_mode"] == (
+        "parallel"
+    )
+    shutil.copytree(seqs["corrupt"], tmp_path / "x" / "a")  # same name, now it fails
+    result = invoke("batch", tmp_path / "x" / "a", "--out", out, "--no-progress")
+    assert result.exit_code == 1, result.output
+    rows, _ = table(out)
+    assert [(r["name"], r["status"]) for r in rows] == [("a", "failed")]
+    assert str(tmp_path / "x" / "a" / BAD_IMAGE) in rows[0]["error"]
+    assert not any((out / "a" / name).exists() for name in OUTPUT_FILES)
+
+
+def test_batch_help() -> None:
+    result = invoke("batch", "--help")
+    assert result.exit_code == 0 and "Usage" in result.stdout
+    for option in ("--out", "--workers", "--ray", "--ray-cpus", "--ray-memory-mb"):
+        assert option in result.stdout
+
+
+def test_batch_argument_errors(seqs: dict[str, Path], tmp_path: Path) -> None:
+    """Exit 2 and a precise message, nothing written."""
+    a_file = tmp_path / "file.txt"
+    a_file.write_text("x\n")
+    cases = [
+        (("batch", "--out", tmp_path / "o1"), "give at least one sequence folder"),
+        (("batch", seqs["a"], "--out", a_file), "exists and is not a folder"),
+        (("batch", seqs["a"]), "--out DIR is required"),
+        (("batch", seqs["a"], "--out", tmp_path / "o2", "--preset", "bogus"), "bogus"),
+    ]
+    for args, message in cases:
+        result = invoke(*args)
+        assert result.exit_code == 2, (args, result.output)
+        assert "error:" in result.stderr and message in result.stderr, result.stderr
+    assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
+
+
+def test_batch_without_ray_installed(seqs: dict[str, Path], tmp_path: Path) -> None:
+    """Ray hidden from the interpreter (as on an install without the extra): exit 2, and the
+    message says how to install it."""
+    code = (
+        "import sys; sys.modules['ray'] = None; from vslam.cli import main; "
+        f"sys.argv = ['vslam', 'batch', {str(seqs['a'])!r}, '--out', {str(tmp_path / 'o')!r}, "
+        "'--ray', 'auto', '--no-progress']; main()"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "pip install 'vslam[ray]'" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_batch_unreachable_ray_cluster(seqs: dict[str, Path], tmp_path: Path) -> None:
+    address = f"127.0.0.2:{free_port()}"  # nothing listens there
+    started = time.monotonic()
+    result = invoke("batch", seqs["a"], "--out", tmp_path / "o", "--ray", address)
+    assert result.exit_code == 2, result.output
+    assert f"no Ray cluster answers at {address}" in result.stderr
+    assert "Traceback" not in result.output
+    assert time.monotonic() - started < 30
+
+
+# ----------------------------------------------------------------------------- Ray
+def test_ray_batch_matches_the_local_pool(
+    cluster: LocalRayCluster, local_batch: Path, seqs: dict[str, Path], tmp_path: Path
+) -> None:
+    """Sequences and results travel through the object store; the sync back end gives the
+    same trajectories as the local pool, and a corrupt image fails its row, named by the
+    driver's path (not the task's temporary copy)."""
+    out = tmp_path / "ray"
+    proc = cli(
+        "batch",
+        *(seqs[k] for k in ("a", "b", "corrupt")),
+        "--out",
+        out,
+        "--sync-backend",
+        "--ray",
+        cluster.address,
+        "--ray-memory-mb",
+        256,
+        "--no-progress",
+        env=cluster.env,
+    )
+    assert proc.returncode == 1, proc.stderr + cluster.log()
+    assert "1 of 3 sequences failed: corrupt" in proc.stderr
+    rows, document = table(out)
+    by_name = {r["name"]: r for r in document["rows"]}
+    for name in ("a", "b"):
+        assert by_name[name]["status"] == "succeeded", by_name[name]
+        assert by_name[name]["ran_on"].startswith("ray node "), by_name[name]
+        np.testing.assert_array_equal(poses(out / name), poses(local_batch / name))
+        summary = json.loads((out / name / "summary.json").read_text())
+        assert summary["sequence"] == str(seqs[name].resolve())  # the driver's folder
+        for file in OUTPUT_FILES:
+            assert (out / name / file).is_file(), (name, file)
+    corrupt = by_name["corrupt"]
+    assert corrupt["status"] == "failed" and corrupt["ran_on"].startswith("ray node ")
+    assert str(seqs["corrupt"] / BAD_IMAGE) in corrupt["error"]
+    assert "vslam-batch-" not in corrupt["error"]
+
+
+def test_ray_batch_worker_killed(
+    cluster: LocalRayCluster, seqs: dict[str, Path], tmp_path: Path
+) -> None:
+    """The worker of one task is killed mid-run: its row fails with the reason, the other
+    sequence succeeds, exit 1."""
+    long = ping_pong_sequence(seqs["a"], tmp_path / "long", 400)
+    out = tmp_path / "ray"
+    args = [long, seqs["b"], "--out", out, "--sync-backend", "--ray", cluster.address]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vslam.cli", "batch", *map(str, args), "--ray-memory-mb", "256"],
+        env={**os.environ, **cluster.env},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        wait_for(lambda: (out / "b" / "summary.json").is_file(), 120, "the short sequence")
+        (pid,) = wait_for(lambda: ray_worker_pids(), 30, "the long sequence's Ray worker")
+        os.kill(pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, stderr
+    by_name = {r["name"]: r for r in table(out)[1]["rows"]}
+    assert by_name["b"]["status"] == "succeeded"
+    assert by_name["long"]["status"] == "failed"
+    assert "worker process running the job died" in by_name["long"]["error"]
+    assert not (out / "long").exists() or not any((out / "long").iterdir())
