@@ -10,7 +10,14 @@ from typing import Annotated
 
 import typer
 
-from vslam.commands.common import fail, setup_logging
+from vslam.commands.common import (
+    MaxFramesOption,
+    NoBackendOption,
+    PresetOption,
+    SyncBackendOption,
+    fail,
+    setup_logging,
+)
 from vslam.config import ConfigError
 
 app = typer.Typer(
@@ -63,26 +70,10 @@ def run(
         Path, typer.Argument(help="Sequence folder (KITTI, EuRoC or vslam folder format).")
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
-    preset: Annotated[
-        str | None,
-        typer.Option(
-            help="kitti | kitti_accurate | euroc | synthetic | default (default: by layout)."
-        ),
-    ] = None,
-    max_frames: Annotated[
-        int | None, typer.Option(min=1, help="Process at most this many frames.")
-    ] = None,
-    no_backend: Annotated[
-        bool, typer.Option("--no-backend", help="Visual odometry only (no iSAM2).")
-    ] = False,
-    sync_backend: Annotated[
-        bool,
-        typer.Option(
-            "--sync-backend",
-            help="Map every keyframe before the next frame, in this process (deterministic; "
-            "slower). By default the back end runs in its own process beside tracking.",
-        ),
-    ] = False,
+    preset: PresetOption = None,
+    max_frames: MaxFramesOption = None,
+    no_backend: NoBackendOption = False,
+    sync_backend: SyncBackendOption = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
     view: Annotated[

@@ -9,7 +9,14 @@ from typing import Annotated
 
 import typer
 
-from vslam.commands.common import fail, setup_logging
+from vslam.commands.common import (
+    MaxFramesOption,
+    NoBackendOption,
+    PresetOption,
+    SyncBackendOption,
+    fail,
+    setup_logging,
+)
 
 
 def batch(
@@ -21,26 +28,10 @@ def batch(
         Path | None,
         typer.Option("--out", "-o", help="Output folder: OUT/NAME/ per sequence, summary.*"),
     ] = None,
-    preset: Annotated[
-        str | None,
-        typer.Option(
-            help="kitti | kitti_accurate | euroc | synthetic | default (default: by layout)."
-        ),
-    ] = None,
-    max_frames: Annotated[
-        int | None, typer.Option(min=1, help="Process at most this many frames of each.")
-    ] = None,
-    no_backend: Annotated[
-        bool, typer.Option("--no-backend", help="Visual odometry only (no iSAM2).")
-    ] = False,
-    sync_backend: Annotated[
-        bool,
-        typer.Option(
-            "--sync-backend",
-            help="Map every keyframe before the next frame, in the task's process "
-            "(deterministic; slower). By default each run's back end is a second process.",
-        ),
-    ] = False,
+    preset: PresetOption = None,
+    max_frames: MaxFramesOption = None,
+    no_backend: NoBackendOption = False,
+    sync_backend: SyncBackendOption = False,
     workers: Annotated[
         int | None,
         typer.Option(min=1, help="Local pool size (default: min(sequences, CPUs))."),
