@@ -23,7 +23,14 @@ import pytest
 from typer.testing import CliRunner
 
 from tests.ray_helpers import LocalRayCluster, ray_worker_pids
-from tests.service_helpers import RENDER, free_port, ping_pong_sequence, wait_for
+from tests.service_helpers import (
+    RENDER,
+    child_pids,
+    free_port,
+    pid_alive,
+    ping_pong_sequence,
+    wait_for,
+)
 from vslam.cli import app
 from vslam.cluster.batch import COLUMNS
 from vslam.io import read_tum
@@ -31,6 +38,8 @@ from vslam.outputs import OUTPUT_FILES
 from vslam.synthetic.render import write_sequence
 
 runner = CliRunner()
+#: The rendered arcs the batches run: the service tests' render, shortened for speed.
+BATCH_RENDER = RENDER.with_(num_frames=20)
 #: Bad frame of the corrupt sequence: opens fine, fails mid-run.
 BAD_IMAGE = Path("left") / "000012.png"
 
@@ -73,17 +82,23 @@ def table(out: Path) -> tuple[list[dict], dict]:
 # ----------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def seqs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """Two rendered 30-frame arcs ("a", "b", exact ground truth), a folder that is no sequence
+    """Two rendered 20-frame arcs ("a", "b", exact ground truth), a folder that is no sequence
     and a copy of "a" with a garbage image mid-sequence ("corrupt")."""
     root = tmp_path_factory.mktemp("batch")
-    a = write_sequence(RENDER, root / "a")
-    b = write_sequence(RENDER.with_(seed=7), root / "b")
+    a = write_sequence(BATCH_RENDER, root / "a")
+    b = write_sequence(BATCH_RENDER.with_(seed=7), root / "b")
     broken = root / "broken"
     broken.mkdir()
     (broken / "notes.txt").write_text("not a sequence\n")
     corrupt = shutil.copytree(a, root / "corrupt")
     (corrupt / BAD_IMAGE).write_bytes(b"this is not a png file\x00\xff" * 8)
     return {"a": a, "b": b, "broken": broken, "corrupt": corrupt}
+
+
+@pytest.fixture(scope="module")
+def long_seq(seqs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """400 frames ("a"'s back and forth, JPEG): a run of several seconds, to kill mid-way."""
+    return ping_pong_sequence(seqs["a"], tmp_path_factory.mktemp("batch") / "long", 400)
 
 
 @pytest.fixture(scope="module")
@@ -127,11 +142,13 @@ def test_local_batch_table_and_outputs(local_batch: Path, seqs: dict[str, Path])
         summary = json.loads((local_batch / name / "summary.json").read_text())
         assert row["status"] == "succeeded" and row["error"] is None
         assert row["output"] == str(local_batch / name)
-        assert row["frames"] == summary["frames"] == RENDER.num_frames
+        assert row["frames"] == summary["frames"] == BATCH_RENDER.num_frames
         assert row["keyframes"] == summary["keyframes"] >= 2
         assert row["landmarks"] == summary["landmarks"] > 100
         assert row["lost_frames"] == 0 and row["fps"] > 0 and row["wall_s"] > 0
-        assert row["ate_rmse_m"] == summary["evaluation"]["ate"]["rmse_m"] < 0.01 * RENDER.radius
+        assert (
+            row["ate_rmse_m"] == summary["evaluation"]["ate"]["rmse_m"] < 0.01 * BATCH_RENDER.radius
+        )
         assert row["rpe_trans_m"] == summary["evaluation"]["rpe_frames"]["trans_rmse_m"]
         assert row["rpe_rot_deg"] == summary["evaluation"]["rpe_frames"]["rot_rmse_deg"]
         assert row["ran_on"].startswith("local pid ")
@@ -189,6 +206,50 @@ def test_batch_default_backend_and_rerun_into_the_same_out(
     assert [(r["name"], r["status"]) for r in rows] == [("a", "failed")]
     assert str(tmp_path / "x" / "a" / BAD_IMAGE) in rows[0]["error"]
     assert not any((out / "a" / name).exists() for name in OUTPUT_FILES)
+
+
+def test_local_worker_killed(long_seq: Path, seqs: dict[str, Path], tmp_path: Path) -> None:
+    """Killing the pool's workers breaks the pool: the unfinished sequence runs again in a
+    fresh pool, and killed there too it fails with the reason; the finished one stays
+    succeeded, exit 1."""
+    out = tmp_path / "out"
+    args = [long_seq, seqs["b"], "--out", out, "--sync-backend", "--workers", "2"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vslam.cli", "batch", *map(str, args), "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        wait_for(lambda: (out / "b" / "summary.json").is_file(), 120, "the short sequence")
+        killed: set[int] = set()
+        for attempt in (1, 2):
+            workers = wait_for(
+                lambda: [p for p in child_pids(proc.pid) if p not in killed],
+                60,
+                f"the pool's workers (attempt {attempt})",
+            )
+            for pid in workers:
+                os.kill(pid, signal.SIGKILL)
+            killed.update(workers)
+            wait_for(
+                lambda dead=tuple(workers): not any(pid_alive(p) for p in dead),
+                30,
+                "the workers to die",
+            )
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, stderr
+    assert "Traceback" not in stderr
+    by_name = {r["name"]: r for r in table(out)[1]["rows"]}
+    assert by_name["b"]["status"] == "succeeded"
+    assert by_name["long"]["status"] == "failed"
+    assert "local worker process died" in by_name["long"]["error"]
+    assert "2 attempts" in by_name["long"]["error"]
+    assert not any((out / "long" / name).exists() for name in OUTPUT_FILES)
 
 
 def test_batch_help() -> None:
@@ -278,13 +339,12 @@ def test_ray_batch_matches_the_local_pool(
 
 
 def test_ray_batch_worker_killed(
-    cluster: LocalRayCluster, seqs: dict[str, Path], tmp_path: Path
+    cluster: LocalRayCluster, long_seq: Path, seqs: dict[str, Path], tmp_path: Path
 ) -> None:
     """The worker of one task is killed mid-run: its row fails with the reason, the other
     sequence succeeds, exit 1."""
-    long = ping_pong_sequence(seqs["a"], tmp_path / "long", 400)
     out = tmp_path / "ray"
-    args = [long, seqs["b"], "--out", out, "--sync-backend", "--ray", cluster.address]
+    args = [long_seq, seqs["b"], "--out", out, "--sync-backend", "--ray", cluster.address]
     proc = subprocess.Popen(
         [sys.executable, "-m", "vslam.cli", "batch", *map(str, args), "--ray-memory-mb", "256"],
         env={**os.environ, **cluster.env},

@@ -9,7 +9,8 @@ driver unpacks that into OUT/NAME/. Both travel through Ray's object store.
 
 A sequence that is not a sequence folder, or that fails while running (an unreadable image,
 no frame that starts a map, results that cannot be written), gives a failed row with the
-reason and the other sequences go on; so does a task whose worker process dies. Any other
+reason and the other sequences go on; so does a task whose worker process dies (on a local
+pool, after a second attempt in a fresh pool, as a dead worker breaks the whole pool). Any other
 exception is a bug and ends the batch.
 """
 
@@ -58,6 +59,8 @@ COLUMNS = (
     "output",
 )
 SUMMARY_FILES = ("summary.csv", "summary.json")
+#: Broken local pools a sequence may be caught in before it fails.
+LOCAL_ATTEMPTS = 2
 #: What a sequence's bad data raises while it is opened, run or written (not bugs).
 BAD_DATA = (
     SequenceError,
@@ -319,24 +322,46 @@ def run_batch(
 def _run_local(
     tasks: list[SequenceTask], options: RunOptions, workers: int, finish: Callable[[Outcome], None]
 ) -> None:
-    """Run `tasks` on a pool of `workers` spawned processes, one sequence per task."""
-    if not tasks:
-        return
-    pool = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=get_context("spawn"))
-    try:
-        futures = {pool.submit(run_local_task, task, options): task for task in tasks}
-        for future in as_completed(futures):
-            task = futures[future]
-            try:
-                result = future.result()
-            except BrokenProcessPool:
-                finish(_failed(task, "the local worker process died (killed or out of memory)"))
-                continue
-            finish(_outcome(task, result))
-    except BaseException:
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    pool.shutdown(wait=True)
+    """Run `tasks` on a pool of `workers` spawned processes, one sequence per task.
+
+    A worker process that dies breaks the whole pool, and every sequence not finished then
+    (the one that died with it, and any running or queued beside it) goes to a fresh pool;
+    a sequence caught in LOCAL_ATTEMPTS broken pools fails with the reason.
+    """
+    attempts = dict.fromkeys((task.name for task in tasks), 0)
+    while tasks:
+        broken: list[SequenceTask] = []
+        pool = ProcessPoolExecutor(
+            max_workers=max(1, min(workers, len(tasks))), mp_context=get_context("spawn")
+        )
+        try:
+            futures = {pool.submit(run_local_task, task, options): task for task in tasks}
+            for future in as_completed(futures):
+                task = futures[future]
+                try:
+                    result = future.result()
+                except BrokenProcessPool:
+                    attempts[task.name] += 1
+                    if attempts[task.name] < LOCAL_ATTEMPTS:
+                        broken.append(task)
+                        continue
+                    clear_outputs(task.out)  # a worker killed while writing leaves a part
+                    finish(
+                        _failed(
+                            task,
+                            f"the local worker process died (killed or out of memory) in "
+                            f"{LOCAL_ATTEMPTS} attempts",
+                        )
+                    )
+                    continue
+                finish(_outcome(task, result))
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
+        if broken:
+            log.warning("a local worker process died; running %d sequence(s) again", len(broken))
+        tasks = broken
 
 
 def _run_ray(
