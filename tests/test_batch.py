@@ -367,3 +367,16 @@ def test_ray_batch_worker_killed(
     assert by_name["long"]["status"] == "failed"
     assert "worker process running the job died" in by_name["long"]["error"]
     assert not (out / "long").exists() or not any((out / "long").iterdir())
+
+
+def test_ray_batch_more_than_any_node_has(
+    cluster: LocalRayCluster, seqs: dict[str, Path], tmp_path: Path
+) -> None:
+    """A task declaring more CPUs than any node has could never start: exit 2 at once."""
+    out = tmp_path / "out"
+    args = ("batch", seqs["a"], "--out", out, "--ray", cluster.address, "--ray-cpus", 4)
+    proc = cli(*args, "--no-progress", env=cluster.env, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "no node of the Ray cluster has 4 CPU(s)" in proc.stderr
+    assert "--ray-cpus" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (out / "a").exists() or not any((out / "a").iterdir())
