@@ -16,6 +16,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +79,42 @@ def table(out: Path) -> tuple[list[dict], dict]:
         assert set(full) == set(COLUMNS)
         assert row["status"] == full["status"] and row["ran_on"] == (full["ran_on"] or "")
     return rows, document
+
+
+@contextmanager
+def long_and_short_batch(
+    long: Path, short: Path, out: Path, *args: str | Path | int, env: dict | None = None
+) -> Iterator[subprocess.Popen]:
+    """`vslam batch LONG SHORT --out OUT --sync-backend ARGS` in a subprocess (output in
+    OUT.log), yielded once SHORT's results are written while LONG still runs; waited for
+    after the block, killed if it does not end."""
+    cmd = [sys.executable, "-m", "vslam.cli", "batch", long, short, "--out", out, "--sync-backend"]
+    with out.with_suffix(".log").open("w") as log:
+        proc = subprocess.Popen(
+            [str(c) for c in (*cmd, *args, "--no-progress")],
+            env={**os.environ, **(env or {})},
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+    try:
+        wait_for(lambda: (out / short.name / "summary.json").is_file(), 120, "the short one")
+        yield proc
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def long_failed_short_succeeded(proc: subprocess.Popen, out: Path) -> str:
+    """Exit 1, the short sequence succeeded, the long one failed with no results; its error."""
+    output = out.with_suffix(".log").read_text()
+    assert proc.returncode == 1, output
+    assert "Traceback" not in output
+    by_name = {r["name"]: r for r in table(out)[1]["rows"]}
+    assert [by_name[n]["status"] for n in ("long", "b")] == ["failed", "succeeded"]
+    assert not any((out / "long" / name).exists() for name in OUTPUT_FILES)
+    return by_name["long"]["error"]
 
 
 # ----------------------------------------------------------------------------- fixtures
@@ -213,15 +251,7 @@ def test_local_worker_killed(long_seq: Path, seqs: dict[str, Path], tmp_path: Pa
     fresh pool, and killed there too it fails with the reason; the finished one stays
     succeeded, exit 1."""
     out = tmp_path / "out"
-    args = [long_seq, seqs["b"], "--out", out, "--sync-backend", "--workers", "2"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "vslam.cli", "batch", *map(str, args), "--no-progress"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        wait_for(lambda: (out / "b" / "summary.json").is_file(), 120, "the short sequence")
+    with long_and_short_batch(long_seq, seqs["b"], out, "--workers", 2) as proc:
         killed: set[int] = set()
         for attempt in (1, 2):
             workers = wait_for(
@@ -237,19 +267,8 @@ def test_local_worker_killed(long_seq: Path, seqs: dict[str, Path], tmp_path: Pa
                 30,
                 "the workers to die",
             )
-        stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 1, stderr
-    assert "Traceback" not in stderr
-    by_name = {r["name"]: r for r in table(out)[1]["rows"]}
-    assert by_name["b"]["status"] == "succeeded"
-    assert by_name["long"]["status"] == "failed"
-    assert "local worker process died" in by_name["long"]["error"]
-    assert "2 attempts" in by_name["long"]["error"]
-    assert not any((out / "long" / name).exists() for name in OUTPUT_FILES)
+    error = long_failed_short_succeeded(proc, out)
+    assert "local worker process died" in error and "2 attempts" in error
 
 
 def test_batch_help() -> None:
@@ -344,29 +363,12 @@ def test_ray_batch_worker_killed(
     """The worker of one task is killed mid-run: its row fails with the reason, the other
     sequence succeeds, exit 1."""
     out = tmp_path / "ray"
-    args = [long_seq, seqs["b"], "--out", out, "--sync-backend", "--ray", cluster.address]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "vslam.cli", "batch", *map(str, args), "--ray-memory-mb", "256"],
-        env={**os.environ, **cluster.env},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        wait_for(lambda: (out / "b" / "summary.json").is_file(), 120, "the short sequence")
+    args = ("--ray", cluster.address, "--ray-memory-mb", 256)
+    with long_and_short_batch(long_seq, seqs["b"], out, *args, env=cluster.env) as proc:
         (pid,) = wait_for(lambda: ray_worker_pids(), 30, "the long sequence's Ray worker")
         os.kill(pid, signal.SIGKILL)
-        stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 1, stderr
-    by_name = {r["name"]: r for r in table(out)[1]["rows"]}
-    assert by_name["b"]["status"] == "succeeded"
-    assert by_name["long"]["status"] == "failed"
-    assert "worker process running the job died" in by_name["long"]["error"]
-    assert not (out / "long").exists() or not any((out / "long").iterdir())
+    error = long_failed_short_succeeded(proc, out)
+    assert "worker process running the job died" in error
 
 
 def test_ray_batch_more_than_any_node_has(
