@@ -42,13 +42,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-sys.path.insert(0, str(ROOT))
 
+from ray_helpers import LocalRayCluster  # noqa: E402
 from service_helpers import ServiceProcess, zip_folder  # noqa: E402
 from websockets.sync.client import connect  # noqa: E402
 
 from server.sessions import encode_frame  # noqa: E402
-from tests.ray_helpers import LocalRayCluster  # noqa: E402
 from vslam.config import layout_preset  # noqa: E402
 from vslam.io import detect_layout, open_sequence  # noqa: E402
 

@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from tests.service_helpers import free_port, pid_alive, wait_for
+from service_helpers import free_port, pid_alive, wait_for
 
 #: The loopback address the cluster's nodes and drivers use.
 NODE_IP = "127.0.0.2"
@@ -69,8 +69,10 @@ class LocalRayCluster:
     def _node_env(self) -> dict[str, str]:
         env = dict(os.environ)
         env.update(self.env)
-        root = str(Path(__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        # The checkout's code, and this folder (Ray imports test-defined task functions).
+        tests = Path(__file__).resolve().parent
+        paths = (str(tests.parent), str(tests), env.get("PYTHONPATH"))
+        env["PYTHONPATH"] = os.pathsep.join(p for p in paths if p)
         return env
 
     def _start_node(self, args: list[str]) -> subprocess.Popen:

@@ -22,10 +22,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
-from tests.ray_helpers import LocalRayCluster, ray_worker_pids
-from tests.service_helpers import (
+from ray_helpers import LocalRayCluster, ray_worker_pids
+from service_helpers import (
     RENDER,
     child_pids,
     free_port,
@@ -33,6 +31,8 @@ from tests.service_helpers import (
     ping_pong_sequence,
     wait_for,
 )
+from typer.testing import CliRunner
+
 from vslam.cli import app
 from vslam.cluster.batch import COLUMNS
 from vslam.io import read_tum

@@ -20,9 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from tests.ray_helpers import LocalRayCluster
-from tests.service_helpers import (
+from ray_helpers import LocalRayCluster
+from service_helpers import (
     ServiceProcess,
     free_port,
     get_job,
@@ -255,11 +254,12 @@ def test_a_task_that_ignores_cancel_is_forced_after_the_grace_period(
 ) -> None:
     """The Ray job manager in this process, its job a task that ignores `ray.cancel`'s
     interrupt: `ray.cancel(force=True)` kills it once `cancel_grace_s` has passed."""
+    from ray_helpers import run_stubborn_job
+
     from server.db import JobStore
     from server.events import EventHub
     from server.ray_jobs import RayJobManager
     from server.settings import Settings
-    from tests.ray_helpers import run_stubborn_job
     from vslam.cluster import ray_adapter
 
     for name, value in cluster.env.items():
