@@ -441,6 +441,10 @@ def test_tracker_never_raises_on_bad_first_frames() -> None:
     np.testing.assert_allclose(res[1].world_from_cam, np.eye(4))  # the map starts here
 
 
+#: The front-end module that calls each function `_inject` replaces.
+_CALLER = {"estimate_pose": "tracker", "detect_features": "keyframe_stage"}
+
+
 def _inject(monkeypatch: pytest.MonkeyPatch, name: str, error: Exception | None) -> None:
     """Make the tracker's `name` (a function it calls per frame) raise `error`, or, with None,
     a real cv2.error from OpenCV (KLT between images of different sizes)."""
@@ -452,7 +456,7 @@ def _inject(monkeypatch: pytest.MonkeyPatch, name: str, error: Exception | None)
         pts = np.zeros((1, 1, 2), np.float32)
         return cv2.calcOpticalFlowPyrLK(small, np.zeros((9, 9), np.uint8), pts, None)
 
-    monkeypatch.setattr(f"vslam.frontend.tracker.{name}", failing)
+    monkeypatch.setattr(f"vslam.frontend.{_CALLER[name]}.{name}", failing)
 
 
 @pytest.mark.parametrize("error", [ValueError("bug"), TypeError("bug"), KeyError("bug")])

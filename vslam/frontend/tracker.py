@@ -3,9 +3,8 @@
 Per frame: predict the pose with constant velocity, KLT-track the active landmarks from the
 previous left image (initial flow from projecting each landmark through the prediction),
 stereo-match them in the right image, P3P RANSAC + stereo reprojection refinement against their
-world positions, drop outliers, decide on a keyframe. At a keyframe: report the stereo (and
-monocular) observations of the tracked inliers, detect new corners in empty grid cells,
-stereo-match and triangulate them and register them as new landmarks.
+world positions, drop outliers, decide on a keyframe. A keyframe's observations, new landmarks
+and descriptors come from `vslam.frontend.keyframe_stage`.
 
 Until a frame can start the map (enough triangulated stereo corners), frames are
 "not_initialized" and have no pose; the first frame that can defines the world frame. On too few
@@ -20,6 +19,7 @@ import dataclasses
 import logging
 import time
 from collections.abc import Callable, Mapping
+from typing import Any
 
 import cv2
 import numpy as np
@@ -28,12 +28,10 @@ from numpy.typing import NDArray
 from vslam.frames import StereoFrame
 from vslam.frontend.calibrated_stereo import CalibratedStereo
 from vslam.frontend.config import FrontendConfig
-from vslam.frontend.descriptors import OrbDescriber
 from vslam.frontend.ego_guard import guard_ego
-from vslam.frontend.features import detect_features
+from vslam.frontend.keyframe_stage import KeyframeStage, Triangulated
 from vslam.frontend.keyframes import KeyframePolicy
-from vslam.frontend.landmark_table import LandmarkTable, stereo_weight
-from vslam.frontend.local_map import refind_landmarks
+from vslam.frontend.landmark_table import LandmarkTable
 from vslam.frontend.mover_tracks import MovingObject
 from vslam.frontend.movers import MoverDetector
 from vslam.frontend.pose import estimate_pose
@@ -41,7 +39,6 @@ from vslam.frontend.pose_history import PoseHistory
 from vslam.frontend.result import FrameResult, Status
 from vslam.frontend.tracking import predict_pixels, track_features
 from vslam.geometry.camera import StereoCamera
-from vslam.geometry.resection import refine_pose, stereo_residuals
 from vslam.geometry.se3 import invert_se3, transform_points
 from vslam.map.landmarks import MapPoints
 from vslam.types import FloatArray
@@ -90,7 +87,6 @@ class StereoTracker:
         self.policy = KeyframePolicy.from_config(self.config)
         if self.config.num_threads is not None:
             cv2.setNumThreads(int(self.config.num_threads))
-        self._next_id = 0
         self._segment = 0
         self._initialized = False
         self._lost_count = 0
@@ -99,11 +95,11 @@ class StereoTracker:
         self._poses = PoseHistory()
         self._kf_num = 0  # active landmarks at the last keyframe
         self._fail_counts = (0, 0)
-        self._describer = OrbDescriber()
         #: Corrects every stereo match by the disparity offset it estimates from keyframes.
         self.stereo = CalibratedStereo(camera, self.config)
         self.disparity = self.stereo.estimator
-        self._local_map = MapPoints.empty()
+        #: Measures, extends and describes the map at keyframes; hands out landmark ids.
+        self.keyframes = KeyframeStage(camera, self.config, self.stereo)
         self._movers = (
             MoverDetector(camera, self.config, self.disparity.correct)
             if self.config.movers.enabled
@@ -168,6 +164,7 @@ class StereoTracker:
         if self.camera.width <= 0 or self.camera.height <= 0:
             left = dataclasses.replace(self.camera.left, width=w, height=h)
             self.camera = StereoCamera(left, self.camera.baseline)
+            self.keyframes.camera = self.camera
         if (h, w) != (self.camera.height, self.camera.width):
             logger.warning(
                 "frame %d: image size %dx%d differs from the camera's %dx%d; frame skipped",
@@ -228,22 +225,10 @@ class StereoTracker:
     # ------------------------------------------------------------------ helpers
     def reserve_ids(self, first: int) -> None:
         """New landmarks get ids from `first` on (above a reused map's ids)."""
-        self._next_id = max(self._next_id, int(first))
+        self.keyframes.reserve_ids(first)
 
-    def _new_ids(self, n: int) -> NDArray[np.int64]:
-        ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
-        self._next_id += n
-        return ids
-
-    def _set_keyframe(
-        self, index: int, pose: FloatArray, ids: NDArray[np.int64], measurements: FloatArray
-    ) -> tuple[int, FloatArray | None]:
-        """Make ``index`` the last keyframe; returns (previous index, previous_from_cam).
-
-        Its stereo observations (ids (K,), corrected (uL, uR, v) (K, 3) px) are kept for the
-        disparity-offset estimate of the next keyframe.
-        """
-        self.stereo.keyframe(ids, measurements)
+    def _set_keyframe(self, index: int, pose: FloatArray) -> tuple[int, FloatArray | None]:
+        """Make ``index`` the last keyframe; returns (previous index, previous_from_cam)."""
         self._kf_num = len(self._landmarks)
         return self._poses.set_keyframe(index, pose)
 
@@ -291,104 +276,25 @@ class StereoTracker:
             num_landmarks=len(self._landmarks),
         )
 
-    def _triangulate_new(
-        self,
-        frame: StereoFrame,
-        world_from_cam: FloatArray,
-        existing_px: np.ndarray | None,
-        timings: dict[str, float],
-        mask: NDArray[np.uint8] | None = None,
-    ) -> tuple[LandmarkTable, FloatArray]:
-        """Detect corners away from ``existing_px`` (and where ``mask`` is non-zero, if given),
-        stereo-match, triangulate into the world.
-
-        Returns the new landmarks (ids assigned) and their (M, 3) (uL, uR, v) measurements.
-        """
-        cfg = self.config
-        t = time.perf_counter()
-        feats = detect_features(frame.left, cfg, existing=existing_px, mask=mask)
-        timings["detect"] += (time.perf_counter() - t) * 1e3
-        if len(feats) == 0:
-            return LandmarkTable.empty(), np.zeros((0, 3))
-        t = time.perf_counter()
-        sm = self.stereo.match(frame, feats.keypoints)
-        timings["stereo"] += (time.perf_counter() - t) * 1e3
-        meas = sm.measurements[sm.valid]
-        px = feats.keypoints[sm.valid]
-        pc = self.camera.triangulate(meas)
-        z = pc[:, 2]
-        ok = np.isfinite(pc).all(axis=1)
-        ok &= (z >= cfg.min_landmark_depth) & (z <= cfg.max_depth(self.camera.baseline))
-        meas, px, pc = meas[ok], px[ok], pc[ok]
-        n = meas.shape[0]
-        logger.debug(
-            "frame %d: %d corners, %d stereo matches, %d new landmarks",
-            frame.index,
-            len(feats),
-            int(sm.valid.sum()),
-            n,
-        )
-        lm = LandmarkTable(
-            self._new_ids(n),
-            transform_points(world_from_cam, pc),
-            px.astype(np.float32),
-            np.full(n, frame.index, np.int64),
-            stereo_weight(meas, self.camera),
-        )
-        return lm, meas
-
-    def _refind(
-        self,
-        frame: StereoFrame,
-        world_from_cam: FloatArray,
-        new_lm: LandmarkTable,
-        new_meas: FloatArray,
-        active: NDArray[np.int64],
-        timings: dict[str, float],
-        desc: NDArray[np.uint8] | None = None,
-    ) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-        """Descriptors of a keyframe's new corners (computed unless `desc` has them); relabel
-        those that re-find local-map landmarks (not in `active`) with the landmark's id and
-        map position, in place.
-
-        Returns the (M, 32) descriptors and the (M,) mask of re-found rows.
-        """
-        t = time.perf_counter()
-        if desc is None:
-            desc = self._describer.compute(frame.left, new_lm.px)
-        refound = refind_landmarks(
-            self._local_map,
-            active,
-            world_from_cam,
-            self.camera,
-            new_lm,
-            new_meas,
-            desc,
-            self.config.local_map,
-            self.config.max_depth(self.camera.baseline),
-        )
-        timings["local_map"] = timings.get("local_map", 0.0) + (time.perf_counter() - t) * 1e3
-        return desc, refound
-
     def _relocalize(self, frame: StereoFrame, timings: dict[str, float]) -> FrameResult | None:
         """Localise the frame in the map through `relocalizer`; None when that fails."""
         assert self.relocalizer is not None
         self.relocalize_attempts += 1
-        lm, meas = self._triangulate_new(frame, np.eye(4), None, timings)
-        if len(lm) < self.config.min_init_landmarks:
+        new = self.keyframes.triangulate(frame, np.eye(4), timings)
+        if len(new) < self.config.min_init_landmarks:
             return None
         t = time.perf_counter()
-        desc = self._describer.compute(frame.left, lm.px)
-        found = self.relocalizer(frame.index, meas, desc)
+        desc = self.keyframes.describe(frame.left, new.landmarks.px)
+        found = self.relocalizer(frame.index, new.measurements, desc)
         timings["relocalize"] = timings.get("relocalize", 0.0) + (time.perf_counter() - t) * 1e3
         if found is None:
             return None
         world_from_cam, points, keyframe, inliers = found
-        lm.pos = transform_points(world_from_cam, lm.pos)
-        self._local_map = points
+        new.landmarks.pos = transform_points(world_from_cam, new.landmarks.pos)
+        self.keyframes.local_map = points
         self.last_relocalization = (keyframe, inliers)
         logger.info("frame %d: relocalised against keyframe %d", frame.index, keyframe)
-        return self._initialize(frame, world_from_cam, "relocalized", timings, (lm, meas))
+        return self._initialize(frame, world_from_cam, "relocalized", timings, new)
 
     def _initialize(
         self,
@@ -396,30 +302,27 @@ class StereoTracker:
         world_from_cam: FloatArray,
         status: Status,
         timings: dict[str, float],
-        triangulated: tuple[LandmarkTable, FloatArray] | None = None,
+        new: Triangulated | None = None,
     ) -> FrameResult:
         """Start a (new) map from the current stereo pair at ``world_from_cam`` (or continue
-        the map at a relocalised pose), from `triangulated` landmarks if already made."""
-        if triangulated is None:
-            triangulated = self._triangulate_new(frame, world_from_cam, None, timings)
-        lm, meas = triangulated
-        if len(lm) < self.config.min_init_landmarks:
-            logger.info("frame %d: initialisation failed (%d landmarks)", frame.index, len(lm))
+        the map at a relocalised pose), from the `new` landmarks if already triangulated."""
+        if new is None:
+            new = self.keyframes.triangulate(frame, world_from_cam, timings)
+        if len(new) < self.config.min_init_landmarks:
+            logger.info("frame %d: initialisation failed (%d landmarks)", frame.index, len(new))
             return self._unusable(frame, world_from_cam, timings)
-        desc, refound = self._refind(
-            frame, world_from_cam, lm, meas, np.zeros(0, np.int64), timings
-        )
+        update = self.keyframes.start(frame, world_from_cam, new, timings)
         if self._initialized and status == "reinitialized":
             self._segment += 1
         if self._movers is not None:
             self._movers.reset()
         self._initialized = True
         self._lost_count = 0
-        self._landmarks = lm.sorted()
+        self._landmarks = update.landmarks
         self._prev_img = frame.left.copy()
         self._poses.push(world_from_cam, frame.timestamp)
-        prev_kf, odom = self._set_keyframe(frame.index, world_from_cam, lm.ids, meas)
-        logger.info("frame %d: %s with %d landmarks", frame.index, status, len(lm))
+        prev_kf, odom = self._set_keyframe(frame.index, world_from_cam)
+        logger.info("frame %d: %s with %d landmarks", frame.index, status, len(new))
         return FrameResult(
             index=frame.index,
             timestamp=frame.timestamp,
@@ -429,18 +332,12 @@ class StereoTracker:
             num_tracked=0,
             num_inliers=0,
             timings_ms=timings,
-            observation_ids=lm.ids.copy(),
-            observations=meas,
-            disparity_offset=self.disparity.offset,
-            observation_descriptors=desc,
-            new_landmark_ids=lm.ids[~refound].copy(),
-            new_landmark_positions=lm.pos[~refound].copy(),
-            num_refound=int(refound.sum()),
             keyframe_reason=status,
             previous_keyframe_index=prev_kf,
             previous_keyframe_from_cam=odom,
             segment=self._segment,
-            num_landmarks=len(lm),
+            num_landmarks=len(update.landmarks),
+            **update.result_fields(),
         )
 
     def _track_with_retry(
@@ -546,67 +443,28 @@ class StereoTracker:
         )
         is_kf = decision.is_keyframe or recovering
         reason = decision.reason if decision.is_keyframe else ("recovered" if recovering else "")
-        result_kwargs: dict[str, object] = {}
+        result_kwargs: dict[str, Any] = {}
         if is_kf:
-            if not have_stereo:
-                # Keyframe: add the right-image measurements and refine the pose on (uL, uR, v).
-                t = time.perf_counter()
-                meas, _ = self.stereo.tracked(frame, pose, kept.pos, kept.px)
-                timings["stereo"] += (time.perf_counter() - t) * 1e3
-                t = time.perf_counter()
-                pose = refine_pose(
-                    pose, kept.pos, meas, cam, max(2, cfg.refine_iterations // 2), cfg.huber_delta
-                )
-                res, _ = stereo_residuals(invert_se3(pose), kept.pos, meas, cam)
-                meas[~(np.abs(res[:, 1]) < cfg.refine_threshold), 1] = np.nan
-                timings["ransac"] += (time.perf_counter() - t) * 1e3
-            has_r = np.isfinite(meas[:, 1])
-            a_from_b = invert_se3(self._poses.keyframe_pose) @ pose
-            shift = (
-                0.0 if recovering else self.stereo.calibrate(kept.ids[has_r], meas[has_r], a_from_b)
-            )
-            if shift:
-                # The offset moved: this keyframe's measurements and the landmarks it measures
-                # in stereo take it now, so the motion from here on has the corrected scale.
-                meas[:, 1] -= shift
-                kept.fuse(meas, has_r, pose, cam, cfg.min_landmark_depth, restart=True)
-            elif cfg.landmark_fusion:
-                kept.fuse(meas, has_r, pose, cam, cfg.min_landmark_depth)
             free = self._movers.free_mask() if self._movers is not None else None
-            new_lm, new_meas = self._triangulate_new(frame, pose, kept.px, timings, free)
-            # One descriptor call for the tracked and the new corners (ORB blurs the image
-            # for each call; a corner's descriptor does not depend on the others).
-            t = time.perf_counter()
-            desc = self._describer.compute(frame.left, np.concatenate([kept.px, new_lm.px]))
-            kept_desc = desc[: len(kept)]
-            timings["local_map"] = timings.get("local_map", 0.0) + (time.perf_counter() - t) * 1e3
-            new_desc, refound = self._refind(
-                frame, pose, new_lm, new_meas, kept.ids, timings, desc[len(kept) :]
+            update = self.keyframes.tracked(
+                frame,
+                pose,
+                kept,
+                meas,
+                self._poses.keyframe_pose,
+                timings,
+                measured_right=have_stereo,
+                recovering=recovering,
+                mask=free,
             )
-            result_kwargs = dict(
-                disparity_offset=self.disparity.offset,
-                observation_ids=np.concatenate([kept.ids[has_r], new_lm.ids]),
-                observations=np.concatenate([meas[has_r], new_meas]),
-                observation_descriptors=np.concatenate([kept_desc[has_r], new_desc]),
-                mono_ids=kept.ids[~has_r].copy(),
-                mono_uv=meas[~has_r][:, [0, 2]].copy(),
-                mono_descriptors=kept_desc[~has_r],
-                new_landmark_ids=new_lm.ids[~refound].copy(),
-                new_landmark_positions=new_lm.pos[~refound].copy(),
-                num_refound=int(refound.sum()),
-            )
-            kept = kept.extend(new_lm).sorted()
+            pose, kept = update.world_from_cam, update.landmarks
+            result_kwargs = update.result_fields()
         self._landmarks = kept
         self._prev_img = frame.left.copy()
         self._lost_count = 0
         self._poses.push(pose, frame.timestamp)
         if is_kf:
-            prev_kf, odom = self._set_keyframe(
-                frame.index,
-                pose,
-                result_kwargs["observation_ids"],  # type: ignore[arg-type]
-                result_kwargs["observations"],  # type: ignore[arg-type]
-            )
+            prev_kf, odom = self._set_keyframe(frame.index, pose)
             result_kwargs["previous_keyframe_index"] = prev_kf
             result_kwargs["previous_keyframe_from_cam"] = odom
         return FrameResult(
@@ -622,7 +480,7 @@ class StereoTracker:
             segment=self._segment,
             num_landmarks=len(kept),
             moving_objects=movers or (),
-            **result_kwargs,  # type: ignore[arg-type]
+            **result_kwargs,
         )
 
     def _detect_movers(
@@ -654,7 +512,7 @@ class StereoTracker:
     def set_local_map(self, points: MapPoints) -> None:
         """The landmarks to search for at the next keyframe (those of the keyframes covisible
         with the newest one): ids, world positions (metres) and descriptors."""
-        self._local_map = points
+        self.keyframes.local_map = points
 
     def update_map(
         self,
