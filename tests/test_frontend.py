@@ -21,9 +21,12 @@ from vslam.frontend import (
     refine_pose,
     track_features,
 )
+from vslam.frontend.calibrated_stereo import CalibratedStereo
 from vslam.frontend.features import cell_index, fast_corners
+from vslam.frontend.keyframe_stage import KeyframeStage
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.geometry.se3 import exp_se3, invert_se3, make_se3, pose_error, transform_points
+from vslam.map.landmarks import MapPoints
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 KITTI = DATA / "kitti_seqA"
@@ -327,6 +330,42 @@ def test_keyframe_policy_triggers() -> None:
     assert pol.decide(100, 150, I4, 4).reason == "max_gap"
     cfg_pol = KeyframePolicy.from_config(FrontendConfig(kf_max_gap=7))
     assert cfg_pol.max_gap == 7
+
+
+def test_keyframe_stage_new_landmarks_and_refinding_the_local_map() -> None:
+    """A map-starting keyframe triangulates its corners at their true depths under ids from
+    `reserve_ids` on; a keyframe 0.1 m further re-finds them in the local map under those
+    ids, and reports as new only the corners it did not re-find, under fresh ids."""
+    scene = TwoPlaneScene(seed=4)
+    cfg = synthetic_config()
+    stage = KeyframeStage(CAM, cfg, CalibratedStereo(CAM, cfg))
+    stage.reserve_ids(1000)
+    timings = {"detect": 0.0, "stereo": 0.0}
+    frame = scene.frame(0, 0.0)
+    first = stage.start(frame, np.eye(4), stage.triangulate(frame, np.eye(4), timings), timings)
+    n = len(first.new_landmark_ids)
+    assert n >= cfg.min_init_landmarks and first.num_refound == 0
+    np.testing.assert_array_equal(first.new_landmark_ids, 1000 + np.arange(n))
+    np.testing.assert_array_equal(first.observation_ids, first.new_landmark_ids)
+    np.testing.assert_array_equal(first.landmarks.ids, first.new_landmark_ids)
+    assert first.observation_descriptors.shape == (n, 32) and len(first.mono_ids) == 0
+    v = first.observations[:, 2]
+    away = np.abs(v - H / 2) > 10  # clear of the step between the two planes
+    true_z = np.where(v < H / 2, *TwoPlaneScene.depths)
+    np.testing.assert_allclose(first.new_landmark_positions[away, 2], true_z[away], rtol=0.03)
+    assert timings["detect"] > 0 and timings["local_map"] > 0
+
+    stage.local_map = MapPoints(
+        first.observation_ids, first.new_landmark_positions, first.observation_descriptors
+    )
+    pose = make_se3(np.eye(3), [0.1, 0.0, 0.0])
+    frame = scene.frame(1, 0.1)
+    second = stage.start(frame, pose, stage.triangulate(frame, pose, timings), timings)
+    refound = np.setdiff1d(second.observation_ids, second.new_landmark_ids)
+    assert second.num_refound == len(refound) > 0.5 * n
+    assert set(refound.tolist()) <= set(first.new_landmark_ids.tolist())
+    assert second.new_landmark_ids.min(initial=1000 + n) >= 1000 + n
+    assert len(np.unique(second.observation_ids)) == len(second.observation_ids)
 
 
 # ----------------------------------------------------------------------------- tracker
