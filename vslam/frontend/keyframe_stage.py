@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -92,19 +92,9 @@ class KeyframeUpdate:
     disparity_offset: float
 
     def result_fields(self) -> dict[str, Any]:
-        """The keyframe's `FrameResult` fields, by name."""
-        return {
-            "observation_ids": self.observation_ids,
-            "observations": self.observations,
-            "observation_descriptors": self.observation_descriptors,
-            "mono_ids": self.mono_ids,
-            "mono_uv": self.mono_uv,
-            "mono_descriptors": self.mono_descriptors,
-            "new_landmark_ids": self.new_landmark_ids,
-            "new_landmark_positions": self.new_landmark_positions,
-            "num_refound": self.num_refound,
-            "disparity_offset": self.disparity_offset,
-        }
+        """The keyframe's `FrameResult` fields, by name (all but the pose and landmarks)."""
+        skip = ("world_from_cam", "landmarks")
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
 
 
 def _add_ms(timings: dict[str, float], stage: str, since: float) -> None:
@@ -205,25 +195,9 @@ class KeyframeStage:
         """A keyframe that starts a map, or rejoins it at a relocalised pose: all its landmarks
         are the `new` corners triangulated at `world_from_cam` (4, 4); those that re-find a
         local-map landmark take its id and position (in place)."""
-        lm, meas = new.landmarks, new.measurements
         desc, refound = self._refind(frame, world_from_cam, new, np.zeros(0, np.int64), timings)
-        update = KeyframeUpdate(
-            world_from_cam=world_from_cam,
-            landmarks=lm.sorted(),
-            observation_ids=lm.ids.copy(),
-            observations=meas,
-            observation_descriptors=desc,
-            mono_ids=np.zeros(0, np.int64),
-            mono_uv=np.zeros((0, 2)),
-            mono_descriptors=np.zeros((0, 32), np.uint8),
-            new_landmark_ids=lm.ids[~refound].copy(),
-            new_landmark_positions=lm.pos[~refound].copy(),
-            num_refound=int(refound.sum()),
-            disparity_offset=self.stereo.estimator.offset,
-        )
-        # The next keyframe's disparity-offset estimate pairs its measurements with these.
-        self.stereo.keyframe(update.observation_ids, update.observations)
-        return update
+        nothing = np.zeros((0, 3)), np.zeros((0, 32), np.uint8)
+        return self._update(world_from_cam, LandmarkTable.empty(), *nothing, new, desc, refound)
 
     def tracked(
         self,
@@ -285,16 +259,33 @@ class KeyframeStage:
         kept_desc = desc[:n]
         _add_ms(timings, "local_map", t)
         new_desc, refound = self._refind(frame, pose, new, tracked.ids, timings, desc[n:])
+        return self._update(pose, tracked, meas, kept_desc, new, new_desc, refound)
+
+    def _update(
+        self,
+        world_from_cam: FloatArray,
+        tracked: LandmarkTable,
+        meas: FloatArray,
+        tracked_desc: NDArray[np.uint8],
+        new: Triangulated,
+        new_desc: NDArray[np.uint8],
+        refound: NDArray[np.bool_],
+    ) -> KeyframeUpdate:
+        """The update of a keyframe at `world_from_cam` (4, 4) that measured `tracked` landmarks
+        (T) at `meas` (T, 3) (uL, uR, v) px (uR NaN: left image only), with descriptors
+        `tracked_desc` (T, 32), and made `new` corners (M) with descriptors `new_desc` (M, 32),
+        `refound` (M,) of them re-found in the local map."""
+        has_r = np.isfinite(meas[:, 1])
         lm = new.landmarks
         update = KeyframeUpdate(
-            world_from_cam=pose,
+            world_from_cam=world_from_cam,
             landmarks=tracked.extend(lm).sorted(),
             observation_ids=np.concatenate([tracked.ids[has_r], lm.ids]),
             observations=np.concatenate([meas[has_r], new.measurements]),
-            observation_descriptors=np.concatenate([kept_desc[has_r], new_desc]),
+            observation_descriptors=np.concatenate([tracked_desc[has_r], new_desc]),
             mono_ids=tracked.ids[~has_r].copy(),
             mono_uv=meas[~has_r][:, [0, 2]].copy(),
-            mono_descriptors=kept_desc[~has_r],
+            mono_descriptors=tracked_desc[~has_r],
             new_landmark_ids=lm.ids[~refound].copy(),
             new_landmark_positions=lm.pos[~refound].copy(),
             num_refound=int(refound.sum()),
