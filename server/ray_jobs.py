@@ -64,8 +64,10 @@ class RayJobManager(JobManager):
         self._ray = ray_adapter.connect(self.settings.ray_address, self.settings.ray_node_ip)
         self._relay = ray_adapter.local_actor(EventRelay)
         self._ray.get(self._relay.drain.remote(), timeout=RAY_CALL_TIMEOUT_S)
+        # A fresh worker process per job, as a local worker is recycled: a job canceled by
+        # an interrupt must not leave a half-stopped pipeline in the process of the next.
         self._remote = ray_adapter.remote(
-            run_ray_job, self.settings.ray_num_cpus, self.settings.ray_memory_mb
+            run_ray_job, self.settings.ray_num_cpus, self.settings.ray_memory_mb, True
         )
         cpus = ray_adapter.cluster_cpus()
         self._resize()

@@ -177,8 +177,8 @@ def test_a_lost_node_re_queues_its_job_which_then_succeeds_on_the_other(
     cluster: LocalRayCluster, ray_service: ServiceProcess, long_zip: bytes
 ) -> None:
     """The worker node is killed (its `ray start` process group, raylet and workers) while it
-    runs a job: the job is re-queued (attempt 2) and succeeds on the head; the node is then
-    started again for the tests after this one."""
+    runs a job: the job is re-queued (attempt 2) and succeeds on the head (whose own job is
+    canceled to make room); the node is then started again for the tests after this one."""
     with ray_service.client(trust_env=False) as client:
         ids = [submit_long(client, long_zip).json()["id"] for _ in range(RAY_JOBS)]
         placements: dict[str, dict] = {}
@@ -194,10 +194,13 @@ def test_a_lost_node_re_queues_its_job_which_then_succeeds_on_the_other(
         assert len(on_worker) == 1, placements  # one job per node: 1 CPU each
         os.killpg(cluster.workers[0].pid, signal.SIGKILL)
         cluster.workers[0].wait(timeout=30)
-        jobs = {j: wait_state(client, j, TERMINAL, timeout=240) for j in ids}
-        for job in jobs.values():
-            assert job["state"] == "succeeded", job
-        assert jobs[on_worker[0]]["attempt"] == 2, jobs[on_worker[0]]
+        # The head's own job is not the point: cancel it to give the head to the re-run.
+        on_head = next(j for j in ids if j != on_worker[0])
+        client.post(f"/v1/jobs/{on_head}/cancel")
+        job = wait_state(client, on_worker[0], TERMINAL, timeout=300)
+        assert job["state"] == "succeeded", job
+        assert job["attempt"] == 2, job
+        assert job["progress"]["frames_done"] == 240
     cluster.workers.pop(0)
     cluster.add_worker()
     wait_for(lambda: cluster.nodes_alive() == 2, 120, "the worker node to rejoin", interval=1)

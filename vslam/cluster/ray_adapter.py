@@ -137,13 +137,21 @@ def task_location() -> str:
     return f"ray node {node_id[:8]} ({ip}) pid {os.getpid()}"
 
 
-def remote(fn: Callable[..., Any], num_cpus: float, memory_mb: float) -> Any:
+def remote(
+    fn: Callable[..., Any], num_cpus: float, memory_mb: float, fresh_worker: bool = False
+) -> Any:
     """`fn` as a Ray remote function that declares `num_cpus` and `memory_mb` MiB of memory
     and is never retried by Ray (callers count attempts themselves, so a job's record says
-    how many it had)."""
+    how many it had). `fresh_worker`: every call gets a new worker process, so nothing a call
+    leaves behind (one stopped by `ray.cancel`'s interrupt, say) reaches the next."""
     ray = import_ray()
+    options: dict[str, Any] = {"max_calls": 1} if fresh_worker else {}
     return ray.remote(
-        num_cpus=num_cpus, memory=int(memory_mb * MiB), max_retries=0, retry_exceptions=False
+        num_cpus=num_cpus,
+        memory=int(memory_mb * MiB),
+        max_retries=0,
+        retry_exceptions=False,
+        **options,
     )(fn)
 
 
