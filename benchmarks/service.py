@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -282,6 +283,7 @@ def bench_api_node(seq_dir: Path, ray_cluster: LocalRayCluster | None) -> None:
     from server.workers.ray_task import EventRelay
     from vslam.cluster import ray_adapter
 
+    os.environ.update(ray_cluster.env)  # the cluster's token, for this process as a driver
     ray = ray_adapter.connect(ray_cluster.address, "127.0.0.2")
     relay = ray_adapter.local_actor(EventRelay)
     event = {"type": "pose", "index": 1, "world_from_cam": np.eye(4).tolist(), "fps": 30.0}
