@@ -162,14 +162,20 @@ class JobManager:
             if job and not (self.job_dir(job_id) / (job["sequence_path"] or "-")).is_dir():
                 self.store.fail_queued(job_id, "the job's input files are missing")
 
-    def stop(self) -> None:
-        """Stop dispatching, write off running jobs, stop every worker (idempotent)."""
+    def _stop_dispatching(self) -> bool:
+        """Stop the dispatcher thread; False when the manager was stopped already."""
         if self._stopping.is_set():
-            return
+            return False
         self._stopping.set()
         self.wake()
         if self._thread is not None:
             self._thread.join(timeout=10)
+        return True
+
+    def stop(self) -> None:
+        """Stop dispatching, write off running jobs, stop every worker (idempotent)."""
+        if not self._stop_dispatching():
+            return
         with self._lock:
             busy = [s.process for s in self._slots if s.job_id is not None and s.process]
             failed = self._interrupt_running()

@@ -83,12 +83,8 @@ class RayJobManager(JobManager):
 
     def stop(self) -> None:
         """Stop dispatching, write off running jobs, force-cancel their tasks (idempotent)."""
-        if self._stopping.is_set():
+        if not self._stop_dispatching():
             return
-        self._stopping.set()
-        self.wake()
-        if self._thread is not None:
-            self._thread.join(timeout=10)
         with self._lock:
             failed = self._interrupt_running()
             refs = [s.ref for s in self._slots if s.ref is not None]
