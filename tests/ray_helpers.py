@@ -221,3 +221,12 @@ def run_stubborn_job(
     relay.push.remote([message])  # type: ignore[attr-defined]
     time.sleep(120)
     return {"state": "succeeded", "error": None, "fields": {}, "results": None}
+
+
+class NodeProbe:
+    """A Ray actor that says which node it lives on."""
+
+    def node_id(self) -> str:
+        import ray
+
+        return ray.get_runtime_context().get_node_id()

@@ -197,7 +197,7 @@ def test_a_lost_node_re_queues_its_job_which_then_succeeds_on_the_other(
         # The head's own job is not the point: cancel it to give the head to the re-run.
         on_head = next(j for j in ids if j != on_worker[0])
         client.post(f"/v1/jobs/{on_head}/cancel")
-        job = wait_state(client, on_worker[0], TERMINAL, timeout=300)
+        job = wait_state(client, on_worker[0], TERMINAL, timeout=100)
         assert job["state"] == "succeeded", job
         assert job["attempt"] == 2, job
         assert job["progress"]["frames_done"] == 240
@@ -304,3 +304,25 @@ def test_a_task_that_ignores_cancel_is_forced_after_the_grace_period(
     finally:
         manager.stop()
         store.close()
+
+
+def test_the_event_relay_lives_on_the_drivers_node(
+    cluster: LocalRayCluster, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The relay is a mailbox of the API's process: it must not land on another node, whose
+    loss would take every job's events with it (it did, with a soft node affinity, on a fresh
+    cluster: the lost-node test then never saw its job again)."""
+    from ray_helpers import NodeProbe
+
+    from vslam.cluster import ray_adapter
+
+    for name, value in cluster.env.items():
+        monkeypatch.setenv(name, value)
+    ray = ray_adapter.connect(cluster.address, cluster.env["VSLAM_RAY_NODE_IP"])
+    try:
+        driver_node = ray.get_runtime_context().get_node_id()
+        probes = [ray_adapter.local_actor(NodeProbe) for _ in range(6)]
+        nodes = ray.get([p.node_id.remote() for p in probes], timeout=120)
+        assert nodes == [driver_node] * len(probes), (driver_node, nodes)
+    finally:
+        ray_adapter.shutdown()

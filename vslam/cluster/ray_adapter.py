@@ -156,13 +156,18 @@ def remote(
 
 
 def local_actor(cls: type, *args: Any) -> Any:
-    """An instance of `cls` as a Ray actor on this driver's node (when it has room), taking no
-    CPU: a mailbox next to the process that reads it."""
+    """An instance of `cls` as a Ray actor on this driver's node, taking no CPU: a mailbox next
+    to the process that reads it.
+
+    The affinity is strict: with a soft one Ray may place the actor on another node even when
+    this one has room (it did, on a fresh cluster), and the mailbox then dies with a node
+    that has nothing to do with the driver, taking every later event with it.
+    """
     ray = import_ray()
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     node = ray.get_runtime_context().get_node_id()
-    strategy = NodeAffinitySchedulingStrategy(node_id=node, soft=True)
+    strategy = NodeAffinitySchedulingStrategy(node_id=node, soft=False)
     return ray.remote(num_cpus=0, scheduling_strategy=strategy)(cls).remote(*args)
 
 
