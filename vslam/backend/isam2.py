@@ -473,9 +473,16 @@ class Isam2Backend(LoopClosureMixin):
             )
         else:
             stamps: dict[int, float] = {X(k): self.kf_book.clock[k] for k in kfs}
+            later: dict[int, float] = {}
             for lid, stamp in self.lm_book.stamp.items():
-                stamps[self.lm_book.key(lid)] = stamp
-            self.lm_book.stamp.clear()
+                key = self.lm_book.key(lid)
+                if values.exists(key) or self.solver.exists(key):
+                    stamps[key] = stamp
+                else:
+                    # A landmark staged for an update still to come (optimize_more between
+                    # add_keyframe and update): GTSAM refuses a stamp without a value.
+                    later[lid] = stamp
+            self.lm_book.stamp = later
             result = self.solver.update(graph, values, removals, stamps=stamps)
         self.culler.solves += 1
         fresh = self.culler.queue(graph, result) if graph.size() else []
