@@ -3,7 +3,7 @@
 The parts, in the order data flows through them:
 - `graph`: variable keys, noise models, factors, iSAM2 parameters (the GTSAM building blocks);
 - `keyframes`, `landmarks`: keyframe and landmark book-keeping, gating and creation;
-- `solver`: iSAM2 / fixed-lag / batch LM behind one interface, GTSAM failures as SolverError;
+- `solver`: iSAM2 / fixed-lag / batch LM behind one interface, numerical failures as SolverError;
 - `culling`: chi-square outlier removal that keeps every variable determined;
 - `recovery`: the one rebuild fallback when GTSAM meets an indeterminate system;
 - `fusion`, `loops`, `pose_graph`: loop closure (landmark fusion, loop factors, and the Pose3

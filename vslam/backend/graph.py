@@ -204,15 +204,47 @@ def spread_deg(directions: FloatArray) -> float:
     return math.degrees(math.acos(float(np.clip((unit @ unit.T).min(), -1.0, 1.0))))
 
 
-# GTSAM 4.3's Python bindings turn IndeterminantLinearSystemException into a plain RuntimeError:
-# the variable it names (`nearbyVariable()` in C++) is only in the message, as its full 64-bit key.
-_NEAR_VARIABLE_RE = re.compile(r"near variable\s+(\d+)")
+# GTSAM 4.3's Python bindings register no exception types: IndeterminateSystemException (named
+# IndeterminantLinearSystemException in older releases) reaches Python as a plain RuntimeError,
+# and the variable it names (`nearbyVariable()` in C++) only in its text. This is the one place
+# that reads that text. The text must equal, in full, what GTSAM 4.3's
+# `IndeterminateSystemException::what()` writes (gtsam/linear/linearExceptions.cpp): a message
+# that merely mentions a variable (a missing or duplicate key, a wrong type) is no numerical
+# failure. The format is GTSAM's and may change with any minor release, hence
+# `gtsam>=4.3.0,<4.4` in pyproject.toml; tests/test_solver_errors.py checks it against the
+# installed GTSAM.
+_INDETERMINATE_TEXT = (
+    "\nIndeterminate linear system detected while working near variable\n"
+    "{key} (Symbol: {symbol}).\n"
+    "\n"
+    "Thrown when a linear system is ill-posed.  The most common cause for this\n"
+    "error is having underconstrained variables, but the exception is also raised\n"
+    "for nearly indeterminate systems that are too poorly conditioned to solve\n"
+    "reliably.  See the GTSAM Doxygen documentation for\n"
+    "gtsam::IndeterminateSystemException and the user\n"
+    "guide at\n"
+    "https://github.com/borglab/gtsam/blob/develop/gtsam/linear/doc/IndeterminateSystemException.ipynb\n"
+    "for more information."
+)
+_INDETERMINATE_KEY_RE = re.compile(
+    r"\A\nIndeterminate linear system detected while working near variable\n(\d+) "
+)
 
 
-def named_variable(exc: BaseException) -> int | None:
-    """The key of the variable a GTSAM failure names, if any."""
-    match = _NEAR_VARIABLE_RE.search(str(exc))
-    return int(match.group(1)) if match else None
+def indeterminate_variable(exc: BaseException) -> int | None:
+    """If `exc` is GTSAM's IndeterminateSystemException, the key of the variable it was detected
+    near (`nearbyVariable()`); None for any other exception, GTSAM's or not."""
+    if type(exc) is not RuntimeError:
+        return None
+    text = str(exc)
+    match = _INDETERMINATE_KEY_RE.match(text)
+    if match is None:
+        return None
+    key = int(match.group(1))
+    symbol = gtsam.DefaultKeyFormatter(key)
+    if text != _INDETERMINATE_TEXT.format(key=key, symbol=symbol):
+        return None
+    return key
 
 
 def loose_keyframes(

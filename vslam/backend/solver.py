@@ -13,7 +13,7 @@ from collections.abc import Callable
 import gtsam
 import numpy as np
 
-from vslam.backend.graph import named_variable
+from vslam.backend.graph import indeterminate_variable
 
 # A Gauss-Newton step larger than this (metres or radians) in any variable is a free direction
 # that QR solved (see Solver.check_qr_solution), not a correction.
@@ -87,6 +87,8 @@ class Solver:
         Raises:
             SolverError: GTSAM found the system indeterminate (or, with QR, solved a free
                 direction).
+            RuntimeError: any other failure of GTSAM (a key added twice, a factor on a key
+                that is nowhere, a value of the wrong type), as GTSAM raised it.
         """
         try:
             if self.fixed_lag is None:
@@ -102,8 +104,13 @@ class Solver:
             else:
                 self._smoother.update(graph, values, stamps or {}, removals)
                 result = self._smoother.getISAM2Result()
-        except (RuntimeError, ValueError, IndexError) as exc:  # GTSAM's C++ exceptions
-            raise SolverError(str(exc).strip(), named_variable(exc)) from exc
+        except RuntimeError as exc:
+            # Only the indeterminate system is numerical. A duplicate or missing key, or a value
+            # of the wrong type, is a bug in the back end's bookkeeping: no rebuild may hide it.
+            key = indeterminate_variable(exc)
+            if key is None:
+                raise
+            raise SolverError(str(exc).strip(), key) from exc
         if self.qr:
             self.check_qr_solution()
         return result
@@ -120,8 +127,11 @@ class Solver:
         """
         try:
             delta = self.isam2.getDelta()
-        except (RuntimeError, ValueError, IndexError) as exc:
-            raise SolverError(str(exc).strip(), named_variable(exc)) from exc
+        except RuntimeError as exc:
+            key = indeterminate_variable(exc)  # as in update(): nothing else is numerical
+            if key is None:
+                raise
+            raise SolverError(str(exc).strip(), key) from exc
         step = np.abs(delta.vector())
         if step.size and not step.max() < _QR_MAX_STEP:
             # Name the variable that moved most, as GTSAM names an indeterminate one.
