@@ -287,3 +287,48 @@ def test_a_batch_with_a_new_disparity_offset_maps_as_one_keyframe_at_a_time(
     assert ate(one_by_one, gt).rmse <= ATE_TOL_M
     assert ate(together, gt).rmse <= ATE_TOL_M
     np.testing.assert_allclose(together[:, :3, 3], one_by_one[:, :3, 3], atol=0.01)
+
+
+def _break_our_end(remote: BackendProcess) -> int:
+    """Make our end of `remote`'s pipe refuse to send (EBADF) while the child's end stays
+    connected, so the child lives on, waiting; returns a descriptor that keeps it connected."""
+    fd = remote._conn.fileno()
+    keep = os.dup(fd)
+    read_only = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(read_only, fd)
+    os.close(read_only)
+    return keep
+
+
+@pytest.mark.parametrize("caller", ["submit", "state"])
+def test_a_send_that_fails_while_the_back_end_lives_is_raised_within_seconds(
+    seq: StereoSequence, caller: str
+) -> None:
+    """The sender thread used to end silently on OSError: keyframes piled up, and state()
+    waited for its 600 s time-out. The next call now raises the reason, and the child stops."""
+    from vslam.map import SlamMap
+
+    remote = BackendProcess(seq.camera, _config(), None, SlamMap)
+    keep = None
+    try:
+        assert remote.wait_ready(60)
+        pid = remote.pid
+        keep = _break_our_end(remote)
+        t0 = time.monotonic()
+        remote.submit(_message(0, np.eye(4)))  # the sender fails on this one
+        reason = r"sending to the back-end process failed: OSError: .*Bad file descriptor"
+        with pytest.raises(BackendProcessError, match=reason) as info:
+            if caller == "state":
+                remote.state(timeout_s=15)
+            else:
+                for k in range(1, 200):  # the tracker goes on adding keyframes
+                    remote.submit(_message(k, np.eye(4)))
+                    time.sleep(0.05)
+        assert time.monotonic() - t0 < 8
+        assert isinstance(info.value.__cause__, OSError)
+        assert remote.restarts == 0  # the process lived: not a death to restart from
+        assert _dead(pid)  # and it was stopped, not left waiting
+    finally:
+        remote.close()
+        if keep is not None:
+            os.close(keep)

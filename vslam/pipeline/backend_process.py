@@ -14,7 +14,9 @@ A process started with ``subprocess`` rather than ``multiprocessing`` also runs 
 service's daemonic job and session processes, which may not have children of their own. When
 the back-end process dies (killed, out of memory), `poll` reports it and starts a new one seeded
 from tracking's mirror of the map, which holds every keyframe sent so far. An exception raised
-inside mapping is not a death: it comes back with its traceback and is raised here.
+inside mapping is not a death: it comes back with its traceback and is raised here. Neither is
+a send that fails while the process lives (a broken pipe at our end): the next call raises it
+with its reason, and the process is stopped.
 """
 
 from __future__ import annotations
@@ -56,6 +58,9 @@ log = logging.getLogger(__name__)
 __all__ = ["BackendProcess", "BackendProcessError"]
 
 _DEAD = (EOFError, BrokenPipeError, ConnectionResetError)
+# After a failed send, how long (s) a peer may take to exit before the failure counts as the
+# pipe's, not as the process's death.
+_DYING_S = 2.0
 _CHILD = "import sys; from vslam.pipeline.backend_process import main; sys.exit(main(sys.argv[1:]))"
 
 
@@ -115,8 +120,12 @@ class BackendProcess:
         theirs.close()
         self._conn = ours
         self._outbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._send_failure = _SendFailure()
         self._sender = threading.Thread(
-            target=_send_loop, args=(ours, self._outbox), name="vslam-backend-send", daemon=True
+            target=_send_loop,
+            args=(ours, self._outbox, self._send_failure),
+            name="vslam-backend-send",
+            daemon=True,
         )
         self._sender.start()
         encoded = encode_slam_map(slam_map) if slam_map is not None and len(slam_map) else None
@@ -136,7 +145,12 @@ class BackendProcess:
         return self.submitted - self.covered
 
     def submit(self, message: KeyframeMessage) -> None:
-        """Queue a keyframe for mapping; never blocks."""
+        """Queue a keyframe for mapping; never blocks.
+
+        Raises:
+            BackendProcessError: an earlier message could not be sent (the reason is chained).
+        """
+        self._check_sender()
         self.submitted += 1
         self.disparity_offset = message.disparity_offset
         self._outbox.put(message)
@@ -144,6 +158,7 @@ class BackendProcess:
     def poll(self) -> list[Correction]:
         """The corrections that have arrived (oldest first), without waiting. A dead back end
         is restarted from the map mirror first."""
+        self._check_sender()
         out: list[Correction] = self._early
         self._early = []
         try:
@@ -162,8 +177,10 @@ class BackendProcess:
         iterations, and return the corrections on the way and the whole map.
 
         Raises:
-            BackendProcessError: mapping failed, or gave no answer within `timeout_s`.
+            BackendProcessError: mapping failed, a message could not be sent to it, or it gave
+                no answer within `timeout_s`.
         """
+        self._check_sender()
         self._outbox.put(StateRequest(iterations))
         out: list[Correction] = [c for c in self._early if isinstance(c, Correction)]
         self._early = []
@@ -182,6 +199,9 @@ class BackendProcess:
             if self._proc.poll() is not None:
                 self._restart()
                 self._outbox.put(StateRequest(iterations))
+            elif self._send_failure.error is not None:
+                self._check_sender()
+                self._outbox.put(StateRequest(iterations))  # it died, and was restarted
         raise BackendProcessError(f"the back end gave no map within {timeout_s:.0f} s")
 
     def wait_ready(self, timeout_s: float = 120.0) -> bool:
@@ -198,7 +218,32 @@ class BackendProcess:
                 pass
             if self._proc.poll() is not None:
                 self._restart()
+            else:
+                self._check_sender()
         return self.ready
+
+    def _check_sender(self) -> None:
+        """Raise the sender's failure, if it had one; a peer that died (which breaks the pipe
+        too) is restarted instead, as `poll` would.
+
+        Raises:
+            BackendProcessError: a message could not be sent while the process lives; the
+                process is stopped, and the send's exception is chained.
+        """
+        error = self._send_failure.error
+        if error is None:
+            return
+        if not self._closed:
+            try:  # a peer that is dying breaks the pipe a moment before it can be reaped
+                self._proc.wait(timeout=_DYING_S)
+            except subprocess.TimeoutExpired:
+                self.close()
+            else:
+                self._restart()
+                return
+        raise BackendProcessError(
+            f"sending to the back-end process failed: {type(error).__name__}: {error}"
+        ) from error
 
     def _take(self, item: Any) -> Any:
         if isinstance(item, Ready):
@@ -241,6 +286,8 @@ class BackendProcess:
         self._closed = True
         self._outbox.put(StopMessage())
         self._outbox.put(None)
+        if self._send_failure.error is not None and self._proc.poll() is None:
+            self._proc.kill()  # the stop message cannot reach it
         try:
             self._proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
@@ -250,15 +297,30 @@ class BackendProcess:
         self._conn.close()
 
 
-def _send_loop(conn: Connection, outbox: queue.SimpleQueue[Any]) -> None:
-    """Send queued messages until None (a dead peer ends it too; `poll` notices the death)."""
+class _SendFailure:
+    """What ended a sender thread early: the exception, or None while it runs (or ended as told).
+
+    The thread writes `error` once; the caller's thread reads it (a plain attribute: the GIL
+    makes the one write and the reads atomic)."""
+
+    def __init__(self) -> None:
+        self.error: BaseException | None = None
+
+
+def _send_loop(conn: Connection, outbox: queue.SimpleQueue[Any], failure: _SendFailure) -> None:
+    """Send queued messages until None. A failed send is recorded in `failure` and ends the
+    loop: the caller's next `submit`, `poll`, `state` or `wait_ready` raises it (or restarts
+    the process, if it died: a dead peer breaks the pipe too)."""
     while True:
         message = outbox.get()
         if message is None:
             return
         try:
             conn.send(message)
-        except (BrokenPipeError, ConnectionResetError, OSError):
+        except Exception as exc:  # a pipe error, or a message that does not pickle: re-raised
+            # (chained) by the caller's next call, so none is lost
+            log.error("sending to the back-end process failed: %r", exc)
+            failure.error = exc
             return
 
 
