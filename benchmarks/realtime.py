@@ -1,7 +1,7 @@
 """Real-time benchmark: the back end in its own process (parallel mode) against sync mode.
 
 For kitti_seqA, kitti_raw_0001 (real, with traffic) and the street rendered along KITTI 00's
-ground truth (`RenderConfig.preset("kitti00")`, cached under `--cache`), each run with the
+ground truth (`kitti00_config`, cached under `--cache`), each run with the
 `kitti` preset (unless `--preset`) in sync mode, in parallel mode and as visual odometry, and
 prints one `name[clip,mode] = value unit` line per figure:
 
@@ -39,7 +39,8 @@ from vslam.eval import ate
 from vslam.frames import StereoSequence
 from vslam.io import open_sequence
 from vslam.pipeline.pipeline import Pipeline, PipelineConfig, PipelineResult
-from vslam.synthetic.render import RenderConfig, cached_sequence
+from vslam.synthetic.render import cached_sequence
+from vslam.synthetic.rig import kitti00_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -132,12 +133,13 @@ def main() -> int:
             continue
         bench(tag, open_sequence(path), args.preset, args.repeats)
     if "render00" in only:
-        config = RenderConfig.preset("kitti00")
+        poses = DATA / "kitti00_gt" / "KITTI_00_gt.txt"
+        config = kitti00_config(poses)
         if args.frames is not None:
             a, b = (int(x) for x in args.frames.split(":"))
             config = config.with_(first_frame=a, num_frames=b - a)
-        if config.poses_file is None or not Path(config.poses_file).exists():
-            print("render00: skipped (KITTI 00 poses not present)")
+        if not poses.exists():
+            print(f"render00: skipped ({poses} not present)")
         else:
             seq = open_sequence(cached_sequence(config, args.cache, progress=True))
             bench("render00", seq, args.preset, args.repeats)

@@ -1,7 +1,7 @@
 """Roads benchmark: metric scale on straights and in turns, with and without a disparity offset.
 
 Runs the pipeline (`kitti` preset unless `--preset`) on
-- `render00`: the street rendered along KITTI 00's ground truth (`RenderConfig.preset("kitti00")`,
+- `render00`: the street rendered along KITTI 00's ground truth (`kitti00_config`,
   frames 0-600 unless `--frames A:B`; KITTI camera, baseline, 10 Hz, its four 90-degree turns),
 - `seqA`: kitti_seqA (real, almost straight),
 - each of them with a disparity offset injected (`vslam.synthetic.variants.disparity_offset`:
@@ -41,7 +41,8 @@ from vslam.eval.turns import STRAIGHT_DEG_S, TURN_DEG_S, frame_motion_errors, sp
 from vslam.frames import StereoSequence
 from vslam.io import open_sequence
 from vslam.pipeline import Pipeline, PipelineConfig
-from vslam.synthetic.render import RenderConfig, cached_sequence
+from vslam.synthetic.render import cached_sequence
+from vslam.synthetic.rig import kitti00_config
 from vslam.synthetic.variants import disparity_offset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,14 +116,14 @@ def run_with_offsets(tag: str, seq: StereoSequence, offsets: list[float], preset
 
 
 def rendered(frames: str | None, cache: Path, offsets: list[float], preset: str) -> None:
-    config = RenderConfig.preset("kitti00")
+    poses = DATA / "kitti00_gt" / "KITTI_00_gt.txt"
+    if not poses.exists():
+        print(f"render00: skipped ({poses} not present)")
+        return
+    config = kitti00_config(poses)
     if frames is not None:
         a, b = (int(x) for x in frames.split(":"))
         config = config.with_(first_frame=a, num_frames=b - a)
-    assert config.poses_file is not None
-    if not Path(config.poses_file).exists():
-        print(f"render00: skipped ({config.poses_file} not present)")
-        return
     t0 = time.perf_counter()
     seq = open_sequence(cached_sequence(config, cache, progress=True))
     report(

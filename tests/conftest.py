@@ -30,3 +30,9 @@ def kitti_seq_a() -> Path:
 @pytest.fixture
 def kitti00_gt() -> Path:
     return require_data("kitti00_gt")
+
+
+@pytest.fixture
+def kitti00_poses(kitti00_gt: Path) -> Path:
+    """KITTI odometry 00's ground-truth poses file (what `kitti00_config` renders along)."""
+    return kitti00_gt / "KITTI_00_gt.txt"

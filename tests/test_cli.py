@@ -180,10 +180,15 @@ def test_synth_is_deterministic(tmp_path: Path) -> None:
             assert a == (tmp_path / "b" / side / name).read_bytes()
 
 
-def test_synth_kitti00_street(tmp_path: Path, kitti00_gt: Path) -> None:
+def test_synth_kitti00_street(
+    tmp_path: Path, kitti00_gt: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     out = tmp_path / "street"
     args = ("--preset", "kitti00", "--frames", "100:103", "--width", 310, "--height", 94)
-    result = invoke("synth", out, *args)
+    monkeypatch.delenv("VSLAM_KITTI00_POSES", raising=False)
+    assert_failed(invoke("synth", out, *args), "--poses FILE", "VSLAM_KITTI00_POSES=FILE")
+    assert not out.exists()
+    result = invoke("synth", out, *args, "--poses", kitti00_gt / "KITTI_00_gt.txt")
     assert result.exit_code == 0, result.output
     assert "wrote 3 stereo frames (310x94)" in result.stdout
     seq = open_sequence(out)

@@ -30,6 +30,7 @@ from vslam.synthetic.render import (
     trajectory,
     write_sequence,
 )
+from vslam.synthetic.rig import kitti00_config
 
 # a quarter circle with three random movers, small images
 SMALL = RenderConfig(num_frames=24, turns=0.25, movers=3, mover_yaw_rate_deg=20.0, seed=3).resized(
@@ -95,7 +96,7 @@ def test_config_refuses_bad_movers() -> None:
         with pytest.raises(ConfigError, match=fragment):
             RenderConfig(**changes)
     with pytest.raises(ConfigError, match="room scene only"):
-        RenderConfig.preset("kitti00").with_(movers=1)
+        kitti00_config("KITTI_00_gt.txt").with_(movers=1)  # the file is not read
     # valid fields, but no room for the movers: refused when they are placed
     with pytest.raises(ConfigError, match="cross the view"):
         mover_tracks(CROSSING.with_(mover_distance=4.5))

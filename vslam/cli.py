@@ -302,7 +302,10 @@ def synth(
     ] = None,
     poses: Annotated[
         Path | None,
-        typer.Option(help="KITTI pose file: render a street along these poses (KITTI camera)."),
+        typer.Option(
+            help="KITTI pose file: render a street along these poses (KITTI camera). "
+            "--preset kitti00 needs KITTI 00's (KITTI_00_gt.txt), here or in VSLAM_KITTI00_POSES."
+        ),
     ] = None,
     movers: Annotated[
         int | None, typer.Option(min=0, help="Independently moving textured boxes.")
@@ -321,23 +324,24 @@ def synth(
     from vslam.synthetic.movers import mover_tracks, read_coverage
     from vslam.synthetic.render import RenderConfig, write_sequence
     from vslam.synthetic.render import trajectory as path_of
+    from vslam.synthetic.rig import kitti00_config
 
     if trajectory not in (None, "circle", "line", "loop"):
         raise fail(f"--trajectory must be circle, line or loop, got {trajectory!r}")
     count, first = _frame_range(frames)
     try:
-        if preset is not None:
+        street = preset is not None and preset.lower() == "kitti00"
+        if poses is not None and preset is not None and not street:
+            raise fail(f"--poses needs a street preset, not {preset!r}")
+        if street or poses is not None:
+            # --poses, else VSLAM_KITTI00_POSES (kitti00_config says what to pass if neither)
+            base = kitti00_config(poses)
+        elif preset is not None:
             base = RenderConfig.preset(preset)
-        elif poses is not None:
-            base = RenderConfig.preset("kitti00")
         elif trajectory == "loop":
             base = RenderConfig.preset("loop")
         else:
             base = RenderConfig(turns=0.25, num_frames=40)
-        if poses is not None:
-            if base.scene != "street":
-                raise fail(f"--poses needs a street preset, not {preset!r}")
-            base = base.with_(poses_file=str(poses))
         if first and base.scene != "street":
             raise fail("--frames A:B needs poses to pick frames from (--preset kitti00)")
         changes: dict[str, object] = {"noise_sigma": noise, "seed": seed}

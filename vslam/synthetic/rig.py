@@ -9,9 +9,9 @@ camera is the left one translated by +baseline along its own x axis:
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -22,11 +22,12 @@ from vslam.synthetic.scenes import load_kitti_poses
 from vslam.types import FloatArray
 
 __all__ = [
-    "KITTI00_POSES",
+    "KITTI00_POSES_ENV",
     "MOVER_FIELDS",
     "PRESETS",
     "RenderConfig",
     "block_distance",
+    "kitti00_config",
     "loop_path",
     "path_xy",
     "poses_at",
@@ -37,10 +38,9 @@ __all__ = [
 
 TRAJECTORIES = ("circle", "line", "loop", "poses")
 SCENES = ("room", "street")
-#: KITTI odometry sequence 00 ground truth in the shared data folder next to the repository.
-KITTI00_POSES = str(
-    Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti00_gt" / "KITTI_00_gt.txt"
-)
+#: The environment variable that names KITTI odometry 00's ground-truth poses file
+#: (KITTI_00_gt.txt) for the "kitti00" preset when no file is passed.
+KITTI00_POSES_ENV = "VSLAM_KITTI00_POSES"
 MOVER_LAYOUTS = ("random", "crossing")
 #: The fields that only shape the movers (the static scene ignores them).
 MOVER_FIELDS = (
@@ -258,9 +258,26 @@ def _mover_crossing_preset() -> RenderConfig:
     )
 
 
-def _kitti00_preset() -> RenderConfig:
+def kitti00_config(poses_file: str | os.PathLike[str] | None = None) -> RenderConfig:
     """KITTI odometry 00, frames 0-600 (about 390 m with four turns of about 90 degrees), with
-    its left camera, baseline and frame rate, through a rendered street."""
+    its left camera, baseline and frame rate, through a rendered street along `poses_file`.
+
+    Args:
+        poses_file: KITTI 00's ground truth (KITTI_00_gt.txt, 4541 poses) or another KITTI pose
+            file; None takes it from the environment variable `VSLAM_KITTI00_POSES`. The
+            library has no copy of it and looks for it nowhere else.
+
+    Raises:
+        ConfigError: no poses file was passed and `VSLAM_KITTI00_POSES` is not set.
+    """
+    if poses_file is None:
+        poses_file = os.environ.get(KITTI00_POSES_ENV) or None
+    if poses_file is None:
+        raise ConfigError(
+            "the kitti00 preset renders along KITTI odometry 00's ground truth, which is not "
+            "part of vslam: pass its file (KITTI_00_gt.txt): `vslam synth --poses FILE`, "
+            f"kitti00_config(FILE), or set {KITTI00_POSES_ENV}=FILE"
+        )
     return RenderConfig(
         width=1241,
         height=376,
@@ -273,7 +290,7 @@ def _kitti00_preset() -> RenderConfig:
         rate_hz=10.0,
         trajectory="poses",
         scene="street",
-        poses_file=KITTI00_POSES,
+        poses_file=os.fspath(poses_file),
         camera_height=1.65,
     )
 
@@ -281,13 +298,14 @@ def _kitti00_preset() -> RenderConfig:
 #: Named render presets: "default" (the circle in the 10 m room), "loop" (a closed loop),
 #: "movers" (the circle with movers covering up to about 30 % of the image),
 #: "mover_crossing" (the circle with one mover filling about half the image for about 10 frames)
-#: and "kitti00" (a street along KITTI 00's ground truth).
+#: and "kitti00" (a street along KITTI 00's ground truth, whose file `VSLAM_KITTI00_POSES` names:
+#: see `kitti00_config`).
 PRESETS: dict[str, Callable[[], RenderConfig]] = {
     "default": RenderConfig,
     "loop": _loop_preset,
     "movers": _movers_preset,
     "mover_crossing": _mover_crossing_preset,
-    "kitti00": _kitti00_preset,
+    "kitti00": kitti00_config,
 }
 
 
