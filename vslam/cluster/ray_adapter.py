@@ -116,11 +116,6 @@ def cluster_cpus() -> float:
     return float(import_ray().cluster_resources().get("CPU", 0.0))
 
 
-def alive_nodes() -> int:
-    """Live nodes of the connected cluster."""
-    return sum(1 for node in import_ray().nodes() if node.get("Alive"))
-
-
 def largest_node() -> tuple[float, float]:
     """(CPUs, memory in MiB) of the biggest live node of the connected cluster: a task that
     declares more than that can never be scheduled."""

@@ -43,8 +43,3 @@ def stereo_point2(measurement: np.ndarray) -> gtsam.StereoPoint2:
     """gtsam.StereoPoint2 from a (3,) (uL, uR, v) measurement."""
     uL, uR, v = (float(x) for x in np.asarray(measurement, dtype=np.float64).reshape(3))
     return gtsam.StereoPoint2(uL, uR, v)
-
-
-def array_from_stereo_point2(sp: gtsam.StereoPoint2) -> FloatArray:
-    """(3,) (uL, uR, v) from a gtsam.StereoPoint2."""
-    return np.array([sp.uL(), sp.uR(), sp.v()], dtype=np.float64)

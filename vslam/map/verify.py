@@ -56,10 +56,6 @@ class PlaceMatch:
     num_matches: int
     rms: float
 
-    @property
-    def inlier_ratio(self) -> float:
-        return self.num_inliers / max(1, self.num_matches)
-
 
 def match_descriptors(
     query_desc: np.ndarray, map_desc: np.ndarray, max_hamming: int, ratio: float
