@@ -16,9 +16,14 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 demo: $(VENV)/.installed
 	$(BIN)/vslam demo
 
+# The suite runs on TEST_JOBS pytest-xdist workers, one test file per worker at a time (the
+# files' module-scoped servers, clusters and runs are made once), and lists the slowest tests.
+# Three on two cores: the tests spend much of their time waiting on servers, browsers and
+# back-end processes.
+TEST_JOBS ?= 3
 test: $(VENV)/.installed
 	$(BIN)/ruff check vslam server tests benchmarks
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_JOBS) --dist loadfile --durations=15
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check vslam server tests benchmarks

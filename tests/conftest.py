@@ -36,3 +36,27 @@ def kitti00_gt() -> Path:
 def kitti00_poses(kitti00_gt: Path) -> Path:
     """KITTI odometry 00's ground-truth poses file (what `kitti00_config` renders along)."""
     return kitti00_gt / "KITTI_00_gt.txt"
+
+
+#: Test files that take the longest (about 30 s or more of a 2-core run each), longest first.
+#: Under pytest-xdist (`--dist loadfile`, as `make test` runs) files are handed to the workers
+#: in collection order, so these start first and the short files fill in around them instead
+#: of one long file starting last and running alone.
+LONG_FILES = (
+    "test_slam.py",
+    "test_service_ray.py",
+    "test_service.py",
+    "test_sfm.py",
+    "test_service_loops.py",
+    "test_backend.py",
+    "test_batch.py",
+    "test_sfm_gt.py",
+    "test_cli.py",
+    "test_places.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Collect LONG_FILES first (in that order), every other file after them as before."""
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps the rest

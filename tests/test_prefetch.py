@@ -46,7 +46,12 @@ def test_the_reader_stays_a_bounded_few_items_ahead() -> None:
     src = Source(100)
     with Prefetcher(src, depth=3) as items:
         assert next(items) == 0
-        time.sleep(0.3)  # the reader fills the queue, then waits
+        deadline = time.monotonic() + 30
+        while src.read < 1 + 3 and time.monotonic() < deadline:  # the reader fills the queue
+            time.sleep(0.01)
+        assert src.read >= 1 + 3
+        # ... then waits: give it time to overrun the bound, if it would (reads are instant).
+        time.sleep(0.1)
         assert src.read <= 1 + 3 + 1  # the one taken, the queue, the one in hand
 
 

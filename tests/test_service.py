@@ -324,7 +324,7 @@ def test_cancel_queued_and_running_jobs_and_delete(
 
     r = client.post(f"/v1/jobs/{a}/cancel")  # running: stops after the current frame
     assert r.status_code in (200, 202), r.text
-    job = wait_state(client, a, TERMINAL, timeout=30)
+    job = wait_state(client, a, TERMINAL, timeout=90)
     assert job["state"] == "canceled" and job["cancel_requested"]
     assert 0 < job["progress"]["frames_done"] < LONG_FRAMES
     assert client.post(f"/v1/jobs/{a}/cancel").status_code == 200  # idempotent
@@ -358,7 +358,7 @@ def test_a_crashed_worker_fails_its_job_and_is_replaced(
     assert len(workers) == 2
     for pid in workers:  # e.g. a segfault in native code, or the OOM killer
         os.kill(pid, signal.SIGKILL)
-    job = wait_state(client, job_id, TERMINAL, timeout=30)
+    job = wait_state(client, job_id, TERMINAL, timeout=90)
     assert job["state"] == "failed"
     assert job["error"] == "the worker process died (exit code -9)"
     wait_for(
@@ -410,14 +410,14 @@ def test_a_running_job_has_a_live_viewer(
 
     # A canceled job's live viewer closes with it, and it gets no result viewer.
     assert client.post(f"/v1/jobs/{b}/cancel").status_code in (200, 202)
-    assert wait_state(client, b, TERMINAL, timeout=30)["state"] == "canceled"
-    wait_for(lambda: _port_closed(live[b]), 30, "the canceled job's live viewer to close")
+    assert wait_state(client, b, TERMINAL, timeout=90)["state"] == "canceled"
+    wait_for(lambda: _port_closed(live[b]), 60, "the canceled job's live viewer to close")
     r = client.get(f"/v1/jobs/{b}/viewer")
     assert r.status_code == 409 and r.json()["code"] == "no_results", r.text
 
     job = wait_state(client, a, TERMINAL)
     assert job["state"] == "succeeded", job
-    wait_for(lambda: _port_closed(live[a]), 30, "the live viewer to close after the job")
+    wait_for(lambda: _port_closed(live[a]), 60, "the live viewer to close after the job")
     r = client.get(f"/v1/jobs/{a}/viewer")
     assert r.status_code == 200, r.text
     body = r.json()
@@ -464,7 +464,7 @@ def test_restart_mid_job(tmp_path: Path, long_zip: bytes, synthetic_zip: bytes) 
         workers = child_pids(svc.proc.pid)
         assert workers
         svc.kill()
-        wait_for(lambda: not any(pid_alive(p) for p in workers), 30, "orphan workers to exit")
+        wait_for(lambda: not any(pid_alive(p) for p in workers), 60, "orphan workers to exit")
 
         svc.start()
         with svc.client(trust_env=False) as client:
@@ -1239,7 +1239,7 @@ def test_sfm_job_can_be_canceled(client: httpx.Client) -> None:
     )
     r = client.post(f"/v1/jobs/{job_id}/cancel")
     assert r.status_code in (200, 202), r.text
-    job = wait_state(client, job_id, TERMINAL, timeout=30)
+    job = wait_state(client, job_id, TERMINAL, timeout=90)
     assert job["state"] == "canceled" and job["results"] is None, job
     assert client.get(f"/v1/jobs/{job_id}/summary").status_code == 409
 

@@ -148,7 +148,7 @@ def test_canceled_and_failed_jobs_leave_no_folder(tmp_path: Path, long_zip: byte
 
             assert client.post(f"/v1/jobs/{running}/cancel").status_code == 202
             assert wait_state(client, running, {"canceled"}, timeout=60)
-            wait_for(lambda: not _job_folder(svc, running).exists(), 10, "the folder to go")
+            wait_for(lambda: not _job_folder(svc, running).exists(), 60, "the folder to go")
 
             crashed = submit_long(client, long_zip).json()["id"]
             wait_running(client, crashed)
@@ -156,7 +156,7 @@ def test_canceled_and_failed_jobs_leave_no_folder(tmp_path: Path, long_zip: byte
                 os.kill(pid, signal.SIGKILL)
             job = wait_state(client, crashed, TERMINAL)
             assert job["state"] == "failed", job
-            wait_for(lambda: not _job_folder(svc, crashed).exists(), 10, "the folder to go")
+            wait_for(lambda: not _job_folder(svc, crashed).exists(), 60, "the folder to go")
     finally:
         svc.stop()
     assert sorted(p.name for p in (svc.data_dir / "jobs").iterdir()) == []

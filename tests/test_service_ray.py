@@ -144,7 +144,7 @@ def test_a_killed_ray_worker_retries_then_fails_the_job_and_the_next_job_runs(
         )
         assert client.get(f"/v1/jobs/{job_id}/results.zip").status_code in (404, 409)
         folder = ray_service.data_dir / "jobs" / job_id
-        wait_for(lambda: not folder.exists(), 10, "the failed job's folder to go")
+        wait_for(lambda: not folder.exists(), 60, "the failed job's folder to go")
         after = submit(client, synthetic_zip, {"sync_backend": True}).json()["id"]
         assert wait_state(client, after, TERMINAL, timeout=180)["state"] == "succeeded"
 
@@ -162,7 +162,7 @@ def test_cancel_stops_a_running_ray_task_and_a_queued_job(
         for job_id in running:
             assert client.post(f"/v1/jobs/{job_id}/cancel").status_code == 202
         for job_id in running:
-            job = wait_state(client, job_id, TERMINAL, timeout=30)
+            job = wait_state(client, job_id, TERMINAL, timeout=90)
             assert job["state"] == "canceled", job
             assert job["progress"]["frames_done"] < 240
         assert get_job(client, queued)["state"] == "canceled"
@@ -170,7 +170,7 @@ def test_cancel_stops_a_running_ray_task_and_a_queued_job(
         again = submit_long(client, long_zip).json()["id"]
         wait_running(client, again)
         assert client.post(f"/v1/jobs/{again}/cancel").status_code == 202
-        assert wait_state(client, again, TERMINAL, timeout=30)["state"] == "canceled"
+        assert wait_state(client, again, TERMINAL, timeout=90)["state"] == "canceled"
 
 
 def test_a_lost_node_re_queues_its_job_which_then_succeeds_on_the_other(

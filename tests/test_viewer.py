@@ -32,6 +32,7 @@ from viewer_helpers import (  # noqa: F401 (fixture)
     chromium_fixture,
     color_pixels,
     latest_keyframe_poses,
+    settled_screenshot,
     viewer_page,
 )
 
@@ -359,7 +360,10 @@ def test_on_event_never_waits_for_the_browser(live: LiveRun) -> None:
         elapsed = time.perf_counter() - t0
         blocker.join()
         assert elapsed < 0.2, f"2000 on_event calls took {elapsed:.3f} s"
-        time.sleep(0.4)
+        # The stalled publisher, once free, publishes the latest state (polled, no fixed wait).
+        deadline = time.monotonic() + 30
+        while viewer.status().frames != 2000 and time.monotonic() < deadline:
+            time.sleep(0.02)
         stats = viewer.stats()
         assert stats.events == 2000 and 1 <= stats.publishes <= 10
         assert_handle_at(viewer.current_camera_handle, poses[-1], atol=1e-6)
@@ -450,7 +454,7 @@ def _stop(proc: subprocess.Popen[str]) -> tuple[int, str]:
     """Ctrl+C the process; (exit code, the rest of its stdout)."""
     proc.send_signal(signal.SIGINT)
     try:
-        code = proc.wait(timeout=20)
+        code = proc.wait(timeout=60)  # a busy machine takes its time to shut viser down
     except subprocess.TimeoutExpired:
         proc.kill()
         raise
@@ -497,8 +501,7 @@ def test_browser_renders_the_live_viewer(live: LiveRun, chromium: str, tmp_path:
     with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
         text = devtools.evaluate("document.body.innerText")
         assert "Follow camera" in text and "frame 29" in text
-        time.sleep(2.0)  # let the software renderer draw the scene
-        png, image = devtools.screenshot()
+        png, image = settled_screenshot(devtools)
         # follow camera: the browser's camera moves behind the current camera
         client = next(iter(viewer.server.get_clients().values()))
         target = viewer.current_camera_handle.position

@@ -9,7 +9,6 @@ event is built so the expected scene is known exactly.
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,8 @@ from viewer_helpers import (  # noqa: F401 (fixture)
     chromium_fixture,
     fed_viewer,
     latest_keyframe_poses,
+    screenshot_until,
+    settled_screenshot,
     viewer_page,
 )
 
@@ -213,16 +214,10 @@ def test_browser_shows_the_loop_edge(run: Run, chromium: str, tmp_path: Path) ->
     config = ViewerConfig(port=0, show_points=False)
     with fed_viewer(run.seq_dir, run.events, config) as viewer:
         with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
-            time.sleep(2.0)  # let the software renderer draw the scene
-            _, before = devtools.screenshot()
+            _, before = settled_screenshot(devtools)
             viewer.on_event(loop_event(run))
             viewer.sync()
-            deadline = time.monotonic() + 20
-            while True:
-                time.sleep(0.5)
-                png, after = devtools.screenshot()
-                if cyan_pixels(after) > 200 or time.monotonic() > deadline:
-                    break
+            png, after = screenshot_until(devtools, lambda image: cyan_pixels(image) > 200)
             text = devtools.evaluate("document.body.innerText")
     ARTIFACTS.mkdir(exist_ok=True)
     (ARTIFACTS / "viewer_loop.png").write_bytes(png)

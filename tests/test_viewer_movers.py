@@ -6,7 +6,6 @@ Chromium that must draw the object's box.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from viewer_helpers import (  # noqa: F401 (fixture)
-    DevTools,
     chromium_fixture,
     fed_viewer,
+    screenshot_until,
+    settled_screenshot,
     viewer_page,
 )
 
@@ -36,7 +36,6 @@ ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 #: The object drawn in the browser test: its colour is red, a hue nothing else in that scene has.
 RED_ID = 3
 #: A software-rendered screenshot can take long on a loaded machine.
-SHOT_TIMEOUT_S = 90.0
 
 
 @dataclass
@@ -207,19 +206,6 @@ def still_red(image: np.ndarray, during: np.ndarray, reference: np.ndarray) -> i
     return int((red_mask(image) & box).sum())
 
 
-def settled_screenshot(devtools: DevTools, timeout: float = 60.0) -> np.ndarray:
-    """A screenshot once the page stopped changing (two in a row alike): the software
-    renderer has drawn the whole scene."""
-    deadline = time.monotonic() + timeout
-    _, previous = devtools.screenshot(SHOT_TIMEOUT_S)
-    while True:
-        time.sleep(1.0)
-        _, image = devtools.screenshot(SHOT_TIMEOUT_S)
-        if np.array_equal(image, previous) or time.monotonic() > deadline:
-            return image
-        previous = image
-
-
 def test_a_rendered_mover_is_drawn_live(tmp_path: Path) -> None:
     """The real pipeline on a rendered box crossing the view, its events fed to the viewer as
     they come: while the box is tracked the viewer shows it, in its colour, at the reported
@@ -258,27 +244,21 @@ def test_browser_shows_the_moving_object(run: Run, chromium: str, tmp_path: Path
     middle = run.frames[len(run.frames) // 2]
     with fed_viewer(run.seq_dir, run.events, config) as viewer:
         with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
-            before = settled_screenshot(devtools)
+            _, before = settled_screenshot(devtools)
             # the object beside the middle of the arc, where the overview camera looks
             viewer.on_event(
                 MovingObjects(last.index, last.timestamp, (object_ahead(middle, RED_ID, 2.0),))
             )
             viewer.sync()
-            deadline = time.monotonic() + 60
-            while True:
-                time.sleep(1.0)
-                png, during = devtools.screenshot(SHOT_TIMEOUT_S)
-                if new_red_pixels(during, before) > 2000 or time.monotonic() > deadline:
-                    break
+            png, during = screenshot_until(
+                devtools, lambda image: new_red_pixels(image, before) > 2000
+            )
             text = devtools.evaluate("document.body.innerText")
             viewer.on_event(next_frame(last, 1))
             viewer.sync()
-            deadline = time.monotonic() + 60
-            while True:
-                time.sleep(1.0)
-                _, after = devtools.screenshot(SHOT_TIMEOUT_S)
-                if still_red(after, during, before) < 20 or time.monotonic() > deadline:
-                    break
+            _, after = screenshot_until(
+                devtools, lambda image: still_red(image, during, before) < 20
+            )
     ARTIFACTS.mkdir(exist_ok=True)
     (ARTIFACTS / "viewer_moving_object.png").write_bytes(png)
     shown, left = new_red_pixels(during, before), still_red(after, during, before)

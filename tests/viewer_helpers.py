@@ -11,7 +11,7 @@ import shutil
 import subprocess
 import time
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -188,3 +188,33 @@ def color_pixels(image: np.ndarray, rgb: tuple[int, int, int], tol: int = 90) ->
     """Pixels of a BGR `image` within `tol` (sum of absolute differences) of colour `rgb`."""
     diff = np.abs(image[:, :, ::-1].astype(np.int32) - np.array(rgb)).sum(axis=2)
     return int((diff < tol).sum())
+
+
+#: How long one screenshot may take: the software renderer is slow on a busy machine.
+SHOT_TIMEOUT_S = 90.0
+
+
+def settled_screenshot(devtools: DevTools, timeout: float = 60.0) -> tuple[bytes, np.ndarray]:
+    """(PNG bytes, BGR image) once the page stopped changing (two screenshots in a row alike):
+    the software renderer has drawn the whole scene. Polls, never sleeps a fixed time."""
+    deadline = time.monotonic() + timeout
+    _, previous = devtools.screenshot(SHOT_TIMEOUT_S)
+    while True:
+        time.sleep(0.5)
+        png, image = devtools.screenshot(SHOT_TIMEOUT_S)
+        if np.array_equal(image, previous) or time.monotonic() > deadline:
+            return png, image
+        previous = image
+
+
+def screenshot_until(
+    devtools: DevTools, done: Callable[[np.ndarray], bool], timeout: float = 60.0
+) -> tuple[bytes, np.ndarray]:
+    """(PNG bytes, BGR image) of the first screenshot for which `done(image)` holds, or the
+    last one taken when `timeout` seconds pass first (the caller's assertions then say why)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        png, image = devtools.screenshot(SHOT_TIMEOUT_S)
+        if done(image) or time.monotonic() > deadline:
+            return png, image
+        time.sleep(0.25)
