@@ -59,8 +59,10 @@ from numpy.typing import NDArray
 from vslam import __version__
 from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.io.atomic import atomic_write
+from vslam.io.safe_npz import NpzLimitError, NpzLimits, check_npz
 from vslam.map import SlamMap
 from vslam.map.codec import SLAM_ENTRIES, MapFormatError, decode_slam_map, encode_slam_map
+from vslam.map.meta import check_meta
 from vslam.pipeline import PipelineConfig, PipelineResult
 from vslam.types import FloatArray
 
@@ -398,11 +400,16 @@ def map_path(path: str | Path) -> Path:
     return p / MAP_FILENAME if p.is_dir() else p
 
 
-def load_map(path: str | Path) -> SavedMap:
+def load_map(path: str | Path, limits: NpzLimits | None = None) -> SavedMap:
     """Read a map file written by `save_map`.
+
+    The archive's directory and array headers are checked against `limits` (default
+    `NpzLimits()`: entry count, uncompressed size, inflation ratio, no object arrays; see
+    `vslam.io.safe_npz`) before any entry is read, and the metadata's types before use.
 
     Args:
         path: the map file, or a run output folder holding `map.npz`.
+        limits: the archive's budgets.
     Raises:
         MapFormatError: missing, not a vslam map, corrupt, a newer format, inconsistent.
     """
@@ -416,6 +423,12 @@ def load_map(path: str | Path) -> SavedMap:
             f"{p}: not a vslam map file (a map is a NumPy .npz archive starting with a zip "
             f"header; this file starts with {head!r})"
         )
+    try:
+        check_npz(p, limits)
+    except NpzLimitError as exc:
+        raise MapFormatError(f"{p}: refused: {exc}") from None
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError) as exc:
+        raise MapFormatError(f"{p}: corrupt map file ({type(exc).__name__}: {exc})") from exc
     try:
         with np.load(p, allow_pickle=False) as archive:
             names = set(archive.files)
@@ -448,12 +461,20 @@ def load_map(path: str | Path) -> SavedMap:
 
 
 def _saved_map_from_arrays(data: dict[str, np.ndarray], p: Path) -> SavedMap:
+    raw = data["meta"]
+    if raw.dtype != np.uint8 or raw.ndim != 1:
+        raise MapFormatError(f"{p}: entry 'meta' must be UTF-8 JSON bytes (uint8), got {raw.dtype}")
     try:
-        meta = json.loads(data["meta"].tobytes().decode("utf-8"))
+        meta = json.loads(raw.tobytes().decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MapFormatError(f"{p}: corrupt metadata ({exc})") from exc
+        raise MapFormatError(f"{p}: corrupt metadata ({str(exc)[:200]})") from exc
+    except RecursionError:
+        raise MapFormatError(f"{p}: corrupt metadata (nested too deep)") from None
+    except ValueError as exc:  # a number of more than sys.get_int_max_str_digits() digits
+        raise MapFormatError(f"{p}: corrupt metadata ({str(exc)[:200]})") from None
     if not isinstance(meta, dict) or meta.get("format") != MAP_MAGIC:
         raise MapFormatError(f"{p}: metadata is not a vslam map header")
+    check_meta(meta, p)
 
     def arr(name: str, dtype: str, shape: tuple[int | None, ...]) -> np.ndarray:
         a = data[name]
