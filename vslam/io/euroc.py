@@ -23,13 +23,13 @@ from typing import Any
 
 import cv2
 import numpy as np
-import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import check_se3, invert_se3
 from vslam.io.base import GrayImage, ImageStereoSequence, make_stereo_camera, parse_float
 from vslam.io.errors import SequenceError
+from vslam.io.safe_yaml import MAX_YAML_BYTES, load_yaml, quote
 from vslam.io.trajectory import read_euroc
 from vslam.types import FloatArray
 
@@ -72,15 +72,13 @@ def load_sensor_yaml(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise SequenceError(f"{path}: camera calibration file is missing")
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as fh:
+            text = fh.read(MAX_YAML_BYTES + 1).decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise SequenceError(f"{path}: cannot read calibration file ({exc})") from exc
     text = "\n".join(line for line in text.splitlines() if not line.lstrip().startswith("%YAML"))
     text = re.sub(r"!!opencv-matrix", "", text)
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise SequenceError(f"{path}: cannot parse YAML ({exc})") from exc
+    data = load_yaml(text, path)
     if not isinstance(data, dict):
         raise SequenceError(f"{path}: expected a YAML mapping")
     return data
@@ -95,7 +93,7 @@ def _numbers(data: dict[str, Any], key: str, count: tuple[int, ...], path: Path)
             raise SequenceError(f"{path}: {key} has no 'data' list")
         value = value["data"]
     if not isinstance(value, list):
-        raise SequenceError(f"{path}: {key} must be a list of numbers, got {value!r}")
+        raise SequenceError(f"{path}: {key} must be a list of numbers, got {quote(value)}")
     if len(value) not in count:
         want = " or ".join(str(c) for c in count)
         raise SequenceError(f"{path}: {key} needs {want} numbers, got {len(value)}")

@@ -32,6 +32,7 @@ from vslam.io.base import (
     parse_float,
 )
 from vslam.io.errors import SequenceError
+from vslam.io.safe_yaml import quote, read_yaml_file
 from vslam.io.trajectory import nearest_timestamps, read_tum, write_tum
 from vslam.types import FloatArray
 
@@ -46,10 +47,7 @@ _REQUIRED_KEYS = ("fx", "fy", "cx", "cy", "baseline", "width", "height")
 def _read_calib_yaml(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise SequenceError(f"{path}: calibration file is missing")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise SequenceError(f"{path}: cannot parse calibration YAML ({exc})") from exc
+    data = read_yaml_file(path)
     if not isinstance(data, dict):
         raise SequenceError(f"{path}: calibration must be a YAML mapping of {_REQUIRED_KEYS}")
     missing = [k for k in _REQUIRED_KEYS if k not in data]
@@ -61,7 +59,7 @@ def _read_calib_yaml(path: Path) -> dict[str, Any]:
 def _number(data: dict[str, Any], key: str, path: Path) -> float:
     value = data[key]
     if isinstance(value, bool) or not isinstance(value, int | float | str):
-        raise SequenceError(f"{path}: {key} must be a number, got {value!r}")
+        raise SequenceError(f"{path}: {key} must be a number, got {quote(value)}")
     return parse_float(str(value), f"{path} key {key!r}")
 
 
