@@ -21,7 +21,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +95,48 @@ _PROGRESS_FIELDS = frozenset(
 _FINISH_FIELDS = _PROGRESS_FIELDS | {"partial_results"}
 
 
+class StoreError(Exception):
+    """The job store file cannot be used (corrupt, not a database, a folder, emptied while
+    job folders exist); the message names the file, on one line."""
+
+
+def check_store(path: Path, jobs_dir: Path) -> None:
+    """Check the job store before the service opens it.
+
+    Raises:
+        StoreError: `path` is not a regular file, is not an SQLite database or fails SQLite's
+            `quick_check`, or is missing or empty while `jobs_dir` holds job folders (starting
+            with an empty store would remove them as folders without a record).
+    """
+    folders = sum(1 for p in jobs_dir.iterdir() if p.is_dir()) if jobs_dir.is_dir() else 0
+    if path.exists() and not path.is_file():
+        raise StoreError(f"{path}: the job store is not a file")
+    if not path.exists() or path.stat().st_size == 0:
+        if folders:
+            state = "missing" if not path.exists() else "empty (0 bytes)"
+            raise StoreError(
+                f"{path}: the job store is {state} but {jobs_dir} holds {folders} job "
+                "folder(s) whose records it held; restore it from a backup, or move the job "
+                "folders away to start with an empty store"
+            )
+        return
+    try:
+        conn = sqlite3.connect(path, timeout=30.0)
+        try:
+            rows = conn.execute("PRAGMA quick_check").fetchall()
+            conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+        finally:
+            conn.close()
+    except sqlite3.Error as exc:
+        raise StoreError(f"{path}: not a usable job store ({exc})") from None
+    problems = [str(r[0]) for r in rows if r and r[0] != "ok"]
+    if problems:
+        raise StoreError(
+            f"{path}: the job store is corrupt ({len(problems)} problem(s), first: "
+            f"{problems[0][:160]}); restore it from a backup"
+        )
+
+
 class QueueFull(Exception):
     """A job was not inserted: `queued` jobs are already waiting (the limit)."""
 
@@ -123,6 +165,13 @@ class JobStore:
         self._local = threading.local()
         self._all: list[sqlite3.Connection] = []
         self._all_lock = threading.Lock()
+        try:
+            self._open()
+        except sqlite3.DatabaseError as exc:
+            self.close()
+            raise StoreError(f"{self.path}: not a usable job store ({exc})") from None
+
+    def _open(self) -> None:
         conn = self._conn()
         version = conn.execute("PRAGMA user_version").fetchone()[0]
         if version > SCHEMA_VERSION:
@@ -167,14 +216,20 @@ class JobStore:
 
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
+        """A write transaction. When the body or the COMMIT fails (a full disk makes COMMIT
+        fail), the transaction is rolled back if SQLite left it open, so the connection can
+        write again once the cause is gone (it used to stay inside the failed transaction:
+        every later BEGIN failed)."""
         conn = self._conn()
         conn.execute("BEGIN IMMEDIATE")
         try:
             yield conn
+            conn.execute("COMMIT")
         except BaseException:
-            conn.execute("ROLLBACK")
+            if conn.in_transaction:
+                with suppress(sqlite3.Error):
+                    conn.execute("ROLLBACK")
             raise
-        conn.execute("COMMIT")
 
     def close(self) -> None:
         """Close every connection opened by any thread (call once, at shutdown)."""

@@ -26,11 +26,11 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import socket
+import sqlite3
 import threading
 import time
 from contextlib import suppress
-from dataclasses import dataclass, field
-from multiprocessing.connection import Connection, wait
+from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +38,9 @@ from server import db
 from server.db import JobStore
 from server.events import EventHub
 from server.models import job_out
+from server.resources import disk_full_message
 from server.settings import Settings
+from server.slots import LiveViewer, _Slot, describe_error, exit_description, stop_process
 from server.uploads import remove_tree
 from server.workers.common import START_MAP
 
@@ -47,53 +49,10 @@ log = logging.getLogger(__name__)
 RESTARTED = "server restarted while the job was running"
 STOPPED = "server stopped while the job was running"
 PROGRESS_WRITE_INTERVAL_S = 0.25
-
-
-@dataclass(frozen=True)
-class LiveViewer:
-    """The live viewer of a running job, as its worker last reported it.
-
-    state: "starting" (not reported yet), "live" (`url` serves it), "unavailable" (it could not
-    start; `note` says why) or "closed" (the job is ending).
-    """
-
-    state: str
-    url: str | None = None
-    note: str | None = None
-
-
-@dataclass(eq=False)
-class _Slot:
-    index: int
-    process: Any = None  # SpawnProcess
-    conn: Connection | None = None
-    ready: bool = False
-    job_id: str | None = None
-    attempt: int = 0
-    cancel_deadline: float | None = None
-    aborting: bool = False
-    last_write: float = 0.0
-    pending: dict[str, Any] = field(default_factory=dict)
-    failures: int = 0
-    respawn_at: float = 0.0
-    pid: int | None = None
-    viewer: LiveViewer | None = None
-    # The Ray executor's (`server.ray_jobs`): the task's ObjectRef, whether it was
-    # force-canceled, and the node running it.
-    ref: Any = None
-    forced: bool = False
-    placement: dict[str, Any] | None = None
-
-
-def stop_process(proc: Any, wait_s: float, escalate_s: float) -> None:
-    """Give a child process `wait_s` seconds to exit, then terminate it, then kill it, waiting
-    `escalate_s` seconds after each step."""
-    proc.join(timeout=wait_s)
-    for stop in (proc.terminate, proc.kill):
-        if not proc.is_alive():
-            return
-        stop()
-        proc.join(timeout=escalate_s)
+#: Dispatcher steps failing in a row (a bug of ours) before the dispatcher gives up.
+MAX_STEP_FAILURES = 5
+#: What `JobManager._store` returns when the write failed.
+STORE_FAILED = object()
 
 
 class JobManager:
@@ -111,6 +70,12 @@ class JobManager:
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
         self._thread: threading.Thread | None = None
+        #: Why the job store cannot be written now (None: it can).
+        self.store_error: str | None = None
+        #: Why the dispatcher stopped for good (None: it runs).
+        self.broken: str | None = None
+        #: Jobs that ended but whose end the store could not record: id -> (attempt, cause).
+        self._unrecorded: dict[str, tuple[int, str]] = {}
 
     # ------------------------------------------------------------------ paths
     def job_dir(self, job_id: str) -> Path:
@@ -310,7 +275,7 @@ class JobManager:
         child_end.close()
         slot.process, slot.conn, slot.ready, slot.pid = proc, parent_end, False, proc.pid
         slot.job_id, slot.cancel_deadline, slot.aborting = None, None, False
-        slot.viewer = None
+        slot.viewer, slot.failure = None, None
         log.debug("spawned job worker %d (pid %d)", slot.index, proc.pid)
 
     def _on_death(self, slot: _Slot) -> None:
@@ -318,17 +283,18 @@ class JobManager:
         proc.join(timeout=1)
         code = proc.exitcode
         if slot.job_id is not None and not slot.aborting:
-            if slot.cancel_deadline is not None:
+            if slot.failure is not None:
+                state, error = db.FAILED, slot.failure
+            elif slot.cancel_deadline is not None:
                 state, error = db.CANCELED, None
             else:
-                state, error = db.FAILED, f"the worker process died (exit code {code})"
-            if self.store.finish(slot.job_id, slot.attempt, state, error=error):
-                self._after_finish(slot.job_id)
+                state, error = db.FAILED, f"the worker process died ({exit_description(code)})"
+            self._finish(slot.job_id, slot.attempt, state, error)
             log.error(
-                "job worker %d (pid %s) exited with %s during job %s",
+                "job worker %d (pid %s) exited (%s) during job %s",
                 slot.index,
                 slot.pid,
-                code,
+                exit_description(code),
                 slot.job_id,
             )
         elif not slot.ready and not slot.aborting:
@@ -337,7 +303,7 @@ class JobManager:
         if slot.conn is not None:
             slot.conn.close()
         slot.process, slot.conn, slot.job_id, slot.ready = None, None, None, False
-        slot.viewer = None
+        slot.viewer, slot.failure = None, None
         if slot.failures >= 3:
             slot.respawn_at = time.monotonic() + min(60.0, 2.0**slot.failures)
         else:
@@ -345,12 +311,98 @@ class JobManager:
 
     # ------------------------------------------------------------------ dispatcher
     def _run(self) -> None:
+        """The dispatcher loop. A store write that fails (disk full, I/O error) is handled
+        where it happens (`_store`); any other exception is a bug of ours: it is logged with its
+        trace and retried with a growing pause, and after `MAX_STEP_FAILURES` failures in a
+        row the dispatcher stops, failing the running jobs with the reason (and /healthz
+        says so), instead of looping on it forever."""
+        failures = 0
         while not self._stopping.is_set():
             try:
                 self._step()
-            except Exception:
-                log.exception("dispatcher step failed")
-                time.sleep(0.5)
+                failures = 0
+            except Exception as exc:
+                failures += 1
+                log.exception("dispatcher step failed (%d in a row)", failures)
+                if failures >= MAX_STEP_FAILURES:
+                    self._give_up(f"internal error in the job dispatcher: {describe_error(exc)}")
+                    return
+                self._stopping.wait(min(5.0, 0.25 * 2**failures))
+
+    def _give_up(self, reason: str) -> None:
+        """Stop dispatching for good: fail every running job with `reason`, stop the workers."""
+        log.critical("the job dispatcher stopped: %s", reason)
+        with self._lock:
+            self.broken = reason
+            for slot in self._slots:
+                if slot.job_id is not None:
+                    self._finish(slot.job_id, slot.attempt, db.FAILED, reason)
+                    slot.job_id = None
+                if slot.process is not None and slot.process.is_alive():
+                    slot.process.kill()
+
+    # ------------------------------------------------------------------ store writes
+    def _store(self, write: Any, *args: Any, **kwargs: Any) -> Any:
+        """`write(*args, **kwargs)` on the job store; `STORE_FAILED` when SQLite cannot write
+        (disk full, I/O error, locked for longer than its time-out): logged once per outage,
+        not per attempt. The caller decides what the failure means for its job."""
+        try:
+            result = write(*args, **kwargs)
+        except sqlite3.Error as exc:
+            what = "disk full: " if disk_full_message(exc) else ""
+            cause = f"{what}the job store cannot be written ({exc})"
+            if self.store_error != cause:
+                log.error("%s; jobs whose state cannot be recorded will fail", cause)
+            self.store_error = cause
+            return STORE_FAILED
+        if self.store_error is not None:
+            log.warning("the job store can be written again")
+            self.store_error = None
+        return result
+
+    def _end_with(self, slot: _Slot, cause: str) -> None:
+        """Fail `slot`'s running job with `cause` (a store write failed, the dispatcher failed
+        on it): its worker is told to stop it (and killed after `cancel_grace_s`); whatever
+        the worker then reports, the job is recorded as failed with `cause`."""
+        if slot.job_id is None or slot.failure is not None:
+            return
+        log.error("job %s fails: %s", slot.job_id, cause)
+        slot.failure = cause
+        if slot.cancel_deadline is None:
+            self._request_cancel(slot)
+            slot.cancel_deadline = time.monotonic() + self.settings.cancel_grace_s
+
+    def _finish(
+        self,
+        job_id: str,
+        attempt: int,
+        state: str,
+        error: str | None,
+        fields: dict[str, Any] | None = None,
+    ) -> None:
+        """Record a job's end; when the store cannot be written, the job is failed with that
+        cause as soon as it can (`_retry_unrecorded`, every dispatcher step)."""
+        fields = dict(fields or {})
+        summary = fields.pop("summary", None)
+        done = self._store(
+            self.store.finish, job_id, attempt, state, error=error, summary=summary, **fields
+        )
+        if done is STORE_FAILED:
+            self._unrecorded[job_id] = (attempt, self.store_error or "the job store failed")
+        elif done:
+            self._after_finish(job_id)
+
+    def _retry_unrecorded(self) -> None:
+        """Fail the jobs whose end could not be recorded, with the store's failure as the
+        reason (their results, written or not, are removed: the record of the run is lost)."""
+        for job_id, (attempt, cause) in list(self._unrecorded.items()):
+            done = self._store(self.store.finish, job_id, attempt, db.FAILED, error=cause)
+            if done is STORE_FAILED:
+                return
+            del self._unrecorded[job_id]
+            remove_tree(self.results_dir(job_id))
+            if done:
+                self._after_finish(job_id)
 
     def _step(self) -> None:
         with self._lock:
@@ -366,29 +418,50 @@ class JobManager:
         if self._stopping.is_set():
             return
         with self._lock:
-            now = time.monotonic()
+            self._retry_unrecorded()
             for slot in self._slots:
-                if slot.conn is not None:
-                    self._drain(slot)
-                if slot.process is not None and not slot.process.is_alive():
-                    self._on_death(slot)
-                if slot.process is None and now >= slot.respawn_at:
-                    self._spawn(slot)
-                if (
-                    slot.job_id is not None
-                    and slot.cancel_deadline is not None
-                    and now > slot.cancel_deadline
-                    and slot.process is not None
-                ):
-                    log.warning(
-                        "job %s did not stop within %.0f s: killing worker %d",
-                        slot.job_id,
-                        self.settings.cancel_grace_s,
-                        slot.index,
+                try:
+                    self._step_slot(slot)
+                except Exception as exc:  # a bug of ours: end the slot's job with it, go on
+                    log.exception("dispatcher failed on worker %d", slot.index)
+                    self._fail_slot(
+                        slot, f"internal error in the job dispatcher: {describe_error(exc)}"
                     )
-                    slot.process.kill()
-                self._flush_progress(slot)
             self._dispatch()
+
+    def _step_slot(self, slot: _Slot) -> None:
+        now = time.monotonic()
+        if slot.conn is not None:
+            self._drain(slot)
+        if slot.process is not None and not slot.process.is_alive():
+            self._on_death(slot)
+        if slot.process is None and now >= slot.respawn_at:
+            self._spawn(slot)
+        if (
+            slot.job_id is not None
+            and slot.cancel_deadline is not None
+            and now > slot.cancel_deadline
+            and slot.process is not None
+        ):
+            log.warning(
+                "job %s did not stop within %.0f s: killing worker %d",
+                slot.job_id,
+                self.settings.cancel_grace_s,
+                slot.index,
+            )
+            slot.process.kill()
+        self._flush_progress(slot)
+
+    def _fail_slot(self, slot: _Slot, reason: str) -> None:
+        """After the dispatcher failed on `slot`: fail its job with `reason` and replace its
+        worker (whose state the dispatcher no longer knows)."""
+        job_id, attempt = slot.job_id, slot.attempt
+        slot.job_id = None
+        if slot.process is not None and slot.process.is_alive():
+            slot.aborting = True
+            slot.process.kill()
+        if job_id is not None:
+            self._finish(job_id, attempt, db.FAILED, reason)
 
     def _drain_wake(self) -> None:
         try:
@@ -433,11 +506,11 @@ class JobManager:
                 log.warning("job %s: no live viewer (%s)", job_id, note)
         elif kind == "finished":
             _, _, _, state, error, fields = message
-            summary = fields.pop("summary", None)
-            if self.store.finish(job_id, attempt, state, error=error, summary=summary, **fields):
-                self._after_finish(job_id)
+            if slot.failure is not None:  # the job was failed while it ran
+                state, error, fields = db.FAILED, slot.failure, {}
             slot.job_id, slot.cancel_deadline, slot.pending = None, None, {}
-            slot.viewer = None
+            slot.viewer, slot.failure = None, None
+            self._finish(job_id, attempt, state, error, fields)
 
     def _flush_progress(self, slot: _Slot, force: bool = False) -> None:
         if not slot.pending or slot.job_id is None:
@@ -446,8 +519,12 @@ class JobManager:
         if not force and now - slot.last_write < PROGRESS_WRITE_INTERVAL_S:
             return
         fields = {k: v for k, v in slot.pending.items() if k != "type"}
-        self.store.update_progress(slot.job_id, slot.attempt, **fields)
         slot.last_write, slot.pending = now, {}
+        if slot.failure is not None:
+            return
+        done = self._store(self.store.update_progress, slot.job_id, slot.attempt, **fields)
+        if done is STORE_FAILED:
+            self._end_with(slot, self.store_error or "the job store cannot be written")
 
     def _after_finish(self, job_id: str) -> None:
         self._tidy(job_id)
@@ -501,14 +578,14 @@ class JobManager:
                 continue
             if self._stopping.is_set():
                 return
-            job = self.store.claim_next()
-            if job is None:
+            job = self._store(self.store.claim_next)
+            if job is None or job is STORE_FAILED:
                 return
             task = self._task_for(job)
             try:
                 slot.conn.send(("run", task))
             except OSError:
-                self.store.requeue(job["id"], job["attempt"])
+                self._store(self.store.requeue, job["id"], job["attempt"])
                 continue
             slot.job_id, slot.attempt, slot.cancel_deadline = job["id"], job["attempt"], None
             slot.last_write, slot.pending = 0.0, {}

@@ -32,6 +32,7 @@ from typing import BinaryIO
 
 from python_multipart.multipart import MultipartParser, parse_options_header
 
+from server.resources import disk_full_message
 from vslam.io.base import IMAGE_EXTENSIONS
 from vslam.io.errors import SequenceError
 
@@ -78,6 +79,17 @@ class Extracted:
     files: int
     bytes: int
     ignored: int
+
+
+def server_disk_error(exc: OSError) -> UploadError:
+    """The 507 of a full disk (`exc` is its OSError), or a 503 for another I/O failure of
+    the server's own disk while it stores an upload."""
+    if disk_full_message(exc):
+        return UploadError(
+            507, "disk_full", "the server's disk is full; the upload was not stored (try later)"
+        )
+    log.error("cannot store an upload: %s", exc)
+    return UploadError(503, "storage_error", "the server cannot store the upload now")
 
 
 def _mb(n: int) -> str:
@@ -227,6 +239,9 @@ async def receive_upload(
                 parser.write(chunk)
             except UploadError as exc:
                 error = exc
+                sink.close()
+            except OSError as exc:  # writing the parts: the server's disk, not the client
+                error = server_disk_error(exc)
                 sink.close()
             except Exception as exc:  # python-multipart parse errors
                 error = UploadError(400, "bad_form", f"malformed multipart body ({exc})")
@@ -380,7 +395,13 @@ def extract_zip(archive: Path, dest: Path, limits: Limits) -> Extracted:
                     "duplicate_member",
                     f"member {info.filename!r} clashes with a folder of the same name",
                 ) from None
-            except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+            except OSError as exc:
+                if disk_full_message(exc):
+                    raise server_disk_error(exc) from None
+                raise UploadError(
+                    400, "corrupt_archive", f"cannot extract member {info.filename!r}: {exc}"
+                ) from None
+            except (zipfile.BadZipFile, zlib.error, EOFError) as exc:
                 raise UploadError(
                     400, "corrupt_archive", f"cannot extract member {info.filename!r}: {exc}"
                 ) from None

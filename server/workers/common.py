@@ -204,9 +204,15 @@ def publish_results(work: Path, results: Path) -> None:
 
 def internal_failure(job_id: str, exc: Exception, job_root: Path) -> tuple[str, str, dict]:
     """The (state, error, fields) of a job that hit an unexpected error (logged with its trace;
-    paths in the message are made relative to the job folder)."""
+    paths in the message are made relative to the job folder). A full disk is not an internal
+    error: the job fails with "disk full: ..." (logged without a trace)."""
+    from server.resources import disk_full_message
     from server.uploads import relative_message
 
+    full = disk_full_message(exc)
+    if full is not None:
+        log.error("job %s failed: %s", job_id, full)
+        return "failed", full, {}
     log.error("job %s failed:\n%s", job_id, traceback.format_exc())
     message = relative_message(f"{type(exc).__name__}: {exc}", job_root)
     return "failed", f"internal error: {message}", {}

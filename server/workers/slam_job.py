@@ -100,6 +100,7 @@ def run_slam_job(
     from vslam.mapio import MapFormatError
     from vslam.outputs import write_outputs
     from vslam.pipeline import Pipeline
+    from vslam.pipeline.backend_process import BackendProcessError
     from vslam.pipeline.records import RunRecorder
 
     seq_dir = Path(task["sequence"])
@@ -226,6 +227,9 @@ def run_slam_job(
         return "failed", relative_message(str(exc), extract_root), {}
     except MapFormatError as exc:  # checked at submission; only a damaged job folder gets here
         return "failed", str(exc).replace(str(task["start_map"]), map_label(options)), {}
+    except BackendProcessError as exc:  # the back end kept dying or raised: the real reason
+        log.error("job %s: %s", task["job_id"], exc)
+        return "failed", f"the back end failed: {exc}", {}
     finally:
         if viewer is not None:  # the worker runs other jobs next: never leave it open
             _close_live_viewer(viewer, shown, notify)
