@@ -103,6 +103,12 @@ def register(app: typer.Typer) -> None:
                 connect(settings.ray_address, settings.ray_node_ip)
             except RayUnavailable as exc:
                 raise fail(str(exc)) from None
+        from server.db import StoreError, check_store
+
+        try:
+            check_store(settings.db_path, settings.jobs_dir)
+        except StoreError as exc:
+            raise fail(str(exc)) from None
         import uvicorn
 
         from server.app import create_app
