@@ -74,7 +74,7 @@ SFM_DEFAULTS: dict[str, Any] = {
 class KeyframeOptions(BaseModel):
     """Keyframe policy overrides (unset = the preset's value)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     min_tracked_ratio: float | None = Field(
         None,
@@ -91,7 +91,7 @@ class KeyframeOptions(BaseModel):
 class RunOptions(BaseModel):
     """What both jobs and sessions can tune."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     preset: Preset | None = Field(
         None, description="Pipeline preset; default: chosen from the layout like `vslam run`."
@@ -190,9 +190,12 @@ class JobOptions(RunOptions):
                 "refine_principal_point contradicts fixed known intrinsics; use intrinsics 'refine'"
             )
         if self.camera_params is not None:
-            from vslam.io.intrinsics import check_camera_params, check_known_model
+            from vslam.io.intrinsics import IntrinsicsError, check_camera_params, check_known_model
 
-            params = check_camera_params(self.camera_params)
+            try:
+                params = check_camera_params(self.camera_params)
+            except IntrinsicsError as exc:
+                raise ValueError(f"camera_params: {exc}") from None
             check_known_model(self.camera_model or "PINHOLE", params)
         return self
 
@@ -200,7 +203,7 @@ class JobOptions(RunOptions):
 class Calibration(BaseModel):
     """A rectified stereo rig: left-camera intrinsics (pixels), baseline (metres), image size."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     fx: float = Field(gt=0)
     fy: float = Field(gt=0)

@@ -16,6 +16,11 @@ from typing import Any
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from vslam.geometry.camera import FOCAL_FACTOR_RANGE
+
+#: Longest image side the intrinsics of an image not seen yet are checked against, pixels.
+MAX_IMAGE_SIDE_PX = 65536
+
 #: (fx, fy, cx, cy) in pixels of the full-resolution image.
 CameraParams = tuple[float, float, float, float]
 
@@ -47,8 +52,9 @@ def check_camera_params(
     inside the image ([0, width] x [0, height]).
 
     Raises:
-        IntrinsicsError: not 4 numbers, a non-finite value, fx or fy <= 0, or the principal
-            point outside the image.
+        IntrinsicsError: not 4 numbers, a non-finite value, fx or fy <= 0 or out of
+            FOCAL_FACTOR_RANGE times the image's longer side (at most `MAX_IMAGE_SIDE_PX`
+            without the size), or the principal point outside the image.
     """
     values = list(params)
     if len(values) != 4:
@@ -61,6 +67,25 @@ def check_camera_params(
         raise IntrinsicsError(f"camera params must be finite, got {[fx, fy, cx, cy]}")
     if fx <= 0 or fy <= 0:
         raise IntrinsicsError(f"focal lengths must be > 0 px, got fx={fx:g}, fy={fy:g}")
+    # The stereo calibrations' range (`check_stereo_calibration`): the focal length within
+    # FOCAL_FACTOR_RANGE times the image's longer side (any image up to MAX_IMAGE_SIDE_PX when
+    # its size is not known yet), the principal point within such an image.
+    side = max(width, height) if width is not None and height is not None else MAX_IMAGE_SIDE_PX
+    lo, hi = (
+        FOCAL_FACTOR_RANGE[0] * (side if width is not None else 1),
+        FOCAL_FACTOR_RANGE[1] * side,
+    )
+    for name, value in (("fx", fx), ("fy", fy)):
+        if not lo <= value <= hi:
+            raise IntrinsicsError(
+                f"{name} = {value:g} px is out of range [{lo:g}, {hi:g}] px"
+                + (f" for a {width}x{height} image" if width is not None else "")
+            )
+    if max(abs(cx), abs(cy)) > MAX_IMAGE_SIDE_PX:
+        raise IntrinsicsError(
+            f"principal point ({cx:g}, {cy:g}) lies outside any image of at most "
+            f"{MAX_IMAGE_SIDE_PX} px a side"
+        )
     if width is not None and height is not None and not (0 <= cx <= width and 0 <= cy <= height):
         raise IntrinsicsError(
             f"principal point ({cx:g}, {cy:g}) lies outside the {width}x{height} image"
