@@ -59,7 +59,9 @@ def create_app(settings: Settings | None = None, keyring: Keyring | None = None)
             jobs=manager,
             sessions=session_manager,
             validation=asyncio.Semaphore(max(1, min(4, settings.workers))),
-            viewers=ViewerRegistry(settings.viewer_host, settings.max_viewers),
+            viewers=ViewerRegistry(
+                settings.viewer_host, settings.max_viewers, settings.max_viewers_per_tenant
+            ),
             keyring=keyring,
         )
         keys = keyring.keys

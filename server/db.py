@@ -138,11 +138,14 @@ def check_store(path: Path, jobs_dir: Path) -> None:
 
 
 class QueueFull(Exception):
-    """A job was not inserted: `queued` jobs are already waiting (the limit)."""
+    """A job was not inserted: the queue is full, for the whole server (`tenant` False: its
+    count is not told, it includes other tenants' jobs) or for the submitting tenant (`queued`
+    of its jobs wait)."""
 
-    def __init__(self, queued: int) -> None:
+    def __init__(self, queued: int, tenant: bool = False) -> None:
         super().__init__(f"{queued} jobs are queued")
         self.queued = queued
+        self.tenant = tenant
 
 
 def _row(row: sqlite3.Row | None) -> dict[str, Any] | None:
@@ -268,10 +271,15 @@ class JobStore:
         ).fetchall()
         return [_row(r) for r in rows], int(total)  # type: ignore[misc]
 
-    def count(self, *states: str) -> int:
+    def count(self, *states: str, owner: str | None = None) -> int:
+        """Jobs in `states` (of tenant `owner` only, when given)."""
         marks = ",".join("?" * len(states))
         sql = f"SELECT COUNT(*) FROM jobs WHERE state IN ({marks})"
-        return int(self._conn().execute(sql, states).fetchone()[0])
+        args: list[Any] = list(states)
+        if owner is not None:
+            sql += " AND owner = ?"
+            args.append(owner)
+        return int(self._conn().execute(sql, args).fetchone()[0])
 
     # ------------------------------------------------------------------ writes
     def create(
@@ -290,12 +298,19 @@ class JobStore:
         mode: str = "slam",
         owner: str = "admin",
         max_queued: int | None = None,
+        max_queued_owner: int | None = None,
     ) -> dict[str, Any]:
-        """Insert a queued job. With `max_queued`, the count of queued jobs and the insert are
-        one transaction (concurrent submissions cannot overshoot): `QueueFull` when that many
-        are queued already."""
+        """Insert a queued job. With `max_queued` (all tenants) and `max_queued_owner` (the
+        job's tenant), the counts of queued jobs and the insert are one transaction
+        (concurrent submissions cannot overshoot): `QueueFull` when that many are queued."""
         now = time.time()
         with self._tx() as conn:
+            if max_queued_owner is not None:
+                mine = conn.execute(
+                    "SELECT COUNT(*) FROM jobs WHERE state = ? AND owner = ?", (QUEUED, owner)
+                ).fetchone()[0]
+                if mine >= max_queued_owner:
+                    raise QueueFull(int(mine), tenant=True)
             if max_queued is not None:
                 queued = conn.execute(
                     "SELECT COUNT(*) FROM jobs WHERE state = ?", (QUEUED,)

@@ -60,6 +60,8 @@ class ApiKey:
 
     def __post_init__(self) -> None:
         check_name(self.name)
+        if self.role == "user" and self.name.lower() == ADMIN_TENANT:
+            raise ApiKeyError(reserved_name(self.name))
         if not isinstance(self.sha256, str) or not _HEX.match(self.sha256):
             raise ApiKeyError(f"key {self.name!r}: sha256 must be 64 lower-case hex digits")
         if self.role not in ROLES:
@@ -85,6 +87,14 @@ class Principal:
     def scope(self) -> str | None:
         """The tenant a listing is limited to (None: every tenant, for an admin)."""
         return None if self.admin else self.name
+
+
+def reserved_name(name: str) -> str:
+    """Why `name` cannot be a new tenant's."""
+    return (
+        f"the key name {name!r} is reserved: tenant {ADMIN_TENANT!r} owns the jobs of "
+        "VSLAM_API_TOKEN and of stores from before API keys; choose another name"
+    )
 
 
 def check_name(name: str) -> str:

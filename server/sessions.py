@@ -49,6 +49,8 @@ from server.settings import Settings
 log = logging.getLogger(__name__)
 
 MAX_HEADER_BYTES = 64 * 1024
+#: Client frame ids are echoed back; they must fit an int64.
+MAX_FRAME_ID = 2**63
 REPLY_QUEUE = 256
 CLOSE = object()  # sentinel in a stream's reply queue: close the WebSocket
 
@@ -89,14 +91,24 @@ def parse_frame(data: bytes, default_seq: int) -> Frame:
         header = json.loads(data[4 : 4 + n].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise FramingError(f"header is not UTF-8 JSON ({exc})") from None
+    except RecursionError:
+        raise FramingError("header is not JSON this server reads (nested too deep)") from None
+    except ValueError as exc:  # an integer of more than sys.get_int_max_str_digits() digits
+        raise FramingError(f"header holds a number too long to read ({str(exc)[:80]})") from None
     if not isinstance(header, dict):
         raise FramingError("header must be a JSON object")
     seq = header.get("frame", default_seq)
-    if isinstance(seq, bool) or not isinstance(seq, int):
-        raise FramingError("header 'frame' must be an integer")
+    if isinstance(seq, bool) or not isinstance(seq, int) or not -MAX_FRAME_ID <= seq < MAX_FRAME_ID:
+        raise FramingError(f"header 'frame' must be a 64-bit integer, got {_short(seq)}")
     t = header.get("timestamp")
-    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+    if isinstance(t, bool) or not isinstance(t, int | float):
         raise FramingError("header needs a finite numeric 'timestamp' (seconds)")
+    try:
+        t = float(t)
+    except OverflowError:  # an integer beyond the float range
+        t = math.inf
+    if not math.isfinite(t):
+        raise FramingError(f"header needs a finite numeric 'timestamp' (seconds), got {_short(t)}")
     sizes = []
     for key in ("left", "right"):
         v = header.get(key)
@@ -111,7 +123,13 @@ def parse_frame(data: bytes, default_seq: int) -> Frame:
         )
     left = data[start : start + sizes[0]]
     right = data[start + sizes[0] :]
-    return Frame(seq, float(t), left, right, time.perf_counter())
+    return Frame(seq, t, left, right, time.perf_counter())
+
+
+def _short(value: Any) -> str:
+    """A header value for a message: at most 40 characters."""
+    text = repr(value) if not isinstance(value, int) or abs(value) < 10**30 else "a huge integer"
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def encode_frame(timestamp: float, left: bytes, right: bytes, frame: int | None = None) -> bytes:
@@ -435,11 +453,17 @@ class SessionManager:
         return sorted(self._sessions.values(), key=lambda s: s.created_at)
 
     async def create(self, request: SessionCreate, owner: str) -> LiveSession:
-        """Start a session for tenant `owner`; TooManySessions beyond `max_sessions`."""
-        if len(self._sessions) >= self.settings.max_sessions:
+        """Start a session for tenant `owner`; TooManySessions beyond its
+        `max_sessions_per_tenant` or the server's `max_sessions`."""
+        mine = sum(1 for s in self._sessions.values() if s.owner == owner)
+        per_tenant = min(self.settings.max_sessions_per_tenant, self.settings.max_sessions)
+        if mine >= per_tenant:
             raise TooManySessions(
-                f"{len(self._sessions)} live session(s) open; the limit is "
-                f"{self.settings.max_sessions}"
+                f"your tenant has {mine} live session(s) open; the per-tenant limit is {per_tenant}"
+            )
+        if len(self._sessions) >= self.settings.max_sessions:  # other tenants' count untold
+            raise TooManySessions(
+                "the server has as many live sessions open as it allows; try again later"
             )
         session = LiveSession(uuid.uuid4().hex, request, self.settings, owner)
         self._sessions[session.id] = session

@@ -60,7 +60,14 @@ class Settings(BaseSettings):
         "127.0.0.1",
         description="Interface the per-job browser viewers bind to (they have no authentication).",
     )
-    max_viewers: int = Field(4, ge=1, le=64, description="Job viewers kept open at once (LRU).")
+    max_viewers: int = Field(4, ge=1, le=64, description="Job viewers kept open at once.")
+    max_viewers_per_tenant: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="Job viewers of one tenant's jobs kept open at once (its least recently "
+        "used one is closed beyond); a tenant never closes another's.",
+    )
     live_viewer: bool = Field(
         True,
         description="A running SLAM job serves a live viewer from its worker (on viewer_host).",
@@ -72,6 +79,9 @@ class Settings(BaseSettings):
     )
     max_files: int = Field(100_000, ge=1, description="Most members a zip may hold.")
     max_queued_jobs: int = Field(1000, ge=1, description="Uploads refused (429) beyond this.")
+    max_queued_jobs_per_tenant: int = Field(
+        250, ge=1, description="Queued jobs of one tenant beyond which its uploads are refused."
+    )
     max_options_bytes: int = Field(64 * 1024, ge=1024)
     # Jobs.
     cancel_grace_s: float = Field(
@@ -115,6 +125,9 @@ class Settings(BaseSettings):
     )
     # Live sessions.
     max_sessions: int = Field(4, ge=0, description="Live sessions open at once (429 beyond).")
+    max_sessions_per_tenant: int = Field(
+        2, ge=0, description="Live sessions one tenant may have open at once (429 beyond)."
+    )
     session_queue_size: int = Field(
         1, ge=1, le=16, description="Frames waiting in front of a session's pipeline."
     )

@@ -72,6 +72,10 @@ def register(app: typer.Typer) -> None:
 
         The key alone is printed on stdout (`KEY=$(vslam keys add alice)`); a running server
         picks the new key up from the file without a restart."""
+        from server.keys import ADMIN_TENANT, reserved_name
+
+        if name.lower() == ADMIN_TENANT:
+            raise fail(reserved_name(name))
         key = new_key()
         try:
             entry = ApiKey(name, hash_key(key), "admin" if admin else "user")  # checks the name

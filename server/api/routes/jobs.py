@@ -209,8 +209,14 @@ def _fsync_tree(folder: Path) -> None:
             os.close(fd)
 
 
-def _queue_full(queued: int) -> ApiError:
-    return busy("queue_full", f"{queued} jobs are queued; try again later")
+def _queue_full(queued: int, tenant: bool) -> ApiError:
+    """The 429 of a full queue: the tenant's own count, never the server's (it includes other
+    tenants' jobs)."""
+    if tenant:
+        return busy(
+            "queue_full", f"{queued} of your jobs are queued (the per-tenant limit); try later"
+        )
+    return busy("queue_full", "the server's job queue is full; try again later")
 
 
 @router.post(
@@ -243,9 +249,12 @@ async def submit_job(
     settings = ctx.settings
     # Refused before the upload is read when the queue is full already; the limit itself is
     # enforced when the job is inserted (concurrent uploads pass this check together).
+    mine = await asyncio.to_thread(ctx.store.count, db.QUEUED, owner=caller.name)
+    if mine >= settings.max_queued_jobs_per_tenant:
+        raise _queue_full(mine, tenant=True)
     queued = await asyncio.to_thread(ctx.store.count, db.QUEUED)
     if queued >= settings.max_queued_jobs:
-        raise _queue_full(queued)
+        raise _queue_full(queued, tenant=False)
     job_id = uuid.uuid4().hex
     staging = settings.uploads_dir / job_id
     staging.mkdir(parents=True)
@@ -285,12 +294,13 @@ async def submit_job(
             mode=options.mode,
             owner=caller.name,
             max_queued=settings.max_queued_jobs,
+            max_queued_owner=settings.max_queued_jobs_per_tenant,
         )
         try:
             job = await asyncio.to_thread(create)
         except db.QueueFull as exc:
             remove_tree(job_dir)
-            raise _queue_full(exc.queued) from None
+            raise _queue_full(exc.queued, exc.tenant) from None
     except UploadError as exc:
         raise ApiError(exc.status, exc.code, exc.message) from None
     finally:

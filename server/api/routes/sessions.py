@@ -136,7 +136,7 @@ def _control(session: LiveSession, text: str | None) -> None:
     """Answer a text message of the stream: `ping` and `stats`; anything else is an error."""
     try:
         control = json.loads(text or "")
-    except json.JSONDecodeError:
+    except (ValueError, RecursionError):  # not JSON, too deep, a 5,000-digit number
         control = None
     if isinstance(control, dict) and control.get("type") == "ping":
         session.report({"type": "pong"})

@@ -13,11 +13,12 @@ from fastapi.responses import JSONResponse
 
 from server import db
 from server.api.deps import Caller, Ctx, Job, ServiceContext, authenticate, job_or_404
-from server.api.errors import ERRORS, ApiError
+from server.api.errors import ERRORS, ApiError, busy, too_many
 from server.api.routes.jobs import result_file
 from server.jobs import LiveViewer
 from server.models import ErrorBody
 from server.uploads import relative_message
+from server.viewers import ViewerLimit
 
 router = APIRouter(prefix="/v1/jobs", tags=["viewers"], dependencies=[Depends(authenticate)])
 
@@ -29,6 +30,10 @@ _VIEWER_ERRORS = {
         "description": "No viewer now: the job is queued, failed or canceled, or its live "
         "viewer is disabled, starting, unavailable or closing.",
     },
+    429: too_many(
+        "The server has `VSLAM_MAX_VIEWERS` job viewers open, none of the tenant's; a tenant "
+        "beyond `VSLAM_MAX_VIEWERS_PER_TENANT` gives up its least recently used one instead."
+    ),
 }
 
 
@@ -93,7 +98,9 @@ async def job_viewer(job: Job, ctx: Ctx, caller: Caller) -> JSONResponse:
     result_file(ctx, job, "trajectory_tum.txt")
     results = ctx.jobs.results_dir(job_id)
     try:
-        url = await asyncio.to_thread(ctx.viewers.url_for, job_id, results)
+        url = await asyncio.to_thread(ctx.viewers.url_for, job_id, results, job["owner"])
+    except ViewerLimit as exc:
+        raise busy("too_many_viewers", str(exc)) from None
     except (FileNotFoundError, ValueError) as exc:
         message = relative_message(str(exc), results)
         raise ApiError(409, "no_viewer", f"cannot show job {job_id}: {message}") from None
