@@ -427,7 +427,7 @@ def load_map(path: str | Path, limits: NpzLimits | None = None) -> SavedMap:
         check_npz(p, limits)
     except NpzLimitError as exc:
         raise MapFormatError(f"{p}: refused: {exc}") from None
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError) as exc:
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, OSError, EOFError) as exc:
         raise MapFormatError(f"{p}: corrupt map file ({type(exc).__name__}: {exc})") from exc
     try:
         with np.load(p, allow_pickle=False) as archive:

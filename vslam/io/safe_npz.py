@@ -5,7 +5,8 @@ A 1.4 MB `.npz` can hold a deflated entry that inflates to 1 GiB, and `numpy.loa
 entry whole; a header can also declare a shape of 10**10 elements. `check_npz` reads only the
 zip's central directory and the first bytes of each entry (its `.npy` header), and refuses:
 
-* more than `NpzLimits.max_entries` entries, or an entry that is not `<name>.npy`;
+* more than `NpzLimits.max_entries` entries (other members than `<name>.npy` arrays are
+  counted and sized too, but their content is not looked at);
 * encrypted entries, and compression methods other than stored and deflated;
 * a total uncompressed size above `NpzLimits.max_uncompressed_bytes`;
 * an entry larger than `NpzLimits.ratio_floor_bytes` that inflates more than
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import math
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,7 +79,7 @@ def _header(zf: zipfile.ZipFile, info: zipfile.ZipInfo, limits: NpzLimits) -> Np
             offset = fh.tell()
     except NpzLimitError:
         raise
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, RuntimeError) as exc:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         # read_magic / read_array_header raise ValueError for a malformed header.
         raise NpzLimitError(f"entry {info.filename!r}: malformed .npy header ({exc})") from None
     del fortran
@@ -95,12 +97,12 @@ def _header(zf: zipfile.ZipFile, info: zipfile.ZipInfo, limits: NpzLimits) -> Np
 
 
 def check_npz(path: str | Path, limits: NpzLimits | None = None) -> dict[str, NpyEntry]:
-    """Check the archive at `path` against `limits`; returns its entries by array name.
+    """Check the archive at `path` against `limits`; returns its `.npy` entries by array name.
 
     Raises:
         NpzLimitError: a limit or a malformed directory or header, with a message naming the
             entry (not the file: the caller adds it).
-        zipfile.BadZipFile, OSError: not a zip archive, unreadable.
+        zipfile.BadZipFile, OSError, EOFError: not a zip archive, unreadable, truncated.
     """
     limits = limits or NpzLimits()
     with zipfile.ZipFile(path) as zf:
@@ -112,8 +114,8 @@ def check_npz(path: str | Path, limits: NpzLimits | None = None) -> dict[str, Np
         total = 0
         for info in infos:
             name = info.filename
-            if not name.endswith(".npy") or "/" in name or len(name) > 256:
-                raise NpzLimitError(f"entry {name[:80]!r} is not an .npy array of the archive")
+            if len(name) > 256:
+                raise NpzLimitError(f"entry {name[:80]!r}... has a name over 256 characters")
             if info.flag_bits & 0x1:
                 raise NpzLimitError(f"entry {name!r} is encrypted")
             if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
@@ -134,7 +136,8 @@ def check_npz(path: str | Path, limits: NpzLimits | None = None) -> dict[str, Np
                     f"{info.file_size} bytes; the limit is {limits.max_ratio:.0f} times): "
                     "a decompression bomb?"
                 )
-        names = [i.filename[:-4] for i in infos]
+        names = [i.filename for i in infos]
         if len(set(names)) != len(names):
             raise NpzLimitError("the archive holds an entry twice")
-        return {e.name: e for e in (_header(zf, info, limits) for info in infos)}
+        arrays = (i for i in infos if i.filename.endswith(".npy"))
+        return {e.name: e for e in (_header(zf, info, limits) for info in arrays)}
