@@ -1,5 +1,5 @@
-"""Hostile files read by the library and the CLI (issue 28): malformed and bomb map.npz
-files, YAML alias bombs in calibration files, malformed PLY files.
+"""Hostile files read by the library and the CLI (issue 28 rows 2, 3, 4, 12): malformed and
+bomb map.npz files, YAML alias bombs in calibration files, malformed PLY files.
 
 Real files made in a temporary folder from a real run of the sample sequence; the CLI runs as
 a subprocess (`python -m vslam.cli`), as a user runs it.
@@ -14,9 +14,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from hostile_inputs import bomb_map, hostile_maps, yaml_bomb
+from hostile_inputs import bomb_map, hostile_maps, ply_text, yaml_bomb
 
-from vslam.io import SequenceError, open_sequence
+from vslam.io import SequenceError, open_sequence, read_ply
 from vslam.io.safe_npz import NpzLimits, check_npz
 from vslam.map.codec import MapFormatError
 from vslam.mapio import load_map
@@ -160,3 +160,36 @@ def test_a_yaml_alias_bomb_in_euroc_sensor_yaml_is_refused(tmp_path: Path) -> No
     with pytest.raises(SequenceError, match="alias") as info:
         load_sensor_yaml(path)
     assert len(str(info.value)) < 400
+
+
+# ---------------------------------------------------------------------------- PLY
+PLYS = {
+    "not_numbers": (ply_text("2", ["0 0 0 1 2 3", "zz 0 0 1 2 3"]), "vertex 1 is not numbers"),
+    "negative_count": (ply_text("-5", []), "vertex count -5 is out of range"),
+    "count_not_a_number": (ply_text("many", []), "vertex count 'many' is not a whole number"),
+    "short_row": (ply_text("1", ["0 0"]), "vertex 0 has 2 values"),
+    "too_few_rows": (ply_text("3", ["0 0 0 1 2 3"]), "expected 3 vertices, found 1"),
+    "no_newline": ("ply\nformat ascii 1.0\nelement vertex 0\nend_header", "malformed PLY"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PLYS))
+def test_a_malformed_ply_is_an_error_naming_the_file(tmp_path: Path, name: str) -> None:
+    text, message = PLYS[name]
+    path = tmp_path / "map.ply"
+    path.write_bytes(text.encode())
+    with pytest.raises(SequenceError, match=message) as info:
+        read_ply(path)
+    assert str(path) in str(info.value)
+
+
+@pytest.mark.parametrize("name", ["not_numbers", "negative_count"])
+def test_vslam_view_of_a_malformed_map_ply_exits_2_naming_it(
+    run_dir: Path, tmp_path: Path, name: str
+) -> None:
+    bad_run = tmp_path / "run"
+    shutil.copytree(run_dir, bad_run)
+    (bad_run / "map.ply").write_text(PLYS[name][0])
+    r = cli("view", str(bad_run), "--port", "0", timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert str(bad_run / "map.ply") in r.stderr and "Traceback" not in r.stderr, r.stderr

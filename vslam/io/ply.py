@@ -94,6 +94,45 @@ def write_ply(
     logger.debug("wrote %d points to %s", pts.shape[0], p)
 
 
+#: Most vertices a PLY file may declare (a billion: far beyond any map, and a header that
+#: claims more is refused before any allocation).
+MAX_PLY_VERTICES = 1_000_000_000
+
+
+def _count(text: str, p: Path) -> int:
+    """The vertex count of an `element vertex N` line: a whole number in [0, MAX]."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise SequenceError(f"{p}: vertex count {text[:40]!r} is not a whole number") from None
+    if not 0 <= n <= MAX_PLY_VERTICES:
+        raise SequenceError(f"{p}: vertex count {n} is out of range [0, {MAX_PLY_VERTICES}]")
+    return n
+
+
+def _ascii_table(body: bytes, n: int, width: int, p: Path) -> FloatArray:
+    """(n, width) values of an ascii PLY body; SequenceError naming the file and the line."""
+    try:
+        lines = body.decode("ascii").split("\n")
+    except UnicodeDecodeError as exc:
+        raise SequenceError(f"{p}: ascii PLY data holds a non-ascii byte at {exc.start}") from None
+    rows = [r for r in lines if r.strip()][:n]
+    if len(rows) < n:
+        raise SequenceError(f"{p}: expected {n} vertices, found {len(rows)}")
+    table = np.empty((n, width), dtype=np.float64)
+    for i, row in enumerate(rows):
+        values = row.split()
+        if len(values) < width:
+            raise SequenceError(
+                f"{p}: vertex {i} has {len(values)} values, the header declares {width}"
+            )
+        try:
+            table[i] = [float(v) for v in values[:width]]
+        except ValueError:
+            raise SequenceError(f"{p}: vertex {i} is not numbers: {row.strip()[:80]!r}") from None
+    return table
+
+
 def read_ply(path: str | Path) -> tuple[FloatArray, NDArray[np.uint8] | None]:
     """Read the vertex element of a PLY file (binary little/big endian or ascii).
 
@@ -109,7 +148,10 @@ def read_ply(path: str | Path) -> tuple[FloatArray, NDArray[np.uint8] | None]:
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
         raise SequenceError(f"{p}: not a PLY file (no 'ply' magic or 'end_header')")
-    body_start = raw.index(b"\n", end) + 1
+    newline = raw.find(b"\n", end)
+    if newline < 0:
+        raise SequenceError(f"{p}: malformed PLY header (nothing after 'end_header')")
+    body_start = newline + 1
     header = raw[:end].decode("ascii", errors="replace").splitlines()
     fmt = None
     n_vertices = None
@@ -128,7 +170,7 @@ def read_ply(path: str | Path) -> tuple[FloatArray, NDArray[np.uint8] | None]:
             if current == "vertex":
                 if n_vertices is not None or props:
                     raise SequenceError(f"{p}: duplicate vertex element")
-                n_vertices = int(tok[2])
+                n_vertices = _count(tok[2], p)
             elif n_vertices is None:
                 raise SequenceError(f"{p}: the vertex element must come first")
         elif tok[0] == "property" and current == "vertex":
@@ -142,13 +184,7 @@ def read_ply(path: str | Path) -> tuple[FloatArray, NDArray[np.uint8] | None]:
         if axis not in names:
             raise SequenceError(f"{p}: vertex element has no {axis!r} property")
     if fmt == "ascii":
-        rows = raw[body_start:].decode("ascii").split("\n")
-        rows = [r for r in rows if r.strip()][:n_vertices]
-        if len(rows) < n_vertices:
-            raise SequenceError(f"{p}: expected {n_vertices} vertices, found {len(rows)}")
-        table = np.array([r.split()[: len(props)] for r in rows], dtype=np.float64).reshape(
-            n_vertices, len(props)
-        )
+        table = _ascii_table(raw[body_start:], n_vertices, len(props), p)
         columns = {name: table[:, i] for i, name in enumerate(names)}
     elif fmt in ("binary_little_endian", "binary_big_endian"):
         order = "<" if fmt == "binary_little_endian" else ">"

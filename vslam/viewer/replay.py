@@ -155,6 +155,11 @@ def read_run(output_dir: str | Path, sequence: str | Path | None = None) -> RunR
     landmarks, grey = np.zeros((0, 3)), None
     if ply_path.is_file():
         landmarks, colors = read_ply(ply_path)
+        finite = np.isfinite(landmarks).all(axis=1)
+        if not finite.all():
+            log.warning("%s: %d non-finite point(s) not shown", ply_path, int((~finite).sum()))
+            landmarks = landmarks[finite]
+            colors = None if colors is None else colors[finite]
         if colors is not None:
             grey = colors.astype(np.float64).mean(axis=1).round().astype(np.uint8)
     else:
