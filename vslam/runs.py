@@ -118,7 +118,8 @@ def execute_run(
     Raises:
         SequenceError: an image is unreadable mid-run, or no frame could start a map; nothing
             has been written then.
-        OutputWriteError: the results could not be written to `out`.
+        OutputWriteError: the results could not be written to `out` (every output file it
+            had written already is removed: each is written to a temporary name and renamed).
     """
     from vslam.mapio import keyframe_frame_ids
     from vslam.outputs import write_outputs
@@ -166,6 +167,7 @@ def execute_run(
             records=recorder,
         )
     except OSError as exc:
+        clear_outputs(out)  # the files written before the failure: nothing partial stays
         raise OutputWriteError(f"cannot write results to {out}: {exc}") from None
     return result, summary
 

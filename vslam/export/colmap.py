@@ -33,6 +33,7 @@ from vslam.export.colmap_adapter import (
 )
 from vslam.frames import StereoSequence
 from vslam.geometry.se3 import invert_se3, transform_points
+from vslam.io.atomic import atomic_write
 from vslam.mapio import SavedMap, keyframe_frame_ids
 from vslam.pipeline import PipelineResult
 from vslam.types import FloatArray
@@ -311,7 +312,12 @@ def _write_images(
         path = folder / name
         path.parent.mkdir(parents=True, exist_ok=True)
         left = sequence.frame(int(frame_id)).left
-        if not cv2.imwrite(str(path), left):
+        ok, encoded = cv2.imencode(path.suffix or ".png", left)
+        if not ok:
             raise OSError(f"{path}: cannot write image (unsupported extension?)")
+        # Encoded here and written by Python (which reports a full disk; cv2.imwrite may not),
+        # to a temporary name renamed into place.
+        data = encoded.tobytes()
+        atomic_write(path, lambda tmp, data=data: tmp.write_bytes(data))
         written.append(path)
     return written

@@ -10,7 +10,11 @@ a COLMAP model, and calls the functions below.
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -223,13 +227,51 @@ def write_model(
     rec = model if isinstance(model, pycolmap.Reconstruction) else to_reconstruction(model)
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
-    if fmt == "binary":
-        rec.write_binary(str(out))
-    else:
-        rec.write_text(str(out))
-    files = [out / name for name in MODEL_FILES[fmt] if (out / name).is_file()]
+    # pycolmap's writers do not report a failed write (a full disk leaves truncated files and
+    # a success): write to a temporary folder beside `out`, read the model back, and only
+    # then rename the files into place, so a failed export leaves no model that looks whole.
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        if fmt == "binary":
+            rec.write_binary(str(tmp))
+        else:
+            rec.write_text(str(tmp))
+        _check_written(rec, tmp, fmt)
+        files = []
+        for name in MODEL_FILES[fmt]:
+            if (tmp / name).is_file():
+                os.replace(tmp / name, out / name)
+                files.append(out / name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     log.info("wrote COLMAP %s model %s: %s", fmt, out, rec.summary().replace("\n", " "))
     return files
+
+
+def _check_written(rec: pycolmap.Reconstruction, folder: Path, fmt: ModelFormat) -> None:
+    """OSError unless the model in `folder` reads back with `rec`'s counts (ENOSPC when the
+    disk has no space left, which is what truncates pycolmap's files)."""
+    full = os.statvfs(folder).f_bavail == 0
+    problem = None
+    missing = [n for n in MODEL_FILES[fmt][:3] if not (folder / n).is_file()]
+    if missing:
+        problem = f"{', '.join(missing)} not written"
+    elif not full:
+        try:
+            back = pycolmap.Reconstruction()
+            if fmt == "binary":
+                back.read_binary(str(folder))
+            else:
+                back.read_text(str(folder))
+        except (RuntimeError, ValueError) as exc:  # pycolmap's errors for a malformed file
+            problem = f"it does not read back ({str(exc)[:200]})"
+        else:
+            counts = (back.num_images(), back.num_points3D(), back.num_cameras())
+            if counts != (rec.num_images(), rec.num_points3D(), rec.num_cameras()):
+                problem = f"it reads back with other counts {counts}"
+    if full or problem is not None:
+        code = errno.ENOSPC if full else errno.EIO
+        raise OSError(code, f"the COLMAP model was not written whole: {problem or 'disk full'}")
 
 
 def read_model(folder: str | Path) -> ColmapModel:

@@ -145,10 +145,12 @@ def export_run(
     if fmt == "ply":
         report["files"] = [str(export_ply(saved, out / "map.ply"))]
     elif fmt == "tum":
-        files = [
-            export_tum(saved, out / "trajectory_tum.txt"),
-            export_tum(saved, out / "keyframes_tum.txt", keyframes_only=True),
-        ]
+        files = [export_tum(saved, out / "trajectory_tum.txt")]
+        try:
+            files.append(export_tum(saved, out / "keyframes_tum.txt", keyframes_only=True))
+        except OSError:
+            files[0].unlink(missing_ok=True)  # both or neither: no export that looks whole
+            raise
         report["files"] = [str(f) for f in files]
     elif fmt == "kitti":
         report["files"] = [str(export_kitti(saved, out / "trajectory_kitti.txt"))]
