@@ -193,3 +193,14 @@ def test_vslam_view_of_a_malformed_map_ply_exits_2_naming_it(
     r = cli("view", str(bad_run), "--port", "0", timeout=120)
     assert r.returncode == 2, r.stderr
     assert str(bad_run / "map.ply") in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_timestamps_out_of_order_are_quoted_as_plain_numbers(tmp_path: Path) -> None:
+    seq = tmp_path / "seq"
+    shutil.copytree(SAMPLE, seq)
+    times = (seq / "times.txt").read_text().splitlines()
+    times[2] = "0.05"  # before frame 1's 0.1
+    (seq / "times.txt").write_text("\n".join(times) + "\n")
+    with pytest.raises(SequenceError) as info:
+        open_sequence(seq)
+    assert "frame 2 has 0.05 after 0.1" in str(info.value) and "np." not in str(info.value)

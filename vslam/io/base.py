@@ -258,7 +258,7 @@ class ImageStereoSequence:
             bad = int(np.argmin(np.diff(ts) > 0)) + 1
             raise SequenceError(
                 f"{root}: timestamps must be strictly increasing; frame {bad} has "
-                f"{ts[bad]!r} after {ts[bad - 1]!r}"
+                f"{float(ts[bad])!r} after {float(ts[bad - 1])!r}"
             )
         gt = None
         if groundtruth is not None:
