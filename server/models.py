@@ -114,6 +114,12 @@ class SessionOut(BaseModel):
     last_status: str | None
     last_pose: list[list[float]] | None
     error: str | None
+    limit_reached: str | None = Field(
+        None,
+        description="Why the session takes no more frames (`VSLAM_SESSION_MAX_FRAMES` or "
+        "`VSLAM_SESSION_MAX_MEMORY_MB` reached); its trajectory and map can still be "
+        "downloaded. Null while it takes frames.",
+    )
     queue_size: int
     links: dict[str, str]
 

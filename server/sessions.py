@@ -39,16 +39,19 @@ import uuid
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from server.jobs import stop_process
 from server.models import iso
 from server.options import SessionCreate
 from server.settings import Settings
+from server.slots import exit_description, stop_process
 
 log = logging.getLogger(__name__)
 
 MAX_HEADER_BYTES = 64 * 1024
+#: A live session's memory is checked every this many processed frames.
+MEMORY_CHECK_FRAMES = 10
 #: Client frame ids are echoed back; they must fit an int64.
 MAX_FRAME_ID = 2**63
 REPLY_QUEUE = 256
@@ -167,6 +170,7 @@ class LiveSession:
         self.moving_objects = 0
         self.last_status: str | None = None
         self.last_pose: list[list[float]] | None = None
+        self.limit_reached: str | None = None  # why it takes no more frames
         self._pending: deque[Frame] = deque()
         self._wakeup = asyncio.Event()
         self._io_lock = asyncio.Lock()
@@ -278,6 +282,12 @@ class LiveSession:
                 {"type": "error", "frame": frame.seq, "error": f"session {self.state}"}
             )
             return
+        if self.limit_reached is not None:
+            self.frames_failed += 1
+            self._put_nowait(
+                {"type": "error", "frame": frame.seq, "error": self.limit_reached, "limit": True}
+            )
+            return
         if len(self._pending) >= self.settings.session_queue_size:
             old = self._pending.popleft()
             self.frames_dropped += 1
@@ -320,8 +330,11 @@ class LiveSession:
                 raise SessionError(f"the session worker did not answer within {timeout:.0f} s")
             return conn.recv()
         except (EOFError, OSError):
-            code = proc.exitcode if proc is not None else None
-            raise SessionError(f"the session worker exited (exit code {code})") from None
+            code = None
+            if proc is not None:
+                proc.join(timeout=5)  # the pipe closes a moment before the process is reaped
+                code = proc.exitcode
+            raise SessionError(f"the session worker exited ({exit_description(code)})") from None
 
     def _call(self, conn: Any, message: tuple, timeout: float) -> tuple:
         try:
@@ -376,6 +389,7 @@ class LiveSession:
             now = time.perf_counter()
             if message.get("type") == "pose":
                 self.frames_processed += 1
+                self._check_limits()
                 self.last_status = message.get("status")
                 self.last_pose = message.get("world_from_cam")
                 self.keyframes = message.get("keyframes", self.keyframes)
@@ -391,6 +405,29 @@ class LiveSession:
             for event in payload.get("events", ()):
                 await self._emit(event)
             await self._emit(message)
+
+    def _check_limits(self) -> None:
+        """After a processed frame: stop taking frames once the session has processed
+        `session_max_frames` or its processes hold more than `session_max_memory_mb`
+        (checked after the first frame, then every `MEMORY_CHECK_FRAMES` frames)."""
+        settings = self.settings
+        if self.frames_processed >= settings.session_max_frames:
+            self.limit_reached = (
+                f"the session has processed {self.frames_processed} frames, its limit "
+                "(VSLAM_SESSION_MAX_FRAMES); download its trajectory and map, and start a new "
+                "session"
+            )
+        elif self._proc is not None and self.frames_processed % MEMORY_CHECK_FRAMES in (0, 1):
+            rss = tree_rss_mb(self._proc.pid)
+            if rss is not None and rss > settings.session_max_memory_mb:
+                self.limit_reached = (
+                    f"the session's processes hold {rss:.0f} MB after {self.frames_processed} "
+                    f"frames, over its {settings.session_max_memory_mb:.0f} MB limit "
+                    "(VSLAM_SESSION_MAX_MEMORY_MB); download its trajectory and map, and start "
+                    "a new session"
+                )
+        if self.limit_reached is not None:
+            log.warning("session %s takes no more frames: %s", self.id, self.limit_reached)
 
     # ------------------------------------------------------------------ view
     def info(self) -> dict[str, Any]:
@@ -415,6 +452,7 @@ class LiveSession:
             "last_status": self.last_status,
             "last_pose": self.last_pose,
             "error": self.error,
+            "limit_reached": self.limit_reached,
             "queue_size": self.settings.session_queue_size,
             "links": {
                 "self": base,
@@ -423,6 +461,28 @@ class LiveSession:
                 "map": f"{base}/map.ply",
             },
         }
+
+
+def _rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def tree_rss_mb(pid: int) -> float | None:
+    """Resident memory of process `pid` and its children, MB (Linux /proc; None elsewhere)."""
+    own = _rss_mb(pid)
+    if own is None:
+        return None
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        children = []
+    return own + sum(_rss_mb(int(c)) or 0.0 for c in children)
 
 
 def _quietly(fn: Any, *args: Any) -> None:

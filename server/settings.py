@@ -139,6 +139,18 @@ class Settings(BaseSettings):
         60.0, gt=0, description="A session whose pipeline takes longer on one frame is failed."
     )
     max_frame_mb: float = Field(32.0, gt=0, description="Largest WebSocket message (one pair).")
+    session_max_frames: int = Field(
+        20_000,
+        ge=1,
+        description="Frames a live session processes at most; later frames get an `error` "
+        "reply (its map grows with every frame: start a new session).",
+    )
+    session_max_memory_mb: float = Field(
+        4096.0,
+        gt=0,
+        description="Memory (RSS of the session's worker and back-end processes) beyond which a "
+        "live session takes no more frames.",
+    )
     log_level: str = Field("info")
 
     @field_validator("api_token", "api_keys", "api_keys_file", "ray_node_ip", mode="before")

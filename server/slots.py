@@ -4,7 +4,6 @@ end is described and brought about."""
 
 from __future__ import annotations
 
-import signal
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any
@@ -18,15 +17,9 @@ def describe_error(exc: BaseException) -> str:
 
 
 def exit_description(code: int | None) -> str:
-    """A worker's exit code in words: "exit code 3", "killed by SIGKILL", "exit code unknown"."""
-    if code is None:
-        return "exit code unknown"
-    if code < 0:
-        try:
-            return f"killed by {signal.Signals(-code).name}"
-        except ValueError:
-            return f"killed by signal {-code}"
-    return f"exit code {code}"
+    """A worker's exit code as messages give it: "exit code 3", "exit code -9" (a signal), or
+    "exit code unknown" when it has not been reaped (never "exit code None")."""
+    return "exit code unknown" if code is None else f"exit code {code}"
 
 
 @dataclass(frozen=True)

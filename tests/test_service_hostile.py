@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import signal
 import struct
 import subprocess
 import sys
@@ -24,6 +26,7 @@ from hostile_inputs import bomb_map, hostile_maps, yaml_bomb
 from service_helpers import (  # noqa: F401 (fixtures)
     CALIBRATION,
     ServiceProcess,
+    child_pids,
     long_zip_fixture,
     submit,
     synthetic_dir_fixture,
@@ -61,6 +64,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]
         "VSLAM_MAX_QUEUED_JOBS_PER_TENANT": "1",
         "VSLAM_LIVE_VIEWER": "false",
         "VSLAM_MAX_UNCOMPRESSED_MB": "64",
+        "VSLAM_SESSION_MAX_MEMORY_MB": "100",  # below any session's: the first frame hits it
     }
     svc = ServiceProcess(root / "data", workers=1, env=env).start()
     svc.peak_at_start = _rss_peak_mb(svc.proc.pid)  # type: ignore[attr-defined]
@@ -310,6 +314,50 @@ def test_hostile_session_frame_headers_get_an_error_and_the_stream_stays_up(
             reply = json.loads(ws.recv(timeout=60))
             assert reply["type"] == "error" and "left image" in reply["error"], reply
         assert "Traceback" not in server.log()
+    finally:
+        client.delete(f"/v1/sessions/{session_id}")
+
+
+def _session_pid(server: ServiceProcess, before: set[int]) -> int:
+    new = set(child_pids(server.proc.pid)) - before
+    assert len(new) == 1, new
+    return new.pop()
+
+
+def test_a_session_over_its_memory_cap_takes_no_more_frames_but_keeps_its_map(
+    server: ServiceProcess, client: httpx.Client, synthetic_dir: Path
+) -> None:
+    before = set(child_pids(server.proc.pid))
+    r = client.post("/v1/sessions", json={"calibration": CALIBRATION})
+    assert r.status_code == 201, r.text
+    session_id = r.json()["id"]
+    pid = _session_pid(server, before)
+    lefts = sorted((synthetic_dir / "left").iterdir())
+    rights = sorted((synthetic_dir / "right").iterdir())
+    try:
+        url = f"{server.ws_url}/v1/sessions/{session_id}/stream"
+        with ws_connect(url, token=KEYS["alice"]) as ws:
+            assert json.loads(ws.recv(timeout=60))["type"] == "hello"
+            replies = []
+            for i in range(3):
+                ws.send(encode_frame(0.1 * i, lefts[i].read_bytes(), rights[i].read_bytes(), i))
+                while (reply := json.loads(ws.recv(timeout=120)))["type"] not in (
+                    "pose", "error", "dropped"
+                ):  # fmt: skip
+                    pass
+                replies.append(reply)
+        assert replies[0]["type"] == "pose", replies[0]
+        assert all(r["type"] == "error" and r.get("limit") for r in replies[1:]), replies
+        assert "VSLAM_SESSION_MAX_MEMORY_MB" in replies[1]["error"]
+        info = client.get(f"/v1/sessions/{session_id}").json()
+        assert info["limit_reached"] and info["frames_processed"] == 1, info
+        r = client.get(f"/v1/sessions/{session_id}/trajectory")
+        rows = [line for line in r.text.splitlines() if not line.startswith("#")]
+        assert r.status_code == 200 and len(rows) == 1, r.text
+        # A killed worker is reported with its exit code, never "exit code None".
+        os.kill(pid, signal.SIGKILL)
+        r = client.get(f"/v1/sessions/{session_id}/trajectory")
+        refused(r, 409, "session_failed", "exit code -9")
     finally:
         client.delete(f"/v1/sessions/{session_id}")
 
