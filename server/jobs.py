@@ -581,7 +581,13 @@ class JobManager:
             job = self._store(self.store.claim_next)
             if job is None or job is STORE_FAILED:
                 return
-            task = self._task_for(job)
+            try:
+                task = self._task_for(job)
+            except Exception as exc:  # a bug of ours, or a record it cannot read: this job's
+                log.exception("cannot dispatch job %s", job["id"])
+                why = f"internal error in the job dispatcher: {describe_error(exc)}"
+                self._finish(job["id"], job["attempt"], db.FAILED, why)
+                continue
             try:
                 slot.conn.send(("run", task))
             except OSError:
