@@ -8,6 +8,7 @@ nothing left on disk; the server's memory is checked to stay bounded over the wh
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -418,3 +419,35 @@ def test_the_name_admin_is_reserved(tmp_path: Path) -> None:
         )
         assert r.returncode == 2 and "reserved" in r.stderr and not r.stdout, r.stderr
     assert not (tmp_path / "api_keys.jsonl").exists()
+
+
+# ---------------------------------------------------------------------------- faults
+def test_a_back_end_that_keeps_dying_fails_the_job_with_that_reason(
+    server: ServiceProcess, client: httpx.Client, long_zip: bytes
+) -> None:
+    """The job's back-end process is killed until its restarts run out: the job fails with
+    the back end's reason, not "internal error"."""
+    r = submit(client, long_zip, {"preset": "synthetic"})
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    workers = child_pids(server.proc.pid)
+    assert len(workers) == 1, workers
+    killed: set[int] = set()
+
+    def kill_the_back_end() -> dict | None:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["state"] in ("succeeded", "failed", "canceled"):
+            return job
+        for pid in set(child_pids(workers[0], "vslam.pipeline.backend_process")) - killed:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+            killed.add(pid)
+        return None
+
+    try:
+        job = wait_for(kill_the_back_end, 300, "the job to end", interval=0.1)
+        assert job["state"] == "failed", (job, killed)
+        assert job["error"].startswith("the back end failed: "), job["error"]
+        assert "internal error" not in job["error"] and "restarts" in job["error"], job["error"]
+    finally:
+        client.delete(f"/v1/jobs/{job_id}")
