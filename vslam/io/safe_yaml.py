@@ -112,9 +112,9 @@ def load_yaml(text: str, source: Path | str) -> Any:
     except _Refused as exc:
         raise SequenceError(f"{source}: refused: {exc}") from None
     except yaml.YAMLError as exc:
-        raise SequenceError(f"{source}: cannot parse YAML ({str(exc)[:400]})") from None
+        raise SequenceError(f"{source}: cannot parse calibration YAML ({str(exc)[:400]})") from None
     except RecursionError:
-        raise SequenceError(f"{source}: cannot parse YAML (nested too deep)") from None
+        raise SequenceError(f"{source}: cannot parse calibration YAML (nested too deep)") from None
     finally:
         loader.dispose()
 
