@@ -49,14 +49,18 @@ log = logging.getLogger(__name__)
 RESTARTED = "server restarted while the job was running"
 STOPPED = "server stopped while the job was running"
 PROGRESS_WRITE_INTERVAL_S = 0.25
-#: Dispatcher steps failing in a row (a bug of ours) before the dispatcher gives up.
-MAX_STEP_FAILURES = 5
+#: Dispatcher steps failing in a row (a bug of ours; about 40 s of retries) before the
+#: dispatcher gives up.
+MAX_STEP_FAILURES = 10
 #: What `JobManager._store` returns when the write failed.
 STORE_FAILED = object()
 
 
 class JobManager:
     """Owns the worker processes; thread-safe `wake`, `cancel`, `abort` for the API."""
+
+    #: Failed dispatcher steps in a row before it stops (None: it never does).
+    max_step_failures: int | None = MAX_STEP_FAILURES
 
     def __init__(self, settings: Settings, store: JobStore, hub: EventHub) -> None:
         self.settings = settings
@@ -74,6 +78,8 @@ class JobManager:
         self.store_error: str | None = None
         #: Why the dispatcher stopped for good (None: it runs).
         self.broken: str | None = None
+        #: Why its last step failed, while steps fail (None: the last one worked).
+        self.step_error: str | None = None
         #: Jobs that ended but whose end the store could not record: id -> (attempt, cause).
         self._unrecorded: dict[str, tuple[int, str]] = {}
 
@@ -181,13 +187,14 @@ class JobManager:
         for slot in self._slots:
             if slot.job_id is None:
                 continue
-            state = self.store.interrupt(
+            state = self._store(
+                self.store.interrupt,
                 slot.job_id,
                 slot.attempt,
                 STOPPED,
                 self.settings.requeue_interrupted,
                 self.settings.max_attempts,
-            )
+            )  # a store that cannot be written: the job is written off at the next start
             log.warning("job %s interrupted by shutdown: now %s", slot.job_id, state)
             if state == db.FAILED:
                 failed.append(slot.job_id)
@@ -312,20 +319,22 @@ class JobManager:
     # ------------------------------------------------------------------ dispatcher
     def _run(self) -> None:
         """The dispatcher loop. A store write that fails (disk full, I/O error) is handled
-        where it happens (`_store`); any other exception is a bug of ours: it is logged with its
-        trace and retried with a growing pause, and after `MAX_STEP_FAILURES` failures in a
-        row the dispatcher stops, failing the running jobs with the reason (and /healthz
-        says so), instead of looping on it forever."""
+        where it happens (`_store`), and a failure on one job ends that job (`_step`); any other
+        exception is a bug of ours: it is logged with its trace, shown by /healthz, and retried
+        with a growing pause, and after `max_step_failures` failures in a row the dispatcher
+        stops, failing the running jobs with the reason, instead of looping on it forever."""
         failures = 0
         while not self._stopping.is_set():
             try:
                 self._step()
-                failures = 0
+                failures, self.step_error = 0, None
             except Exception as exc:
                 failures += 1
+                self.step_error = describe_error(exc)
                 log.exception("dispatcher step failed (%d in a row)", failures)
-                if failures >= MAX_STEP_FAILURES:
-                    self._give_up(f"internal error in the job dispatcher: {describe_error(exc)}")
+                limit = self.max_step_failures
+                if limit is not None and failures >= limit:
+                    self._give_up(f"internal error in the job dispatcher: {self.step_error}")
                     return
                 self._stopping.wait(min(5.0, 0.25 * 2**failures))
 

@@ -47,6 +47,10 @@ RESIZE_INTERVAL_S = 5.0
 class RayJobManager(JobManager):
     """`JobManager` whose slots are Ray tasks instead of local worker processes."""
 
+    #: A failing step here is mostly Ray's (a call to the cluster timing out while a node is
+    #: lost): retried with a growing pause, logged and shown by /healthz, never given up on.
+    max_step_failures = None
+
     def __init__(self, settings: Settings, store: JobStore, hub: EventHub) -> None:
         super().__init__(settings, store, hub)
         self._slots = []

@@ -21,19 +21,23 @@ router = APIRouter()
 @router.get("/healthz", tags=["service"])
 async def healthz(request: Request) -> dict[str, Any]:
     """Liveness (never needs the token): `status` "ok", "degraded" (the job store cannot be
-    written now: `job_store` says why) or "failing" (the job dispatcher stopped:
-    `dispatcher` says why)."""
+    written now: `job_store` says why; or the dispatcher's steps fail: `dispatcher` says why)
+    or "failing" (the job dispatcher stopped: `dispatcher` says why)."""
     from vslam import __version__
 
     ctx = getattr(request.app.state, "ctx", None)
     broken = ctx.jobs.broken if ctx else None
     store_error = ctx.jobs.store_error if ctx else None
+    step_error = ctx.jobs.step_error if ctx else None
+    dispatcher = (
+        f"stopped: {broken}" if broken else f"failing: {step_error}" if step_error else "running"
+    )
     return {
-        "status": "failing" if broken else "degraded" if store_error else "ok",
+        "status": "failing" if broken else "degraded" if store_error or step_error else "ok",
         "version": __version__,
         "workers_alive": ctx.jobs.workers_alive() if ctx else 0,
         "executor": ctx.settings.executor if ctx else None,
-        "dispatcher": f"stopped: {broken}" if broken else "running",
+        "dispatcher": dispatcher,
         "job_store": store_error or "ok",
     }
 
