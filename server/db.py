@@ -21,7 +21,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -95,12 +95,57 @@ _PROGRESS_FIELDS = frozenset(
 _FINISH_FIELDS = _PROGRESS_FIELDS | {"partial_results"}
 
 
-class QueueFull(Exception):
-    """A job was not inserted: `queued` jobs are already waiting (the limit)."""
+class StoreError(Exception):
+    """The job store file cannot be used (corrupt, not a database, a folder, emptied while
+    job folders exist); the message names the file, on one line."""
 
-    def __init__(self, queued: int) -> None:
+
+def check_store(path: Path, jobs_dir: Path) -> None:
+    """Check the job store before the service opens it.
+
+    Raises:
+        StoreError: `path` is not a regular file, is not an SQLite database or fails SQLite's
+            `quick_check`, or is missing or empty while `jobs_dir` holds job folders (starting
+            with an empty store would remove them as folders without a record).
+    """
+    folders = sum(1 for p in jobs_dir.iterdir() if p.is_dir()) if jobs_dir.is_dir() else 0
+    if path.exists() and not path.is_file():
+        raise StoreError(f"{path}: the job store is not a file")
+    if not path.exists() or path.stat().st_size == 0:
+        if folders:
+            state = "missing" if not path.exists() else "empty (0 bytes)"
+            raise StoreError(
+                f"{path}: the job store is {state} but {jobs_dir} holds {folders} job "
+                "folder(s) whose records it held; restore it from a backup, or move the job "
+                "folders away to start with an empty store"
+            )
+        return
+    try:
+        conn = sqlite3.connect(path, timeout=30.0)
+        try:
+            rows = conn.execute("PRAGMA quick_check").fetchall()
+            conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+        finally:
+            conn.close()
+    except sqlite3.Error as exc:
+        raise StoreError(f"{path}: not a usable job store ({exc})") from None
+    problems = [str(r[0]) for r in rows if r and r[0] != "ok"]
+    if problems:
+        raise StoreError(
+            f"{path}: the job store is corrupt ({len(problems)} problem(s), first: "
+            f"{problems[0][:160]}); restore it from a backup"
+        )
+
+
+class QueueFull(Exception):
+    """A job was not inserted: the queue is full, for the whole server (`tenant` False: its
+    count is not told, it includes other tenants' jobs) or for the submitting tenant (`queued`
+    of its jobs wait)."""
+
+    def __init__(self, queued: int, tenant: bool = False) -> None:
         super().__init__(f"{queued} jobs are queued")
         self.queued = queued
+        self.tenant = tenant
 
 
 def _row(row: sqlite3.Row | None) -> dict[str, Any] | None:
@@ -123,6 +168,13 @@ class JobStore:
         self._local = threading.local()
         self._all: list[sqlite3.Connection] = []
         self._all_lock = threading.Lock()
+        try:
+            self._open()
+        except sqlite3.DatabaseError as exc:
+            self.close()
+            raise StoreError(f"{self.path}: not a usable job store ({exc})") from None
+
+    def _open(self) -> None:
         conn = self._conn()
         version = conn.execute("PRAGMA user_version").fetchone()[0]
         if version > SCHEMA_VERSION:
@@ -167,14 +219,20 @@ class JobStore:
 
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
+        """A write transaction. When the body or the COMMIT fails (a full disk makes COMMIT
+        fail), the transaction is rolled back if SQLite left it open, so the connection can
+        write again once the cause is gone (it used to stay inside the failed transaction:
+        every later BEGIN failed)."""
         conn = self._conn()
         conn.execute("BEGIN IMMEDIATE")
         try:
             yield conn
+            conn.execute("COMMIT")
         except BaseException:
-            conn.execute("ROLLBACK")
+            if conn.in_transaction:
+                with suppress(sqlite3.Error):
+                    conn.execute("ROLLBACK")
             raise
-        conn.execute("COMMIT")
 
     def close(self) -> None:
         """Close every connection opened by any thread (call once, at shutdown)."""
@@ -213,10 +271,15 @@ class JobStore:
         ).fetchall()
         return [_row(r) for r in rows], int(total)  # type: ignore[misc]
 
-    def count(self, *states: str) -> int:
+    def count(self, *states: str, owner: str | None = None) -> int:
+        """Jobs in `states` (of tenant `owner` only, when given)."""
         marks = ",".join("?" * len(states))
         sql = f"SELECT COUNT(*) FROM jobs WHERE state IN ({marks})"
-        return int(self._conn().execute(sql, states).fetchone()[0])
+        args: list[Any] = list(states)
+        if owner is not None:
+            sql += " AND owner = ?"
+            args.append(owner)
+        return int(self._conn().execute(sql, args).fetchone()[0])
 
     # ------------------------------------------------------------------ writes
     def create(
@@ -235,12 +298,19 @@ class JobStore:
         mode: str = "slam",
         owner: str = "admin",
         max_queued: int | None = None,
+        max_queued_owner: int | None = None,
     ) -> dict[str, Any]:
-        """Insert a queued job. With `max_queued`, the count of queued jobs and the insert are
-        one transaction (concurrent submissions cannot overshoot): `QueueFull` when that many
-        are queued already."""
+        """Insert a queued job. With `max_queued` (all tenants) and `max_queued_owner` (the
+        job's tenant), the counts of queued jobs and the insert are one transaction
+        (concurrent submissions cannot overshoot): `QueueFull` when that many are queued."""
         now = time.time()
         with self._tx() as conn:
+            if max_queued_owner is not None:
+                mine = conn.execute(
+                    "SELECT COUNT(*) FROM jobs WHERE state = ? AND owner = ?", (QUEUED, owner)
+                ).fetchone()[0]
+                if mine >= max_queued_owner:
+                    raise QueueFull(int(mine), tenant=True)
             if max_queued is not None:
                 queued = conn.execute(
                     "SELECT COUNT(*) FROM jobs WHERE state = ?", (QUEUED,)
