@@ -58,6 +58,7 @@ def run_out(seq_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     result = invoke("run", seq_dir, "--out", out, "--no-progress")
     assert result.exit_code == 0, result.output
     assert "ATE RMSE" in result.stdout
+    assert "(run: until the map is final)" in result.stdout and "tracking " in result.stdout
     assert f"wrote {out}/" in result.stdout
     assert "folder layout, 30 frames, preset synthetic" in result.stderr
     return out
@@ -223,6 +224,12 @@ def test_run_writes_every_output(run_out: Path, seq_dir: Path) -> None:
     assert summary["landmarks"] > 100
     assert summary["lost_frames"] == []
     assert summary["fps"] > 0
+    # Two rates, honestly named: the run's (until the map is final) is the one `fps` reports,
+    # and tracking (until the last frame's pose) is at least as fast; the back end's lag
+    # beside them.
+    assert summary["run_fps"] == summary["fps"]
+    assert summary["tracking_fps"] >= summary["run_fps"] > 0
+    assert summary["realtime"]["backend_lag_keyframes"]["max"] >= 0
     assert summary["layout"] == "folder" and summary["preset"] == "synthetic"
     assert summary["backend"] is True
     assert summary["realtime"]["backend_mode"] == "parallel"  # the CLI's default

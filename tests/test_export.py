@@ -86,6 +86,7 @@ def assert_results_equal(a: PipelineResult, b: PipelineResult) -> None:
     assert a.landmark_colors.dtype == b.landmark_colors.dtype == np.uint8
     assert a.statuses == b.statuses and a.lost_frames == b.lost_frames
     assert a.timings_ms == b.timings_ms and a.fps == b.fps and a.complete == b.complete
+    assert a.tracking_fps == b.tracking_fps
     assert sorted(a.keyframe_observations) == sorted(b.keyframe_observations)
     for k, (ids, meas) in a.keyframe_observations.items():
         ids2, meas2 = b.keyframe_observations[k]

@@ -38,8 +38,14 @@ def _format_metrics(summary: dict) -> str:
     lines = [
         f"frames {summary['frames']}  keyframes {summary['keyframes']}  "
         f"landmarks {summary['landmarks']}  lost {len(summary['lost_frames'])}  "
-        f"fps {summary['fps']:.1f}"
+        f"fps {summary['fps']:.1f} (run: until the map is final)"
     ]
+    lag = (summary.get("realtime") or {}).get("backend_lag_keyframes")
+    if summary.get("tracking_fps"):
+        line = f"tracking {summary['tracking_fps']:.1f} fps (until the last frame's pose)"
+        if lag:
+            line += f";  back-end lag {lag['mean']:.1f} keyframes mean, {lag['max']:.0f} max"
+        lines.append(line)
     if ev:
         lines.append(
             f"ATE RMSE {ev['ate']['rmse_m']:.4f} m (SE(3) aligned) over "

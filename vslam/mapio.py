@@ -309,6 +309,7 @@ def save_map(
         "config_source": config_source or ("explicit" if config is not None else None),
         "complete": bool(result.complete),
         "fps": float(result.fps),
+        "tracking_fps": float(result.tracking_fps),
         "timings_ms": {str(k): float(v) for k, v in result.timings_ms.items()},
         "descriptors": None
         if descriptors is None
@@ -526,6 +527,7 @@ def _saved_map_from_arrays(data: dict[str, np.ndarray], p: Path) -> SavedMap:
         lost_frames=[int(i) for i in lost.tolist()],
         timings_ms={str(k): float(v) for k, v in (meta.get("timings_ms") or {}).items()},
         fps=float(meta.get("fps", 0.0)),
+        tracking_fps=float(meta.get("tracking_fps", 0.0)),
         complete=bool(meta.get("complete", True)),
         keyframe_observations=observations,
         slam_map=_slam_map_of(data, meta, p),

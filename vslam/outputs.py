@@ -45,6 +45,8 @@ def build_summary(
 ) -> dict[str, Any]:
     """JSON-ready run summary; ATE/RPE/drift when ground truth (N, 4, 4) is given.
 
+    `fps` and `run_fps` are the run rate (frames over the wall time until the map is final),
+    `tracking_fps` the tracking rate (frames over the time until the last frame's pose).
     `stereo_calibration` is the disparity offset the front end estimated and applied (px);
     `realtime` is the back-end mode with per-frame latency, back-end lag and update costs
     (`RealtimeStats.record`). With the `records` a `RunRecorder` collected during the run, the
@@ -59,6 +61,8 @@ def build_summary(
         "lost_frames": [int(i) for i in result.lost_frames],
         "uninitialized_frames": [int(i) for i in result.uninitialized_frames],
         "fps": round(float(result.fps), 3),
+        "run_fps": round(float(result.fps), 3),
+        "tracking_fps": round(float(result.tracking_fps), 3),
         "timings_ms_per_frame": {k: round(float(v), 3) for k, v in result.timings_ms.items()},
         "stereo_calibration": result.stereo_calibration,
         "realtime": result.realtime,

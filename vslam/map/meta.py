@@ -19,6 +19,7 @@ _META_TYPES: dict[str, tuple[type, ...]] = {
     "created_utc": (str,),
     "complete": (bool,),
     "fps": (int, float),
+    "tracking_fps": (int, float),
     "timings_ms": (dict,),
     "descriptors": (dict,),
     "counts": (dict,),
@@ -60,9 +61,10 @@ def check_meta(meta: dict[str, Any], p: Path) -> None:
             raise MapFormatError(
                 f"{p}: metadata field {key!r} must be {wanted}, got {type(value).__name__}"
             )
-    fps = meta.get("fps")
-    if fps is not None and not math.isfinite(fps):
-        raise MapFormatError(f"{p}: metadata field 'fps' must be finite")
+    for key in ("fps", "tracking_fps"):
+        rate = meta.get(key)
+        if rate is not None and not math.isfinite(rate):
+            raise MapFormatError(f"{p}: metadata field {key!r} must be finite")
     for name, value in (meta.get("timings_ms") or {}).items():
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise MapFormatError(

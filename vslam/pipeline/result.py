@@ -34,7 +34,10 @@ class PipelineResult:
         statuses: per-frame tracking status.
         lost_frames: indices of frames where tracking was lost.
         timings_ms: mean per-stage milliseconds per frame.
-        fps: frames per second over the whole run (decoding included when run() read the images).
+        fps: the run rate: frames per second over the wall time until the map is final
+            (decoding and the back end's last updates included when run() read the images).
+        tracking_fps: the tracking rate: frames per second over the time until the last frame
+            had its pose (the map may still be revised after that); 0.0 when unknown.
         complete: False if the run was stopped before the end of the sequence.
         frame_indices: (N,) int64 frame index (`StereoFrame.index`) of every row; empty when
             built without it, then filled with 0..N-1.
@@ -59,6 +62,7 @@ class PipelineResult:
     timings_ms: dict[str, float]
     fps: float
     complete: bool = True
+    tracking_fps: float = 0.0
     keyframe_observations: dict[int, tuple[NDArray[np.int64], FloatArray]] = field(
         default_factory=dict, repr=False
     )
