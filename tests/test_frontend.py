@@ -13,6 +13,7 @@ from vslam.config import ConfigError
 from vslam.frames import StereoFrame
 from vslam.frontend import (
     FrontendConfig,
+    KeyframeDecision,
     KeyframePolicy,
     StereoTracker,
     detect_features,
@@ -330,6 +331,29 @@ def test_keyframe_policy_triggers() -> None:
     assert pol.decide(100, 150, I4, 4).reason == "max_gap"
     cfg_pol = KeyframePolicy.from_config(FrontendConfig(kf_max_gap=7))
     assert cfg_pol.max_gap == 7
+
+
+def test_keyframe_policy_back_pressure_defers_motion_keyframes_only() -> None:
+    """While mapping is busy, a keyframe the motion asks for waits (and says which trigger
+    it put off) until the motion is twice the threshold; one that tracking needs does not."""
+    pol = KeyframePolicy(
+        min_tracked_ratio=0.5, min_tracked=50, max_translation=1.0, max_rotation_deg=5.0, max_gap=4
+    )
+    I4 = np.eye(4)
+    ahead = make_se3(np.eye(3), [0, 0, 1.5])
+    busy = pol.decide(100, 150, ahead, 1, mapping_busy=True)
+    assert not busy and busy.deferred == "translation"
+    assert pol.decide(100, 150, ahead, 1).reason == "translation"  # idle: at once
+    far = pol.decide(100, 150, make_se3(np.eye(3), [0, 0, 2.5]), 1, mapping_busy=True)
+    assert far.is_keyframe and far.reason == "translation" and far.deferred == ""
+    turned = exp_se3([0, np.radians(6.0), 0, 0, 0, 0])
+    assert pol.decide(100, 150, turned, 1, mapping_busy=True).deferred == "rotation"
+    assert pol.decide(100, 150, I4, 4, mapping_busy=True).deferred == "max_gap"
+    assert pol.decide(100, 150, I4, 8, mapping_busy=True).reason == "max_gap"
+    # Tracking thins out: a keyframe now, busy or not.
+    assert pol.decide(70, 150, ahead, 1, mapping_busy=True).reason == "tracked_ratio"
+    assert pol.decide(40, 60, I4, 1, mapping_busy=True).reason == "min_tracked"
+    assert pol.decide(100, 150, I4, 1, mapping_busy=True) == KeyframeDecision(False, "")
 
 
 def test_keyframe_stage_new_landmarks_and_refinding_the_local_map() -> None:

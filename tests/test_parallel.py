@@ -64,8 +64,9 @@ def test_parallel_run_gives_the_sync_map(seq: StereoSequence) -> None:
     assert pipeline.remote is not None
     pid = pipeline.remote.pid
     assert pipeline.wait_ready()
-    # Tracking first: the back end runs at a lower priority (PipelineConfig.backend_nice).
-    assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, os.getpriority(os.PRIO_PROCESS, 0) + 10)
+    # No niceness by default: a niced back end starves on a busy machine (back-pressure,
+    # PipelineConfig.max_backend_lag, bounds its lag instead).
+    assert os.getpriority(os.PRIO_PROCESS, pid) == os.getpriority(os.PRIO_PROCESS, 0)
     events: list[object] = []
     pipeline.subscribe(events.append)
     result = pipeline.run(seq)
@@ -332,3 +333,34 @@ def test_a_send_that_fails_while_the_back_end_lives_is_raised_within_seconds(
         remote.close()
         if keep is not None:
             os.close(keep)
+
+
+def test_a_busy_back_end_defers_motion_keyframes_and_lags_less(seq: StereoSequence) -> None:
+    """Every frame asks for a keyframe (gap 1), more than the back end keeps up with. With a
+    lag bound of 1 keyframe, tracking defers the keyframes the motion asks for while one
+    waits (each at most one frame: twice the gap), so the back end lags less than without
+    back-pressure, and the map is as accurate. Sync mode, never busy, defers none."""
+    every_frame = PipelineConfig.preset("synthetic")
+    every_frame = every_frame.with_(frontend=every_frame.frontend.with_(kf_max_gap=1))
+    sync = Pipeline(seq.camera, every_frame).run(seq)
+    assert len(sync.keyframe_indices) == len(seq)
+    assert sync.realtime["keyframes_deferred"] == {"total": 0}
+
+    runs = {}
+    for bound in (0, 1):  # 0: no back-pressure
+        pipeline = Pipeline(seq.camera, every_frame.with_(parallel=True, max_backend_lag=bound))
+        assert pipeline.wait_ready()
+        runs[bound] = pipeline.run(seq)
+    free, bounded = runs[0].realtime, runs[1].realtime
+    assert free["keyframes_deferred"] == {"total": 0}
+    assert len(runs[0].keyframe_indices) == len(seq)
+    deferred = bounded["keyframes_deferred"]
+    assert deferred["total"] > 0 and set(deferred) == {"total", "max_gap"}, deferred
+    assert len(runs[1].keyframe_indices) + deferred["total"] == len(seq), deferred
+    # No two deferrals in a row: a keyframe at least every second frame.
+    assert np.diff(runs[1].frame_indices[runs[1].keyframe_indices]).max() <= 2
+    lag_free, lag_bounded = free["backend_lag_keyframes"], bounded["backend_lag_keyframes"]
+    assert lag_bounded["mean"] < lag_free["mean"], (lag_bounded, lag_free)
+    for result in runs.values():
+        assert result.complete and result.lost_frames == []
+        assert ate(result.world_from_cam, seq.groundtruth).rmse <= ATE_TOL_M

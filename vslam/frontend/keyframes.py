@@ -18,10 +18,13 @@ class KeyframeDecision:
         is_keyframe: make the current frame a keyframe.
         reason: ``"tracked_ratio"``, ``"min_tracked"``, ``"translation"``, ``"rotation"``,
             ``"max_gap"`` or ``""`` when not a keyframe (first trigger that fired).
+        deferred: the motion trigger that fired but was put off because mapping is busy
+            (back-pressure), ``""`` otherwise.
     """
 
     is_keyframe: bool
     reason: str = ""
+    deferred: str = ""
 
     def __bool__(self) -> bool:
         return self.is_keyframe
@@ -37,6 +40,10 @@ class KeyframePolicy:
         max_translation: metres between the last keyframe and now.
         max_rotation_deg: degrees between the last keyframe and now.
         max_gap: frames since the last keyframe reaching this.
+        busy_factor: while mapping is busy, the motion triggers (translation, rotation, gap)
+            wait until the motion is this many times their threshold (ORB-SLAM's tracking
+            likewise inserts no keyframe while local mapping is busy unless tracking thins
+            out); the tracking triggers never wait.
     """
 
     min_tracked_ratio: float = 0.6
@@ -44,6 +51,7 @@ class KeyframePolicy:
     max_translation: float = 3.0
     max_rotation_deg: float = 10.0
     max_gap: int = 10
+    busy_factor: float = 2.0
 
     @classmethod
     def from_config(cls, config: FrontendConfig) -> KeyframePolicy:
@@ -62,6 +70,7 @@ class KeyframePolicy:
         num_at_keyframe: int,
         keyframe_from_cam: np.ndarray,
         frames_since_keyframe: int,
+        mapping_busy: bool = False,
     ) -> KeyframeDecision:
         """Keyframe decision for the current frame.
 
@@ -70,6 +79,8 @@ class KeyframePolicy:
             num_at_keyframe: landmarks the last keyframe had after its update (> 0).
             keyframe_from_cam: (4, 4) current camera in the last keyframe's frame.
             frames_since_keyframe: current frame index - last keyframe's index (>= 1).
+            mapping_busy: the back end has as many keyframes waiting as it may; motion
+                triggers then wait (up to `busy_factor` times their threshold).
         Returns:
             :class:`KeyframeDecision`.
         """
@@ -78,10 +89,20 @@ class KeyframePolicy:
         if num_tracked < self.min_tracked:
             return KeyframeDecision(True, "min_tracked")
         T = np.asarray(keyframe_from_cam, dtype=np.float64)
-        if float(np.linalg.norm(T[:3, 3])) > self.max_translation:
-            return KeyframeDecision(True, "translation")
-        if np.degrees(rotation_angle(T[:3, :3])) > self.max_rotation_deg:
-            return KeyframeDecision(True, "rotation")
-        if frames_since_keyframe >= self.max_gap:
-            return KeyframeDecision(True, "max_gap")
+        translation = float(np.linalg.norm(T[:3, 3]))
+        rotation = float(np.degrees(rotation_angle(T[:3, :3])))
+        # (trigger, fired, motion still below busy_factor times its threshold)
+        triggers = (
+            ("translation", translation > self.max_translation,
+             translation < self.busy_factor * self.max_translation),
+            ("rotation", rotation > self.max_rotation_deg,
+             rotation < self.busy_factor * self.max_rotation_deg),
+            ("max_gap", frames_since_keyframe >= self.max_gap,
+             frames_since_keyframe < self.busy_factor * self.max_gap),
+        )  # fmt: skip
+        for reason, fired, can_wait in triggers:
+            if fired:
+                if mapping_busy and can_wait:
+                    return KeyframeDecision(False, "", deferred=reason)
+                return KeyframeDecision(True, reason)
         return KeyframeDecision(False, "")

@@ -55,6 +55,8 @@ class FrameResult:
             never reused; a subset of ``observation_ids``).
         new_landmark_positions: (M, 3) float64 their world positions, metres.
         keyframe_reason: trigger of the keyframe decision (``""`` for non-keyframes).
+        keyframe_deferred: the motion trigger put off because mapping was busy (back-pressure,
+            see `KeyframePolicy.decide`); ``""`` when none was.
         previous_keyframe_index: for keyframes, the frame index of the previous keyframe (-1 for
             the first keyframe and for non-keyframes).
         previous_keyframe_from_cam: for keyframes after the first, the (4, 4) front-end relative
@@ -87,6 +89,7 @@ class FrameResult:
     new_landmark_ids: NDArray[np.int64] = field(default_factory=_ids)
     new_landmark_positions: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     keyframe_reason: str = ""
+    keyframe_deferred: str = ""
     previous_keyframe_index: int = -1
     previous_keyframe_from_cam: FloatArray | None = None
     segment: int = 0

@@ -95,6 +95,7 @@ class StereoTracker:
         self._poses = PoseHistory()
         self._kf_num = 0  # active landmarks at the last keyframe
         self._fail_counts = (0, 0)
+        self._mapping_busy = False  # for the frame in process(): see KeyframePolicy.decide
         #: Corrects every stereo match by the disparity offset it estimates from keyframes.
         self.stereo = CalibratedStereo(camera, self.config)
         self.disparity = self.stereo.estimator
@@ -145,7 +146,7 @@ class StereoTracker:
         return self._poses.keyframe_index
 
     # ------------------------------------------------------------------ main entry
-    def process(self, frame: StereoFrame) -> FrameResult:
+    def process(self, frame: StereoFrame, mapping_busy: bool = False) -> FrameResult:
         """Process one rectified stereo frame; never raises on a bad image.
 
         A frame the front end cannot use (wrong size, or one where OpenCV or NumPy fail on
@@ -154,10 +155,13 @@ class StereoTracker:
 
         Args:
             frame: the next frame (indices should increase).
+            mapping_busy: the back end has as many keyframes waiting as it may take: keyframes
+                the motion alone asks for wait (back-pressure), those tracking needs do not.
         Returns:
             :class:`FrameResult` (a pose for every frame once the map has started).
         """
         t0 = time.perf_counter()
+        self._mapping_busy = mapping_busy
         timings = {"detect": 0.0, "stereo": 0.0, "track": 0.0, "ransac": 0.0}
         predicted = self._poses.predict(frame.timestamp)
         h, w = frame.left.shape
@@ -439,7 +443,11 @@ class StereoTracker:
         # 4. Keyframe decision.
         kf_from_cam = invert_se3(self._poses.keyframe_pose) @ pose
         decision = self.policy.decide(
-            num_inliers, self._kf_num, kf_from_cam, frame.index - self._poses.keyframe_index
+            num_inliers,
+            self._kf_num,
+            kf_from_cam,
+            frame.index - self._poses.keyframe_index,
+            mapping_busy=self._mapping_busy,
         )
         is_kf = decision.is_keyframe or recovering
         reason = decision.reason if decision.is_keyframe else ("recovered" if recovering else "")
@@ -477,6 +485,7 @@ class StereoTracker:
             num_inliers=num_inliers,
             timings_ms=timings,
             keyframe_reason=reason,
+            keyframe_deferred="" if is_kf else decision.deferred,
             segment=self._segment,
             num_landmarks=len(kept),
             moving_objects=movers or (),

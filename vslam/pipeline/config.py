@@ -34,10 +34,14 @@ class PipelineConfig(Config):
             never waits for an update, and applies each correction when it arrives). False is
             sync mode: every keyframe is mapped before the next frame, deterministically.
             Visual odometry and localise-only runs are always sync (no back-end updates).
-        backend_nice: parallel mode: the back-end process's niceness increment (0-19). On a
-            machine with fewer free cores than the two processes want, tracking keeps the CPU
-            it needs for the frame rate and the back end lags by more keyframes, which it then
-            maps in fewer, larger updates.
+        backend_nice: parallel mode: the back-end process's niceness increment (0-19). 0 by
+            default: a niced back end starves on a busy machine (it fell minutes behind beside
+            two CPU-bound processes); `max_backend_lag` bounds the lag instead.
+        max_backend_lag: parallel mode: with this many keyframes sent and not yet mapped, the
+            back end is busy and tracking applies back-pressure: keyframes the motion alone
+            asks for wait (up to twice their thresholds; `KeyframePolicy.busy_factor`), those
+            tracking needs are made at once and mapped together in the next update.
+            `realtime.keyframes_deferred` counts the waits. 0 turns back-pressure off.
     """
 
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
@@ -49,13 +53,16 @@ class PipelineConfig(Config):
     localize_only: bool = False
     prefetch_frames: int = 3
     parallel: bool = False
-    backend_nice: int = 10
+    backend_nice: int = 0
+    max_backend_lag: int = 3
 
     def __post_init__(self) -> None:
         if self.revise_window < 1:
             raise ConfigError(f"revise_window must be >= 1 keyframe, got {self.revise_window}")
         if self.prefetch_frames < 0:
             raise ConfigError(f"prefetch_frames must be >= 0, got {self.prefetch_frames}")
+        if self.max_backend_lag < 0:
+            raise ConfigError(f"max_backend_lag must be >= 0 keyframes, got {self.max_backend_lag}")
         if not 0 <= self.backend_nice <= 19:
             raise ConfigError(f"backend_nice must be in 0..19, got {self.backend_nice}")
         if self.final_iterations < 0:

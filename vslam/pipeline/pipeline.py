@@ -146,6 +146,7 @@ class Pipeline:
         self._timings: dict[str, float] = {}
         self._t_start: float | None = None
         self._processing_s = 0.0
+        self._last_pose_at: float | None = None  # perf_counter() when the last frame was posed
 
     def subscribe(self, callback: Subscriber) -> Callable[[], None]:
         """Receive FrameTracked / KeyframeAdded / MapUpdated / TrackingLost events."""
@@ -177,7 +178,14 @@ class Pipeline:
             for correction in self.remote.poll():
                 self._apply(correction)
         attempts_before = self.tracker.relocalize_attempts
-        result = self.tracker.process(frame)
+        busy = (
+            self.remote is not None
+            and self.config.max_backend_lag > 0
+            and self.remote.waiting >= self.config.max_backend_lag
+        )
+        result = self.tracker.process(frame, mapping_busy=busy)
+        if result.keyframe_deferred:
+            self.realtime.defer(result.keyframe_deferred)
         for stage, ms in result.timings_ms.items():
             self._timings[stage] = self._timings.get(stage, 0.0) + ms
         self._report_relocalization(result, attempts_before)
@@ -212,7 +220,8 @@ class Pipeline:
 
     def _frame_done(self, t0: float) -> None:
         """Count a frame's processing time and the back end's lag after it."""
-        dt = time.perf_counter() - t0
+        self._last_pose_at = time.perf_counter()
+        dt = self._last_pose_at - t0
         self._processing_s += dt
         self.realtime.frame(1e3 * dt, self.remote.waiting if self.remote is not None else 0)
 
@@ -519,8 +528,9 @@ class Pipeline:
 
         Args:
             complete: the whole input was processed.
-            started: perf_counter() time the run started (fps then covers decoding and these
-                final iterations); by default fps covers frame processing only.
+            started: perf_counter() time the run started (fps, the run rate, then covers
+                decoding and these final iterations, and tracking_fps the time until the last
+                frame's pose); by default both cover frame processing only.
         Returns:
             the result; before any frame started the map it has no rows (every frame processed
             so far is in `uninitialized_frames`).
@@ -542,6 +552,9 @@ class Pipeline:
         colors = np.array([self._landmark_color.get(i, 128) for i in ids.tolist()], dtype=np.uint8)
         off = self._index_offset
         wall = time.perf_counter() - started if started is not None else self._processing_s
+        tracked = self._processing_s
+        if started is not None and self._last_pose_at is not None:
+            tracked = self._last_pose_at - started
         processed = len(self._frames)
         timings = {k: v / max(processed, 1) for k, v in self._timings.items()}
         return PipelineResult(
@@ -557,6 +570,7 @@ class Pipeline:
             timings_ms=timings,
             fps=processed / wall if wall > 0 else 0.0,
             complete=complete,
+            tracking_fps=processed / tracked if tracked > 0 else 0.0,
             keyframe_observations={
                 int(k) - off: self._kf_obs[k] for k in kf_idx.tolist() if k in self._kf_obs
             },

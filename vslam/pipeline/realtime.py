@@ -34,11 +34,18 @@ class RealtimeStats:
             its own process).
         latency_ms: wall time of every frame's `Pipeline.process`, milliseconds.
         waiting: keyframes sent to the back end and not yet revised, after every frame.
+        deferred: {motion trigger: frames} whose keyframe waited because the back end was busy
+            (`PipelineConfig.max_backend_lag`).
     """
 
     mode: str
     latency_ms: list[float] = field(default_factory=list)
     waiting: list[int] = field(default_factory=list)
+    deferred: dict[str, int] = field(default_factory=dict)
+
+    def defer(self, trigger: str) -> None:
+        """Count a frame whose keyframe (asked for by `trigger`) waited for the back end."""
+        self.deferred[trigger] = self.deferred.get(trigger, 0) + 1
 
     def frame(self, latency_ms: float, waiting: int) -> None:
         """Record one frame."""
@@ -50,7 +57,8 @@ class RealtimeStats:
 
         Keys: backend_mode; latency_ms and backend_lag_keyframes ({mean, p50, p95, max});
         backend_updates (count), keyframes_per_update ({mean, max}), update_ms ({mean, p50,
-        p95, max}, wall time of each back-end update in mapping); backend_restarts.
+        p95, max}, wall time of each back-end update in mapping); backend_restarts;
+        keyframes_deferred ({"total", and frames per motion trigger}).
         """
         per_update = state.keyframes_per_update
         return {
@@ -64,4 +72,5 @@ class RealtimeStats:
             },
             "update_ms": percentiles(state.update_ms),
             "backend_restarts": int(restarts),
+            "keyframes_deferred": {"total": sum(self.deferred.values()), **self.deferred},
         }
