@@ -414,33 +414,60 @@ def test_view_command_missing_folder(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- command line
-def _vslam(*args: str | Path) -> subprocess.Popen[str]:
-    exe = Path(sys.executable).parent / "vslam"
-    return subprocess.Popen(
-        [str(exe), *map(str, args)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
+class _Vslam:
+    """`vslam ARGS...` as a child process whose stdout and stderr are read all the time (by
+    two threads, into `out` and `err`): a child whose output is not read blocks once a pipe
+    buffer fills, and then never exits."""
 
+    def __init__(self, *args: str | Path) -> None:
+        exe = Path(sys.executable).parent / "vslam"
+        self.proc = subprocess.Popen(
+            [str(exe), *map(str, args)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        self.out: list[str] = []
+        self.err: list[str] = []
+        self._readers = [
+            threading.Thread(target=self._drain, args=(stream, lines), daemon=True)
+            for stream, lines in ((self.proc.stdout, self.out), (self.proc.stderr, self.err))
+        ]
+        for reader in self._readers:
+            reader.start()
 
-def _read_until(stream: Any, needle: str, timeout: float) -> list[str]:
-    """Lines of `stream` up to and including the first containing `needle`."""
-    lines: list[str] = []
-    found = threading.Event()
-
-    def reader() -> None:
+    @staticmethod
+    def _drain(stream: Any, lines: list[str]) -> None:
         for line in stream:
             lines.append(line)
-            if needle in line:
-                found.set()
-                return
 
-    threading.Thread(target=reader, daemon=True).start()
-    if not found.wait(timeout):
-        raise AssertionError(f"{needle!r} not seen within {timeout} s; got {lines}")
-    return lines
+    def wait_for_line(self, needle: str, timeout: float) -> list[str]:
+        """The stderr lines up to and including the first that contains `needle`."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for i, line in enumerate(list(self.err)):
+                if needle in line:
+                    return self.err[: i + 1]
+            if self.proc.poll() is not None and not self._readers[1].is_alive():
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"{needle!r} not seen within {timeout} s; stderr: {self.err}")
+
+    def stop(self, timeout: float = 60.0) -> tuple[int, str]:
+        """Ctrl+C the process; (exit code, all of its stdout)."""
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            code = self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+            raise AssertionError(
+                f"no exit within {timeout} s of SIGINT; stderr: {''.join(self.err)[-3000:]}"
+            ) from None
+        for reader in self._readers:
+            reader.join(timeout=10)
+        return code, "".join(self.out)
 
 
 def _url(lines: list[str]) -> str:
@@ -450,47 +477,31 @@ def _url(lines: list[str]) -> str:
     raise AssertionError(f"no viewer URL in {lines}")
 
 
-def _stop(proc: subprocess.Popen[str]) -> tuple[int, str]:
-    """Ctrl+C the process; (exit code, the rest of its stdout)."""
-    proc.send_signal(signal.SIGINT)
-    try:
-        code = proc.wait(timeout=60)  # a busy machine takes its time to shut viser down
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        raise
-    finally:
-        stdout = proc.stdout.read() if proc.stdout else ""
-        for stream in (proc.stdout, proc.stderr):
-            if stream:
-                stream.close()
-    return code, stdout
-
-
 def test_cli_run_with_view(seq_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    proc = _vslam("run", seq_dir, "--out", out, "--no-progress", "--view", "--view-port", "0")
+    vslam = _Vslam("run", seq_dir, "--out", out, "--no-progress", "--view", "--view-port", "0")
     try:
-        lines = _read_until(proc.stderr, "run finished", timeout=90)
+        lines = vslam.wait_for_line("run finished", timeout=90)
         url = _url(lines)
         assert url.startswith("http://127.0.0.1:")
         with urllib.request.urlopen(url, timeout=10) as response:
             assert response.status == 200 and b"<html" in response.read(2000).lower()
         assert json.loads((out / "summary.json").read_text())["frames"] == 30
     finally:
-        code, stdout = _stop(proc)
+        code, stdout = vslam.stop()
     assert code == 0
     assert "ATE RMSE" in stdout and "viser" not in stdout  # viser's banner kept off stdout
 
 
 def test_cli_view_serves_a_run_folder(run_out: Path) -> None:
-    proc = _vslam("view", run_out, "--port", "0")
+    vslam = _Vslam("view", run_out, "--port", "0")
     try:
-        lines = _read_until(proc.stderr, "Ctrl+C", timeout=60)
+        lines = vslam.wait_for_line("Ctrl+C", timeout=60)
         assert any("30 frames" in line for line in lines)
         with urllib.request.urlopen(_url(lines), timeout=10) as response:
             assert response.status == 200
     finally:
-        code, _ = _stop(proc)
+        code, _ = vslam.stop()
     assert code == 0
 
 
