@@ -323,24 +323,27 @@ class LiveSession:
             await out.put(message)  # waits when the client does not read: backpressure
 
     # ------------------------------------------------------------------ worker side
+    def _exited(self) -> SessionError:
+        """The error of a worker whose pipe broke, with its exit code."""
+        code = None
+        if self._proc is not None:
+            self._proc.join(timeout=5)  # the pipe closes a moment before the process is reaped
+            code = self._proc.exitcode
+        return SessionError(f"the session worker exited ({exit_description(code)})")
+
     def _recv(self, conn: Any, timeout: float) -> tuple:
-        proc = self._proc
         try:
             if not conn.poll(timeout):
                 raise SessionError(f"the session worker did not answer within {timeout:.0f} s")
             return conn.recv()
         except (EOFError, OSError):
-            code = None
-            if proc is not None:
-                proc.join(timeout=5)  # the pipe closes a moment before the process is reaped
-                code = proc.exitcode
-            raise SessionError(f"the session worker exited ({exit_description(code)})") from None
+            raise self._exited() from None
 
     def _call(self, conn: Any, message: tuple, timeout: float) -> tuple:
         try:
             conn.send(message)
-        except OSError:
-            raise SessionError("the session worker is gone") from None
+        except OSError:  # a broken pipe: the worker is gone, say how it ended
+            raise self._exited() from None
         return self._recv(conn, timeout)
 
     async def _roundtrip(self, message: tuple) -> tuple:
