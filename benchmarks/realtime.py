@@ -17,15 +17,20 @@ prints one `name[clip,mode] = value unit` line per figure:
 
 The back-end process is started and waited for before the clock starts (as a live camera would
 give it time). Each configuration runs `--repeats` times; fps is the best run, the rest comes
-from the first. Not a test: nothing here asserts.
+from the first. With `--busy N` (2 by default) every clip then runs once more in sync and
+parallel mode beside N CPU-bound processes (a 2-core machine running two jobs), printing
+`busy_run_s`, `busy_run_fps`, the lag and `keyframes_deferred` (back-pressure) for each mode and
+`busy_parallel_to_sync_run_time` (target <= 1.0). Not a test: nothing here asserts.
 
     python benchmarks/realtime.py [--only seqA,raw0001,render00] [--repeats 2] [--frames 0:601]
+                                  [--busy 2]
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import multiprocessing
 import os
 import statistics
 import sys
@@ -71,6 +76,51 @@ def timed_run(seq: StereoSequence, config: PipelineConfig) -> tuple[PipelineResu
     wall = time.perf_counter() - t0
     n = len(result.timestamps) + len(result.uninitialized_frames)
     return result, n / (last[0] - t0), n / wall
+
+
+def _spin(stop: multiprocessing.synchronize.Event) -> None:
+    """A CPU-bound process: another job on the machine."""
+    x = 0
+    while not stop.is_set():
+        for _ in range(100_000):
+            x += 1
+
+
+def bench_busy(tag: str, seq: StereoSequence, preset: str, hogs: int) -> None:
+    """Sync and parallel mode, each once, beside `hogs` CPU-bound processes."""
+    base = PipelineConfig.preset(preset)
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    procs = [ctx.Process(target=_spin, args=(stop,), daemon=True) for _ in range(hogs)]
+    for proc in procs:
+        proc.start()
+    walls: dict[str, float] = {}
+    try:
+        for mode, parallel in (("sync", False), ("parallel", True)):
+            key = f"[{tag},{mode},busy{hogs}]"
+            t0 = time.perf_counter()
+            result, tracking, run = timed_run(seq, base.with_(parallel=parallel))
+            walls[mode] = time.perf_counter() - t0
+            rt = result.realtime
+            report(f"busy_run_s{key}", walls[mode], "s", summary=True)
+            report(f"busy_run_fps{key}", run, "fps", summary=True)
+            report(f"busy_tracking_fps{key}", tracking, "fps")
+            lag = rt["backend_lag_keyframes"]
+            report(f"busy_backend_lag_kf_mean{key}", lag["mean"], "keyframes", summary=True)
+            report(f"busy_backend_lag_kf_p95{key}", lag["p95"], "keyframes", summary=True)
+            report(f"busy_update_ms_mean{key}", rt["update_ms"]["mean"], "ms")
+            report(f"busy_keyframes{key}", len(result.keyframe_indices), "")
+            deferred = rt.get("keyframes_deferred", {}).get("total", 0)
+            report(f"busy_keyframes_deferred{key}", deferred, "", summary=True)
+            if seq.groundtruth is not None:
+                gt = seq.groundtruth[result.frame_indices]
+                report(f"busy_ate_m{key}", ate(result.world_from_cam, gt, "se3").rmse, "m", True)
+    finally:
+        stop.set()
+        for proc in procs:
+            proc.join(timeout=10)
+    ratio = walls["parallel"] / walls["sync"]
+    report(f"busy_parallel_to_sync_run_time[{tag},busy{hogs}]", ratio, "", summary=True)
 
 
 def bench(tag: str, seq: StereoSequence, preset: str, repeats: int) -> None:
@@ -122,6 +172,9 @@ def main() -> int:
     parser.add_argument("--frames", default=None, help="render00 frames A:B (default: preset's)")
     cache = Path(tempfile.gettempdir()) / "roadsdata" / "cache"
     parser.add_argument("--cache", type=Path, default=cache)
+    parser.add_argument(
+        "--busy", type=int, default=2, help="CPU-bound processes beside the busy pass (0: none)"
+    )
     args = parser.parse_args()
     only = set(args.only.split(","))
     clips = {"seqA": DATA / "kitti_seqA", "raw0001": DATA / "kitti_raw_0001"}
@@ -132,6 +185,8 @@ def main() -> int:
             print(f"{tag}: skipped ({path} not present)")
             continue
         bench(tag, open_sequence(path), args.preset, args.repeats)
+        if args.busy:
+            bench_busy(tag, open_sequence(path), args.preset, args.busy)
     if "render00" in only:
         poses = DATA / "kitti00_gt" / "KITTI_00_gt.txt"
         config = kitti00_config(poses)
@@ -143,6 +198,8 @@ def main() -> int:
         else:
             seq = open_sequence(cached_sequence(config, args.cache, progress=True))
             bench("render00", seq, args.preset, args.repeats)
+            if args.busy:
+                bench_busy("render00", seq, args.preset, args.busy)
     print("\n# summary")
     for line in SUMMARY:
         print(line)

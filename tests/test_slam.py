@@ -66,9 +66,7 @@ def test_there_and_back_closes_loops_on_the_way_back_only(
     end_closed = endpoint_drift(closed.world_from_cam, gt[closed.frame_indices]).error_m
     end_open = endpoint_drift(open_.world_from_cam, gt[open_.frame_indices]).error_m
     # Back at the start: with the loops the end is where the run began, without it has drifted.
-    # Parallel mode's result depends on when corrections reach tracking, so on the machine's
-    # load: 0.009-0.027 m quiet, 0.057 m once beside two other test workers.
-    assert end_closed < (0.08 if parallel else 0.05) and end_closed < end_open
+    assert end_closed < 0.05 and end_closed < end_open
     a_closed = ate(closed.world_from_cam, gt[closed.frame_indices]).rmse
     a_open = ate(open_.world_from_cam, gt[open_.frame_indices]).rmse
     assert a_closed <= a_open + 0.005

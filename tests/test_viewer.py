@@ -414,6 +414,10 @@ def test_view_command_missing_folder(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- command line
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class _Vslam:
     """`vslam ARGS...` as a child process whose stdout and stderr are read all the time (by
     two threads, into `out` and `err`): a child whose output is not read blocks once a pipe
@@ -427,6 +431,10 @@ class _Vslam:
             stderr=subprocess.PIPE,
             text=True,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            # Ctrl+C must reach it even when the suite itself ignores SIGINT, as every command
+            # started with `&` from a non-interactive shell does (and its children inherit):
+            # Python then keeps SIGINT ignored and the viewer never stops.
+            preexec_fn=_default_sigint,
         )
         self.out: list[str] = []
         self.err: list[str] = []
@@ -460,10 +468,13 @@ class _Vslam:
         try:
             code = self.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
+            status = Path(f"/proc/{self.proc.pid}/status").read_text().splitlines()
+            signals = [line for line in status if line.startswith(("SigBlk", "SigIgn", "SigCgt"))]
             self.proc.kill()
             self.proc.wait(timeout=10)
             raise AssertionError(
-                f"no exit within {timeout} s of SIGINT; stderr: {''.join(self.err)[-3000:]}"
+                f"no exit within {timeout} s of SIGINT ({signals}); "
+                f"stderr: {''.join(self.err)[-3000:]}"
             ) from None
         for reader in self._readers:
             reader.join(timeout=10)

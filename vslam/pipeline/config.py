@@ -41,7 +41,10 @@ class PipelineConfig(Config):
             back end is busy and tracking applies back-pressure: keyframes the motion alone
             asks for wait (up to twice their thresholds; `KeyframePolicy.busy_factor`), those
             tracking needs are made at once and mapped together in the next update.
-            `realtime.keyframes_deferred` counts the waits. 0 turns back-pressure off.
+            `realtime.keyframes_deferred` counts the waits. 0 (the default) turns it off:
+            with today's map (landmarks seen by 1.6 keyframes) every keyframe counts, and
+            on kitti_seqA there-and-back beside two CPU-bound processes a bound of 3 put the
+            end 0.048-0.059 m off against 0.002-0.018 m without.
     """
 
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
@@ -54,7 +57,7 @@ class PipelineConfig(Config):
     prefetch_frames: int = 3
     parallel: bool = False
     backend_nice: int = 0
-    max_backend_lag: int = 3
+    max_backend_lag: int = 0
 
     def __post_init__(self) -> None:
         if self.revise_window < 1:

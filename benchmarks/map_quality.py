@@ -1,0 +1,122 @@
+"""Map-quality benchmark: how long landmarks live, and what the map costs the back end.
+
+For kitti_seqA, kitti_raw_0001 (real), the street rendered along KITTI 00's ground truth
+(frames 0-600 by default, cached under `--cache`) and the rendered loop (`RenderConfig.preset
+("loop")`), each run in sync mode with the `kitti` preset (the loop with `synthetic`), prints one
+`name[clip] = value unit` line per figure:
+
+- `keyframes_per_landmark_mean`: mean number of keyframes observing a map landmark (from the
+  run's keyframe observations, as `map.npz`'s `slam_obs_landmark_ids` holds them);
+- `landmarks_seen_3plus_pct`: share of landmarks observed by 3 keyframes or more;
+- `landmarks_per_keyframe`: map landmarks / keyframes; `observations_per_keyframe`;
+- `frames_local_map` / `frames_klt`: frames whose pose came from local-map tracking by
+  projection / from KLT tracking (every tracked frame is KLT until local-map tracking lands);
+- `backend_ms_per_keyframe`: back-end wall time per keyframe in sync mode (one process, so on
+  a quiet machine close to its CPU time);
+- `ate_m` (SE(3)) where there is ground truth.
+
+Not a test: nothing here asserts.
+
+    python benchmarks/map_quality.py [--only seqA,raw0001,street,loop] [--frames 0:601]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from vslam.eval import ate
+from vslam.frames import StereoSequence
+from vslam.io import open_sequence
+from vslam.pipeline.pipeline import Pipeline, PipelineConfig, PipelineResult
+from vslam.synthetic.render import RenderConfig, cached_sequence
+from vslam.synthetic.rig import kitti00_config
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+SUMMARY: list[str] = []
+
+
+def report(name: str, value: float | int | str, unit: str = "", summary: bool = True) -> None:
+    text = value if isinstance(value, str) else f"{value:.4g}"
+    line = f"{name} = {text}{(' ' + unit) if unit else ''}"
+    print(line, flush=True)
+    if summary:
+        SUMMARY.append(line)
+
+
+def track_lengths(result: PipelineResult) -> np.ndarray:
+    """(L,) number of keyframes observing each landmark of the final map."""
+    seen: Counter[int] = Counter()
+    for ids, _ in result.keyframe_observations.values():
+        seen.update(np.unique(ids).tolist())
+    return np.array([seen.get(int(i), 0) for i in result.landmark_ids], dtype=np.int64)
+
+
+def bench(tag: str, seq: StereoSequence, preset: str) -> None:
+    result = Pipeline(seq.camera, PipelineConfig.preset(preset)).run(seq)
+    key = f"[{tag}]"
+    lengths = track_lengths(result)
+    observed = lengths[lengths > 0]
+    keyframes = len(result.keyframe_indices)
+    report(f"keyframes{key}", keyframes)
+    report(f"landmarks{key}", len(result.landmark_ids))
+    report(f"keyframes_per_landmark_mean{key}", float(observed.mean()) if observed.size else 0)
+    share = 100.0 * float((observed >= 3).mean()) if observed.size else 0.0
+    report(f"landmarks_seen_3plus_pct{key}", share, "%")
+    report(f"landmarks_per_keyframe{key}", len(result.landmark_ids) / max(keyframes, 1))
+    obs = sum(len(ids) for ids, _ in result.keyframe_observations.values())
+    report(f"observations_per_keyframe{key}", obs / max(keyframes, 1))
+    tracked = sum(s in ("tracking", "relocalized") for s in result.statuses)
+    report(f"frames_local_map{key}", 0)  # no local-map tracking by projection yet
+    report(f"frames_klt{key}", tracked)
+    frames = len(result.statuses) + len(result.uninitialized_frames)
+    backend_ms = result.timings_ms.get("backend", 0.0) * frames
+    report(f"backend_ms_per_keyframe{key}", backend_ms / max(keyframes, 1), "ms")
+    if seq.groundtruth is not None:
+        gt = seq.groundtruth[result.frame_indices]
+        report(f"ate_m{key}", ate(result.world_from_cam, gt, "se3").rmse, "m")
+
+
+def main() -> int:
+    logging.basicConfig(level=logging.WARNING)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--only", default="seqA,raw0001,street,loop")
+    parser.add_argument("--frames", default="0:601", help="street frames A:B")
+    cache = Path(tempfile.gettempdir()) / "roadsdata" / "cache"
+    parser.add_argument("--cache", type=Path, default=cache)
+    args = parser.parse_args()
+    only = set(args.only.split(","))
+    for tag, name in (("seqA", "kitti_seqA"), ("raw0001", "kitti_raw_0001")):
+        if tag in only:
+            path = DATA / name
+            if not path.exists():
+                print(f"{tag}: skipped ({path} not present)")
+                continue
+            bench(tag, open_sequence(path), "kitti")
+    if "street" in only:
+        poses = DATA / "kitti00_gt" / "KITTI_00_gt.txt"
+        if not poses.exists():
+            print(f"street: skipped ({poses} not present)")
+        else:
+            a, b = (int(x) for x in args.frames.split(":"))
+            config = kitti00_config(poses).with_(first_frame=a, num_frames=b - a)
+            seq = open_sequence(cached_sequence(config, args.cache, progress=True))
+            bench("street", seq, "kitti")
+    if "loop" in only:
+        seq = open_sequence(cached_sequence(RenderConfig.preset("loop"), args.cache, True))
+        bench("loop", seq, "synthetic")
+    print("\n# summary")
+    for line in SUMMARY:
+        print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
