@@ -5,8 +5,8 @@ For kitti_seqA, kitti_raw_0001 (real), the street rendered along KITTI 00's grou
 ("loop")`), each run in sync mode with the `kitti` preset (the loop with `synthetic`), prints one
 `name[clip] = value unit` line per figure:
 
-- `keyframes_per_landmark_mean`: mean number of keyframes observing a map landmark (from the
-  run's keyframe observations, as `map.npz`'s `slam_obs_landmark_ids` holds them);
+- `keyframes_per_landmark_mean`: mean number of keyframes observing a landmark (from the SLAM
+  map's keyframes, as `map.npz`'s `slam_obs_landmark_ids` holds them);
 - `landmarks_seen_3plus_pct`: share of landmarks observed by 3 keyframes or more;
 - `landmarks_per_keyframe`: map landmarks / keyframes; `observations_per_keyframe`;
 - `frames_local_map` / `frames_klt`: frames whose pose came from local-map tracking by
@@ -30,6 +30,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from bench_report import Figures
 
 from vslam.eval import ate
 from vslam.frames import StereoSequence
@@ -40,48 +41,51 @@ from vslam.synthetic.rig import kitti00_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
-SUMMARY: list[str] = []
-
-
-def report(name: str, value: float | int | str, unit: str = "", summary: bool = True) -> None:
-    text = value if isinstance(value, str) else f"{value:.4g}"
-    line = f"{name} = {text}{(' ' + unit) if unit else ''}"
-    print(line, flush=True)
-    if summary:
-        SUMMARY.append(line)
+FIGURES = Figures()
 
 
 def track_lengths(result: PipelineResult) -> np.ndarray:
-    """(L,) number of keyframes observing each landmark of the final map."""
+    """(L,) number of keyframes observing each landmark that some keyframe observes, from the
+    SLAM map's keyframes (what `map.npz`'s `slam_obs_landmark_ids` holds)."""
+    slam_map = result.slam_map
+    assert slam_map is not None, "the run kept no SLAM map"
     seen: Counter[int] = Counter()
-    for ids, _ in result.keyframe_observations.values():
-        seen.update(np.unique(ids).tolist())
-    return np.array([seen.get(int(i), 0) for i in result.landmark_ids], dtype=np.int64)
+    for kf_id in slam_map.keyframe_ids:
+        seen.update(np.unique(np.asarray(slam_map.keyframes[kf_id].landmark_ids)).tolist())
+    return np.array(list(seen.values()), dtype=np.int64)
 
 
 def bench(tag: str, seq: StereoSequence, preset: str) -> None:
     result = Pipeline(seq.camera, PipelineConfig.preset(preset)).run(seq)
     key = f"[{tag}]"
     lengths = track_lengths(result)
-    observed = lengths[lengths > 0]
+    observed = lengths
     keyframes = len(result.keyframe_indices)
-    report(f"keyframes{key}", keyframes)
-    report(f"landmarks{key}", len(result.landmark_ids))
-    report(f"keyframes_per_landmark_mean{key}", float(observed.mean()) if observed.size else 0)
+    FIGURES.report(f"keyframes{key}", keyframes, summary=True)
+    FIGURES.report(f"landmarks{key}", len(result.landmark_ids), summary=True)
+    FIGURES.report(
+        f"keyframes_per_landmark_mean{key}",
+        float(observed.mean()) if observed.size else 0,
+        summary=True,
+    )
     share = 100.0 * float((observed >= 3).mean()) if observed.size else 0.0
-    report(f"landmarks_seen_3plus_pct{key}", share, "%")
-    report(f"landmarks_per_keyframe{key}", len(result.landmark_ids) / max(keyframes, 1))
+    FIGURES.report(f"landmarks_seen_3plus_pct{key}", share, "%", summary=True)
+    FIGURES.report(
+        f"landmarks_per_keyframe{key}", len(result.landmark_ids) / max(keyframes, 1), summary=True
+    )
     obs = sum(len(ids) for ids, _ in result.keyframe_observations.values())
-    report(f"observations_per_keyframe{key}", obs / max(keyframes, 1))
+    FIGURES.report(f"observations_per_keyframe{key}", obs / max(keyframes, 1), summary=True)
     tracked = sum(s in ("tracking", "relocalized") for s in result.statuses)
-    report(f"frames_local_map{key}", 0)  # no local-map tracking by projection yet
-    report(f"frames_klt{key}", tracked)
+    FIGURES.report(f"frames_local_map{key}", 0)  # no local-map tracking by projection yet
+    FIGURES.report(f"frames_klt{key}", tracked, summary=True)
     frames = len(result.statuses) + len(result.uninitialized_frames)
     backend_ms = result.timings_ms.get("backend", 0.0) * frames
-    report(f"backend_ms_per_keyframe{key}", backend_ms / max(keyframes, 1), "ms")
+    FIGURES.report(
+        f"backend_ms_per_keyframe{key}", backend_ms / max(keyframes, 1), "ms", summary=True
+    )
     if seq.groundtruth is not None:
         gt = seq.groundtruth[result.frame_indices]
-        report(f"ate_m{key}", ate(result.world_from_cam, gt, "se3").rmse, "m")
+        FIGURES.report(f"ate_m{key}", ate(result.world_from_cam, gt, "se3").rmse, "m", summary=True)
 
 
 def main() -> int:
@@ -112,9 +116,7 @@ def main() -> int:
     if "loop" in only:
         seq = open_sequence(cached_sequence(RenderConfig.preset("loop"), args.cache, True))
         bench("loop", seq, "synthetic")
-    print("\n# summary")
-    for line in SUMMARY:
-        print(line)
+    FIGURES.print_summary()
     return 0
 
 

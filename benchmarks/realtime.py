@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_report import Figures
 
 from vslam.eval import ate
 from vslam.frames import StereoSequence
@@ -50,15 +51,7 @@ from vslam.synthetic.rig import kitti00_config
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 log = logging.getLogger("bench.realtime")
-SUMMARY: list[str] = []
-
-
-def report(name: str, value: float | int | str, unit: str = "", summary: bool = False) -> None:
-    text = value if isinstance(value, str) else f"{value:.4g}"
-    line = f"{name} = {text}{(' ' + unit) if unit else ''}"
-    print(line, flush=True)
-    if summary:
-        SUMMARY.append(line)
+FIGURES = Figures()
 
 
 def timed_run(seq: StereoSequence, config: PipelineConfig) -> tuple[PipelineResult, float, float]:
@@ -102,25 +95,27 @@ def bench_busy(tag: str, seq: StereoSequence, preset: str, hogs: int) -> None:
             result, tracking, run = timed_run(seq, base.with_(parallel=parallel))
             walls[mode] = time.perf_counter() - t0
             rt = result.realtime
-            report(f"busy_run_s{key}", walls[mode], "s", summary=True)
-            report(f"busy_run_fps{key}", run, "fps", summary=True)
-            report(f"busy_tracking_fps{key}", tracking, "fps")
+            FIGURES.report(f"busy_run_s{key}", walls[mode], "s", summary=True)
+            FIGURES.report(f"busy_run_fps{key}", run, "fps", summary=True)
+            FIGURES.report(f"busy_tracking_fps{key}", tracking, "fps")
             lag = rt["backend_lag_keyframes"]
-            report(f"busy_backend_lag_kf_mean{key}", lag["mean"], "keyframes", summary=True)
-            report(f"busy_backend_lag_kf_p95{key}", lag["p95"], "keyframes", summary=True)
-            report(f"busy_update_ms_mean{key}", rt["update_ms"]["mean"], "ms")
-            report(f"busy_keyframes{key}", len(result.keyframe_indices), "")
+            FIGURES.report(f"busy_backend_lag_kf_mean{key}", lag["mean"], "keyframes", summary=True)
+            FIGURES.report(f"busy_backend_lag_kf_p95{key}", lag["p95"], "keyframes", summary=True)
+            FIGURES.report(f"busy_update_ms_mean{key}", rt["update_ms"]["mean"], "ms")
+            FIGURES.report(f"busy_keyframes{key}", len(result.keyframe_indices), "")
             deferred = rt.get("keyframes_deferred", {}).get("total", 0)
-            report(f"busy_keyframes_deferred{key}", deferred, "", summary=True)
+            FIGURES.report(f"busy_keyframes_deferred{key}", deferred, "", summary=True)
             if seq.groundtruth is not None:
                 gt = seq.groundtruth[result.frame_indices]
-                report(f"busy_ate_m{key}", ate(result.world_from_cam, gt, "se3").rmse, "m", True)
+                FIGURES.report(
+                    f"busy_ate_m{key}", ate(result.world_from_cam, gt, "se3").rmse, "m", True
+                )
     finally:
         stop.set()
         for proc in procs:
             proc.join(timeout=10)
     ratio = walls["parallel"] / walls["sync"]
-    report(f"busy_parallel_to_sync_run_time[{tag},busy{hogs}]", ratio, "", summary=True)
+    FIGURES.report(f"busy_parallel_to_sync_run_time[{tag},busy{hogs}]", ratio, "", summary=True)
 
 
 def bench(tag: str, seq: StereoSequence, preset: str, repeats: int) -> None:
@@ -137,30 +132,34 @@ def bench(tag: str, seq: StereoSequence, preset: str, repeats: int) -> None:
         result = runs[0][0]
         key = f"[{tag},{mode}]"
         tracking = [r[1] for r in runs]
-        report(f"tracking_fps{key}", max(tracking), "fps", summary=True)
+        FIGURES.report(f"tracking_fps{key}", max(tracking), "fps", summary=True)
         if repeats > 1:
-            report(f"tracking_fps_median{key}", statistics.median(tracking), "fps")
-        report(f"run_fps{key}", max(r[2] for r in runs), "fps", summary=True)
+            FIGURES.report(f"tracking_fps_median{key}", statistics.median(tracking), "fps")
+        FIGURES.report(f"run_fps{key}", max(r[2] for r in runs), "fps", summary=True)
         rt = result.realtime
         for q in ("p50", "p95", "max"):
-            report(f"latency_ms_{q}{key}", rt["latency_ms"][q], "ms", summary=q != "max")
+            FIGURES.report(f"latency_ms_{q}{key}", rt["latency_ms"][q], "ms", summary=q != "max")
         if mode != "vo":
             for q in ("mean", "p95", "max"):
                 lag = rt["backend_lag_keyframes"][q]
-                report(f"backend_lag_kf_{q}{key}", lag, "keyframes", summary=q != "p95")
-            report(f"backend_updates{key}", rt["backend_updates"], "")
-            report(f"keyframes_per_update_mean{key}", rt["keyframes_per_update"]["mean"], "")
-            report(f"update_ms_p50{key}", rt["update_ms"]["p50"], "ms")
-            report(f"update_ms_p95{key}", rt["update_ms"]["p95"], "ms")
-            report(f"backend_restarts{key}", rt["backend_restarts"], "")
-        report(f"keyframes{key}", len(result.keyframe_indices), "")
+                FIGURES.report(f"backend_lag_kf_{q}{key}", lag, "keyframes", summary=q != "p95")
+            FIGURES.report(f"backend_updates{key}", rt["backend_updates"], "")
+            FIGURES.report(
+                f"keyframes_per_update_mean{key}", rt["keyframes_per_update"]["mean"], ""
+            )
+            FIGURES.report(f"update_ms_p50{key}", rt["update_ms"]["p50"], "ms")
+            FIGURES.report(f"update_ms_p95{key}", rt["update_ms"]["p95"], "ms")
+            FIGURES.report(f"backend_restarts{key}", rt["backend_restarts"], "")
+        FIGURES.report(f"keyframes{key}", len(result.keyframe_indices), "")
         stages = " ".join(f"{k}={v:.1f}" for k, v in sorted(result.timings_ms.items()))
-        report(f"stage_ms_per_frame{key}", stages)
+        FIGURES.report(f"stage_ms_per_frame{key}", stages)
         if gt is not None:
             ates[mode] = ate(result.world_from_cam, gt[result.frame_indices], "se3").rmse
-            report(f"ate_m{key}", ates[mode], "m", summary=True)
+            FIGURES.report(f"ate_m{key}", ates[mode], "m", summary=True)
     if "sync" in ates and "parallel" in ates:
-        report(f"ate_ratio_to_sync[{tag},parallel]", ates["parallel"] / ates["sync"], "", True)
+        FIGURES.report(
+            f"ate_ratio_to_sync[{tag},parallel]", ates["parallel"] / ates["sync"], "", True
+        )
 
 
 def main() -> int:
@@ -200,9 +199,7 @@ def main() -> int:
             bench("render00", seq, args.preset, args.repeats)
             if args.busy:
                 bench_busy("render00", seq, args.preset, args.busy)
-    print("\n# summary")
-    for line in SUMMARY:
-        print(line)
+    FIGURES.print_summary()
     print(f"# cores: {len(os.sched_getaffinity(0))}, numpy {np.__version__}")
     return 0
 
