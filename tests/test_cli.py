@@ -573,3 +573,26 @@ def test_run_kitti_seq_a(kitti_seq_a: Path, tmp_path: Path) -> None:
     assert read_tum(out / "trajectory_tum.txt").poses.shape == (51, 4, 4)
     points, colors = read_ply(out / "map.ply")
     assert points.shape[0] > 100 and colors is not None
+
+
+def test_run_on_a_sequence_whose_image_folders_are_links(tmp_path: Path) -> None:
+    """The left and right folders are symbolic links to folders elsewhere (as datasets kept on
+    another disk often are): the run writes everything, and the map names its keyframes'
+    images inside the sequence folder, as COLMAP looks them up (it crashed after the last
+    frame with "... is not in the subpath of ...", nothing written)."""
+    from vslam.mapio import load_map
+
+    store, seq = tmp_path / "store", tmp_path / "seq"
+    store.mkdir()
+    seq.mkdir()
+    for side in ("left", "right"):
+        shutil.copytree(DEFAULT_SAMPLE / side, store / side)
+        (seq / side).symlink_to(store / side, target_is_directory=True)
+    for name in ("calib.yaml", "times.txt", "groundtruth.txt"):
+        if (DEFAULT_SAMPLE / name).exists():
+            shutil.copy(DEFAULT_SAMPLE / name, seq / name)
+    out = tmp_path / "out"
+    result = invoke("run", seq, "--out", out, "--no-progress", "--max-frames", 12, "--sync-backend")
+    assert result.exit_code == 0, result.output
+    names = load_map(out / "map.npz").image_names
+    assert names and all(n.startswith("left/") and n.endswith(".png") for n in names), names

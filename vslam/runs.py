@@ -151,7 +151,7 @@ def execute_run(
         left_paths = getattr(seq, "left_paths", None)
         image_names = (
             [
-                str(Path(left_paths[frame]).resolve().relative_to(root))
+                image_name(left_paths[frame], run.path)
                 for frame in keyframe_frame_ids(result).tolist()
             ]
             if left_paths is not None
@@ -170,6 +170,17 @@ def execute_run(
         clear_outputs(out)  # the files written before the failure: nothing partial stays
         raise OutputWriteError(f"cannot write results to {out}: {exc}") from None
     return result, summary
+
+
+def image_name(path: str | Path, root: Path) -> str:
+    """`path` relative to the sequence folder `root`, as COLMAP names images: lexically first
+    (an image folder that is a symbolic link stays inside `root`), else with links resolved,
+    else the absolute path."""
+    path = Path(path).absolute()
+    for a, b in ((path, root.absolute()), (path.resolve(), root.resolve())):
+        if a.is_relative_to(b):
+            return a.relative_to(b).as_posix()
+    return path.as_posix()
 
 
 def run_sequence(
