@@ -412,3 +412,19 @@ def test_evo_ape_on_kitti(tmp_path: Path) -> None:
     assert abs(theirs - ours) < EVO_TOL_M, (theirs, ours)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert abs(summary["evaluation"]["ate"]["rmse_m"] - theirs) < EVO_TOL_M
+
+
+def test_write_outputs_of_a_library_run_keeps_its_config_and_image_names(
+    seq_dir: Path, result: PipelineResult, config: PipelineConfig, tmp_path: Path
+) -> None:
+    """The README's library example: `write_outputs(result, out, sequence=seq)`. The map then
+    holds the run's config and its keyframes' image names inside the sequence folder, as a
+    COLMAP export names them (both were None, and the export named images `000049.png`)."""
+    seq = open_sequence(seq_dir)
+    summary = write_outputs(result, tmp_path, sequence=seq)
+    saved = load_map(tmp_path)
+    assert saved.config == config
+    assert saved.image_names is not None and len(saved.image_names) == len(result.keyframe_indices)
+    assert all(name.startswith("left/") for name in saved.image_names), saved.image_names
+    assert all((seq_dir / name).is_file() for name in saved.image_names)
+    assert summary["evaluation"] is not None  # the sequence's ground truth was used

@@ -17,9 +17,10 @@ import numpy as np
 
 from vslam.config import ConfigError
 from vslam.eval import evaluate
+from vslam.frames import StereoSequence
 from vslam.io import write_kitti, write_ply, write_tum
 from vslam.io.atomic import atomic_write
-from vslam.mapio import MAP_FILENAME, save_map
+from vslam.mapio import MAP_FILENAME, keyframe_frame_ids, save_map
 from vslam.pipeline import PipelineConfig, PipelineResult
 from vslam.pipeline.movers import MOVING_OBJECTS_FILE, moving_objects_document
 from vslam.pipeline.records import RunRecorder
@@ -94,6 +95,17 @@ def write_map_ply(result: PipelineResult, path: Path) -> None:
     atomic_write(path, lambda p: write_ply(p, result.landmarks[finite], colors))
 
 
+def image_name(path: str | Path, root: Path) -> str:
+    """`path` relative to the sequence folder `root`, as COLMAP names images: lexically first
+    (an image folder that is a symbolic link stays inside `root`), else with links resolved,
+    else the absolute path."""
+    path = Path(path).absolute()
+    for a, b in ((path, root.absolute()), (path.resolve(), root.resolve())):
+        if a.is_relative_to(b):
+            return a.relative_to(b).as_posix()
+    return path.as_posix()
+
+
 def write_outputs(
     result: PipelineResult,
     out_dir: str | Path,
@@ -103,6 +115,7 @@ def write_outputs(
     config: PipelineConfig | None = None,
     image_names: Sequence[str] | None = None,
     records: RunRecorder | None = None,
+    sequence: StereoSequence | None = None,
 ) -> dict[str, Any]:
     """Write every output file of a run into `out_dir`; returns the summary dict.
 
@@ -112,14 +125,27 @@ def write_outputs(
     every frame's moving objects).
 
     Args:
-        config: the PipelineConfig of the run, stored in map.npz; when None and `extra` names a
-            `preset` (as `vslam run` passes), the preset's config is stored (with
-            `use_backend=extra["backend"]`), marked `config_source="preset"`.
+        groundtruth: (N, 4, 4) poses to evaluate against (default: `sequence`'s, if any).
+        config: the PipelineConfig of the run, stored in map.npz; when None and `extra` names
+            a `preset` (as `vslam run` passes), the preset's config is stored (with
+            `use_backend=extra["backend"]`), marked `config_source="preset"`; else the
+            result's own.
         image_names: (K,) left image file of each keyframe relative to the sequence folder,
-            stored in map.npz (used to name the images of a COLMAP export).
+            stored in map.npz (used to name the images of a COLMAP export); default: from
+            `sequence`'s image files, when it has them.
+        sequence: the sequence the run read, for the defaults above.
         records: what a `RunRecorder` subscribed to the run collected: the loops and the
             relocalisation record of summary.json, and the moving objects.
     """
+    if sequence is not None:
+        if groundtruth is None:
+            groundtruth = sequence.groundtruth
+        left_paths, root = getattr(sequence, "left_paths", None), getattr(sequence, "root", None)
+        if image_names is None and left_paths is not None and root is not None:
+            frames = keyframe_frame_ids(result).tolist()
+            image_names = [image_name(left_paths[frame], Path(root)) for frame in frames]
+    if config is None and not (extra and "preset" in extra):
+        config = result.config
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     poses, stamps = result.world_from_cam, result.timestamps

@@ -122,7 +122,7 @@ def execute_run(
             had written already is removed: each is written to a temporary name and renamed).
     """
     from vslam.mapio import keyframe_frame_ids
-    from vslam.outputs import write_outputs
+    from vslam.outputs import image_name, write_outputs
     from vslam.pipeline import Pipeline
     from vslam.pipeline.records import RunRecorder
 
@@ -170,17 +170,6 @@ def execute_run(
         clear_outputs(out)  # the files written before the failure: nothing partial stays
         raise OutputWriteError(f"cannot write results to {out}: {exc}") from None
     return result, summary
-
-
-def image_name(path: str | Path, root: Path) -> str:
-    """`path` relative to the sequence folder `root`, as COLMAP names images: lexically first
-    (an image folder that is a symbolic link stays inside `root`), else with links resolved,
-    else the absolute path."""
-    path = Path(path).absolute()
-    for a, b in ((path, root.absolute()), (path.resolve(), root.resolve())):
-        if a.is_relative_to(b):
-            return a.relative_to(b).as_posix()
-    return path.as_posix()
 
 
 def run_sequence(

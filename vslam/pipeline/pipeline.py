@@ -579,6 +579,7 @@ class Pipeline:
             slam_map=self.mapper.map,
             stereo_calibration=self.tracker.disparity.record(),
             realtime=self.realtime.record(state, len(self.restarts)),
+            config=self.config,
         )
 
     def _map_state(self, iterations: int) -> MapState:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -11,6 +11,9 @@ from numpy.typing import NDArray
 from vslam.geometry.camera import StereoCamera
 from vslam.map import SlamMap
 from vslam.types import FloatArray
+
+if TYPE_CHECKING:
+    from vslam.pipeline.config import PipelineConfig
 
 __all__ = ["PipelineResult"]
 
@@ -48,6 +51,7 @@ class PipelineResult:
             (`DisparityOffsetEstimator.record`).
         realtime: the back-end mode, per-frame latency, back-end lag and update costs
             (`RealtimeStats.record`).
+        config: the PipelineConfig of the run (what `write_outputs` stores in map.npz).
     """
 
     camera: StereoCamera
@@ -71,6 +75,7 @@ class PipelineResult:
     slam_map: SlamMap | None = field(default=None, repr=False)
     stereo_calibration: dict[str, Any] = field(default_factory=dict)
     realtime: dict[str, Any] = field(default_factory=dict)
+    config: PipelineConfig | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         n = len(self.timestamps)
