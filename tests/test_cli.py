@@ -596,3 +596,11 @@ def test_run_on_a_sequence_whose_image_folders_are_links(tmp_path: Path) -> None
     assert result.exit_code == 0, result.output
     names = load_map(out / "map.npz").image_names
     assert names and all(n.startswith("left/") and n.endswith(".png") for n in names), names
+
+
+def test_version_prints_the_installed_version() -> None:
+    from importlib.metadata import version
+
+    result = invoke("--version")
+    assert result.exit_code == 0, result.output
+    assert result.stdout.strip() == f"vslam {version('vslam')}"

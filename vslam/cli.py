@@ -30,6 +30,32 @@ app = typer.Typer(
 
 log = logging.getLogger("vslam")
 
+
+def _print_version(value: bool) -> None:
+    if not value:
+        return
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        number = version("vslam")
+    except PackageNotFoundError:  # run from a checkout that is not installed
+        from vslam import __version__ as number
+    typer.echo(f"vslam {number}")
+    raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_print_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
+) -> None:
+    """Stereo visual SLAM: run sequences, evaluate trajectories, render synthetic data."""
+
+
 DEFAULT_SAMPLE = Path(__file__).resolve().parents[1] / "sample_sequences" / "synthetic_circle"
 
 
