@@ -23,6 +23,8 @@ from service_helpers import free_port, pid_alive, wait_for
 
 #: The loopback address the cluster's nodes and drivers use.
 NODE_IP = "127.0.0.2"
+#: What `LocalRayCluster.query` prints before its value.
+_MARK = "vslam-query-result="
 
 
 def ray_cli() -> str:
@@ -123,11 +125,12 @@ class LocalRayCluster:
         return proc
 
     def query(self, expression: str) -> str | None:
-        """`print(expression)` in a short driver of this cluster (`ray` imported); its last
-        line of output, or None when it failed or timed out."""
+        """`expression` evaluated in a short driver of this cluster (`ray` imported), as text;
+        None when it failed or timed out. The value is printed behind a marker, since Ray may
+        print lines of its own (a busy machine's "raylet has lagging heartbeats ...")."""
         code = (
             f"import ray; ray.init(address={self.address!r}, _node_ip_address={NODE_IP!r}, "
-            f"logging_level='error'); print({expression})"
+            f"logging_level='error'); print({_MARK!r} + str({expression}))"
         )
         try:
             out = subprocess.run(
@@ -139,8 +142,8 @@ class LocalRayCluster:
             )
         except subprocess.TimeoutExpired:
             return None
-        lines = out.stdout.strip().splitlines()
-        return lines[-1] if out.returncode == 0 and lines else None
+        values = [line[len(_MARK) :] for line in out.stdout.splitlines() if line.startswith(_MARK)]
+        return values[-1] if out.returncode == 0 and values else None
 
     def nodes_alive(self) -> int:
         """Live nodes, as the GCS says."""
