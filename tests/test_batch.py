@@ -86,8 +86,11 @@ def long_and_short_batch(
     long: Path, short: Path, out: Path, *args: str | Path | int, env: dict | None = None
 ) -> Iterator[subprocess.Popen]:
     """`vslam batch LONG SHORT --out OUT --sync-backend ARGS` in a subprocess (output in
-    OUT.log), yielded once SHORT's results are written while LONG still runs; waited for
-    after the block, killed if it does not end."""
+    OUT.log), yielded once the batch has SHORT's outcome (its "NAME: succeeded" line) while
+    LONG still runs; waited for after the block, killed if it does not end.
+
+    Not as soon as SHORT's summary.json is written: its worker still has to hand the outcome
+    back, and a worker killed in between loses it (the sequence then runs again)."""
     cmd = [sys.executable, "-m", "vslam.cli", "batch", long, short, "--out", out, "--sync-backend"]
     with out.with_suffix(".log").open("w") as log:
         proc = subprocess.Popen(
@@ -97,7 +100,8 @@ def long_and_short_batch(
             stderr=subprocess.STDOUT,
         )
     try:
-        wait_for(lambda: (out / short.name / "summary.json").is_file(), 120, "the short one")
+        log_path, done = out.with_suffix(".log"), f"{short.name}: succeeded"
+        wait_for(lambda: done in log_path.read_text(), 120, "the short one's outcome")
         yield proc
         proc.wait(timeout=120)
     finally:

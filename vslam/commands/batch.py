@@ -99,6 +99,9 @@ def batch(
         failures[0] += not outcome.ok
         bar.set_postfix(failed=failures[0], refresh=False)
         bar.update(1)
+        if not progress:  # a line per sequence instead of the bar, for logs and scripts
+            why = f": {outcome.error}" if outcome.error else ""
+            typer.echo(f"{outcome.name}: {outcome.status}{why}", err=True)
 
     try:
         outcomes = run_batch(
