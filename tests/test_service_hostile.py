@@ -33,6 +33,7 @@ from service_helpers import (  # noqa: F401 (fixtures)
     synthetic_dir_fixture,
     synthetic_zip_fixture,
     wait_for,
+    wait_running,
     ws_connect,
     zip_folder,
     zip_members,
@@ -399,6 +400,8 @@ def test_the_queue_limit_is_per_tenant(
                 r = submit(bob, data, {"sync_backend": True})
                 assert r.status_code == 202, r.text
                 ids.append((bob, r.json()["id"]))
+                if data is long_zip:  # running, no longer queued (a busy machine takes a while)
+                    wait_running(bob, ids[0][1])
             r = submit(bob, sample_zip, {"sync_backend": True})
             refused(r, 429, "queue_full", "1 of your jobs")
             r = submit(carol, sample_zip, {"sync_backend": True})
