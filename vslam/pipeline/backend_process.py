@@ -150,9 +150,15 @@ class BackendProcess:
         Raises:
             BackendProcessError: an earlier message could not be sent (the reason is chained).
         """
+        restarts = self.restarts
         self._check_sender()
-        self.submitted += 1
         self.disparity_offset = message.disparity_offset
+        if self.restarts != restarts:
+            # Restarted just now from the mirror, which holds this keyframe already (tracking
+            # adds a keyframe to its mirror before submitting it): sent again, the new process
+            # failed with "keyframe N was already added".
+            return
+        self.submitted += 1
         self._outbox.put(message)
 
     def poll(self) -> list[Correction]:
