@@ -9,6 +9,9 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+#: The checkout's copy of the demo sample (`vslam.sample.sample_sequence()` renders the same
+#: files on first use; the package ships none).
+SAMPLE = REPO_ROOT / "sample_sequences" / "synthetic_circle"
 
 
 def require_data(name: str) -> Path:

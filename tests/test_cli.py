@@ -15,9 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import SAMPLE
 from typer.testing import CliRunner
 
-from vslam.cli import DEFAULT_SAMPLE, app
+from vslam.cli import app
 from vslam.io import open_sequence, read_kitti, read_ply, read_tum
 from vslam.outputs import OUTPUT_FILES
 from vslam.synthetic.movers import read_coverage, read_labels, read_movers
@@ -488,16 +489,40 @@ def test_demo_on_a_given_sequence(seq_dir: Path, tmp_path: Path) -> None:
     assert load_summary(out)["evaluation"]["ate"]["rmse_m"] <= ATE_TOL_M
 
 
-def test_demo_default_sample(tmp_path: Path) -> None:
-    if not (DEFAULT_SAMPLE / "calib.yaml").is_file():
-        pytest.fail(f"bundled sample {DEFAULT_SAMPLE} is missing")
+def test_demo_default_sample(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`vslam demo` renders its sample into the cache on first use (the package ships no
+    images) and reuses it after: the same files as the checkout's copy."""
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("VSLAM_CACHE_DIR", str(cache))
     out = tmp_path / "demo"
     result = invoke("demo", "--out", out)
     assert result.exit_code == 0, result.output
     summary = load_summary(out)
-    assert summary["frames"] == len(open_sequence(DEFAULT_SAMPLE))
+    assert summary["frames"] == len(open_sequence(SAMPLE))
     assert summary["lost_frames"] == []
     assert summary["evaluation"]["ate"]["rmse_m"] < 0.02
+    (rendered,) = (cache / "samples").iterdir()
+    assert summary["sequence"] == str(rendered.resolve())
+
+    def data_files(root: Path) -> list[Path]:  # README.md describes; the data must be equal
+        return sorted(
+            p.relative_to(root) for p in root.rglob("*") if p.is_file() and p.name != "README.md"
+        )
+
+    files = data_files(SAMPLE)
+    assert files == data_files(rendered)
+    for name in files:
+        assert (rendered / name).read_bytes() == (SAMPLE / name).read_bytes(), name
+
+
+def test_demo_says_where_to_put_the_sample_when_the_cache_is_read_only(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("VSLAM_CACHE_DIR", str(blocker / "cache"))
+    result = invoke("demo", "--out", tmp_path / "demo")
+    assert_failed(result, "set VSLAM_CACHE_DIR to a writable folder")
 
 
 def test_demo_missing_sequence_fails_cleanly(tmp_path: Path) -> None:
@@ -508,18 +533,18 @@ def test_demo_missing_sequence_fails_cleanly(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------- variant
 def test_variant_there_and_back_and_blackout(tmp_path: Path) -> None:
     out = tmp_path / "tab"
-    result = invoke("variant", DEFAULT_SAMPLE, out, "--there-and-back", "--step", 4, "--seed", 1)
+    result = invoke("variant", SAMPLE, out, "--there-and-back", "--step", 4, "--seed", 1)
     assert result.exit_code == 0, result.output
     assert f"50 stereo frames to {out}/" in result.stdout  # step 4: 40 + 10 frames
     seq = open_sequence(out)
     meta = json.loads((out / "variant.json").read_text())
     assert len(seq) == 50 and meta["source_index"][-1] == 0 and sum(meta["is_return"]) == 10
     assert seq.groundtruth is not None
-    assert np.allclose(seq.groundtruth[-1], open_sequence(DEFAULT_SAMPLE).groundtruth[0], atol=1e-6)
+    assert np.allclose(seq.groundtruth[-1], open_sequence(SAMPLE).groundtruth[0], atol=1e-6)
 
-    result = invoke("variant", DEFAULT_SAMPLE, out, "--blackout", "12:3")
+    result = invoke("variant", SAMPLE, out, "--blackout", "12:3")
     assert_failed(result, "--overwrite")
-    result = invoke("variant", DEFAULT_SAMPLE, out, "--blackout", "12:3", "--overwrite")
+    result = invoke("variant", SAMPLE, out, "--blackout", "12:3", "--overwrite")
     assert result.exit_code == 0, result.output
     seq = open_sequence(out)
     assert len(seq) == 40 and not seq.frame(14).left.any() and seq.frame(15).left.any()
@@ -527,7 +552,7 @@ def test_variant_there_and_back_and_blackout(tmp_path: Path) -> None:
 
 def test_variant_disparity_offset(tmp_path: Path) -> None:
     out = tmp_path / "off"
-    result = invoke("variant", DEFAULT_SAMPLE, out, "--disparity-offset", "-1")
+    result = invoke("variant", SAMPLE, out, "--disparity-offset", "-1")
     assert result.exit_code == 0, result.output
     meta = json.loads((out / "variant.json").read_text())
     assert meta["kind"] == "disparity_offset" and meta["pixels"] == -1.0
@@ -546,7 +571,7 @@ def test_variant_disparity_offset(tmp_path: Path) -> None:
     ],
 )
 def test_variant_bad_arguments_fail_cleanly(tmp_path: Path, args: tuple, fragment: str) -> None:
-    result = invoke("variant", DEFAULT_SAMPLE, tmp_path / "v", *args)
+    result = invoke("variant", SAMPLE, tmp_path / "v", *args)
     assert_failed(result, fragment)
     assert not (tmp_path / "v").exists()
 
@@ -586,11 +611,11 @@ def test_run_on_a_sequence_whose_image_folders_are_links(tmp_path: Path) -> None
     store.mkdir()
     seq.mkdir()
     for side in ("left", "right"):
-        shutil.copytree(DEFAULT_SAMPLE / side, store / side)
+        shutil.copytree(SAMPLE / side, store / side)
         (seq / side).symlink_to(store / side, target_is_directory=True)
     for name in ("calib.yaml", "times.txt", "groundtruth.txt"):
-        if (DEFAULT_SAMPLE / name).exists():
-            shutil.copy(DEFAULT_SAMPLE / name, seq / name)
+        if (SAMPLE / name).exists():
+            shutil.copy(SAMPLE / name, seq / name)
     out = tmp_path / "out"
     result = invoke("run", seq, "--out", out, "--no-progress", "--max-frames", 12, "--sync-backend")
     assert result.exit_code == 0, result.output

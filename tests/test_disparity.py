@@ -6,9 +6,9 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
+from conftest import SAMPLE
 
 from vslam.backend import BackendConfig, Isam2Backend
-from vslam.cli import DEFAULT_SAMPLE
 from vslam.config import ConfigError
 from vslam.eval import ate, path_length
 from vslam.frontend.disparity import DisparityConfig, DisparityOffsetEstimator
@@ -154,7 +154,7 @@ def test_back_end_re_expresses_its_stereo_measurements() -> None:
 
 @pytest.fixture(scope="module")
 def sample() -> FolderSequence:
-    return FolderSequence(DEFAULT_SAMPLE)
+    return FolderSequence(SAMPLE)
 
 
 def test_pipeline_holds_metric_scale_under_a_disparity_offset(sample: FolderSequence) -> None:

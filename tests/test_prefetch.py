@@ -8,8 +8,8 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from conftest import SAMPLE
 
-from vslam.cli import DEFAULT_SAMPLE
 from vslam.config import ConfigError
 from vslam.frames import StereoFrame
 from vslam.io import FolderSequence, SequenceError
@@ -78,7 +78,7 @@ def test_closing_early_stops_the_reader() -> None:
 
 @pytest.fixture(scope="module")
 def sample() -> FolderSequence:
-    return FolderSequence(DEFAULT_SAMPLE)
+    return FolderSequence(SAMPLE)
 
 
 def test_pipeline_results_are_the_same_with_and_without_prefetch(sample: FolderSequence) -> None:

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SAMPLE
 
-from vslam.cli import DEFAULT_SAMPLE
 from vslam.frames import StereoFrame, StereoSequence
 from vslam.io import FolderSequence, open_sequence
 from vslam.synthetic.variants import (
@@ -45,7 +45,7 @@ class CountingSequence:
 @pytest.fixture(scope="module")
 def sample() -> FolderSequence:
     """The bundled 40-frame rendered arc with exact ground truth."""
-    return FolderSequence(DEFAULT_SAMPLE)
+    return FolderSequence(SAMPLE)
 
 
 def test_there_and_back_order_ground_truth_and_timestamps(sample: FolderSequence) -> None:

@@ -56,9 +56,6 @@ def _root(
     """Stereo visual SLAM: run sequences, evaluate trajectories, render synthetic data."""
 
 
-DEFAULT_SAMPLE = Path(__file__).resolve().parents[1] / "sample_sequences" / "synthetic_circle"
-
-
 def _format_metrics(summary: dict) -> str:
     ev = summary.get("evaluation")
     lines = [
@@ -423,9 +420,22 @@ def synth(
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("out/demo"),
-    sequence: Annotated[Path, typer.Option(help="Sequence to run.")] = DEFAULT_SAMPLE,
+    sequence: Annotated[
+        Path | None,
+        typer.Option(
+            help="Sequence to run (default: the sample, rendered on first use into "
+            "$VSLAM_CACHE_DIR or ~/.cache/vslam)."
+        ),
+    ] = None,
 ) -> None:
-    """Run the full pipeline on the bundled synthetic sample and print its accuracy."""
+    """Run the full pipeline on the synthetic sample (or SEQUENCE) and print its accuracy."""
+    if sequence is None:
+        from vslam.sample import sample_sequence
+
+        try:
+            sequence = sample_sequence()
+        except OSError as exc:
+            raise fail(str(exc)) from None
     run(
         sequence=sequence,
         out=out,
