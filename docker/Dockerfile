@@ -1,6 +1,7 @@
 # The vslam service image. Build from the repository root:
 #   docker build -f docker/Dockerfile -t vslam .
 #   docker run -e VSLAM_API_TOKEN=... -p 8000:8000 -v vslam-data:/data vslam
+#   docker run --rm vslam vslam demo          # the demo, on the sample rendered at build time
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -25,6 +26,9 @@ RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin vslam \
 
 USER vslam
 WORKDIR /home/vslam
+# The demo runs once at build time: the image is known to run it, and its sample is rendered
+# into ~/.cache/vslam already (the package ships no images; `vslam demo` renders on first use).
+RUN vslam demo --out /tmp/vslam-demo && rm -rf /tmp/vslam-demo
 ENV VSLAM_DATA_DIR=/data \
     VSLAM_PORT=8000
 VOLUME ["/data"]
