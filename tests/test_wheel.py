@@ -104,9 +104,7 @@ def test_installed_wheel_runs_the_demo(venv: Path, tmp_path: Path) -> None:
         env=env,
     ).stdout.split()
     assert all(Path(p).is_relative_to(venv) for p in where), where
-    assert _run([bin_dir / "vslam", "--version"], cwd=tmp_path, env=env).stdout.startswith(
-        "vslam "
-    )
+    assert _run([bin_dir / "vslam", "--version"], cwd=tmp_path, env=env).stdout.startswith("vslam ")
     demo = _run([bin_dir / "vslam", "demo", "--out", "demo"], cwd=tmp_path, env=env)
     assert "ATE RMSE" in demo.stdout, demo.stdout
     assert (tmp_path / "demo" / "summary.json").is_file()
