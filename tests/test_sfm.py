@@ -296,3 +296,37 @@ def test_list_images_recurses_in_natural_order(tmp_path: Path) -> None:
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_bytes(b"")
     assert list_images(tmp_path) == ["a.PNG", "b/img2.jpg", "b/img10.jpg"]
+
+
+def test_vocabulary_training_prints_no_faiss_warnings(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    """The vocabulary tree is trained on one run's descriptors, fewer than faiss's k-means
+    would like: its warnings (printed by C code to the process's stderr, so `vslam sfm` showed
+    them) go to the log at DEBUG; other native stderr output still reaches stderr."""
+    import os
+
+    from vslam.sfm.matching import _faiss_warnings_to_log, build_vocabulary
+
+    rng = np.random.default_rng(0)
+    db = tmp_path / "database.db"
+    with pycolmap.Database.open(str(db)) as database:
+        camera = pycolmap.Camera.create_from_model_id(
+            1, pycolmap.CameraModelId.SIMPLE_RADIAL, 500.0, 640, 480
+        )
+        camera_id = database.write_camera(camera)
+        for i in range(4):
+            image_id = database.write_image(pycolmap.Image(name=f"{i}.png", camera_id=camera_id))
+            sift = rng.integers(0, 255, (500, 128), dtype=np.uint8)
+            database.write_descriptors(
+                image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, sift)
+            )
+    capfd.readouterr()
+    with caplog.at_level(logging.DEBUG, logger="vslam.sfm.matching"):
+        stats = build_vocabulary(db, tmp_path / "vocabulary.bin")
+    assert stats["training_descriptors"] == 2000
+    assert "WARNING" not in capfd.readouterr().err
+    assert any("faiss: WARNING clustering" in r.getMessage() for r in caplog.records)
+    with _faiss_warnings_to_log():
+        os.write(2, b"something else\n")
+    assert capfd.readouterr().err == "something else\n"

@@ -17,8 +17,12 @@ Pairs grow linearly with the number of images except in "exhaustive".
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -40,6 +44,37 @@ SIFT_DIM, EMBEDDING_BITS = 128, 64
 DESCRIPTORS_PER_WORD, MIN_WORDS, MAX_WORDS = 30, 64, 1024
 #: Training descriptors in all (sampled evenly from every image).
 MAX_TRAINING_DESCRIPTORS = 20_000
+
+
+#: The start of what faiss's k-means prints to the process's stderr (C stdio, past Python's
+#: logging) when it has fewer than 39 training points per centroid: expected for a tree trained
+#: on one run's descriptors, whose coarse quantiser has ~2 sqrt(words) centroids over the words.
+FAISS_CLUSTERING_WARNING = "WARNING clustering "
+
+
+@contextlib.contextmanager
+def _faiss_warnings_to_log() -> Iterator[None]:
+    """Route what native code writes to file descriptor 2 meanwhile through a temporary file:
+    faiss's clustering warnings go to this module's log at DEBUG, anything else is written back
+    to stderr unchanged. (The descriptor is the process's: another thread's stderr output in the
+    meantime is delayed, not lost.)"""
+    with tempfile.TemporaryFile() as sink:
+        saved = os.dup(2)
+        try:
+            os.dup2(sink.fileno(), 2)
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            other = []
+            for line in sink.read().decode(errors="replace").splitlines(keepends=True):
+                if line.startswith(FAISS_CLUSTERING_WARNING):
+                    log.debug("faiss: %s", line.rstrip())
+                else:
+                    other.append(line)
+            if other:
+                os.write(2, "".join(other).encode())
 
 
 def build_vocabulary(
@@ -78,7 +113,8 @@ def build_vocabulary(
     options.num_rounds = 1
     options.num_threads = int(num_threads)
     sift = pycolmap.FeatureExtractorType.SIFT
-    index.build(options, pycolmap.FeatureDescriptorsFloat(sift, train))
+    with _faiss_warnings_to_log():  # they say the tree is small, which it is by design
+        index.build(options, pycolmap.FeatureDescriptorsFloat(sift, train))
     index.write(str(path))
     return {
         "words": int(index.num_visual_words()),
