@@ -59,14 +59,15 @@ SFM_ONLY_OPTIONS: tuple[str, ...] = (
     "max_image_size",
 )
 #: run_sfm's defaults for the SfM options a job leaves unset (camera_model None: SIMPLE_RADIAL,
-#: or PINHOLE with camera_params; intrinsics None: fixed with camera_params).
+#: or PINHOLE with camera_params; intrinsics None: fixed with camera_params; refine_principal_point
+#: None: refined when the intrinsics are estimated).
 SFM_DEFAULTS: dict[str, Any] = {
     "matching": "hybrid",
-    "mapper": "incremental",
+    "mapper": "global",
     "camera_model": None,
     "camera_params": None,
     "intrinsics": None,
-    "refine_principal_point": False,
+    "refine_principal_point": None,
     "max_image_size": 1600,
 }
 
@@ -141,8 +142,10 @@ class JobOptions(RunOptions):
     )
     mapper: Literal["incremental", "global"] | None = Field(
         None,
-        description="SfM: 'incremental' (COLMAP's mapper, default) or 'global' (GLOMAP: "
-        "progress only at its start and end, a cancel is seen when it returns).",
+        description="SfM: 'global' (default; GLOMAP: progress only at its start and end, a "
+        "cancel is seen when it returns; when it fails or leaves images unregistered the "
+        "incremental mapper runs as well and the model with more images is kept) or "
+        "'incremental' (COLMAP's mapper alone).",
     )
     camera_model: CameraModel | None = Field(
         None,
@@ -160,8 +163,9 @@ class JobOptions(RunOptions):
     )
     refine_principal_point: bool | None = Field(
         None,
-        description="SfM: also refine the principal point (kept at the image centre, or at the "
-        "known value, by default); not with fixed known intrinsics.",
+        description="SfM: refine the principal point too (true) or keep it at the image centre "
+        "or the known value (false). Default: refined when the intrinsics are estimated "
+        "(no camera_params), kept otherwise; true contradicts fixed known intrinsics.",
     )
     max_image_size: int | None = Field(
         None,
@@ -237,7 +241,9 @@ class SessionCreate(RunOptions):
 
 def sfm_options(options: dict[str, Any]) -> dict[str, Any]:
     """run_sfm's keyword arguments (the keys of `SFM_DEFAULTS`) from a JobOptions dict."""
-    return {k: options.get(k) or default for k, default in SFM_DEFAULTS.items()}
+    return {
+        k: default if options.get(k) is None else options[k] for k, default in SFM_DEFAULTS.items()
+    }
 
 
 _KEYFRAME_FIELDS = {

@@ -21,6 +21,7 @@ from conftest import require_data
 from typer.testing import CliRunner
 
 from vslam.cli import app
+from vslam.eval import ate
 from vslam.eval.sfm_gt import model_accuracy, read_colmap_cameras, scene_extent
 from vslam.export.colmap_adapter import read_model
 from vslam.io import read_ply, read_tum
@@ -84,10 +85,12 @@ def test_lund_door_registers_every_image(lund_run: dict) -> None:
     assert summary["mean_reprojection_error_px"] < MAX_MEAN_REPROJECTION_PX
     assert "12/12 images registered" in lund_run["stdout"]
     # one camera (same size, EXIF make, model and focal length) shared by all, as estimated
+    # the defaults: the global mapper, the principal point refined
     assert (
-        "incremental mapper; 1 camera(s) (single), SIMPLE_RADIAL, intrinsics estimated"
-        in (lund_run["stdout"])
+        "global mapper; 1 camera(s) (single), SIMPLE_RADIAL, intrinsics estimated, principal "
+        "point refined" in lund_run["stdout"]
     )
+    assert summary["mapper_requested"] == "global" and summary["mapper_fallback"] is None
     camera = summary["camera"]
     assert camera["mode_requested"] == "auto" and camera["mode"] == "single"
     assert camera["num_cameras"] == 1 and len(summary["cameras"]) == 1
@@ -180,7 +183,14 @@ def test_partial_registration_is_reported_incomplete(
     assert "INCOMPLETE" in summary["message"] and "4 of 5" in summary["message"]
     assert load_summary(tmp_path / "out") == summary
     assert pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0")).num_reg_images() == 4
-    # progress: every stage, monotonic, ends at 1.0, mapping driven by pycolmap's callbacks
+    # the global mapper (the default) left an image out: the incremental one ran as well
+    fallback = summary["mapper_fallback"]
+    assert summary["mapper_requested"] == "global" and fallback is not None
+    assert "of 5 images" in fallback["reason"] or "failed" in fallback["reason"]
+    assert fallback["kept"] == summary["mapper"]
+    assert fallback[f"{fallback['kept']}_registered"] == 4
+    # progress: every stage, monotonic, ends at 1.0, the incremental mapping driven by
+    # pycolmap's callbacks
     fractions = [f for _, f in events]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
     stages = [s for s, _ in events]
@@ -231,8 +241,10 @@ def test_single_camera_mode_skips_other_sizes(synthetic_frame: Path, tmp_path: P
 
 
 @pytest.mark.slow
-def test_pure_forward_motion_fails_clearly(tmp_path: Path) -> None:
-    """A rendered camera driving straight ahead (no rotation, 1.5 m over 8 frames)."""
+def test_pure_forward_motion(tmp_path: Path) -> None:
+    """A rendered camera driving straight ahead (no rotation, 1.5 m over 8 frames): the
+    incremental mapper finds no first pair and says so; the global mapper (the default)
+    reconstructs every frame, within a few millimetres of the truth after Sim(3)."""
     cfg = RenderConfig(
         num_frames=8,
         trajectory="line",
@@ -243,11 +255,18 @@ def test_pure_forward_motion_fails_clearly(tmp_path: Path) -> None:
         height_amplitude=0.0,
     )
     seq = write_sequence(cfg, tmp_path / "seq")
-    summary = run_sfm(seq / "left", tmp_path / "out")
+    summary = run_sfm(seq / "left", tmp_path / "incremental", mapper="incremental")
     assert summary["complete"] is False
     assert summary["registered_images"] < summary["total_images"] == 8
     assert summary["status"] in ("failed", "incomplete")
     assert summary["unregistered_images"]
+    summary = run_sfm(seq / "left", tmp_path / "global")
+    assert summary["complete"] is True and summary["mapper"] == "global"
+    assert summary["mapper_fallback"] is None
+    est = read_tum(tmp_path / "global" / "trajectory_tum.txt").poses
+    error = ate(est, read_tum(seq / "groundtruth.txt").poses, mode="sim3").rmse
+    log.info("pure forward motion, global mapper: ATE %.4f m over 1.5 m (Sim(3))", error)
+    assert error < 0.01
 
 
 def test_stop_request_cancels(synthetic_frame: Path, tmp_path: Path) -> None:

@@ -1,4 +1,4 @@
-"""`vslam sfm IMAGES_DIR --out DIR [--matching hybrid|...|exhaustive] [--mapper incremental|global]
+"""`vslam sfm IMAGES_DIR --out DIR [--matching hybrid|...|exhaustive] [--mapper global|incremental]
 [--camera-params fx,fy,cx,cy | --camera-file K.txt] [--intrinsics fixed|refine]`."""
 
 from __future__ import annotations
@@ -29,8 +29,12 @@ def sfm(
         ),
     ] = "hybrid",
     mapper: Annotated[
-        str, typer.Option(help="incremental (COLMAP) | global (GLOMAP: no progress while it runs)")
-    ] = "incremental",
+        str,
+        typer.Option(
+            help="global (GLOMAP; no progress while it runs; the incremental mapper runs too "
+            "when it fails or leaves images out) | incremental (COLMAP's alone, the old default)"
+        ),
+    ] = "global",
     camera_params: Annotated[
         str | None,
         typer.Option(help="Known intrinsics fx,fy,cx,cy in pixels (one camera for all images)."),
@@ -47,13 +51,15 @@ def sfm(
         ),
     ] = None,
     refine_principal_point: Annotated[
-        bool,
+        bool | None,
         typer.Option(
-            "--refine-principal-point",
-            help="Also refine the principal point (COLMAP keeps it at the image centre); for one "
-            "camera shared by many varied views.",
+            "--refine-principal-point/--keep-principal-point",
+            help="Refine the principal point too (COLMAP keeps it at the image centre), or keep "
+            "it. Default: refined when the intrinsics are estimated for shared cameras, kept "
+            "with known intrinsics or --camera-mode per_image.",
+            show_default=False,
         ),
-    ] = False,
+    ] = None,
     max_image_size: Annotated[
         int, typer.Option(min=100, help="Longer image side for feature extraction, px.")
     ] = 1600,
@@ -149,7 +155,15 @@ def sfm(
     typer.echo(
         f"{summary['mapper']} mapper; {cam['num_cameras']} camera(s) ({cam['mode']}), "
         f"{cam['model']}, intrinsics {cam['intrinsics']}"
+        + (", principal point refined" if cam.get("refine_principal_point") else "")
     )
+    fallback = summary.get("mapper_fallback")
+    if fallback:
+        typer.echo(
+            f"note: {fallback['reason']}; the incremental mapper registered "
+            f"{fallback['incremental_registered']}: kept the {fallback['kept']} model",
+            err=True,
+        )
     if not summary["complete"]:
         typer.echo(f"warning: {summary['message']}", err=True)
     typer.echo(f"wrote {out}/")

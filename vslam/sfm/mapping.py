@@ -7,6 +7,11 @@ the incremental mapper's image registration; otherwise both mappers refine focal
 extra parameters and keep the principal point (COLMAP's defaults: it is poorly constrained)
 unless `refine_principal_point` asks for it.
 
+The global mapper is the default (on the Strecha scenes it puts the cameras 3 to 5 times
+closer to the ground truth than the incremental one, in less time); when it fails (raises,
+reconstructs nothing, or leaves images unregistered) the incremental mapper runs too, and the
+model that registers more images is kept (the global one on a tie). `MappingOutcome` says which.
+
 Progress and cancellation: the incremental mapper reports every registered image and takes
 pycolmap's CancellationToken. `pycolmap.global_mapping` has neither callbacks nor a token, so
 its progress is reported at its start and end, a stop is polled just before it and a stop
@@ -19,7 +24,7 @@ bit; with several, pycolmap's parallel stages make runs differ slightly.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -55,6 +60,29 @@ class MapperSettings:
     init_min_tri_angle_deg: float = 16.0
 
 
+@dataclass
+class MappingOutcome:
+    """What the mapping stage made.
+
+    Attributes:
+        reconstructions: pycolmap's models by index (empty when nothing was reconstructed).
+        mapper: the mapper whose models these are ("incremental" or "global").
+        fallback: None when the requested mapper's models were kept without a second run;
+            otherwise why the incremental mapper also ran (`reason`), the images each mapper
+            registered in its largest model (`global_registered`, `incremental_registered`)
+            and which was kept (`kept`).
+    """
+
+    reconstructions: dict[int, pycolmap.Reconstruction] = field(default_factory=dict)
+    mapper: str = "global"
+    fallback: dict[str, object] | None = None
+
+
+def largest_model_size(recs: dict[int, pycolmap.Reconstruction]) -> int:
+    """Registered images of the largest model (0 for none)."""
+    return max((int(r.num_reg_images()) for r in recs.values()), default=0)
+
+
 def map_images(
     mapper: str,
     root: Path,
@@ -64,26 +92,52 @@ def map_images(
     settings: MapperSettings,
     report: Progress,
     stop: StopWatcher,
-) -> dict[int, pycolmap.Reconstruction]:
-    """Run `mapper` ("incremental" or "global") on the database `db`; models go below `work`.
+) -> MappingOutcome:
+    """Run `mapper` ("global", with the incremental fallback, or "incremental") on the
+    database `db`; models go below `work`.
 
     Args:
         root: the image folder (pycolmap reads colours from it).
         total: number of images, for the progress fraction.
-    Returns:
-        pycolmap's reconstructions by index (empty when nothing could be reconstructed).
     """
     report("map", 0.0)
     work.mkdir(parents=True, exist_ok=True)
     if mapper == "incremental":
-        return _incremental(root, db, work, total, settings, report, stop)
-    if mapper == "global":
-        if stop.poll():
-            return {}
-        recs = _global(root, db, work, settings)
+        recs = _incremental(root, db, work, total, settings, report, stop)
+        return MappingOutcome(recs, "incremental")
+    if mapper != "global":
+        raise ValueError(f"unknown mapper {mapper!r}")
+    if stop.poll():
+        return MappingOutcome({}, "global")
+    with pycolmap.Database.open(str(db)) as database:
+        expected = int(database.num_images())  # imported; unreadable files never were
+    try:
+        recs = _global(root, db, work / "global", settings)
+        error = None
+    except (RuntimeError, ValueError) as exc:  # pycolmap's failures come as RuntimeError
+        recs, error = {}, f"{type(exc).__name__}: {exc}"
+    got = largest_model_size(recs)
+    if (got >= expected and error is None) or stop.poll():
         report("map", 1.0)
-        return recs
-    raise ValueError(f"unknown mapper {mapper!r}")
+        return MappingOutcome(recs, "global")
+    reason = (
+        f"the global mapper failed ({error})"
+        if error
+        else f"the global mapper registered {got} of {expected} images"
+    )
+    log.warning("%s: running the incremental mapper as well", reason)
+    fallback = _incremental(root, db, work / "incremental", total, settings, report, stop)
+    again = largest_model_size(fallback)
+    kept = "incremental" if again > got else "global"
+    log.info("global mapper %d images, incremental %d: keeping the %s model", got, again, kept)
+    info = {
+        "reason": reason,
+        "global_registered": got,
+        "incremental_registered": again,
+        "kept": kept,
+    }
+    report("map", 1.0)
+    return MappingOutcome(fallback if kept == "incremental" else recs, kept, info)
 
 
 def _incremental(
@@ -96,6 +150,7 @@ def _incremental(
     stop: StopWatcher,
 ) -> dict[int, pycolmap.Reconstruction]:
     """Incremental mapping; progress counts registrations reported by pycolmap's callbacks."""
+    work.mkdir(parents=True, exist_ok=True)
     seed = int(settings.seed)
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = int(settings.num_threads)
@@ -140,6 +195,7 @@ def _global(
     root: Path, db: Path, work: Path, settings: MapperSettings
 ) -> dict[int, pycolmap.Reconstruction]:
     """Global mapping (GLOMAP: rotation averaging, global positioning, bundle adjustment)."""
+    work.mkdir(parents=True, exist_ok=True)
     seed, threads = int(settings.seed), int(settings.num_threads)
     opts = pycolmap.GlobalPipelineOptions()
     opts.num_threads = threads

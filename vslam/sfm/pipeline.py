@@ -135,12 +135,12 @@ def run_sfm(
     out_dir: str | Path,
     *,
     matching: Matching = "hybrid",
-    mapper: Mapper = "incremental",
+    mapper: Mapper = "global",
     camera_model: str | None = None,
     camera_mode: CameraMode = "auto",
     camera_params: Sequence[float] | None = None,
     intrinsics: Intrinsics | None = None,
-    refine_principal_point: bool = False,
+    refine_principal_point: bool | None = None,
     progress: ProgressCallback | None = None,
     should_stop: StopCallback | None = None,
     max_image_size: int = 1600,
@@ -164,9 +164,12 @@ def run_sfm(
             against the next `sequential_overlap` ones plus its `retrieval_images` most similar
             by vocabulary-tree retrieval), "sequential" (the overlap only), "retrieval" or
             "exhaustive" (every pair).
-        mapper: "incremental" (pycolmap's incremental mapper) or "global" (GLOMAP: rotation
-            averaging and global positioning; no progress until it returns, and a stop request
-            during it is seen when it returns).
+        mapper: "global" (default; GLOMAP: rotation averaging and global positioning; no
+            progress until it returns, and a stop request during it is seen when it returns;
+            when it fails or leaves images unregistered, the incremental mapper runs as well
+            and the model registering more images is kept, see `vslam.sfm.mapping`) or
+            "incremental" (pycolmap's incremental mapper alone: the behaviour before global
+            became the default).
         camera_model: COLMAP camera model (see `CAMERA_MODELS`); default SIMPLE_RADIAL when the
             intrinsics are estimated, PINHOLE with `camera_params`.
         camera_mode: "auto" (one shared camera when all images come from one camera: same
@@ -181,7 +184,9 @@ def run_sfm(
         refine_principal_point: bundle adjustment also refines the principal point (COLMAP
             keeps it at the image centre, or at the known value). Well constrained only when
             one camera is shared by many images with varied views; a principal point off the
-            centre then no longer tilts every camera. Not with fixed intrinsics.
+            centre then no longer tilts every camera. Not with fixed intrinsics. None
+            (default): on when the intrinsics are estimated and `camera_mode` is not
+            "per_image", off otherwise (known intrinsics keep their principal point).
         progress: called as `progress(stage, overall_fraction)` with stage one of "extract",
             "match", "map", "write", "done"; fractions grow monotonically to 1.0. During
             incremental mapping it is driven by pycolmap's image-registration callbacks.
@@ -207,7 +212,9 @@ def run_sfm(
     Returns:
         the summary (also written to out_dir/summary.json): `status` ("complete", "incomplete",
         "failed", "cancelled"), `complete` (every image registered), `registered_images`,
-        `total_images`, `unregistered_images`, `mean_reprojection_error_px`, counts, `mapper`,
+        `total_images`, `unregistered_images`, `mean_reprojection_error_px`, counts, `mapper`
+        (the mapper whose model was written), `mapper_requested`, `mapper_fallback` (None, or
+        why the incremental mapper ran after the global one and what each registered),
         `camera` (mode used, number of cameras, source, intrinsics, given and final params,
         `refine_principal_point`), `matching_stats` (mode, pairs matched and verified, time,
         vocabulary), timings (s) and the files written.
@@ -232,6 +239,8 @@ def run_sfm(
     known = None if camera_params is None else tuple(float(v) for v in camera_params)
     model_name = camera_model or ("SIMPLE_RADIAL" if known is None else "PINHOLE")
     fixed = known is not None and (intrinsics or "fixed") == "fixed"
+    if refine_principal_point is None:
+        refine_principal_point = known is None and camera_mode != "per_image"
     if fixed and refine_principal_point:
         raise SfmError(
             "refine_principal_point contradicts fixed known intrinsics; use intrinsics "
@@ -261,6 +270,8 @@ def run_sfm(
         "images_dir": str(root),
         "matching": matching,
         "mapper": mapper,
+        "mapper_requested": mapper,
+        "mapper_fallback": None,
         "camera_model": model_name,
         "options": options,
         "total_images": len(names),
@@ -310,7 +321,7 @@ def run_sfm(
                     timings["match"] = time.perf_counter() - t0
                 if not stop.poll():
                     t0 = time.perf_counter()
-                    recs = map_images(
+                    outcome = map_images(
                         mapper,
                         root,
                         db,
@@ -327,6 +338,9 @@ def run_sfm(
                         report,
                         stop,
                     )
+                    recs = outcome.reconstructions
+                    summary["mapper"] = outcome.mapper
+                    summary["mapper_fallback"] = outcome.fallback
                     timings["map"] = time.perf_counter() - t0
             except InterruptedError:
                 stop.stopped = True
