@@ -46,6 +46,7 @@ from server.models import iso
 from server.options import SessionCreate
 from server.settings import Settings
 from server.slots import exit_description, stop_process
+from vslam.client import encode_frame as encode_frame  # what a client sends (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -133,15 +134,6 @@ def _short(value: Any) -> str:
     """A header value for a message: at most 40 characters."""
     text = repr(value) if not isinstance(value, int) or abs(value) < 10**30 else "a huge integer"
     return text if len(text) <= 40 else text[:37] + "..."
-
-
-def encode_frame(timestamp: float, left: bytes, right: bytes, frame: int | None = None) -> bytes:
-    """The binary message for one stereo pair (what a client sends; used by tests/benchmarks)."""
-    header: dict[str, Any] = {"timestamp": timestamp, "left": len(left), "right": len(right)}
-    if frame is not None:
-        header["frame"] = frame
-    raw = json.dumps(header).encode()
-    return len(raw).to_bytes(4, "big") + raw + left + right
 
 
 class LiveSession:
