@@ -1,7 +1,8 @@
 """The FastAPI application: `create_app(settings)` builds the service context (job store,
 worker processes, live sessions, viewers) in the app's lifespan and mounts one router per
-resource (`server.api.routes`: jobs, viewers, sessions, health). Every route but `/healthz`
-needs an API key when one is configured (`server.keys`), and each key sees only its tenant's
+resource (`server.api.routes`: jobs, viewers, sessions, health, and `web`: the jobs page at
+`/`). Every route but `/healthz`, `/`, `/docs` and `/openapi.json` needs an API key when one is
+configured (`server.keys`), and each key sees only its tenant's
 jobs and sessions; error bodies are `server.api.errors`'."""
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from fastapi import FastAPI
 
 from server.api.deps import ServiceContext
 from server.api.errors import install_error_handlers
-from server.api.routes import health, jobs, sessions, viewers
+from server.api.routes import health, jobs, sessions, viewers, web
 from server.db import JobStore
 from server.events import EventHub
 from server.keys import Keyring, load_keyring
@@ -93,6 +94,7 @@ def create_app(settings: Settings | None = None, keyring: Keyring | None = None)
     app.state.settings = settings
     install_error_handlers(app)
     app.include_router(health.router)
+    app.include_router(web.router)
     app.include_router(jobs.router)
     app.include_router(viewers.router)
     app.include_router(jobs.streams)

@@ -121,7 +121,7 @@ def trajectory_ate(text: str, gt: np.ndarray, tmp: Path, fmt: str = "tum") -> fl
 
 
 # ----------------------------------------------------------------------------- auth
-def test_healthz_is_open_and_everything_else_needs_the_token(server: ServiceProcess) -> None:
+def test_healthz_and_docs_are_open_and_everything_else_needs_the_token(server: ServiceProcess) -> None:
     with httpx.Client(base_url=server.url, trust_env=False, timeout=30) as anon:
         assert anon.get("/healthz").status_code == 200
         for method, path in [
@@ -130,8 +130,6 @@ def test_healthz_is_open_and_everything_else_needs_the_token(server: ServiceProc
             ("GET", "/v1/jobs/0123456789abcdef0123456789abcdef"),
             ("POST", "/v1/sessions"),
             ("GET", "/v1/sessions"),
-            ("GET", "/docs"),
-            ("GET", "/openapi.json"),
         ]:
             r = anon.request(method, path)
             assert r.status_code == 401, (method, path, r.text)
@@ -141,9 +139,10 @@ def test_healthz_is_open_and_everything_else_needs_the_token(server: ServiceProc
         assert bad.status_code == 401
         assert anon.get("/v1/jobs", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
         assert anon.get("/v1/jobs", params={"token": TOKEN}).status_code == 200
-        docs = anon.get("/docs", params={"token": TOKEN})
+        # the API's documentation holds no data: open, its Authorize button takes the key
+        docs = anon.get("/docs")
         assert docs.status_code == 200 and "swagger" in docs.text.lower()
-        spec = anon.get("/openapi.json", params={"token": TOKEN}).json()
+        spec = anon.get("/openapi.json").json()
         for route in ("/v1/jobs", "/v1/jobs/{job_id}/results.zip", "/v1/sessions"):
             assert route in spec["paths"]
     # WebSockets: refused with HTTP 401 during the handshake without the token.

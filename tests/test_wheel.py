@@ -91,6 +91,7 @@ def _clean_env(tmp: Path) -> dict[str, str]:
 def test_the_wheel_ships_code_and_no_sample(wheel: Path) -> None:
     names = zipfile.ZipFile(wheel).namelist()
     assert "vslam/cli.py" in names and "server/app.py" in names
+    assert "server/static/index.html" in names  # the jobs page
     assert not [n for n in names if n.endswith(".png")], "the sample is rendered, not shipped"
     assert not [n for n in names if n.startswith(("tests/", "benchmarks/"))]
 

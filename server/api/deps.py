@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from server.api.errors import ApiError
 from server.auth import UNAUTHORIZED, principal_of
@@ -54,7 +55,21 @@ def get_settings(ctx: Ctx) -> Settings:
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-def authenticate(request: Request, ctx: Ctx) -> Principal:
+#: Declares the bearer key in the OpenAPI document, so /docs has an Authorize button; the key
+#: itself is checked by `authenticate` (which also takes `?token=`).
+BEARER = HTTPBearer(
+    auto_error=False,
+    scheme_name="apiKey",
+    description="An API key (`vslam keys add NAME`, or the server's VSLAM_API_TOKEN) as "
+    "`Authorization: Bearer <key>`.",
+)
+
+
+def authenticate(
+    request: Request,
+    ctx: Ctx,
+    _bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)] = None,
+) -> Principal:
     """The caller, from the API key the request carries; 401 when it carries no known key."""
     principal = principal_of(ctx.keyring, request.headers, request.query_params.get("token"))
     if principal is None:

@@ -1,19 +1,17 @@
 """Liveness and the API documentation.
 
 GET    /healthz                       (never needs the token)
-GET    /docs, /openapi.json
+GET    /docs, /openapi.json           (neither needs the token: they hold no data; Swagger's
+                                      Authorize button takes the key for the calls it makes)
 """
 
 from __future__ import annotations
 
 from typing import Any
-from urllib.parse import quote
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Request
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import JSONResponse, Response
-
-from server.api.deps import authenticate
 
 router = APIRouter()
 
@@ -42,13 +40,18 @@ async def healthz(request: Request) -> dict[str, Any]:
     }
 
 
-@router.get("/openapi.json", include_in_schema=False, dependencies=[Depends(authenticate)])
+@router.get("/openapi.json", include_in_schema=False)
 async def openapi(request: Request) -> JSONResponse:
+    """The OpenAPI document: routes and schemas only, no data, so it needs no key."""
     return JSONResponse(request.app.openapi())
 
 
-@router.get("/docs", include_in_schema=False, dependencies=[Depends(authenticate)])
-async def docs(request: Request) -> Response:
-    token = request.query_params.get("token")
-    url = "/openapi.json" + (f"?token={quote(token, safe='')}" if token else "")
-    return get_swagger_ui_html(openapi_url=url, title="vslam API")
+@router.get("/docs", include_in_schema=False)
+async def docs() -> Response:
+    """Swagger UI: its Authorize button takes the API key (kept across reloads), which every
+    "Try it out" call then sends as `Authorization: Bearer <key>`."""
+    return get_swagger_ui_html(
+        openapi_url="/openapi.json",
+        title="vslam API",
+        swagger_ui_parameters={"persistAuthorization": True},
+    )
