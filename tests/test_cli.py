@@ -13,9 +13,10 @@ import sys
 from pathlib import Path
 
 import cv2
+import jsonschema
 import numpy as np
 import pytest
-from conftest import SAMPLE
+from conftest import REPO_ROOT, SAMPLE
 from typer.testing import CliRunner
 
 from vslam.cli import app
@@ -501,6 +502,9 @@ def test_demo_default_sample(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
     assert summary["frames"] == len(open_sequence(SAMPLE))
     assert summary["lost_frames"] == []
     assert summary["evaluation"]["ate"]["rmse_m"] < 0.02
+    # docs/file-formats.md's schema describes what is written
+    schema = json.loads((REPO_ROOT / "docs" / "schemas" / "summary.schema.json").read_text())
+    jsonschema.validate(summary, schema)
     (rendered,) = (cache / "samples").iterdir()
     assert summary["sequence"] == str(rendered.resolve())
 
