@@ -121,7 +121,7 @@ def trajectory_ate(text: str, gt: np.ndarray, tmp: Path, fmt: str = "tum") -> fl
 
 
 # ----------------------------------------------------------------------------- auth
-def test_healthz_and_docs_are_open_and_everything_else_needs_the_token(server: ServiceProcess) -> None:
+def test_only_healthz_and_docs_are_open(server: ServiceProcess) -> None:
     with httpx.Client(base_url=server.url, trust_env=False, timeout=30) as anon:
         assert anon.get("/healthz").status_code == 200
         for method, path in [
