@@ -8,9 +8,11 @@ For each scene (../shared/data/strecha/* with gt_cameras, lund_door with its COL
 - **plain pycolmap**, run directly in the same process: SIFT at 1,600 px with 8,192 features,
   exhaustive matching, one shared SIMPLE_RADIAL camera, incremental mapping; then global
   mapping (GLOMAP) on the same matches (its map time only);
-- **vslam sfm** (`vslam.sfm.run_sfm` with its defaults) with each mapper, with the intrinsics
-  estimated, estimated with the principal point refined and, where the ground truth has them
-  (Strecha), known and kept fixed.
+- **vslam sfm** (`vslam.sfm.run_sfm`) with each mapper, with the intrinsics estimated (the
+  principal point kept at the image centre), estimated with the principal point refined and,
+  where the ground truth has them (Strecha), known and kept fixed. The defaults are the global
+  mapper with the principal point refined (marked "defaults"); the incremental mapper with
+  the principal point kept is the behaviour before them.
 
 Each row prints registered / total images, wall time per stage, the total as a ratio to plain
 pycolmap's, and the camera errors after a Sim(3) of the centres onto the ground truth: mean and
@@ -133,8 +135,9 @@ def plain_pycolmap(images: Path, work: Path, gt: GroundTruthCameras) -> list[dic
     return rows
 
 
-#: vslam rows per mapper: intrinsics estimated (the defaults), estimated with the principal point
-#: refined, and known (the ground truth's K, kept fixed; Strecha only).
+#: vslam rows per mapper: intrinsics estimated with the principal point kept at the centre (the
+#: old defaults with the incremental mapper), estimated with it refined (the defaults with the
+#: global mapper), and known (the ground truth's K, kept fixed; Strecha only).
 VARIANTS: tuple[str, ...] = ("estimated", "estimated + principal point", "known, fixed")
 
 
@@ -143,14 +146,15 @@ def vslam_sfm(
 ) -> dict[str, Any]:
     """`run_sfm` with its defaults, this mapper and this intrinsics variant."""
     out = work / f"vslam-{mapper}-{VARIANTS.index(variant)}"
-    kwargs: dict[str, Any] = {"mapper": mapper}
+    kwargs: dict[str, Any] = {"mapper": mapper, "refine_principal_point": False}
     if variant == "estimated + principal point":
         kwargs["refine_principal_point"] = True
     elif variant == "known, fixed":
         kwargs.update(camera_params=known_params(gt), intrinsics="fixed")
     summary = run_sfm(images, out, **kwargs)
+    defaults = mapper == "global" and variant == "estimated + principal point"
     row: dict[str, Any] = {
-        "config": f"vslam, {mapper}, intrinsics {variant}",
+        "config": f"vslam, {mapper}, intrinsics {variant}" + (" (defaults)" if defaults else ""),
         "times": dict(summary["timings_s"]),
         "registered": summary["registered_images"],
         "pairs": (summary.get("matching_stats") or {}).get("pairs_matched"),
