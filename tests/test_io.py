@@ -597,6 +597,30 @@ def blob_centroid(img: np.ndarray) -> np.ndarray:
     return np.array([(w * xs).sum() / w.sum(), (w * ys).sum() / w.sum()])
 
 
+def test_euroc_camera_folders_that_are_links_name_images_inside_the_sequence(
+    tmp_path: Path,
+) -> None:
+    """mav0/cam0 and mav0/cam1 as symbolic links to another disk: the keyframes' image names
+    (what map.npz and the COLMAP export record) stay inside the sequence folder, as COLMAP looks
+    them up (the names were the resolved paths made relative to the resolved folder, which
+    raised ValueError after the last frame and wrote nothing)."""
+    import shutil
+
+    from vslam.outputs import image_name
+
+    store = make_euroc(tmp_path / "store")
+    root = tmp_path / "MH_01"
+    (root / "mav0").mkdir(parents=True)
+    for cam in ("cam0", "cam1"):
+        (root / "mav0" / cam).symlink_to(store / "mav0" / cam, target_is_directory=True)
+    gt = "state_groundtruth_estimate0"
+    shutil.copytree(store / "mav0" / gt, root / "mav0" / gt)
+    seq = open_sequence(root)
+    names = [image_name(p, root) for p in seq.left_paths]
+    assert names and all(n.startswith("mav0/cam0/data/") for n in names), names
+    assert image_name(seq.left_paths[0], root.resolve()) == names[0]  # a resolved root too
+
+
 def test_euroc_rectification_and_frames(tmp_path: Path) -> None:
     root = make_euroc(tmp_path / "MH_99", with_gt=False)
     seq = open_sequence(root)
