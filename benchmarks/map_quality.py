@@ -15,6 +15,11 @@ For kitti_seqA, kitti_raw_0001 (real), the street rendered along KITTI 00's grou
   a quiet machine close to its CPU time);
 - `ate_m` (SE(3)) where there is ground truth.
 
+Each clip runs twice (`[clip,first]`, `[clip,confirmed]`): with the preset, where every
+landmark enters the graph and the map at its first sighting, and with
+`BackendConfig.confirm_keyframes=2`, where a landmark enters once a second keyframe sees it and
+is culled when none does (ORB-SLAM's map-point culling; `--no-before` skips the first).
+
 Not a test: nothing here asserts.
 
     python benchmarks/map_quality.py [--only seqA,raw0001,street,loop] [--frames 0:601]
@@ -55,8 +60,19 @@ def track_lengths(result: PipelineResult) -> np.ndarray:
     return np.array(list(seen.values()), dtype=np.int64)
 
 
-def bench(tag: str, seq: StereoSequence, preset: str) -> None:
-    result = Pipeline(seq.camera, PipelineConfig.preset(preset)).run(seq)
+def bench(tag: str, seq: StereoSequence, preset: str, before: bool) -> None:
+    """Run `seq` with the pipeline preset (`[clip,first]`: every landmark enters the graph
+    and the map at its first sighting), and with landmarks that wait for a second keyframe
+    and are culled when none sees them (`[clip,confirmed]`: `confirm_keyframes=2`)."""
+    for variant in ("first", "confirmed") if before else ("confirmed",):
+        config = PipelineConfig.preset(preset)
+        if variant == "confirmed":
+            config = config.with_(backend=config.backend.with_(confirm_keyframes=2))
+        _bench(f"{tag},{variant}", seq, config)
+
+
+def _bench(tag: str, seq: StereoSequence, config: PipelineConfig) -> None:
+    result = Pipeline(seq.camera, config).run(seq)
     key = f"[{tag}]"
     lengths = track_lengths(result)
     observed = lengths
@@ -95,6 +111,12 @@ def main() -> int:
     parser.add_argument("--frames", default="0:601", help="street frames A:B")
     cache = Path(tempfile.gettempdir()) / "roadsdata" / "cache"
     parser.add_argument("--cache", type=Path, default=cache)
+    parser.add_argument(
+        "--no-before",
+        dest="before",
+        action="store_false",
+        help="skip the run with every landmark entering at its first sighting",
+    )
     args = parser.parse_args()
     only = set(args.only.split(","))
     for tag, name in (("seqA", "kitti_seqA"), ("raw0001", "kitti_raw_0001")):
@@ -103,7 +125,7 @@ def main() -> int:
             if not path.exists():
                 print(f"{tag}: skipped ({path} not present)")
                 continue
-            bench(tag, open_sequence(path), "kitti")
+            bench(tag, open_sequence(path), "kitti", args.before)
     if "street" in only:
         poses = DATA / "kitti00_gt" / "KITTI_00_gt.txt"
         if not poses.exists():
@@ -112,10 +134,10 @@ def main() -> int:
             a, b = (int(x) for x in args.frames.split(":"))
             config = kitti00_config(poses).with_(first_frame=a, num_frames=b - a)
             seq = open_sequence(cached_sequence(config, args.cache, progress=True))
-            bench("street", seq, "kitti")
+            bench("street", seq, "kitti", args.before)
     if "loop" in only:
         seq = open_sequence(cached_sequence(RenderConfig.preset("loop"), args.cache, True))
-        bench("loop", seq, "synthetic")
+        bench("loop", seq, "synthetic", args.before)
     FIGURES.print_summary()
     return 0
 

@@ -45,6 +45,17 @@ class BackendConfig(Config):
             (`Isam2Backend.uses_qr`).
         optimizer: "gauss_newton" or "dogleg".
         fixed_lag: number of keyframes kept in a sliding window (None = full smoothing).
+        confirm_keyframes: keyframes that must see a stereo landmark before it enters the
+            graph. 2: its first sighting waits until a second keyframe sees it (the map's
+            first keyframe excepted), and is culled, from the graph and the pipeline's map,
+            when none of the next `confirm_window` keyframes does (ORB-SLAM's map-point
+            culling): a landmark seen once is a free variable that carries no information on
+            any pose, only cost. 1 (default): every sighting enters at once. 2 is not the
+            default yet: it cuts the graph's landmarks by about 70 % on KITTI, but the ATE
+            came out worse on the real clips (benchmarks/map_quality.py prints both), and 3
+            seeds of the hostile-input fuzzers end metres off with it.
+        confirm_window: keyframes a first sighting waits for its confirmation before it is
+            forgotten.
         min_disparity: stereo observations with a smaller disparity (px) are gated out.
         max_depth: observations triangulating beyond this depth (m) are gated out.
         far_as_mono: stereo observations failing the disparity gate become monocular factors
@@ -109,6 +120,8 @@ class BackendConfig(Config):
     factorization: Literal["cholesky", "qr"] = "cholesky"
     optimizer: Literal["gauss_newton", "dogleg"] = "gauss_newton"
     fixed_lag: int | None = None
+    confirm_keyframes: int = 1
+    confirm_window: int = 2
     min_disparity: float = 0.5
     max_depth: float = 200.0
     far_as_mono: bool = True
@@ -152,6 +165,10 @@ class BackendConfig(Config):
             raise ConfigError("pixel_sigma and robust_k must be positive")
         if self.fixed_lag is not None and self.fixed_lag < 2:
             raise ConfigError(f"fixed_lag must be >= 2 keyframes or None, got {self.fixed_lag}")
+        if self.confirm_keyframes not in (1, 2):
+            raise ConfigError(f"confirm_keyframes must be 1 or 2, got {self.confirm_keyframes}")
+        if self.confirm_window < 1:
+            raise ConfigError(f"confirm_window must be >= 1 keyframe, got {self.confirm_window}")
         if self.mono_min_views < 1:
             raise ConfigError("mono_min_views must be >= 1")
         thresholds = [self.relinearize_rotation, self.relinearize_translation]

@@ -186,14 +186,21 @@ class Fusion:
             kept = self.aliases.resolve(dup)
             dkey = book.key(dup)
             in_solver = dup in book.in_graph and solver.exists(dkey)
+            factors: list[gtsam.NonlinearFactor] = []
+            waiting = book.sightings.get(dup)
             if in_solver:
                 position = solver.point(dkey)
             elif values.exists(dkey):
                 position = np.asarray(values.atPoint3(dkey))
+            elif waiting is not None and backend.known_position(dup) is not None:
+                # Seen once and waiting for a second keyframe: the kept landmark is that
+                # second sighting, so its first one goes onto the kept variable.
+                position = backend.known_position(dup)
+                factors.append(make.stereo(waiting.kf_id, dkey, waiting.measurement))
+                del book.sightings[dup]
             else:
                 result.alias_only += 1
                 continue
-            factors: list[gtsam.NonlinearFactor] = []
             if in_solver:
                 slots = [s for s in solver.slots_of(dkey) if slots_graph.exists(s)]
                 factors.extend(slots_graph.at(s) for s in slots)

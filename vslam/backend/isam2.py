@@ -117,6 +117,8 @@ class Isam2Backend(LoopClosureMixin):
         self.reports: deque[UpdateReport] = deque(maxlen=_REPORTS_KEPT)
         self.stats = BackendStats()
         self.loops = LoopCloser(self)  # loop factors, landmark fusion, aliases (`loops`)
+        #: Landmarks whose only sighting waited in vain for a second keyframe (`take_culled`).
+        self.culled: list[int] = []
 
     # ----------------------------------------------------------------- configuration
     def isam2_params(self) -> gtsam.ISAM2Params:
@@ -161,6 +163,16 @@ class Isam2Backend(LoopClosureMixin):
         if landmark_id in self.lm_book.in_graph:
             return self.solver.point(self.lm_book.key(landmark_id))
         return None
+
+    def known_position(self, landmark_id: int) -> FloatArray | None:
+        """(3,) world position of a landmark in the solver, staged, or seen once and waiting
+        for its second keyframe (at its keyframe's current pose), for refining a pose guess."""
+        position = self._landmark_guess(landmark_id)
+        first = self.lm_book.sightings.get(landmark_id)
+        if position is not None or first is None:
+            return position
+        pose = self._pose_guess(first.kf_id)
+        return None if pose is None else pose[:3, :3] @ first.cam_point + pose[:3, 3]
 
     def _in_window(self, kf_id: int) -> bool:
         if kf_id in self._staged.keyframes:
@@ -281,9 +293,9 @@ class Isam2Backend(LoopClosureMixin):
     ) -> FloatArray:
         """The (4, 4) guess refined against the landmarks among the sightings that are solved
         or staged (those staged with an earlier keyframe of this update count too)."""
-        known = self._landmark_guess
-        points, rows = known_sightings(ids, meas, self.config.mode == "stereo", known)
-        more_points, more_rows = known_sightings(mono_ids, mono_uv, False, known)
+        stereo = self.config.mode == "stereo"
+        points, rows = known_sightings(ids, meas, stereo, self._landmark_guess)
+        more_points, more_rows = known_sightings(mono_ids, mono_uv, False, self._landmark_guess)
         camera = self.stereo if self.stereo is not None else self.pinhole
         order = self.kf_book.order
         previous = self._pose_guess(order[-1]) if order else None
@@ -321,6 +333,7 @@ class Isam2Backend(LoopClosureMixin):
         cam_from_world = invert_se3(world_from_cam)
         accepted = 0
         stager.constraining = 0
+        self.culled.extend(self.lm_book.forget_sightings(cfg.confirm_window))
         if ids is not None and meas is not None:
             add = stager.add_stereo if cfg.mode == "stereo" else stager.add_mono
             accepted += add(kf_id, cam_from_world, ids, meas, guesses)
@@ -356,6 +369,7 @@ class Isam2Backend(LoopClosureMixin):
     def shift_disparities(self, shift: float) -> int:
         """Stage every stereo factor in the solver again with uR - `shift` px (a new disparity
         offset of the front end); returns how many (see `vslam.backend.recalibrate`)."""
+        self.lm_book.shift_sightings(shift)
         return shift_disparities(self, self._staged.graph, shift)
 
     # ----------------------------------------------------------------- solving
@@ -596,7 +610,9 @@ class Isam2Backend(LoopClosureMixin):
         return ids, pts
 
     def landmark_positions(self, ids: np.ndarray) -> dict[int, FloatArray]:
-        """World positions (3,) of the requested landmarks that exist."""
+        """World positions (3,) of the requested landmarks that exist: in the solver, frozen
+        out of the window, or seen once and waiting for a second keyframe (where that one
+        keyframe triangulated it)."""
         book = self.lm_book
         out: dict[int, FloatArray] = {}
         for lid in np.asarray(ids, dtype=np.int64).tolist():
@@ -604,7 +620,17 @@ class Isam2Backend(LoopClosureMixin):
                 out[lid] = self.solver.point(book.key(lid))
             elif lid in book.frozen:
                 out[lid] = book.frozen[lid]
+            elif lid in book.sightings:
+                position = self.known_position(lid)
+                if position is not None:
+                    out[lid] = position
         return out
+
+    def take_culled(self) -> list[int]:
+        """The landmarks culled since the last call: seen by one keyframe, and not by the
+        `confirm_window` keyframes after it (they never entered the graph)."""
+        culled, self.culled = self.culled, []
+        return culled
 
     def marginal_covariance(self, kf_id: int) -> FloatArray:
         """(6, 6) marginal covariance of a keyframe pose in GTSAM's Pose3 tangent space.

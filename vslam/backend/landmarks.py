@@ -42,6 +42,24 @@ class MonoTrack:
 
 
 @dataclass
+class Sighting:
+    """The first stereo sighting of a landmark not yet in the graph (it waits for a second
+    keyframe to see it: `BackendConfig.confirm_keyframes`).
+
+    Attributes:
+        kf_id: the keyframe that saw it.
+        measurement: (3,) (uL, uR, v) px.
+        cam_point: (3,) metres in that keyframe's camera frame, triangulated from it. A
+            landmark seen once moves with its keyframe, as it would in the graph, where its one
+            factor holds it there.
+    """
+
+    kf_id: int
+    measurement: FloatArray
+    cam_point: FloatArray
+
+
+@dataclass
 class Staged:
     """What the next `update()` adds to the solver."""
 
@@ -75,6 +93,7 @@ class LandmarkBook:
         stamp: fixed lag: the clock of a landmark's newest observer (keeps it in the window).
         frozen: positions (3,) of landmarks marginalised out of the fixed-lag window.
         mono_tracks: monocular landmarks waiting for enough views.
+        sightings: stereo landmarks seen by one keyframe, waiting for a second.
         dropped: landmarks removed whole by the outlier test.
     """
 
@@ -87,7 +106,33 @@ class LandmarkBook:
         self.stamp: dict[int, float] = {}
         self.frozen: dict[int, FloatArray] = {}
         self.mono_tracks: dict[int, MonoTrack] = {}
+        self.sightings: dict[int, Sighting] = {}
+        self._sighted_by: dict[int, list[int]] = {}  # keyframe -> ids it left waiting
         self.dropped = 0
+
+    def wait(self, landmark_id: int, sighting: Sighting) -> None:
+        """Keep a landmark's first sighting until a second keyframe sees it."""
+        self.sightings[landmark_id] = sighting
+        self._sighted_by.setdefault(sighting.kf_id, []).append(landmark_id)
+
+    def forget_sightings(self, keep: int) -> list[int]:
+        """Forget the waiting sightings of all but the newest `keep` keyframes that left some;
+        returns the landmarks forgotten (seen by one keyframe only: culled)."""
+        forgotten: list[int] = []
+        while len(self._sighted_by) > keep:
+            kf = next(iter(self._sighted_by))
+            for lid in self._sighted_by.pop(kf):
+                waiting = self.sightings.get(lid)
+                if waiting is not None and waiting.kf_id == kf:
+                    del self.sightings[lid]
+                    forgotten.append(lid)
+        return forgotten
+
+    def shift_sightings(self, shift: float) -> None:
+        """The disparity offset moved by `shift` px: waiting sightings measure uR - shift."""
+        for waiting in self.sightings.values():
+            waiting.measurement = waiting.measurement.copy()
+            waiting.measurement[1] -= shift
 
     def key(self, landmark_id: int) -> int:
         return self.keys.key(landmark_id)
@@ -260,6 +305,15 @@ class LandmarkStager:
         ok_stereo &= err_stereo <= cfg.max_init_reprojection
         ok_mono = unique & existing & finite & in_front & ~good & cfg.far_as_mono
         ok_mono &= err_mono <= cfg.max_init_reprojection
+        waiting = 0
+        if cfg.confirm_keyframes > 1 and (book.in_graph or staged.landmarks):
+            # (The map's first keyframe puts its landmarks in at once: the next ones refine
+            # their pose guesses against them.)
+            confirmed = self._confirm(kf_id, cam_from_world, ids, meas, positions, ok_new)
+            waiting = int(ok_new.sum() - confirmed.sum())
+            ok_new &= confirmed
+            # A confirmed landmark's sighting here links it to an earlier keyframe.
+            self.constraining += int(confirmed.sum())
         for i in np.flatnonzero(ok_new).tolist():
             lid = id_list[i]
             staged.values.insert(book.key(lid), gtsam.Point3(*positions[i]))
@@ -274,10 +328,74 @@ class LandmarkStager:
             book.mono_count[lid] = book.mono_count.get(lid, 0) + 1
             staged.graph.add(make.mono(kf_id, book.key(lid), meas[i, [0, 2]]))
             self.touch(lid, kf_id)
-        accepted = int(ok_new.sum() + ok_stereo.sum() + ok_mono.sum())
+        accepted = int(ok_new.sum() + ok_stereo.sum() + ok_mono.sum()) + waiting
         self.constraining += int(ok_stereo.sum() + ok_mono.sum())
         staged.gated += n - accepted
         return accepted
+
+    def _confirm(
+        self,
+        kf_id: int,
+        cam_from_world: FloatArray,
+        ids: NDArray[np.int64],
+        meas: FloatArray,
+        positions: FloatArray,
+        rows: NDArray[np.bool_],
+    ) -> NDArray[np.bool_]:
+        """New landmarks' sightings (`rows` of the (K,) `ids`, (K, 3) `meas` px) either confirm
+        the landmark's waiting first sighting, or wait themselves.
+
+        A confirmed landmark enters at its first sighting's position (written into
+        `positions` (K, 3)), with that sighting's factor staged here; the caller stages the
+        current one. A sighting that does not fit the waiting one replaces it.
+
+        Returns:
+            (K,) bool, the confirmed rows.
+        """
+        cfg, book, stereo = self.config, self.book, self.stereo
+        assert stereo is not None
+        confirmed = np.zeros(len(ids), dtype=bool)
+        for i in np.flatnonzero(rows).tolist():
+            lid = int(ids[i])
+            first = book.sightings.get(lid)
+            position = self._sighting_position(first, kf_id)
+            if first is not None and position is not None:
+                p_cam = cam_from_world[:3, :3] @ position + cam_from_world[:3, 3]
+                if p_cam[2] > MIN_DEPTH:
+                    err = np.abs(stereo.project(p_cam[None])[0] - meas[i]).max()
+                    if err <= cfg.max_init_reprojection:
+                        positions[i] = position
+                        self._stage_first(lid, first)
+                        confirmed[i] = True
+                        continue
+            # Where the graph would hold a landmark seen once: at its triangulation (its one
+            # factor is met exactly there, whatever the caller guessed).
+            cam_point = stereo.triangulate(meas[i][None])[0]
+            book.wait(lid, Sighting(kf_id, meas[i].copy(), cam_point))
+        return confirmed
+
+    def _sighting_position(self, first: Sighting | None, kf_id: int) -> FloatArray | None:
+        """(3,) world position of a waiting sighting that keyframe `kf_id` may confirm (from
+        another keyframe still in the window), or None."""
+        if first is None or first.kf_id == kf_id or not self._in_window(first.kf_id):
+            return None
+        lag = self.config.fixed_lag
+        if lag is not None and self._clock[first.kf_id] <= self._clock[kf_id] - (lag - 1):
+            # Its keyframe leaves the fixed-lag window at this update: no new factor on it.
+            return None
+        pose = self._cached_pose(first.kf_id)
+        if pose is None:
+            return None
+        return pose.world_from_cam[:3, :3] @ first.cam_point + pose.world_from_cam[:3, 3]
+
+    def _stage_first(self, lid: int, first: Sighting) -> None:
+        """Stage a confirmed landmark's first sighting (the caller stages its variable)."""
+        self._staged().graph.add(
+            self.factors.stereo(first.kf_id, self.book.key(lid), first.measurement)
+        )
+        self.book.stereo_count[lid] = self.book.stereo_count.get(lid, 0) + 1
+        self.touch(lid, first.kf_id)
+        del self.book.sightings[lid]
 
     def add_mono(
         self,
@@ -314,8 +432,13 @@ class LandmarkStager:
                 self.constraining += 1
                 continue
             if cfg.mode == "stereo":
-                # A monocular sighting of a landmark unknown to the graph cannot place it.
-                staged.gated += 1
+                # A monocular sighting of a landmark unknown to the graph cannot place it, but
+                # it confirms one whose first (stereo) sighting waits.
+                if self._confirm_mono(kf_id, cam_from_world, lid, uv[i]):
+                    accepted += 1
+                    self.constraining += 1
+                else:
+                    staged.gated += 1
                 continue
             track = book.mono_tracks.setdefault(lid, MonoTrack())
             track.views.append((kf_id, uv[i].copy()))
@@ -324,6 +447,29 @@ class LandmarkStager:
             if len(track.views) >= cfg.mono_min_views:
                 accepted += self._try_init_mono(lid, track)
         return accepted
+
+    def _confirm_mono(
+        self, kf_id: int, cam_from_world: FloatArray, lid: int, uv: FloatArray
+    ) -> bool:
+        """Enter a landmark whose first stereo sighting waits, on a monocular sighting (2,) px
+        from keyframe `kf_id` that fits it; returns whether it entered."""
+        first = self.book.sightings.get(lid)
+        position = self._sighting_position(first, kf_id)
+        if first is None or position is None:
+            return False
+        p_cam = cam_from_world[:3, :3] @ position + cam_from_world[:3, 3]
+        if p_cam[2] <= MIN_DEPTH:
+            return False
+        if np.linalg.norm(self.pinhole.project(p_cam)[0] - uv) > self.config.max_init_reprojection:
+            return False
+        staged, book = self._staged(), self.book
+        staged.values.insert(book.key(lid), gtsam.Point3(*position))
+        staged.landmarks[lid] = position
+        self._stage_first(lid, first)
+        staged.graph.add(self.factors.mono(kf_id, book.key(lid), uv))
+        book.mono_count[lid] = book.mono_count.get(lid, 0) + 1
+        self.touch(lid, kf_id)
+        return True
 
     def _try_init_mono(self, lid: int, track: MonoTrack) -> int:
         """Enter a monocular landmark once its views in the window determine it; returns 1 if

@@ -49,6 +49,14 @@ class MapKeyframe:
         """(N,) observations with a right-image match."""
         return np.isfinite(self.measurements[:, 1])
 
+    def drop_landmarks(self, ids: NDArray[np.int64]) -> None:
+        """Forget the observations of landmarks `ids` (L,) (culled from the map)."""
+        keep = ~np.isin(self.landmark_ids, ids)
+        if not keep.all():
+            self.landmark_ids = self.landmark_ids[keep]
+            self.measurements = self.measurements[keep]
+            self.descriptors = self.descriptors[keep]
+
     def replace_landmark(self, old: int, new: int) -> None:
         """Re-label an observation of landmark `old` as `new` (loop fusion)."""
         self.landmark_ids[self.landmark_ids == old] = new

@@ -65,7 +65,16 @@ class SlamMap:
             self.landmarks.set_positions([i for i, _ in known], [p for _, p in known])
 
     def remove_landmarks(self, ids: Iterable[int]) -> None:
-        """Forget landmarks (rejected or culled by the back end)."""
+        """Forget landmarks (rejected or culled by the back end), and their keyframes'
+        observations of them."""
+        ids = list(ids)
+        by_keyframe: dict[int, list[int]] = {}
+        for lid in ids:
+            for kf in self.landmarks.observers.get(lid, ()):
+                by_keyframe.setdefault(kf, []).append(lid)
+        for kf, gone in by_keyframe.items():
+            if kf in self.keyframes:
+                self.keyframes[kf].drop_landmarks(np.asarray(gone, dtype=np.int64))
         self.landmarks.remove(ids)
 
     def fuse(self, duplicate: int, kept: int) -> None:

@@ -172,6 +172,12 @@ class Mapper:
         rejected = np.array([i for i in new if i not in positions], dtype=np.int64)
         for s in staged:
             self.map.add_keyframe(s.record, {i: p for i, p in s.new.items() if i in positions})
+        culled = backend.take_culled()
+        if culled:
+            # Seen by one keyframe and not again (ORB-SLAM's map-point culling): out of the
+            # map, and out of the tracker with the refused ones.
+            self.map.remove_landmarks(culled)
+            rejected = np.union1d(rejected, np.asarray(culled, dtype=np.int64))
         self.map.set_poses(revised)
         if positions:
             ids = np.fromiter(positions, np.int64, count=len(positions))
