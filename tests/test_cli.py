@@ -15,10 +15,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from picture_helpers import assert_picture
 from typer.testing import CliRunner
 
 from vslam.cli import DEFAULT_SAMPLE, app
-from vslam.io import open_sequence, read_kitti, read_ply, read_tum
+from vslam.io import open_sequence, read_kitti, read_ply, read_tum, write_tum
 from vslam.outputs import OUTPUT_FILES
 from vslam.synthetic.movers import read_coverage, read_labels, read_movers
 from vslam.synthetic.render import RenderConfig, write_sequence
@@ -475,6 +476,77 @@ def test_eval_missing_file_and_bad_align(tmp_path: Path, seq_dir: Path) -> None:
     gt = seq_dir / "groundtruth.txt"
     assert_failed(invoke("eval", tmp_path / "nope.txt", gt), "nope.txt", "no such file")
     assert_failed(invoke("eval", gt, gt, "--align", "affine"), "--align", "affine")
+
+
+def test_run_writes_a_report(run_out: Path) -> None:
+    """report.html and its pictures: the trajectory against the ground truth from above, the
+    error over time, the stages and the timeline with the keyframes, each decoded and looked
+    at."""
+    assert_picture(run_out / "report_trajectory.png", "estimate", "groundtruth", "keyframe")
+    assert_picture(run_out / "report_errors.png", "estimate", "keyframe")
+    assert_picture(run_out / "report_stages.png", "estimate", min_pixels=500)
+    assert_picture(run_out / "report_timeline.png", "estimate", "keyframe")
+    page = (run_out / "report.html").read_text()
+    rmse = load_summary(run_out)["evaluation"]["ate"]["rmse_m"]
+    assert f"RMSE {1e3 * rmse:.3f} mm" in page and 'src="report_errors.png"' in page
+
+
+def test_eval_plot_in_millimetres(run_out: Path, seq_dir: Path, tmp_path: Path) -> None:
+    est, gt = run_out / "trajectory_tum.txt", seq_dir / "groundtruth.txt"
+    result = invoke("eval", est, gt, "--plot", tmp_path / "plots")
+    assert result.exit_code == 0, result.output
+    rmse = json.loads(invoke("eval", est, gt, "--json").stdout)["ate"]["rmse_m"]
+    assert f"ATE RMSE {1e3 * rmse:.3f} mm" in result.stdout  # to the micrometre
+    assert_picture(tmp_path / "plots" / "report_trajectory.png", "estimate", "groundtruth")
+    assert_picture(tmp_path / "plots" / "report_errors.png", "estimate", "keyframe")
+    assert "report_errors.png" in (tmp_path / "plots" / "report.html").read_text()
+
+
+def _write_euroc_cams(root: Path, body_from_cam0: np.ndarray) -> Path:
+    """mav0/cam0 and cam1 sensor.yaml (RENDER's camera, no distortion, cam1 11 cm right of
+    cam0, as EuRoC writes them: `%YAML:1.0`, T_BS as an opencv-matrix-like mapping)."""
+    cam1 = body_from_cam0.copy()
+    cam1[:3, 3] += body_from_cam0[:3, 0] * 0.11
+    fx = RENDER.width * 0.8
+    for name, T in (("cam0", body_from_cam0), ("cam1", cam1)):
+        folder = root / "mav0" / name
+        folder.mkdir(parents=True)
+        numbers = ", ".join(f"{v:.12f}" for v in T.reshape(-1))
+        (folder / "sensor.yaml").write_text(
+            "%YAML:1.0\nsensor_type: camera\n"
+            f"T_BS:\n  cols: 4\n  rows: 4\n  data: [{numbers}]\n"
+            f"resolution: [{RENDER.width}, {RENDER.height}]\ncamera_model: pinhole\n"
+            f"intrinsics: [{fx}, {fx}, {RENDER.width / 2}, {RENDER.height / 2}]\n"
+            "distortion_model: radial-tangential\ndistortion_coefficients: [0.0, 0.0, 0.0, 0.0]\n"
+        )
+    return root
+
+
+def test_eval_against_body_ground_truth(run_out: Path, seq_dir: Path, tmp_path: Path) -> None:
+    """Ground truth of a body with the camera at T_BS (EuRoC's IMU): --gt-frame body --t-bs,
+    from 16 numbers, a EuRoC cam0 sensor.yaml or the dataset folder, scores as the camera's."""
+    from scipy.spatial.transform import Rotation
+
+    est, gt_file = run_out / "trajectory_tum.txt", seq_dir / "groundtruth.txt"
+    cam = read_tum(gt_file)
+    body_from_cam = np.eye(4)
+    body_from_cam[:3, :3] = Rotation.from_euler("xyz", [80, -5, 95], degrees=True).as_matrix()
+    body_from_cam[:3, 3] = [0.3, -0.2, 0.1]
+    body = tmp_path / "body.txt"
+    write_tum(body, cam.poses @ np.linalg.inv(body_from_cam), cam.timestamps)
+    (tmp_path / "T_BS.txt").write_text(" ".join(f"{v:.15g}" for v in body_from_cam.ravel()))
+    euroc = _write_euroc_cams(tmp_path / "euroc", body_from_cam)
+    want = json.loads(invoke("eval", est, gt_file, "--json").stdout)["ate"]["rmse_m"]
+    raw = json.loads(invoke("eval", est, body, "--json").stdout)["ate"]["rmse_m"]
+    assert raw > 10 * want  # the body is not where the camera is
+    for t_bs in (tmp_path / "T_BS.txt", euroc / "mav0" / "cam0" / "sensor.yaml", euroc):
+        result = invoke("eval", est, body, "--gt-frame", "body", "--t-bs", t_bs, "--json")
+        assert result.exit_code == 0, result.output
+        assert json.loads(result.stdout)["ate"]["rmse_m"] == pytest.approx(want, abs=2e-5)
+    assert_failed(invoke("eval", est, body, "--gt-frame", "body"), "--t-bs")
+    (tmp_path / "short.txt").write_text("1 2 3 4 5")
+    args = ("eval", est, body, "--gt-frame", "body", "--t-bs", tmp_path / "short.txt")
+    assert_failed(invoke(*args), "short.txt", "16 numbers")
 
 
 # ----------------------------------------------------------------------------- demo

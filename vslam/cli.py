@@ -73,11 +73,14 @@ def _format_metrics(summary: dict) -> str:
             line += f";  back-end lag {lag['mean']:.1f} keyframes mean, {lag['max']:.0f} max"
         lines.append(line)
     if ev:
+        from vslam.report.page import length_text as mm
+
+        rpe, end = ev["rpe_frames"], ev["endpoint"]
         lines.append(
-            f"ATE RMSE {ev['ate']['rmse_m']:.4f} m (SE(3) aligned) over "
-            f"{ev['path_length_m']:.2f} m;  RPE {ev['rpe_frames']['trans_rmse_m']:.4f} m/frame, "
-            f"{ev['rpe_frames']['rot_rmse_deg']:.4f} deg/frame;  end-point drift "
-            f"{ev['endpoint']['error_m']:.3f} m ({ev['endpoint']['error_pct']:.2f} %)"
+            f"ATE RMSE {mm(ev['ate']['rmse_m'])} (SE(3) aligned) over "
+            f"{ev['path_length_m']:.3f} m;  RPE {mm(rpe['trans_rmse_m'])}/frame, "
+            f"{rpe['rot_rmse_deg']:.4f} deg/frame;  end-point drift "
+            f"{mm(end['error_m'])} ({end['error_pct']:.3f} %)"
         )
         k = ev.get("kitti") or {}
         if k.get("num_segments"):
@@ -218,38 +221,82 @@ def eval_(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print the full metrics as JSON.")
     ] = False,
+    plot: Annotated[
+        Path | None,
+        typer.Option(
+            "--plot",
+            help="Write report_trajectory.png (from above), report_errors.png (translation and "
+            "rotation error over time) and report.html into this folder.",
+        ),
+    ] = None,
+    gt_frame: Annotated[
+        str,
+        typer.Option(
+            "--gt-frame",
+            help="camera: GROUND_TRUTH is of the estimate's camera; body: of a body (EuRoC's "
+            "IMU) with the camera at --t-bs.",
+        ),
+    ] = "camera",
+    t_bs: Annotated[
+        Path | None,
+        typer.Option(
+            "--t-bs",
+            help="With --gt-frame body: body_from_camera as 16 (or 12) numbers, a EuRoC "
+            "cam0 sensor.yaml (rectified as vslam does when cam1's is beside it) or a EuRoC "
+            "dataset folder.",
+        ),
+    ] = None,
 ) -> None:
-    """Print ATE, RPE and drift of ESTIMATE against GROUND_TRUTH."""
+    """Print ATE, RPE and drift of ESTIMATE against GROUND_TRUTH (lengths to the micrometre)."""
     from vslam.eval import evaluate
     from vslam.io import SequenceError
+    from vslam.report.page import length_text as mm
 
     if align not in ("se3", "sim3", "none"):
         raise fail(f"--align must be se3, sim3 or none, got {align!r}")
+    if gt_frame not in ("camera", "body"):
+        raise fail(f"--gt-frame must be camera or body, got {gt_frame!r}")
+    if (gt_frame == "body") != (t_bs is not None):
+        raise fail("--gt-frame body needs --t-bs FILE, and --t-bs needs --gt-frame body")
+    if plot is not None and plot.exists() and not plot.is_dir():
+        raise fail(f"--plot {plot} exists and is not a folder")
     try:
         est, est_t = _read_trajectory(estimate)
         gt, gt_t = _read_trajectory(ground_truth)
+        if t_bs is not None:
+            from vslam.io.extrinsics import camera_groundtruth, read_body_from_camera
+
+            gt = camera_groundtruth(gt, read_body_from_camera(t_bs))
     except (SequenceError, OSError, ValueError) as exc:
         raise fail(str(exc)) from None
-    est, gt = _associate(est, est_t, gt, gt_t)
+    est, gt, stamps = _associate(est, est_t, gt, gt_t)
     try:
         metrics = evaluate(est, gt, mode=align)  # type: ignore[arg-type]
     except ValueError as exc:
         raise fail(str(exc)) from None
+    if plot is not None:
+        from vslam.report import write_eval_plots
+
+        try:
+            write_eval_plots(plot, est, gt, stamps, metrics, align, estimate.name)
+        except OSError as exc:
+            raise fail(f"cannot write the plots to {plot}: {exc}") from None
     if json_out:
         typer.echo(json.dumps(metrics, indent=2))
         return
+    ate, rpe, end = metrics["ate"], metrics["rpe_frames"], metrics["endpoint"]
     typer.echo(
-        f"poses {metrics['num_poses']}  path {metrics['path_length_m']:.2f} m\n"
-        f"ATE RMSE {metrics['ate']['rmse_m']:.4f} m  (mean {metrics['ate']['mean_m']:.4f}, "
-        f"max {metrics['ate']['max_m']:.4f}, align {align}, scale {metrics['ate']['scale']:.4f})\n"
-        f"RPE {metrics['rpe_frames']['trans_rmse_m']:.4f} m/frame  "
-        f"{metrics['rpe_frames']['rot_rmse_deg']:.4f} deg/frame\n"
-        f"end-point drift {metrics['endpoint']['error_m']:.4f} m "
-        f"({metrics['endpoint']['error_pct']:.3f} %)"
+        f"poses {metrics['num_poses']}  path {metrics['path_length_m']:.3f} m\n"
+        f"ATE RMSE {mm(ate['rmse_m'])}  (mean {mm(ate['mean_m'])}, max {mm(ate['max_m'])}, "
+        f"align {align}, scale {ate['scale']:.6f})\n"
+        f"RPE {mm(rpe['trans_rmse_m'])}/frame  {rpe['rot_rmse_deg']:.4f} deg/frame\n"
+        f"end-point drift {mm(end['error_m'])} ({end['error_pct']:.3f} %)"
     )
     k = metrics.get("kitti") or {}
     if k.get("num_segments"):
         typer.echo(f"KITTI drift {k['trans_pct']:.3f} %  {k['rot_deg_per_m']:.5f} deg/m")
+    if plot is not None:
+        typer.echo(f"wrote {plot}/report.html")
 
 
 def _read_trajectory(path: Path):  # noqa: ANN202
@@ -276,15 +323,16 @@ def _read_trajectory(path: Path):  # noqa: ANN202
 
 
 def _associate(est, est_t, gt, gt_t):  # noqa: ANN001, ANN202
-    """Match poses by timestamp (nearest within 10 ms) when both have them, else by order."""
+    """(est, gt, timestamps or None): poses matched by timestamp (nearest within 10 ms) when
+    both have them, else by order."""
     from vslam.io import nearest_timestamps
 
     if est_t is None or gt_t is None:
         n = min(len(est), len(gt))
-        return est[:n], gt[:n]
+        return est[:n], gt[:n], None if est_t is None else est_t[:n]
     rows, gap = nearest_timestamps(gt_t, est_t)
     ok = gap <= 0.01
-    return est[ok], gt[rows[ok]]
+    return est[ok], gt[rows[ok]], est_t[ok]
 
 
 def _frame_range(text: str | None) -> tuple[int | None, int]:

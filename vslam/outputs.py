@@ -1,5 +1,5 @@
 """Writes what `vslam run` produces: trajectories, keyframes, point cloud, map file,
-summary.json and moving_objects.json.
+summary.json, moving_objects.json and the report (report.html and its PNGs, `vslam.report`).
 
 Every file is written to a temporary name in the same folder and renamed into place, so a reader
 never sees a half-written file.
@@ -24,6 +24,7 @@ from vslam.mapio import MAP_FILENAME, keyframe_frame_ids, save_map
 from vslam.pipeline import PipelineConfig, PipelineResult
 from vslam.pipeline.movers import MOVING_OBJECTS_FILE, moving_objects_document
 from vslam.pipeline.records import RunRecorder
+from vslam.report import REPORT_FILES, write_report
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +37,8 @@ OUTPUT_FILES = (
     "summary.json",
     MOVING_OBJECTS_FILE,
 )
+#: The run report's files (`vslam.report`); report_errors.png only with ground truth.
+REPORT_OUTPUT_FILES = REPORT_FILES
 
 
 def build_summary(
@@ -116,6 +119,8 @@ def write_outputs(
     image_names: Sequence[str] | None = None,
     records: RunRecorder | None = None,
     sequence: StereoSequence | None = None,
+    frame_ms: Sequence[float] | None = None,
+    report: bool = True,
 ) -> dict[str, Any]:
     """Write every output file of a run into `out_dir`; returns the summary dict.
 
@@ -136,6 +141,9 @@ def write_outputs(
         sequence: the sequence the run read, for the defaults above.
         records: what a `RunRecorder` subscribed to the run collected: the loops and the
             relocalisation record of summary.json, and the moving objects.
+        frame_ms: processing time of every frame, ms, in processing order (the pipeline's
+            `realtime.latency_ms`), for the report's timeline.
+        report: write report.html and its PNGs (`vslam.report.write_report`; about 0.5 s).
     """
     if sequence is not None:
         if groundtruth is None:
@@ -166,6 +174,20 @@ def write_outputs(
         out / "summary.json",
         lambda p: p.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n"),
     )
+    if report:
+        gt = None
+        if summary.get("evaluation") and groundtruth is not None:
+            gt = np.asarray(groundtruth)[result.frame_indices]
+        write_report(
+            out,
+            world_from_cam=poses,
+            timestamps=stamps,
+            frame_indices=result.frame_indices,
+            keyframe_rows=kf,
+            summary=summary,
+            groundtruth=gt,
+            frame_ms=frame_ms,
+        )
     return summary
 
 

@@ -92,9 +92,9 @@ def open_run(sequence: Path, options: RunOptions) -> OpenedRun:
 def clear_outputs(out: Path) -> None:
     """Remove the result files of an earlier run from `out`, so that a failed run never leaves
     an old summary.json claiming to be complete."""
-    from vslam.outputs import OUTPUT_FILES
+    from vslam.outputs import OUTPUT_FILES, REPORT_OUTPUT_FILES
 
-    for stale in OUTPUT_FILES:
+    for stale in (*OUTPUT_FILES, *REPORT_OUTPUT_FILES):
         (out / stale).unlink(missing_ok=True)
 
 
@@ -165,6 +165,7 @@ def execute_run(
             config=run.config,
             image_names=image_names,
             records=recorder,
+            frame_ms=pipeline.realtime.latency_ms,
         )
     except OSError as exc:
         clear_outputs(out)  # the files written before the failure: nothing partial stays

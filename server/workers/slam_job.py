@@ -218,6 +218,7 @@ def run_slam_job(
             extra=extra,
             config=config,
             records=recorder,
+            frame_ms=pipeline.realtime.latency_ms,
         )
         write_euroc(work / EUROC_FILE, result.world_from_cam, result.timestamps)
         publish_results(work, results)
