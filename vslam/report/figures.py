@@ -33,9 +33,12 @@ COLORS = {
 }
 
 
-def _figure(width_in: float, height_in: float) -> Figure:
-    fig = Figure(figsize=(width_in, height_in), dpi=DPI, layout="constrained")
+def _figure(width_in: float, height_in: float, **margins: float) -> Figure:
+    """A figure with fixed margins (fractions of its size; matplotlib's constrained layout
+    would double the drawing time)."""
+    fig = Figure(figsize=(width_in, height_in), dpi=DPI)
     FigureCanvasAgg(fig)
+    fig.subplots_adjust(**{"left": 0.11, "right": 0.97, "top": 0.92, "bottom": 0.1, **margins})
     return fig
 
 
@@ -135,7 +138,7 @@ def error_figure(series: RunSeries, path: Path) -> Path:
     assert series.trans_err_m is not None and series.rot_err_deg is not None
     t = series.timestamps - series.timestamps[0]
     factor, unit = length_unit(series.trans_err_m)
-    fig = _figure(7.2, 4.6)
+    fig = _figure(7.2, 4.6, hspace=0.12)
     top, bottom = fig.subplots(2, 1, sharex=True)
     trans = factor * series.trans_err_m
     rmse = float(np.sqrt(np.mean(series.trans_err_m**2)))
@@ -161,7 +164,8 @@ def stages_figure(timings_ms: Mapping[str, float], path: Path) -> Path:
     items = sorted(
         ((k, float(v)) for k, v in timings_ms.items() if k != "total"), key=lambda kv: -kv[1]
     )
-    fig = _figure(6.4, 0.9 + 0.28 * max(len(items), 1))
+    height = 1.1 + 0.28 * max(len(items), 1)
+    fig = _figure(6.4, height, left=0.16, top=1 - 0.35 / height, bottom=0.5 / height)
     ax = fig.add_subplot()
     names = [k for k, _ in items] or ["(none)"]
     values = [v for _, v in items] or [0.0]
@@ -187,7 +191,11 @@ def timeline_figure(series: RunSeries, frame_ms: Sequence[float] | None, path: P
     loop closures (an arc from the matched frame to the query), relocalisations and lost
     frames on the same frame axis."""
     has_time = frame_ms is not None and len(frame_ms) > 0
-    fig = _figure(7.2, 4.2 if has_time else 2.2)
+    fig = (
+        _figure(7.2, 4.2, bottom=0.2, hspace=0.1)
+        if has_time
+        else _figure(7.2, 2.2, bottom=0.38, top=0.95, left=0.04)
+    )
     if has_time:
         top, strip = fig.subplots(2, 1, sharex=True, height_ratios=(2.2, 1))
         ms = np.asarray(frame_ms, dtype=np.float64)
@@ -244,7 +252,7 @@ def timeline_figure(series: RunSeries, frame_ms: Sequence[float] | None, path: P
     strip.legend(
         handles=handles,
         loc="upper center",
-        bbox_to_anchor=(0.5, -0.35),
+        bbox_to_anchor=(0.5, -0.5),
         ncol=4,
         fontsize=8,
         frameon=False,
