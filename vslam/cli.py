@@ -102,7 +102,11 @@ def _format_metrics(summary: dict) -> str:
 @app.command()
 def run(
     sequence: Annotated[
-        Path, typer.Argument(help="Sequence folder (KITTI, EuRoC or vslam folder format).")
+        Path,
+        typer.Argument(
+            help="Sequence folder (KITTI, EuRoC or vslam folder format), or a ROS 1 .bag file "
+            "or ROS 2 bag folder (with --left and --right)."
+        ),
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
     preset: PresetOption = None,
@@ -139,6 +143,28 @@ def run(
             "--localize-only", help="With --map: track in the saved map without adding keyframes."
         ),
     ] = False,
+    left: Annotated[
+        str | None, typer.Option("--left", help="ROS bag: the left rectified image topic.")
+    ] = None,
+    right: Annotated[
+        str | None, typer.Option("--right", help="ROS bag: the right rectified image topic.")
+    ] = None,
+    calib: Annotated[
+        Path | None,
+        typer.Option(
+            "--calib",
+            help="Camera file replacing the sequence's (a bag's camera_info): KITTI calib.txt, "
+            "vslam calib.yaml, ORB-SLAM3 or stella_vslam settings.",
+        ),
+    ] = None,
+    config_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            help="YAML file: preset, camera and pipeline parameter overrides (or an ORB-SLAM3 / "
+            "stella_vslam settings file, for its camera).",
+        ),
+    ] = None,
 ) -> None:
     """Run stereo SLAM on SEQUENCE and write trajectories, map.ply and summary.json to OUT."""
     setup_logging(verbose)
@@ -155,6 +181,10 @@ def run(
         sync_backend=sync_backend,
         start_map=start_map,
         localize_only=localize_only,
+        left_topic=left,
+        right_topic=right,
+        calib=calib,
+        config_file=config_file,
     )
     try:  # before anything is written: bad input leaves OUT as it was
         opened = open_run(sequence, options)

@@ -36,6 +36,10 @@ class RunOptions:
         False runs the back end in its own process beside tracking.
     start_map: start from the map of an earlier run (its folder or map.npz).
     localize_only: with `start_map`, track in it without adding keyframes.
+    left_topic, right_topic: image topics when the sequence is a ROS bag (`vslam.io.rosbag`).
+    calib: camera file replacing the sequence's calibration (`vslam.io.settings`: KITTI
+        calib.txt, vslam calib.yaml, ORB-SLAM3 / stella_vslam settings).
+    config_file: `--config` file: preset, camera and parameter overrides (`vslam.overrides`).
     """
 
     preset: str | None = None
@@ -44,6 +48,10 @@ class RunOptions:
     sync_backend: bool = False
     start_map: Path | None = None
     localize_only: bool = False
+    left_topic: str | None = None
+    right_topic: str | None = None
+    calib: Path | None = None
+    config_file: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -76,12 +84,27 @@ def open_run(sequence: Path, options: RunOptions) -> OpenedRun:
     from vslam.io import detect_layout, open_sequence
     from vslam.map.reuse import load_slam_map
     from vslam.pipeline import PipelineConfig
+    from vslam.runs_inputs import open_input
 
-    layout = detect_layout(sequence)
-    seq = open_sequence(sequence, max_frames=options.max_frames)
+    conf = None
+    if options.config_file is not None:
+        from vslam.overrides import read_config_file
+
+        conf = read_config_file(options.config_file)
+    opened = open_input(sequence, options, conf)
+    if opened is not None:
+        layout, seq = opened
+    else:
+        layout = detect_layout(sequence)
+        seq = open_sequence(sequence, max_frames=options.max_frames)
     start = None if options.start_map is None else load_slam_map(options.start_map, seq.camera)
-    name = options.preset or layout_preset(layout)
-    config = PipelineConfig.preset(name).with_(parallel=not options.sync_backend)
+    name = options.preset or (conf.preset if conf else None) or layout_preset(layout)
+    config = PipelineConfig.preset(name)
+    if conf is not None and conf.pipeline:
+        from vslam.overrides import apply_overrides
+
+        config = apply_overrides(config, conf.pipeline)
+    config = config.with_(parallel=not options.sync_backend)
     if not options.backend:
         config = config.with_(use_backend=False)
     if options.localize_only:
