@@ -228,7 +228,7 @@ class SceneDrawer:
         if m.num_frames < 2 or not self._changed("trajectory", m.frames_version):
             return
         positions = m.frame_poses()[:, :3, 3]
-        self.traj = self._polyline(self.traj, TRAJECTORY_NODE, positions, TRAJECTORY_RGB, 4.0)
+        self.traj = self._polyline(self.traj, TRAJECTORY_NODE, positions, TRAJECTORY_RGB, 2.5)
 
     def _update_loops(self) -> None:
         """One cyan segment per loop edge, between its keyframes' latest camera centres."""
@@ -290,7 +290,7 @@ class SceneDrawer:
                 self.gt.visible = False
             return
         self.gt = self._polyline(
-            self.gt, GROUND_TRUTH_NODE, positions, GROUND_TRUTH_RGB, 1.5, self.show_ground_truth
+            self.gt, GROUND_TRUTH_NODE, positions, GROUND_TRUTH_RGB, 7.0, self.show_ground_truth
         )
 
     def _polyline(

@@ -28,6 +28,7 @@ from vslam.geometry.camera import PinholeCamera, StereoCamera
 from vslam.pipeline.events import Event, FrameTracked, KeyframeAdded
 from vslam.types import FloatArray
 from vslam.viewer.config import COLOR_MODES, ViewerConfig
+from vslam.viewer.errors import KeyframeErrors
 from vslam.viewer.model import MapModel, RunStatus
 from vslam.viewer.scene import SceneDrawer
 from vslam.viewer.viser_adapter import (
@@ -67,6 +68,19 @@ class ViewerStats:
     last_publish_ms: float
     max_on_event_us: float
     clients: int
+
+
+def cfg_thumb(config: ViewerConfig) -> bool:
+    """The current image is shown (a thumbnail width is set)."""
+    return config.thumbnail_width > 0
+
+
+#: What the colours mean (vslam.viewer.points; the report's pictures use the same names).
+LEGEND = (
+    "**Legend** &nbsp;orange: estimate &middot; green, wider: ground truth &middot; "
+    "cyan: loop closures &middot; purple: relocalised &middot; keyframes: by age, or by "
+    "error (green to red) with ground truth"
+)
 
 
 class SlamViewer:
@@ -121,6 +135,7 @@ class SlamViewer:
 
         self.server = start_server(cfg.host, cfg.port, cfg.label)
         self._scene = SceneDrawer(self.server, cfg, self._model, fov, aspect, scale)
+        self._errors = KeyframeErrors()
         self._build_gui()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -470,7 +485,14 @@ class SlamViewer:
                 return
             m = self._model
             with self.server.atomic():
+                if image is not None and scene.image_widget is None and cfg_thumb(self.config):
+                    self._add_image_widget()  # only once there is an image: no blank gap
                 scene.draw(image, image_seq, force)
+                self._errors.update(m)
+                for index, color in self._errors.colors().items():
+                    handle = scene.kf_handles.get(index)
+                    if handle is not None and tuple(handle.color) != color:
+                        handle.color = color
                 self._update_panel(m.status())
                 scene.update_follow()
             self.server.flush()
@@ -488,6 +510,13 @@ class SlamViewer:
         lost = f", lost {s.lost}" if s.lost else ""
         relocs = f", relocalised {s.relocalizations}" if s.relocalizations else ""
         self._g_status.value = f"{s.status}{lost}{relocs}"
+        self._g_ate.value = self._errors.text()
+
+    def _add_image_widget(self) -> None:
+        width = self.config.thumbnail_width
+        with self.server.gui.add_folder("Current left image"):
+            blank = np.full((width * 3 // 4, width, 3), 235, np.uint8)
+            self._scene.image_widget = self.server.gui.add_image(blank, label="waiting")
 
     # ------------------------------------------------------------------ GUI
     def _build_gui(self) -> None:
@@ -506,6 +535,9 @@ class SlamViewer:
                 "Points shown", 0, disabled=True, hint=f"capped at {cfg.max_points}"
             )
             self._g_status = gui.add_text("Tracking", "waiting", disabled=True)
+            self._g_ate = gui.add_text(
+                "ATE", "no ground truth", disabled=True, hint="keyframes: green 0 to red 3x RMSE"
+            )
         with gui.add_folder("Show"):
             self._points_checkbox = gui.add_checkbox("Points", cfg.show_points)
             self._frustums_checkbox = gui.add_checkbox("Keyframes", cfg.show_frustums)
@@ -515,11 +547,8 @@ class SlamViewer:
                 "Colour points by", COLOR_MODES, initial_value=cfg.color_by
             )
             reset = gui.add_button("Reset view")
+            gui.add_markdown(LEGEND)
         scene = self._scene
-        if cfg.thumbnail_width > 0:
-            with gui.add_folder("Current left image"):
-                blank = np.full((cfg.thumbnail_width * 3 // 4, cfg.thumbnail_width, 3), 235)
-                scene.image_widget = gui.add_image(blank.astype(np.uint8), label="waiting")
 
         @self._points_checkbox.on_update
         def _(_: object) -> None:
