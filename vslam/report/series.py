@@ -47,14 +47,19 @@ class RunSeries:
     relocalised: tuple[int, ...] = ()
     lost: tuple[int, ...] = ()
     align: str = "none"
+    up_axis: int | None = None
 
     @property
     def has_groundtruth(self) -> bool:
         return self.gt_positions is not None
 
     def top_axes(self) -> tuple[int, int]:
-        """The two world axes of the view from above: the one with the least extent (of the
-        ground truth when there is one) is the one looked along."""
+        """The two world axes of the view from above: all but `up_axis` (the world axis the
+        cameras' image rows point along), else all but the one of least extent (of the ground
+        truth when there is one)."""
+        if self.up_axis is not None:
+            a, b = (i for i in range(3) if i != self.up_axis)
+            return a, b
         pts = self.gt_positions if self.gt_positions is not None else self.positions
         extent = np.ptp(pts, axis=0) if len(pts) else np.ones(3)
         keep = sorted(int(i) for i in np.argsort(extent)[1:])
@@ -105,6 +110,7 @@ def run_series(
     summary = summary or {}
     poses = np.asarray(world_from_cam, dtype=np.float64)
     gt_pos = trans = rot = None
+    aligned = poses
     positions = poses[:, :3, 3]
     used = "none"
     if groundtruth is not None and len(poses) >= 3:
@@ -115,6 +121,8 @@ def run_series(
         (int(lp["query_frame"]), int(lp["match_frame"])) for lp in summary.get("loops") or []
     )
     reloc = summary.get("relocalization") or {}
+    rotations = poses[:, :3, :3] if groundtruth is None else aligned[:, :3, :3]
+    down = rotations[:, :, 1].mean(axis=0) if len(rotations) else np.zeros(3)
     return RunSeries(
         frames=np.asarray(frame_indices, dtype=np.int64),
         timestamps=np.asarray(timestamps, dtype=np.float64),
@@ -127,6 +135,7 @@ def run_series(
         relocalised=tuple(int(s["frame"]) for s in reloc.get("successes") or []),
         lost=tuple(int(f) for f in summary.get("lost_frames") or []),
         align=used,
+        up_axis=int(np.argmax(np.abs(down))) if np.linalg.norm(down) > 0.5 else None,
     )
 
 
