@@ -82,6 +82,12 @@ def main() -> None:
     parser.add_argument("--sfm-step", type=int, default=1, help="SfM on every k-th left image")
     parser.add_argument("--cache", type=Path, default=Path("/tmp/rawdata/cache"))
     parser.add_argument("--data", type=Path, default=DATA)
+    parser.add_argument(
+        "--confirm-keyframes",
+        type=lambda text: [int(v) for v in text.split(",")],
+        default=[1, 2],
+        help="back-end confirm_keyframes values to run, comma-separated (default 1,2)",
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     for name in ("vslam", "bench"):
@@ -94,31 +100,36 @@ def main() -> None:
     assert isinstance(seq, KittiRawSequence)
     print(f"# kitti_raw_0001: {len(seq)} frames, {os.cpu_count()} cores", flush=True)
 
-    pipeline = Pipeline(seq.camera, PipelineConfig.preset("kitti"))
-    t0 = time.perf_counter()
-    result = pipeline.run(seq)
-    wall = time.perf_counter() - t0
-    report("frames", len(seq))
-    report("posed_frames", len(result.world_from_cam))
-    report("keyframes", len(result.keyframe_indices))
-    report("lost_frames", len(result.lost_frames))
-    report("fps", len(result.statuses) / wall)
-
     t0 = time.perf_counter()
     sfm_dir, summary = cached_sfm(seq, args.sfm_step, args.cache)
     report("sfm_images", summary["total_images"])
     report("sfm_registered_images", summary["registered_images"])
     report("sfm_seconds_this_run", time.perf_counter() - t0, "s")
     report("sfm_seconds_when_run", float(summary["timings_s"]["total"]), "s")
-    names = [seq.left_paths[i].name for i in result.frame_indices]
-    a = sfm_agreement(result.world_from_cam, names, sfm_dir)
-    report("compared_frames", a.registered)
-    report("path_length", a.path_length_m, "m")
-    report("agreement_rms", a.rms_m, "m")
-    report("agreement_rms_pct_path", a.rms_pct, "%")
-    report("agreement_max", a.max_m, "m")
-    report("agreement_max_pct_path", a.max_pct, "%")
-    report("sim3_scale", a.scale, "m per SfM unit")
+    for confirm in args.confirm_keyframes:
+        # [confirm=1]: the preset, every landmark enters at its first sighting; [confirm=2]:
+        # landmarks wait for a second keyframe (BackendConfig.confirm_keyframes).
+        tag = f"[confirm={confirm}]" if len(args.confirm_keyframes) > 1 else ""
+        config = PipelineConfig.preset("kitti")
+        config = config.with_(backend=config.backend.with_(confirm_keyframes=confirm))
+        pipeline = Pipeline(seq.camera, config)
+        t0 = time.perf_counter()
+        result = pipeline.run(seq)
+        wall = time.perf_counter() - t0
+        report(f"frames{tag}", len(seq))
+        report(f"posed_frames{tag}", len(result.world_from_cam))
+        report(f"keyframes{tag}", len(result.keyframe_indices))
+        report(f"lost_frames{tag}", len(result.lost_frames))
+        report(f"fps{tag}", len(result.statuses) / wall)
+        names = [seq.left_paths[i].name for i in result.frame_indices]
+        a = sfm_agreement(result.world_from_cam, names, sfm_dir)
+        report(f"compared_frames{tag}", a.registered)
+        report(f"path_length{tag}", a.path_length_m, "m")
+        report(f"agreement_rms{tag}", a.rms_m, "m")
+        report(f"agreement_rms_pct_path{tag}", a.rms_pct, "%")
+        report(f"agreement_max{tag}", a.max_m, "m")
+        report(f"agreement_max_pct_path{tag}", a.max_pct, "%")
+        report(f"sim3_scale{tag}", a.scale, "m per SfM unit")
 
 
 if __name__ == "__main__":

@@ -369,7 +369,8 @@ class Isam2Backend(LoopClosureMixin):
     def shift_disparities(self, shift: float) -> int:
         """Stage every stereo factor in the solver again with uR - `shift` px (a new disparity
         offset of the front end); returns how many (see `vslam.backend.recalibrate`)."""
-        self.lm_book.shift_sightings(shift)
+        if self.stereo is not None:
+            self.lm_book.shift_sightings(shift, self.stereo)
         return shift_disparities(self, self._staged.graph, shift)
 
     # ----------------------------------------------------------------- solving

@@ -25,7 +25,7 @@ from vslam.backend.graph import (
     spread_deg,
 )
 from vslam.geometry.camera import StereoCamera
-from vslam.geometry.gtsam_adapter import pose3_from_matrix
+from vslam.geometry.gtsam_adapter import matrix_from_pose3, pose3_from_matrix
 from vslam.geometry.se3 import invert_se3
 from vslam.types import FloatArray
 
@@ -128,11 +128,13 @@ class LandmarkBook:
                     forgotten.append(lid)
         return forgotten
 
-    def shift_sightings(self, shift: float) -> None:
-        """The disparity offset moved by `shift` px: waiting sightings measure uR - shift."""
+    def shift_sightings(self, shift: float, stereo: StereoCamera) -> None:
+        """The disparity offset moved by `shift` px: waiting sightings measure uR - shift, and
+        sit where that triangulates (as a landmark seen once would move in the graph)."""
         for waiting in self.sightings.values():
             waiting.measurement = waiting.measurement.copy()
             waiting.measurement[1] -= shift
+            waiting.cam_point = stereo.triangulate(waiting.measurement[None])[0]
 
     def key(self, landmark_id: int) -> int:
         return self.keys.key(landmark_id)
@@ -355,38 +357,74 @@ class LandmarkStager:
         cfg, book, stereo = self.config, self.book, self.stereo
         assert stereo is not None
         confirmed = np.zeros(len(ids), dtype=bool)
-        for i in np.flatnonzero(rows).tolist():
-            lid = int(ids[i])
+        candidates = np.flatnonzero(rows)
+        if candidates.size == 0:
+            return confirmed
+        estimate = np.full((candidates.size, 3), np.nan)
+        start = np.full((candidates.size, 3), np.nan)
+        firsts: list[Sighting | None] = []
+        at_keyframe: dict[int, tuple[FloatArray, FloatArray] | None] = {}
+        for j, lid in enumerate(ids[candidates].tolist()):
             first = book.sightings.get(lid)
-            position = self._sighting_position(first, kf_id)
-            if first is not None and position is not None:
-                p_cam = cam_from_world[:3, :3] @ position + cam_from_world[:3, 3]
-                if p_cam[2] > MIN_DEPTH:
-                    err = np.abs(stereo.project(p_cam[None])[0] - meas[i]).max()
-                    if err <= cfg.max_init_reprojection:
-                        positions[i] = position
-                        self._stage_first(lid, first)
-                        confirmed[i] = True
-                        continue
-            # Where the graph would hold a landmark seen once: at its triangulation (its one
-            # factor is met exactly there, whatever the caller guessed).
-            cam_point = stereo.triangulate(meas[i][None])[0]
-            book.wait(lid, Sighting(kf_id, meas[i].copy(), cam_point))
+            firsts.append(first)
+            if first is None or first.kf_id == kf_id:
+                continue
+            if first.kf_id not in at_keyframe:
+                at_keyframe[first.kf_id] = self._sighting_frames(first.kf_id, kf_id)
+            frames = at_keyframe[first.kf_id]
+            if frames is not None:
+                estimate[j] = frames[0][:3, :3] @ first.cam_point + frames[0][:3, 3]
+                start[j] = frames[1][:3, :3] @ first.cam_point + frames[1][:3, 3]
+        with np.errstate(invalid="ignore"):
+            p_cam = estimate @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+            ahead = p_cam[:, 2] > MIN_DEPTH
+            err = np.abs(stereo.project(np.where(ahead[:, None], p_cam, 1.0)) - meas[candidates])
+            fits = ahead & (err.max(axis=1) <= cfg.max_init_reprojection)
+        # Where the graph would hold a landmark seen once: at its triangulation (its one
+        # factor is met exactly there, whatever the caller guessed).
+        cam_points = stereo.triangulate(meas[candidates])
+        for j, i in enumerate(candidates.tolist()):
+            first = firsts[j]
+            if fits[j] and first is not None:
+                positions[i] = start[j]
+                self._stage_first(int(ids[i]), first)
+                confirmed[i] = True
+            else:
+                book.wait(int(ids[i]), Sighting(kf_id, meas[i].copy(), cam_points[j]))
         return confirmed
 
-    def _sighting_position(self, first: Sighting | None, kf_id: int) -> FloatArray | None:
-        """(3,) world position of a waiting sighting that keyframe `kf_id` may confirm (from
-        another keyframe still in the window), or None."""
-        if first is None or first.kf_id == kf_id or not self._in_window(first.kf_id):
+    def _sighting_frames(self, first_kf: int, kf_id: int) -> tuple[FloatArray, FloatArray] | None:
+        """(4, 4) world_from_cam of keyframe `first_kf` at its estimate and at its
+        linearisation point, when keyframe `kf_id` may confirm its waiting sightings (it is
+        another keyframe, still in the window); else None. A confirmed variable starts at the
+        linearisation point's position, where the first sighting's factor has no residual as
+        iSAM2 linearises it: as if it had been in the graph from its keyframe on."""
+        if first_kf == kf_id or not self._in_window(first_kf):
             return None
         lag = self.config.fixed_lag
-        if lag is not None and self._clock[first.kf_id] <= self._clock[kf_id] - (lag - 1):
+        if lag is not None and self._clock[first_kf] <= self._clock[kf_id] - (lag - 1):
             # Its keyframe leaves the fixed-lag window at this update: no new factor on it.
             return None
-        pose = self._cached_pose(first.kf_id)
+        pose = self._cached_pose(first_kf)
         if pose is None:
             return None
-        return pose.world_from_cam[:3, :3] @ first.cam_point + pose.world_from_cam[:3, 3]
+        if pose.at_linearization is None:
+            return pose.world_from_cam, pose.world_from_cam
+        return pose.world_from_cam, matrix_from_pose3(pose.at_linearization)
+
+    def _sighting_position(
+        self, first: Sighting | None, kf_id: int
+    ) -> tuple[FloatArray, FloatArray] | None:
+        """(3,) world positions of a waiting sighting that keyframe `kf_id` may confirm, at
+        its keyframe's estimate and linearisation point (`_sighting_frames`), or None."""
+        frames = None if first is None else self._sighting_frames(first.kf_id, kf_id)
+        if first is None or frames is None:
+            return None
+        estimate, start = frames
+        return (
+            estimate[:3, :3] @ first.cam_point + estimate[:3, 3],
+            start[:3, :3] @ first.cam_point + start[:3, 3],
+        )
 
     def _stage_first(self, lid: int, first: Sighting) -> None:
         """Stage a confirmed landmark's first sighting (the caller stages its variable)."""
@@ -454,17 +492,18 @@ class LandmarkStager:
         """Enter a landmark whose first stereo sighting waits, on a monocular sighting (2,) px
         from keyframe `kf_id` that fits it; returns whether it entered."""
         first = self.book.sightings.get(lid)
-        position = self._sighting_position(first, kf_id)
-        if first is None or position is None:
+        found = self._sighting_position(first, kf_id)
+        if first is None or found is None:
             return False
+        position, start = found
         p_cam = cam_from_world[:3, :3] @ position + cam_from_world[:3, 3]
         if p_cam[2] <= MIN_DEPTH:
             return False
         if np.linalg.norm(self.pinhole.project(p_cam)[0] - uv) > self.config.max_init_reprojection:
             return False
         staged, book = self._staged(), self.book
-        staged.values.insert(book.key(lid), gtsam.Point3(*position))
-        staged.landmarks[lid] = position
+        staged.values.insert(book.key(lid), gtsam.Point3(*start))
+        staged.landmarks[lid] = start
         self._stage_first(lid, first)
         staged.graph.add(self.factors.mono(kf_id, book.key(lid), uv))
         book.mono_count[lid] = book.mono_count.get(lid, 0) + 1

@@ -24,7 +24,7 @@ bit; with several, pycolmap's parallel stages make runs differ slightly.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -126,7 +126,11 @@ def map_images(
         else f"the global mapper registered {got} of {expected} images"
     )
     log.warning("%s: running the incremental mapper as well", reason)
-    fallback = _incremental(root, db, work / "incremental", total, settings, report, stop)
+    # The fallback is the incremental mapper as it was the default, with the principal point
+    # kept: refined, it split a forward drive (kitti_raw_0001, 20 frames) into two models of
+    # 11 and 9 images, which the kept principal point registers whole.
+    kept_pp = replace(settings, refine_principal_point=False)
+    fallback = _incremental(root, db, work / "incremental", total, kept_pp, report, stop)
     again = largest_model_size(fallback)
     kept = "incremental" if again > got else "global"
     log.info("global mapper %d images, incremental %d: keeping the %s model", got, again, kept)
