@@ -10,7 +10,9 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found; install Python 3.11 or run 'make PYTHON=python3 ...'"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade pip
-	$(BIN)/pip install -c constraints.txt -e '.[dev,ray]'
+	# --no-compile: Python compiles the modules a run imports when it imports them, not all
+	# of every package at install (20 s of a fresh install on 2 cores).
+	$(BIN)/pip install --no-compile -c constraints.txt -e '.[dev,ray]'
 	touch $@
 
 demo: $(VENV)/.installed

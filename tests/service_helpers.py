@@ -27,7 +27,7 @@ from vslam.synthetic.render import RenderConfig, write_sequence
 #: The rendered sequence the service tests upload: 30 stereo frames, 320x240.
 RENDER = RenderConfig(num_frames=30, turns=0.25).resized(320, 240)
 #: Frames of a long job (RENDER's frames back and forth, `ping_pong_sequence`): a few seconds.
-LONG_FRAMES = 240
+LONG_FRAMES = 120
 #: A plausible rectified stereo calibration (pixels and metres) for sessions, RENDER's size.
 CALIBRATION = {
     "fx": 300.0,

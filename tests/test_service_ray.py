@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from ray_helpers import LocalRayCluster
 from service_helpers import (
+    LONG_FRAMES,
     ServiceProcess,
     free_port,
     get_job,
@@ -164,7 +165,7 @@ def test_cancel_stops_a_running_ray_task_and_a_queued_job(
         for job_id in running:
             job = wait_state(client, job_id, TERMINAL, timeout=90)
             assert job["state"] == "canceled", job
-            assert job["progress"]["frames_done"] < 240
+            assert job["progress"]["frames_done"] < LONG_FRAMES
         assert get_job(client, queued)["state"] == "canceled"
         # The slots are free again: a new job runs.
         again = submit_long(client, long_zip).json()["id"]
@@ -200,7 +201,7 @@ def test_a_lost_node_re_queues_its_job_which_then_succeeds_on_the_other(
         job = wait_state(client, on_worker[0], TERMINAL, timeout=100)
         assert job["state"] == "succeeded", job
         assert job["attempt"] == 2, job
-        assert job["progress"]["frames_done"] == 240
+        assert job["progress"]["frames_done"] == LONG_FRAMES
     cluster.workers.pop(0)
     cluster.add_worker()
     wait_for(lambda: cluster.nodes_alive() == 2, 120, "the worker node to rejoin", interval=1)

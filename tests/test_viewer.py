@@ -395,6 +395,32 @@ def test_replay_viewer_shows_the_run_folder(run_out: Path, live: LiveRun) -> Non
         assert viewer.status().status == "finished"
 
 
+def test_the_replay_time_slider_shows_the_run_as_it_stood(
+    run_out: Path, live: LiveRun, chromium: str, tmp_path: Path
+) -> None:
+    result = live.result
+    last = len(result.frame_indices) - 1
+    with replay_viewer(run_out, host="127.0.0.1", port=0) as viewer:
+        timeline = viewer.timeline
+        assert timeline is not None and timeline.row == last
+        with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
+            assert "Time (frame)" in devtools.evaluate("document.body.innerText")
+            _, before = settled_screenshot(devtools)
+            row = 8
+            timeline.slider.value = row  # what moving the browser's slider does
+            assert_handle_at(viewer.current_camera_handle, result.world_from_cam[row])
+            assert viewer.trajectory_handle is not None
+            assert len(viewer.trajectory_handle.points) == row  # segments up to the row
+            shown = {i for i, h in viewer.keyframe_handles.items() if h.visible}
+            assert shown == {int(i) for i in result.keyframe_indices if i <= row}
+            assert len(shown) < len(result.keyframe_indices)
+            _, after = settled_screenshot(devtools)
+            assert not np.array_equal(before, after), "the browser did not redraw"
+            timeline.slider.value = last
+            assert_handle_at(viewer.current_camera_handle, result.world_from_cam[last])
+            assert all(h.visible for h in viewer.keyframe_handles.values())
+
+
 def test_read_run_errors_name_the_file(tmp_path: Path, run_out: Path) -> None:
     with pytest.raises(FileNotFoundError, match="does not exist"):
         read_run(tmp_path / "nope")

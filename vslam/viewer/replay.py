@@ -17,6 +17,7 @@ from vslam.io import SequenceError, nearest_timestamps, open_sequence, read_ply,
 from vslam.pipeline.movers import MOVING_OBJECTS_FILE, tracks_last_seen
 from vslam.types import FloatArray
 from vslam.viewer.config import ViewerConfig
+from vslam.viewer.timeline import ReplayTimeline
 from vslam.viewer.viewer import SlamViewer
 
 log = logging.getLogger(__name__)
@@ -242,6 +243,8 @@ def replay_viewer(
         viewer.add_marks(record.loops, record.relocalized)
         viewer.show_moving_objects(record.moving_objects)
         viewer.sync()
+        if len(record.frame_indices) >= 2:
+            viewer.timeline = ReplayTimeline(viewer, record.frame_indices, record.world_from_cam)
     except BaseException:
         viewer.close()
         raise

@@ -135,6 +135,8 @@ class SlamViewer:
 
         self.server = start_server(cfg.host, cfg.port, cfg.label)
         self._scene = SceneDrawer(self.server, cfg, self._model, fov, aspect, scale)
+        #: A replay's time slider (`vslam.viewer.timeline.ReplayTimeline`), or None.
+        self.timeline: Any = None
         self._errors = KeyframeErrors()
         self._build_gui()
         self._stop = threading.Event()
