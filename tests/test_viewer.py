@@ -421,6 +421,58 @@ def test_the_replay_time_slider_shows_the_run_as_it_stood(
             assert all(h.visible for h in viewer.keyframe_handles.values())
 
 
+def test_ellipsoid_axes_rotate_the_cameras_covariance_into_the_world() -> None:
+    from vslam.viewer.uncertainty import ellipsoid_axes, ellipsoid_mesh
+
+    pose = exp_se3(np.array([0.0, 0.0, np.pi / 2, 1.0, 2.0, 3.0]))
+    cov = np.diag([1e-6, 1e-6, 1e-6, 1e-4, 4e-4, 9e-4])  # 1, 2, 3 cm along camera x, y, z
+    axes = ellipsoid_axes(pose, cov, sigma=3.0)
+    lengths = np.linalg.norm(axes, axis=0)
+    np.testing.assert_allclose(np.sort(lengths), [0.03, 0.06, 0.09], rtol=1e-9)
+    longest = axes[:, np.argmax(lengths)] / lengths.max()
+    assert abs(longest @ pose[:3, :3] @ [0, 0, 1]) > 1 - 1e-9  # along the camera's z
+    vertices, faces = ellipsoid_mesh(pose[None], cov[None], 3.0, magnify=10.0)
+    radii = np.linalg.norm(vertices - pose[:3, 3], axis=1)
+    assert radii.max() <= 0.9 + 1e-6 and radii.min() >= 0.3 - 1e-6
+    assert faces.max() < len(vertices)
+
+
+def test_keyframe_uncertainty_is_kept_and_replayed_as_ellipsoids(
+    run_out: Path, live: LiveRun, chromium: str, tmp_path: Path
+) -> None:
+    from vslam.mapio import load_map
+    from vslam.viewer.uncertainty import ELLIPSOID_RGB
+
+    result = live.result
+    covs = result.keyframe_covariances
+    frames = {int(result.frame_indices[r]) for r in result.keyframe_indices}
+    assert covs and set(covs) <= frames and len(covs) >= len(frames) - 1
+    for cov in covs.values():  # symmetric, positive definite, sub-metre
+        assert np.allclose(cov, cov.T, atol=1e-12) and np.linalg.eigvalsh(cov).min() > 0
+        assert np.sqrt(np.diag(cov)[3:]).max() < 0.5
+    saved = load_map(run_out / "map.npz").result.keyframe_covariances
+    assert set(saved) == set(covs)
+    assert all(np.array_equal(saved[k], covs[k]) for k in covs)
+    with replay_viewer(run_out, host="127.0.0.1", port=0) as viewer:
+        view = viewer.uncertainty
+        assert view is not None and view.frames == sorted(covs)
+        assert len(view.handle.vertices) == len(covs) * 62  # one 62-vertex sphere each
+        assert 0 < view.median_major_m < 0.5 and view.magnify.value >= 1
+        with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
+            assert "Pose ellipsoids" in devtools.evaluate("document.body.innerText")
+            png, shown = settled_screenshot(devtools)
+            view.shown.value = False
+            _, hidden = settled_screenshot(devtools)
+        ARTIFACTS.mkdir(exist_ok=True)
+        (ARTIFACTS / "viewer_uncertainty.png").write_bytes(png)
+        # What hiding them took away is the ellipsoids' blue (blended over the scene).
+        changed = (np.abs(shown.astype(int) - hidden.astype(int)) > 20).any(axis=2)
+        assert changed.sum() > 200, f"{changed.sum()} pixels changed"
+        b, g, r = (shown[changed][:, i].astype(float).mean() for i in range(3))
+        assert b > r + 30 and b > g, (r, g, b)
+        assert ELLIPSOID_RGB[2] > ELLIPSOID_RGB[0] and not view.handle.visible
+
+
 def test_read_run_errors_name_the_file(tmp_path: Path, run_out: Path) -> None:
     with pytest.raises(FileNotFoundError, match="does not exist"):
         read_run(tmp_path / "nope")

@@ -227,7 +227,17 @@ def run(
         typer.echo(_format_metrics(summary))
         typer.echo(f"wrote {out}/")
         if viewer is not None:
+            from vslam.viewer.uncertainty import show_uncertainty
+
             viewer.show_result(result)  # the final optimised poses move the existing nodes
+            viewer.sync()
+            show_uncertainty(
+                viewer,
+                result.frame_indices,
+                result.world_from_cam,
+                result.keyframe_indices,
+                result.keyframe_covariances,
+            )
             try:
                 typer.echo(f"viewer: {viewer.url}  (run finished; Ctrl+C to stop)", err=True)
                 viewer.wait()

@@ -23,6 +23,8 @@ entry                       dtype, shape  meaning
 ``obs_landmark_ids``        i8 (M,)       observed landmark, lists concatenated
 ``obs_measurements``        f8 (M, 3)     stereo measurement (uL, uR, v), pixels
 ``image_names``             str (K,)      optional: left image of each keyframe, relative path
+``keyframe_covariances``    f8 (K, 6, 6)  optional: each keyframe's marginal covariance (rx,
+                                          ry, rz rad, tx, ty, tz m, camera frame); NaN: none
 ``descriptors``             (L, D)        optional: one descriptor per landmark
 ==========================  ============  =====================================================
 
@@ -272,6 +274,12 @@ def save_map(
         if len(ids) != k:
             raise ValueError(f"keyframe_frame_ids has {len(ids)} entries for {k} keyframes")
         arrays["keyframe_frame_ids"] = ids
+    covs = np.full((k, 6, 6), np.nan)
+    for row, frame in enumerate(arrays["keyframe_frame_ids"].tolist()):
+        cov = result.keyframe_covariances.get(int(frame))
+        if cov is not None:
+            covs[row] = cov
+    arrays["keyframe_covariances"] = covs
     if image_names is not None:
         names = [str(n) for n in image_names]
         if len(names) != k:
@@ -514,6 +522,12 @@ def _saved_map_from_arrays(data: dict[str, np.ndarray], p: Path) -> SavedMap:
     for key, count in zip(obs_keys.tolist(), obs_counts.tolist(), strict=True):
         observations[int(key)] = (obs_ids[start : start + count], obs_meas[start : start + count])
         start += count
+    covariances: dict[int, FloatArray] = {}
+    if "keyframe_covariances" in data:
+        covs = arr("keyframe_covariances", "f8", (len(kf), 6, 6))
+        for frame, cov in zip(kf_ids.tolist(), covs, strict=True):
+            if np.isfinite(cov).all():
+                covariances[int(frame)] = cov
     camera = _camera_from_dict(meta.get("camera") or {}, str(p))
     result = PipelineResult(
         camera=camera,
@@ -531,6 +545,7 @@ def _saved_map_from_arrays(data: dict[str, np.ndarray], p: Path) -> SavedMap:
         complete=bool(meta.get("complete", True)),
         keyframe_observations=observations,
         slam_map=_slam_map_of(data, meta, p),
+        keyframe_covariances=covariances,
     )
     config = None
     if meta.get("config") is not None:

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from vslam.backend import Isam2Backend
+from vslam.backend import Isam2Backend, UndeterminedPoseError
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import invert_se3
 from vslam.map import SlamMap
@@ -25,6 +25,7 @@ from vslam.pipeline.loops import LoopDetector, PlaceHit
 from vslam.pipeline.mapping import Mapper, Revision, StagedKeyframe
 from vslam.pipeline.messages import Correction, KeyframeMessage, LoopReport, MapState
 from vslam.pipeline.messages import poses_to_arrays as _arrays
+from vslam.types import FloatArray
 
 if TYPE_CHECKING:
     from vslam.pipeline.config import PipelineConfig
@@ -277,7 +278,20 @@ class MappingWorker:
             pts,
             np.array(self.update_ms, dtype=np.float64),
             np.array(self.keyframes_per_update, dtype=np.int64),
+            self._covariances(pose_ids),
         )
+
+    def _covariances(self, pose_ids: NDArray[np.int64]) -> FloatArray:
+        """(K, 6, 6) the back end's marginal covariance of each keyframe (NaN: none)."""
+        covs = np.full((len(pose_ids), 6, 6), np.nan)
+        if self.backend is None:
+            return covs
+        for row, kf in enumerate(pose_ids.tolist()):
+            try:
+                covs[row] = self.backend.marginal_covariance(kf)
+            except (KeyError, UndeterminedPoseError):
+                continue  # out of the fixed-lag window, or its pose is free
+        return covs
 
 
 def _arrays_points(points: dict[int, np.ndarray]) -> tuple[NDArray[np.int64], np.ndarray]:

@@ -184,6 +184,10 @@ class MapState:
         landmark_ids: (L,) and landmarks: (L, 3) every landmark mapping holds, world metres.
         update_ms: (U,) wall time of every back-end update so far, milliseconds.
         keyframes_per_update: (U,) keyframes each of those updates added.
+        pose_covariances: (K, 6, 6) each keyframe's marginal covariance (GTSAM's Pose3
+            tangent: rx, ry, rz in rad, tx, ty, tz in m, camera frame), aligned with
+            `pose_ids`; NaN where the back end has none (out of its window, undetermined, or
+            no back end); (0, 6, 6) when not asked for.
     """
 
     pose_ids: NDArray[np.int64]
@@ -192,6 +196,7 @@ class MapState:
     landmarks: FloatArray
     update_ms: FloatArray = field(default_factory=lambda: np.zeros(0))
     keyframes_per_update: NDArray[np.int64] = field(default_factory=_ids)
+    pose_covariances: FloatArray = field(default_factory=lambda: np.zeros((0, 6, 6)))
 
     @property
     def pose_dict(self) -> dict[int, FloatArray]:

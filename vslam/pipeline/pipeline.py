@@ -580,6 +580,11 @@ class Pipeline:
             stereo_calibration=self.tracker.disparity.record(),
             realtime=self.realtime.record(state, len(self.restarts)),
             config=self.config,
+            keyframe_covariances={
+                int(k) - off: cov
+                for k, cov in zip(state.pose_ids.tolist(), state.pose_covariances, strict=True)
+                if k in pos_of_index and np.isfinite(cov).all()
+            },
         )
 
     def _map_state(self, iterations: int) -> MapState:

@@ -52,6 +52,10 @@ class PipelineResult:
         realtime: the back-end mode, per-frame latency, back-end lag and update costs
             (`RealtimeStats.record`).
         config: the PipelineConfig of the run (what `write_outputs` stores in map.npz).
+        keyframe_covariances: {frame index: (6, 6)} the back end's marginal covariance of
+            each keyframe at the end (GTSAM's Pose3 tangent: rx, ry, rz in rad, tx, ty, tz
+            in m, in the camera frame); keyframes without one (no back end, out of a
+            fixed-lag window, undetermined) are left out.
     """
 
     camera: StereoCamera
@@ -76,6 +80,7 @@ class PipelineResult:
     stereo_calibration: dict[str, Any] = field(default_factory=dict)
     realtime: dict[str, Any] = field(default_factory=dict)
     config: PipelineConfig | None = field(default=None, repr=False)
+    keyframe_covariances: dict[int, FloatArray] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         n = len(self.timestamps)

@@ -14,10 +14,12 @@ from numpy.typing import NDArray
 from vslam.frontend.mover_tracks import MovingObject
 from vslam.geometry.camera import StereoCamera
 from vslam.io import SequenceError, nearest_timestamps, open_sequence, read_ply, read_tum
+from vslam.mapio import MAP_FILENAME, MapFormatError, load_map
 from vslam.pipeline.movers import MOVING_OBJECTS_FILE, tracks_last_seen
 from vslam.types import FloatArray
 from vslam.viewer.config import ViewerConfig
 from vslam.viewer.timeline import ReplayTimeline
+from vslam.viewer.uncertainty import show_uncertainty
 from vslam.viewer.viewer import SlamViewer
 
 log = logging.getLogger(__name__)
@@ -42,6 +44,8 @@ class RunRecord:
         relocalized: (frame, match keyframe) rows of the relocalised frames in summary.json.
         moving_objects: every moving object of moving_objects.json as last seen ([] without
             the file).
+        keyframe_covariances: {frame index: (6, 6)} marginal covariances from map.npz ({}
+            without the file or the entry).
     """
 
     frame_indices: NDArray[np.int64]
@@ -57,6 +61,7 @@ class RunRecord:
     loops: list[tuple[int, int]]
     relocalized: list[tuple[int, int]]
     moving_objects: list[MovingObject]
+    keyframe_covariances: dict[int, FloatArray]
 
 
 def _read_movers(path: Path) -> list[MovingObject]:
@@ -74,6 +79,18 @@ def _read_movers(path: Path) -> list[MovingObject]:
         raise ValueError(f"{path}: not valid JSON ({exc})") from None
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ValueError(f"{path}: malformed moving objects ({exc!r})") from None
+
+
+def _read_covariances(path: Path) -> dict[int, FloatArray]:
+    """{frame index: (6, 6)} keyframe covariances of a run's map.npz ({} without one; a map
+    that does not load is reported and skipped: the replay does not need it)."""
+    if not path.is_file():
+        return {}
+    try:
+        return load_map(path).result.keyframe_covariances
+    except MapFormatError as exc:
+        log.warning("%s: no keyframe uncertainty shown (%s)", path, exc)
+        return {}
 
 
 def _match_keyframes(timestamps: FloatArray, kf_timestamps: FloatArray, path: Path) -> np.ndarray:
@@ -201,6 +218,7 @@ def read_run(output_dir: str | Path, sequence: str | Path | None = None) -> RunR
         loops=loops,
         relocalized=relocalized,
         moving_objects=movers,
+        keyframe_covariances=_read_covariances(out / MAP_FILENAME),
     )
 
 
@@ -245,6 +263,13 @@ def replay_viewer(
         viewer.sync()
         if len(record.frame_indices) >= 2:
             viewer.timeline = ReplayTimeline(viewer, record.frame_indices, record.world_from_cam)
+        show_uncertainty(
+            viewer,
+            record.frame_indices,
+            record.world_from_cam,
+            record.keyframe_indices,
+            record.keyframe_covariances,
+        )
     except BaseException:
         viewer.close()
         raise

@@ -79,7 +79,8 @@ def cfg_thumb(config: ViewerConfig) -> bool:
 LEGEND = (
     "**Legend** &nbsp;orange: estimate &middot; green, wider: ground truth &middot; "
     "cyan: loop closures &middot; purple: relocalised &middot; keyframes: by age, or by "
-    "error (green to red) with ground truth"
+    "error (green to red) with ground truth &middot; blue: 3-sigma position ellipsoids, "
+    "magnified (Uncertainty)"
 )
 
 
@@ -137,6 +138,8 @@ class SlamViewer:
         self._scene = SceneDrawer(self.server, cfg, self._model, fov, aspect, scale)
         #: A replay's time slider (`vslam.viewer.timeline.ReplayTimeline`), or None.
         self.timeline: Any = None
+        #: The keyframes' ellipsoids (`vslam.viewer.uncertainty.UncertaintyView`), or None.
+        self.uncertainty: Any = None
         self._errors = KeyframeErrors()
         self._build_gui()
         self._stop = threading.Event()
