@@ -294,8 +294,11 @@ def test_run_without_backend(seq_dir: Path, tmp_path: Path) -> None:
 
 def test_run_max_frames(seq_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "five"
-    result = invoke("run", seq_dir, "--out", out, "--no-progress", "--max-frames", 5)
+    result = invoke("run", seq_dir, "--out", out, "--no-progress", "--max-frames", 5, "--no-report")
     assert result.exit_code == 0, result.output
+    # --no-report: every output but the report
+    assert (out / "summary.json").is_file() and (out / "map.npz").is_file()
+    assert not list(out.glob("report*"))
     assert "5 frames" in result.stderr
     assert read_tum(out / "trajectory_tum.txt").poses.shape == (5, 4, 4)
     assert read_kitti(out / "trajectory_kitti.txt").shape == (5, 4, 4)

@@ -22,12 +22,11 @@ import numpy as np
 import pytest
 from ray_helpers import LocalRayCluster
 from service_helpers import (
-    LONG_FRAMES,
     ServiceProcess,
     free_port,
     get_job,
-    long_zip_fixture,  # noqa: F401
     pid_alive,
+    ping_pong_sequence,
     submit,
     submit_long,
     synthetic_dir_fixture,  # noqa: F401
@@ -37,12 +36,25 @@ from service_helpers import (
     wait_state,
     ws_connect,
     ws_messages,
+    zip_folder,
 )
 
 pytestmark = pytest.mark.slow
 
 TERMINAL = {"succeeded", "failed", "canceled"}
 RAY_JOBS = 2  # one job per node: each declares 1 CPU, each node has 1
+#: Frames of this file's long jobs: twice the other service tests' (a job of 120 frames ended
+#: before the lost-node test could kill its node). They are killed or cancelled mid-run.
+RAY_LONG_FRAMES = 240
+
+
+@pytest.fixture(scope="module", name="long_zip")
+def ray_long_zip(synthetic_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """RAY_LONG_FRAMES frames (the rendered ones back and forth, JPEG)."""
+    seq = ping_pong_sequence(
+        synthetic_dir, tmp_path_factory.mktemp("ray") / "long", RAY_LONG_FRAMES
+    )
+    return zip_folder(seq, top="long_sequence")
 
 
 @pytest.fixture(scope="module", name="cluster")
@@ -165,7 +177,7 @@ def test_cancel_stops_a_running_ray_task_and_a_queued_job(
         for job_id in running:
             job = wait_state(client, job_id, TERMINAL, timeout=90)
             assert job["state"] == "canceled", job
-            assert job["progress"]["frames_done"] < LONG_FRAMES
+            assert job["progress"]["frames_done"] < RAY_LONG_FRAMES
         assert get_job(client, queued)["state"] == "canceled"
         # The slots are free again: a new job runs.
         again = submit_long(client, long_zip).json()["id"]
@@ -201,7 +213,7 @@ def test_a_lost_node_re_queues_its_job_which_then_succeeds_on_the_other(
         job = wait_state(client, on_worker[0], TERMINAL, timeout=100)
         assert job["state"] == "succeeded", job
         assert job["attempt"] == 2, job
-        assert job["progress"]["frames_done"] == LONG_FRAMES
+        assert job["progress"]["frames_done"] == RAY_LONG_FRAMES
     cluster.workers.pop(0)
     cluster.add_worker()
     wait_for(lambda: cluster.nodes_alive() == 2, 120, "the worker node to rejoin", interval=1)

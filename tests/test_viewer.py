@@ -395,32 +395,6 @@ def test_replay_viewer_shows_the_run_folder(run_out: Path, live: LiveRun) -> Non
         assert viewer.status().status == "finished"
 
 
-def test_the_replay_time_slider_shows_the_run_as_it_stood(
-    run_out: Path, live: LiveRun, chromium: str, tmp_path: Path
-) -> None:
-    result = live.result
-    last = len(result.frame_indices) - 1
-    with replay_viewer(run_out, host="127.0.0.1", port=0) as viewer:
-        timeline = viewer.timeline
-        assert timeline is not None and timeline.row == last
-        with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
-            assert "Time (frame)" in devtools.evaluate("document.body.innerText")
-            _, before = settled_screenshot(devtools)
-            row = 8
-            timeline.slider.value = row  # what moving the browser's slider does
-            assert_handle_at(viewer.current_camera_handle, result.world_from_cam[row])
-            assert viewer.trajectory_handle is not None
-            assert len(viewer.trajectory_handle.points) == row  # segments up to the row
-            shown = {i for i, h in viewer.keyframe_handles.items() if h.visible}
-            assert shown == {int(i) for i in result.keyframe_indices if i <= row}
-            assert len(shown) < len(result.keyframe_indices)
-            _, after = settled_screenshot(devtools)
-            assert not np.array_equal(before, after), "the browser did not redraw"
-            timeline.slider.value = last
-            assert_handle_at(viewer.current_camera_handle, result.world_from_cam[last])
-            assert all(h.visible for h in viewer.keyframe_handles.values())
-
-
 def test_ellipsoid_axes_rotate_the_cameras_covariance_into_the_world() -> None:
     from vslam.viewer.uncertainty import ellipsoid_axes, ellipsoid_mesh
 
@@ -437,11 +411,10 @@ def test_ellipsoid_axes_rotate_the_cameras_covariance_into_the_world() -> None:
     assert faces.max() < len(vertices)
 
 
-def test_keyframe_uncertainty_is_kept_and_replayed_as_ellipsoids(
-    run_out: Path, live: LiveRun, chromium: str, tmp_path: Path
+def test_keyframe_covariances_are_kept_in_the_result_and_map_npz(
+    run_out: Path, live: LiveRun
 ) -> None:
     from vslam.mapio import load_map
-    from vslam.viewer.uncertainty import ELLIPSOID_RGB
 
     result = live.result
     covs = result.keyframe_covariances
@@ -453,24 +426,51 @@ def test_keyframe_uncertainty_is_kept_and_replayed_as_ellipsoids(
     saved = load_map(run_out / "map.npz").result.keyframe_covariances
     assert set(saved) == set(covs)
     assert all(np.array_equal(saved[k], covs[k]) for k in covs)
+
+
+def test_replay_time_slider_and_uncertainty_ellipsoids_in_the_browser(
+    run_out: Path, live: LiveRun, chromium: str, tmp_path: Path
+) -> None:
+    """One page for both replay controls: the time slider shows the run as it stood at a
+    frame; the keyframes' ellipsoids are drawn, and hiding them takes their blue away."""
+    from vslam.viewer.uncertainty import ELLIPSOID_RGB
+
+    result = live.result
+    covs = result.keyframe_covariances
+    last = len(result.frame_indices) - 1
     with replay_viewer(run_out, host="127.0.0.1", port=0) as viewer:
-        view = viewer.uncertainty
+        timeline, view = viewer.timeline, viewer.uncertainty
+        assert timeline is not None and timeline.row == last
         assert view is not None and view.frames == sorted(covs)
         assert len(view.handle.vertices) == len(covs) * 62  # one 62-vertex sphere each
         assert 0 < view.median_major_m < 0.5 and view.magnify.value >= 1
         with viewer_page(chromium, viewer, tmp_path / "chromium-profile") as devtools:
-            assert "Pose ellipsoids" in devtools.evaluate("document.body.innerText")
-            png, shown = settled_screenshot(devtools)
+            text = devtools.evaluate("document.body.innerText")
+            assert "Time (frame)" in text and "Pose ellipsoids" in text
+            png, with_ellipsoids = settled_screenshot(devtools)
             view.shown.value = False
-            _, hidden = settled_screenshot(devtools)
-        ARTIFACTS.mkdir(exist_ok=True)
-        (ARTIFACTS / "viewer_uncertainty.png").write_bytes(png)
-        # What hiding them took away is the ellipsoids' blue (blended over the scene).
-        changed = (np.abs(shown.astype(int) - hidden.astype(int)) > 20).any(axis=2)
-        assert changed.sum() > 200, f"{changed.sum()} pixels changed"
-        b, g, r = (shown[changed][:, i].astype(float).mean() for i in range(3))
-        assert b > r + 30 and b > g, (r, g, b)
-        assert ELLIPSOID_RGB[2] > ELLIPSOID_RGB[0] and not view.handle.visible
+            _, without = settled_screenshot(devtools)
+            assert not view.handle.visible
+            row = 8
+            timeline.slider.value = row  # what moving the browser's slider does
+            assert_handle_at(viewer.current_camera_handle, result.world_from_cam[row])
+            assert viewer.trajectory_handle is not None
+            assert len(viewer.trajectory_handle.points) == row  # segments up to the row
+            shown = {i for i, h in viewer.keyframe_handles.items() if h.visible}
+            assert shown == {int(i) for i in result.keyframe_indices if i <= row}
+            assert len(shown) < len(result.keyframe_indices)
+            _, earlier = settled_screenshot(devtools)
+            assert not np.array_equal(without, earlier), "the slider's change was not drawn"
+            timeline.slider.value = last
+            assert_handle_at(viewer.current_camera_handle, result.world_from_cam[last])
+            assert all(h.visible for h in viewer.keyframe_handles.values())
+    ARTIFACTS.mkdir(exist_ok=True)
+    (ARTIFACTS / "viewer_uncertainty.png").write_bytes(png)
+    # What hiding the ellipsoids took away is their blue (blended over the scene).
+    changed = (np.abs(with_ellipsoids.astype(int) - without.astype(int)) > 20).any(axis=2)
+    assert changed.sum() > 200, f"{changed.sum()} pixels changed"
+    b, g, r = (with_ellipsoids[changed][:, i].astype(float).mean() for i in range(3))
+    assert b > r + 30 and b > g and ELLIPSOID_RGB[2] > ELLIPSOID_RGB[0], (r, g, b)
 
 
 def test_read_run_errors_name_the_file(tmp_path: Path, run_out: Path) -> None:

@@ -162,6 +162,9 @@ def run(
             "stella_vslam settings file, for its camera).",
         ),
     ] = None,
+    no_report: Annotated[
+        bool, typer.Option("--no-report", help="Do not write report.html and its PNGs.")
+    ] = False,
 ) -> None:
     """Run stereo SLAM on SEQUENCE and write trajectories, map.ply and summary.json to OUT."""
     setup_logging(verbose)
@@ -182,6 +185,7 @@ def run(
         right_topic=right,
         calib=calib,
         config_file=config_file,
+        report=not no_report,
     )
     try:  # before anything is written: bad input leaves OUT as it was
         opened = open_run(sequence, options)

@@ -40,6 +40,7 @@ class RunOptions:
     calib: camera file replacing the sequence's calibration (`vslam.io.settings`: KITTI
         calib.txt, vslam calib.yaml, ORB-SLAM3 / stella_vslam settings).
     config_file: `--config` file: preset, camera and parameter overrides (`vslam.overrides`).
+    report: write report.html and its PNGs (about 0.4 s, 0.8 s with matplotlib's import).
     """
 
     preset: str | None = None
@@ -52,6 +53,7 @@ class RunOptions:
     right_topic: str | None = None
     calib: Path | None = None
     config_file: Path | None = None
+    report: bool = True
 
 
 @dataclass(frozen=True)
@@ -189,6 +191,7 @@ def execute_run(
             image_names=image_names,
             records=recorder,
             frame_ms=pipeline.realtime.latency_ms,
+            report=options.report,
         )
     except OSError as exc:
         clear_outputs(out)  # the files written before the failure: nothing partial stays
