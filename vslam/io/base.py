@@ -7,8 +7,9 @@ import logging
 import os
 import re
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -23,6 +24,7 @@ from vslam.geometry.camera import (
 )
 from vslam.geometry.se3 import check_poses
 from vslam.io.errors import SequenceError
+from vslam.io.safe_yaml import quote
 from vslam.types import FloatArray
 
 logger = logging.getLogger(__name__)
@@ -159,6 +161,15 @@ def parse_float(text: str, where: str) -> float:
     if not np.isfinite(value):
         raise SequenceError(f"{where}: number {text!r} is not finite")
     return value
+
+
+def number_entry(data: Mapping[str, Any], key: str, path: Path) -> float:
+    """The finite number at `data[key]` of a YAML mapping read from `path` (a number, or a
+    string that parses as one), or SequenceError naming the file and the key."""
+    value = data[key]
+    if isinstance(value, bool) or not isinstance(value, int | float | str):
+        raise SequenceError(f"{path}: {key} must be a number, got {quote(value)}")
+    return parse_float(str(value), f"{path} key {key!r}")
 
 
 def make_stereo_camera(

@@ -16,7 +16,6 @@ cam0_from_rect0, interpolated (linear position, slerp rotation) at the image tim
 from __future__ import annotations
 
 import logging
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +28,7 @@ from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import check_se3, invert_se3
 from vslam.io.base import GrayImage, ImageStereoSequence, make_stereo_camera, parse_float
 from vslam.io.errors import SequenceError
-from vslam.io.safe_yaml import MAX_YAML_BYTES, load_yaml, quote
+from vslam.io.safe_yaml import quote, read_opencv_yaml
 from vslam.io.trajectory import read_euroc
 from vslam.types import FloatArray
 
@@ -68,20 +67,8 @@ def find_mav0(path: Path) -> Path:
 
 
 def load_sensor_yaml(path: Path) -> dict[str, Any]:
-    """Parse an EuRoC/OpenCV-style `sensor.yaml` (drops `%YAML:1.0` and `!!opencv-matrix`)."""
-    if not path.is_file():
-        raise SequenceError(f"{path}: camera calibration file is missing")
-    try:
-        with path.open("rb") as fh:
-            text = fh.read(MAX_YAML_BYTES + 1).decode("utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SequenceError(f"{path}: cannot read calibration file ({exc})") from exc
-    text = "\n".join(line for line in text.splitlines() if not line.lstrip().startswith("%YAML"))
-    text = re.sub(r"!!opencv-matrix", "", text)
-    data = load_yaml(text, path)
-    if not isinstance(data, dict):
-        raise SequenceError(f"{path}: expected a YAML mapping")
-    return data
+    """Parse an EuRoC/OpenCV-style `sensor.yaml` (`vslam.io.safe_yaml.read_opencv_yaml`)."""
+    return read_opencv_yaml(path)
 
 
 def _numbers(data: dict[str, Any], key: str, count: tuple[int, ...], path: Path) -> FloatArray:

@@ -29,10 +29,11 @@ from vslam.io.base import (
     ImageStereoSequence,
     list_images,
     make_stereo_camera,
+    number_entry,
     parse_float,
 )
 from vslam.io.errors import SequenceError
-from vslam.io.safe_yaml import quote, read_yaml_file
+from vslam.io.safe_yaml import read_yaml_file
 from vslam.io.trajectory import nearest_timestamps, read_tum, write_tum
 from vslam.types import FloatArray
 
@@ -56,15 +57,8 @@ def _read_calib_yaml(path: Path) -> dict[str, Any]:
     return data
 
 
-def _number(data: dict[str, Any], key: str, path: Path) -> float:
-    value = data[key]
-    if isinstance(value, bool) or not isinstance(value, int | float | str):
-        raise SequenceError(f"{path}: {key} must be a number, got {quote(value)}")
-    return parse_float(str(value), f"{path} key {key!r}")
-
-
 def _integer(data: dict[str, Any], key: str, path: Path) -> int:
-    value = _number(data, key, path)
+    value = number_entry(data, key, path)
     if value != int(value):
         raise SequenceError(f"{path}: {key} must be an integer number of pixels, got {value}")
     return int(value)
@@ -73,9 +67,11 @@ def _integer(data: dict[str, Any], key: str, path: Path) -> int:
 def camera_from_calib_yaml(path: Path) -> tuple[StereoCamera, float]:
     """(StereoCamera, rate_hz) from a folder-format `calib.yaml`."""
     data = _read_calib_yaml(path)
-    vals = {k: _number(data, k, path) for k in ("fx", "fy", "cx", "cy", "baseline")}
+    vals = {k: number_entry(data, k, path) for k in ("fx", "fy", "cx", "cy", "baseline")}
     width, height = _integer(data, "width", path), _integer(data, "height", path)
-    rate = _number(data, "rate_hz", path) if data.get("rate_hz") is not None else DEFAULT_RATE_HZ
+    rate = (
+        number_entry(data, "rate_hz", path) if data.get("rate_hz") is not None else DEFAULT_RATE_HZ
+    )
     if rate <= 0:
         raise SequenceError(f"{path}: rate_hz must be positive, got {rate}")
     camera = make_stereo_camera(

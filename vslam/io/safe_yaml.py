@@ -119,12 +119,8 @@ def load_yaml(text: str, source: Path | str) -> Any:
         loader.dispose()
 
 
-def read_yaml_file(path: Path) -> Any:
-    """`load_yaml` of the UTF-8 file `path` (read at most `MAX_YAML_BYTES` + 1 bytes).
-
-    Raises:
-        SequenceError: missing, unreadable, not UTF-8, too large, malformed or over a budget.
-    """
+def _read_text(path: Path) -> str:
+    """The UTF-8 text of `path` (at most `MAX_YAML_BYTES`), or SequenceError."""
     try:
         with path.open("rb") as fh:
             raw = fh.read(MAX_YAML_BYTES + 1)
@@ -133,7 +129,33 @@ def read_yaml_file(path: Path) -> Any:
     if len(raw) > MAX_YAML_BYTES:
         raise SequenceError(f"{path}: calibration file over the {MAX_YAML_BYTES}-byte limit")
     try:
-        text = raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise SequenceError(f"{path}: cannot read calibration file ({exc})") from None
-    return load_yaml(text, path)
+
+
+def read_yaml_file(path: Path) -> Any:
+    """`load_yaml` of the UTF-8 file `path` (read at most `MAX_YAML_BYTES` + 1 bytes).
+
+    Raises:
+        SequenceError: missing, unreadable, not UTF-8, too large, malformed or over a budget.
+    """
+    return load_yaml(_read_text(path), path)
+
+
+def read_opencv_yaml(path: Path) -> dict[str, Any]:
+    """The YAML mapping of a file OpenCV wrote (EuRoC's sensor.yaml, ORB-SLAM3 settings):
+    its `%YAML:1.0` header and `!!opencv-matrix` tags dropped, then `load_yaml`.
+
+    Raises:
+        SequenceError: missing, unreadable, not UTF-8, too large, malformed, over a budget,
+            or not a mapping.
+    """
+    if not path.is_file():
+        raise SequenceError(f"{path}: the camera calibration file is missing")
+    lines = _read_text(path).splitlines()
+    text = "\n".join(line for line in lines if not line.lstrip().startswith("%YAML"))
+    data = load_yaml(text.replace("!!opencv-matrix", ""), path)
+    if not isinstance(data, dict):
+        raise SequenceError(f"{path}: expected a YAML mapping")
+    return data

@@ -14,14 +14,13 @@ with a message saying so.
 from __future__ import annotations
 
 import logging
-import re
 from pathlib import Path
 from typing import Any
 
 from vslam.geometry.camera import StereoCamera
-from vslam.io.base import make_stereo_camera, parse_float
+from vslam.io.base import make_stereo_camera, number_entry
 from vslam.io.errors import SequenceError
-from vslam.io.safe_yaml import MAX_YAML_BYTES, load_yaml, quote
+from vslam.io.safe_yaml import read_opencv_yaml
 
 __all__ = ["camera_from_mapping", "read_camera_file", "read_settings_yaml"]
 
@@ -33,33 +32,14 @@ _DISTORTION = ("k1", "k2", "k3", "p1", "p2")
 def read_settings_yaml(path: Path) -> dict[str, Any]:
     """A YAML mapping from `path`, OpenCV's `%YAML:1.0` header and `!!opencv-matrix` tags
     dropped (ORB-SLAM3 writes both)."""
-    if not path.is_file():
-        raise SequenceError(f"{path}: no such camera file")
-    try:
-        with path.open("rb") as fh:
-            text = fh.read(MAX_YAML_BYTES + 1).decode("utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SequenceError(f"{path}: cannot read ({exc})") from None
-    text = "\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("%YAML"))
-    text = re.sub(r"!!opencv-matrix", "", text)
-    data = load_yaml(text, path)
-    if not isinstance(data, dict):
-        raise SequenceError(f"{path}: expected a YAML mapping")
-    return data
-
-
-def _num(data: dict[str, Any], key: str, path: Path) -> float:
-    value = data[key]
-    if isinstance(value, bool) or not isinstance(value, int | float | str):
-        raise SequenceError(f"{path}: {key} must be a number, got {quote(value)}")
-    return parse_float(str(value), f"{path} key {key!r}")
+    return read_opencv_yaml(path)
 
 
 def _size(data: dict[str, Any], keys: tuple[str, str], size: tuple[int, int] | None, path: Path):  # noqa: ANN202
     """(width, height): the file's, checked against the images' `size` when both are known."""
     wk, hk = keys
     if wk in data and hk in data:
-        w, h = _num(data, wk, path), _num(data, hk, path)
+        w, h = number_entry(data, wk, path), number_entry(data, hk, path)
         if w != int(w) or h != int(h):
             raise SequenceError(f"{path}: {wk} and {hk} must be integers, got {w} x {h}")
         if size is not None and (int(w), int(h)) != tuple(size):
@@ -76,7 +56,7 @@ def _size(data: dict[str, Any], keys: tuple[str, str], size: tuple[int, int] | N
 def _refuse_unrectified(data: dict[str, Any], prefix: str, path: Path) -> None:
     for k in _DISTORTION:
         key = f"{prefix}{k}"
-        if key in data and abs(_num(data, key, path)) > 0:
+        if key in data and abs(number_entry(data, key, path)) > 0:
             raise SequenceError(
                 f"{path}: {key} = {data[key]}: the camera has distortion; vslam needs rectified "
                 "images and their rectified camera (distortion 0)"
@@ -94,11 +74,11 @@ def _orbslam3(data: dict[str, Any], path: Path, size: tuple[int, int] | None) ->
     if missing:
         raise SequenceError(f"{path}: ORB-SLAM3 settings without {', '.join(missing)}")
     _refuse_unrectified(data, cam, path)
-    fx, fy, cx, cy = (_num(data, f"{cam}{k}", path) for k in ("fx", "fy", "cx", "cy"))
+    fx, fy, cx, cy = (number_entry(data, f"{cam}{k}", path) for k in ("fx", "fy", "cx", "cy"))
     if "Stereo.b" in data:
-        baseline = _num(data, "Stereo.b", path)
+        baseline = number_entry(data, "Stereo.b", path)
     elif "Camera.bf" in data:
-        baseline = _num(data, "Camera.bf", path) / fx
+        baseline = number_entry(data, "Camera.bf", path) / fx
     else:
         raise SequenceError(
             f"{path}: ORB-SLAM3 settings without a baseline (Stereo.b or Camera.bf)"
@@ -122,7 +102,9 @@ def _stella(data: dict[str, Any], path: Path, size: tuple[int, int] | None) -> S
     if missing:
         raise SequenceError(f"{where}: missing {', '.join(missing)}")
     _refuse_unrectified(cam, "", Path(where))
-    fx, fy, cx, cy, fb = (_num(cam, k, path) for k in ("fx", "fy", "cx", "cy", "focal_x_baseline"))
+    fx, fy, cx, cy, fb = (
+        number_entry(cam, k, path) for k in ("fx", "fy", "cx", "cy", "focal_x_baseline")
+    )
     w, h = _size(cam, ("cols", "rows"), size, path)
     return make_stereo_camera(fx, fy, cx, cy, fb / fx, w, h, path)
 
@@ -143,7 +125,7 @@ def camera_from_mapping(
             f"{path}: not a camera file: no ORB-SLAM3 (Camera.fx, ...), stella_vslam (Camera:) "
             f"or vslam keys (missing {', '.join(missing)})"
         )
-    fx, fy, cx, cy, b = (_num(data, k, path) for k in ("fx", "fy", "cx", "cy", "baseline"))
+    fx, fy, cx, cy, b = (number_entry(data, k, path) for k in ("fx", "fy", "cx", "cy", "baseline"))
     w, h = _size(data, ("width", "height"), size, path)
     return make_stereo_camera(fx, fy, cx, cy, b, w, h, path)
 
