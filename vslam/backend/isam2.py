@@ -23,13 +23,13 @@ from vslam.backend import recovery
 from vslam.backend.config import BackendConfig
 from vslam.backend.culling import OutlierCuller
 from vslam.backend.graph import (
-    MAX_LANDMARK_ID,
     Factors,
     is_pose_key,
     isam2_params,
     keyframe_of,
     pose_groups,
 )
+from vslam.backend.inputs import checked_guesses, checked_sightings
 from vslam.backend.keyframes import (
     KeyframeBook,
     freeze_leaving_window,
@@ -41,7 +41,6 @@ from vslam.backend.landmarks import (
     LandmarkBook,
     LandmarkStager,
     Staged,
-    checked_guesses,
 )
 from vslam.backend.loops import LoopCloser, LoopClosureMixin
 from vslam.backend.recalibrate import shift_disparities
@@ -248,25 +247,9 @@ class Isam2Backend(LoopClosureMixin):
                 raise
             log.warning("keyframe %d: invalid pose guess, using the previous pose", kf_id)
             world_from_cam = prev
-        ids = meas = extra_ids = extra_uv = None
-        if landmark_ids is not None and measurements is not None:
-            ids = np.asarray(landmark_ids, dtype=np.int64).reshape(-1)
-            meas = np.asarray(measurements, dtype=np.float64)
-            width = 3 if cfg.mode == "stereo" else 2
-            if meas.shape != (len(ids), width):
-                raise ValueError(f"{cfg.mode} measurements must be (K, {width}), got {meas.shape}")
-        if mono_ids is not None and mono_uv is not None:
-            extra_ids = np.asarray(mono_ids, dtype=np.int64).reshape(-1)
-            extra_uv = np.asarray(mono_uv, dtype=np.float64)
-            if extra_uv.shape != (len(extra_ids), 2):
-                raise ValueError(f"mono_uv must be (J, 2), got {extra_uv.shape}")
-        for name, arr in (("landmark_ids", ids), ("mono_ids", extra_ids)):
-            if (
-                arr is not None
-                and len(arr)
-                and not (0 <= arr.min() and arr.max() < MAX_LANDMARK_ID)
-            ):
-                raise ValueError(f"{name} must be in [0, 2**56), got {arr.min()}..{arr.max()}")
+        ids, meas, extra_ids, extra_uv = checked_sightings(
+            cfg.mode, landmark_ids, measurements, mono_ids, mono_uv
+        )
         if odometry is not None:
             odometry = check_se3(odometry, f"keyframe {kf_id} odometry", 1e-4)
         guesses = checked_guesses(landmark_guesses)

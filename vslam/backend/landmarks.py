@@ -17,7 +17,6 @@ from numpy.typing import NDArray
 
 from vslam.backend.config import BackendConfig
 from vslam.backend.graph import (
-    MAX_LANDMARK_ID,
     MEASUREMENT_FACTORS,
     Factors,
     LandmarkKeys,
@@ -580,24 +579,3 @@ class LandmarkStager:
             return np.asarray(gtsam.triangulatePoint3(poses, self.factors.K_mono, pixels, 1e-9))
         except RuntimeError:  # GTSAM's TriangulationUnderconstrained/CheiralityException
             return None
-
-
-def checked_guesses(landmark_guesses: dict[int, np.ndarray] | None) -> dict[int, FloatArray]:
-    """The finite (3,) landmark guesses (a non-finite one counts as none).
-
-    Raises:
-        ValueError: a guess that is not a 3-vector.
-    """
-    guesses: dict[int, FloatArray] = {}
-    for lid, guess in (landmark_guesses or {}).items():
-        if not 0 <= int(lid) < MAX_LANDMARK_ID:
-            raise ValueError(f"landmark_guesses has id {lid}; ids must be in [0, 2**56)")
-        point = np.asarray(guess, dtype=np.float64)
-        if point.size != 3:
-            raise ValueError(
-                f"landmark_guesses[{lid}] must be a 3-vector (m, world frame), "
-                f"got shape {point.shape}"
-            )
-        if np.isfinite(point).all():
-            guesses[int(lid)] = point.reshape(3)
-    return guesses
