@@ -79,28 +79,21 @@ def trajectory_figure(series: RunSeries, path: Path, title: str = "") -> Path:
                 ls="--",
                 label="loop closures" if i == 0 else None,
             )
-    rows = series.rows_of(list(series.relocalised))
-    if len(rows):
-        ax.scatter(
-            pos[rows, a],
-            pos[rows, b],
-            marker="^",
-            s=40,
-            color=COLORS["relocalised"],
-            zorder=4,
-            label="relocalised",
-        )
-    rows = series.rows_of(list(series.lost))
-    if len(rows):
-        ax.scatter(
-            pos[rows, a],
-            pos[rows, b],
-            marker="x",
-            s=18,
-            color=COLORS["lost"],
-            zorder=4,
-            label="lost",
-        )
+    for kind, frames, marker, size in (
+        ("relocalised", series.relocalised, "^", 40),
+        ("lost", series.lost, "x", 18),
+    ):
+        rows = series.rows_of(list(frames))
+        if len(rows):
+            ax.scatter(
+                pos[rows, a],
+                pos[rows, b],
+                marker=marker,
+                s=size,
+                color=COLORS[kind],
+                zorder=4,
+                label=kind,
+            )
     if len(pos):
         ax.scatter(
             pos[:1, a],
