@@ -188,14 +188,15 @@ class Fusion:
             in_solver = dup in book.in_graph and solver.exists(dkey)
             factors: list[gtsam.NonlinearFactor] = []
             waiting = book.sightings.get(dup)
+            at = backend.known_position(dup) if waiting is not None else None
             if in_solver:
                 position = solver.point(dkey)
             elif values.exists(dkey):
                 position = np.asarray(values.atPoint3(dkey))
-            elif waiting is not None and backend.known_position(dup) is not None:
+            elif waiting is not None and at is not None:
                 # Seen once and waiting for a second keyframe: the kept landmark is that
                 # second sighting, so its first one goes onto the kept variable.
-                position = backend.known_position(dup)
+                position = at
                 factors.append(make.stereo(waiting.kf_id, dkey, waiting.measurement))
                 del book.sightings[dup]
             else:
